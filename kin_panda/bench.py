@@ -76,7 +76,7 @@ def batched_rate(num_envs: int, env_steps: int, repeats: int) -> float:
     """Env-steps/s (sub-env transitions per second) of the batched env with autoreset."""
     env = KinPandaReachVectorEnv(num_envs=num_envs)
     env.reset(seed=0)
-    iterations = max(10, env_steps // num_envs)
+    iterations = max(10, min(20_000, env_steps // num_envs))
     actions = np.random.default_rng(0).uniform(-1, 1, (16, num_envs, 7)).astype(np.float32)
 
     def run() -> int:

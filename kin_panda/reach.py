@@ -23,6 +23,13 @@ GOAL_HIGH_M = np.array([0.15, 0.15, 0.3])
 ACTION_DIM = 7
 REWARD_TYPES = ("dense", "sparse")
 OBS_TYPES = ("state", "dict")
+try:  # the ufunc behind np.clip: np.clip's Python wrapper cost 0.9 us of a 7-element step here
+    from numpy._core.umath import clip as _clip
+except ImportError:  # pragma: no cover - numpy < 2 spells the module numpy.core
+    try:
+        from numpy.core.umath import clip as _clip
+    except ImportError:
+        _clip = np.clip
 # Bounds of the end-effector position in the observation space: the tool stays within 1.3 m of
 # the base for any joint angles (the Panda's reach is about 1.19 m from joint 1, plus the tool).
 _EE_LOW_M = np.array([-0.6 - 1.3, -1.3, -1.3])
@@ -62,18 +69,18 @@ def apply_action(
     upper: np.ndarray,
     max_joint_delta_rad: float,
 ) -> np.ndarray:
-    """``clip(q + max_joint_delta_rad * clip(action, -1, 1), lower, upper)``, radians.
+    """``clip(q + max_joint_delta_rad * clip(action, -1, 1), lower, upper)``, radians."""
+    return _clip(q + max_joint_delta_rad * _clip(action, -1.0, 1.0), lower, upper)
 
-    Written with ``np.maximum`` / ``np.minimum``: ``np.clip``'s Python wrapper cost 2 us of a
-    7-element step here.
+
+def sample_goal(rng: np.random.Generator, n: int | None = None) -> np.ndarray:
+    """(3,) uniform goal in the goal box, metres, or (n, 3) of them.
+
+    ``sample_goal(rng, n)`` equals n successive ``sample_goal(rng)`` calls bit for bit and leaves
+    ``rng`` in the same state (numpy fills the block in order), which lets the batched env draw
+    goals in blocks and still match single envs.
     """
-    delta = np.minimum(np.maximum(action, -1.0), 1.0) * max_joint_delta_rad
-    return np.minimum(np.maximum(q + delta, lower), upper)
-
-
-def sample_goal(rng: np.random.Generator) -> np.ndarray:
-    """(3,) uniform goal in the goal box, metres."""
-    return rng.uniform(GOAL_LOW_M, GOAL_HIGH_M)
+    return rng.uniform(GOAL_LOW_M, GOAL_HIGH_M, None if n is None else (n, 3))
 
 
 def goal_distance(achieved_goal: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:

@@ -122,7 +122,8 @@ class PandaKinematics:
     # --- Pinocchio: the reference -----------------------------------------------------------
     def ee_position(self, q: np.ndarray) -> np.ndarray:
         """(3,) world position of ``panda_hand_tcp`` in metres for one (7,) configuration."""
-        q = np.asarray(q, dtype=np.float64)
+        if type(q) is not np.ndarray or q.dtype != np.float64:  # the env's step passes float64
+            q = np.asarray(q, dtype=np.float64)
         pin.forwardKinematics(self.model, self._data, q)
         return pin.updateFramePlacement(self.model, self._data, self.ee_frame_id).translation.copy()
 

@@ -47,6 +47,10 @@ from kin_panda.reach import (
 )
 from kin_panda.robot import load_panda
 
+GOAL_BLOCK = 64
+"""Goals drawn at a time from each sub-env's generator (a Python call per sub-env per 64 resets,
+not per reset: at N=16384 per-reset draws took half the step time)."""
+
 
 class KinPandaReachVectorEnv(VectorEnv):
     """N kinematic Panda arms reaching N goals; the rules of ``KinPandaReachEnv`` batched."""
@@ -94,6 +98,8 @@ class KinPandaReachVectorEnv(VectorEnv):
         n = self.num_envs
         self._lower, self._upper, self._q0 = self.robot.lower, self.robot.upper, self.robot.q0
         self._rngs = [seeding.np_random()[0] for _ in range(n)]
+        self._goal_block = np.empty((n, GOAL_BLOCK, 3))  # goals drawn ahead, per sub-env
+        self._goal_cursor = np.full(n, GOAL_BLOCK)  # next unused row; GOAL_BLOCK: none left
         self._q = np.tile(self._q0, (n, 1))  # (N, 7) rad
         self._goal = np.zeros((n, 3))  # (N, 3) m
         self._ee = self.robot.ee_positions(self._q)  # (N, 3) m
@@ -110,6 +116,7 @@ class KinPandaReachVectorEnv(VectorEnv):
             if len(seeds) != self.num_envs:
                 raise ValueError(f"seed must be an int or {self.num_envs} seeds, got {len(seeds)}")
             self._rngs = [seeding.np_random(s)[0] for s in seeds]
+            self._goal_cursor[:] = GOAL_BLOCK
         mask = np.ones(self.num_envs, dtype=bool)
         if options is not None and "reset_mask" in options:
             mask = np.asarray(options["reset_mask"])
@@ -134,7 +141,7 @@ class KinPandaReachVectorEnv(VectorEnv):
             raise ValueError(f"sub-envs {ended} ended; reset them with options['reset_mask']")
 
         q = apply_action(self._q, actions, self._lower, self._upper, self.max_joint_delta_rad)
-        self._q = np.where(stepping[:, None], q, self._q)
+        self._q = q if stepping.all() else np.where(stepping[:, None], q, self._q)
         self._ee = self.robot.ee_positions(self._q)
         distance = goal_distance(self._ee, self._goal)
         rewards = reward_from_distance(distance, self.reward_type, self.distance_threshold)
@@ -182,12 +189,20 @@ class KinPandaReachVectorEnv(VectorEnv):
         if goal is not None:
             self._goal[indices] = goal[indices]
         else:
-            # One draw per sub-env from its own generator, as N single envs would draw.
-            self._goal[indices] = [sample_goal(self._rngs[i]) for i in indices]
+            self._goal[indices] = self._next_goals(indices)
         self._q[indices] = q[indices] if q is not None else self._q0
         self._ee[indices] = self.robot.ee_positions(self._q[indices])
         self._elapsed[indices] = 0
         self._needs_reset[indices] = False
+
+    def _next_goals(self, indices: np.ndarray) -> np.ndarray:
+        """(len(indices), 3) the next goal of each sub-env's own stream, as a single env draws."""
+        for i in indices[self._goal_cursor[indices] == GOAL_BLOCK]:
+            self._goal_block[i] = sample_goal(self._rngs[i], GOAL_BLOCK)
+            self._goal_cursor[i] = 0
+        goals = self._goal_block[indices, self._goal_cursor[indices]]
+        self._goal_cursor[indices] += 1
+        return goals
 
     def _observation(self) -> np.ndarray | dict[str, np.ndarray]:
         return make_observation(self._q, self._ee, self._goal, self.obs_type)

@@ -159,3 +159,19 @@ def test_seeded_batches_are_deterministic():
         return np.stack(out)
 
     np.testing.assert_array_equal(run(3), run(3))
+
+
+def test_goal_streams_match_single_envs_across_many_resets():
+    """150 one-step episodes per sub-env: past the batched env's block of 64 prefetched goals."""
+    vec = KinPandaReachVectorEnv(num_envs=3, max_episode_steps=1)
+    singles = _singles(3, max_episode_steps=1)
+    vec.reset(seed=11)
+    for i, env in enumerate(singles):
+        env.reset(seed=11 + i)
+    zero = np.zeros((3, 7), dtype=np.float32)
+    for _ in range(150):
+        vec.step(zero)
+        for i, env in enumerate(singles):
+            env.step(zero[i])
+            env.reset()
+            np.testing.assert_array_equal(vec.goal[i], env.unwrapped.goal)
