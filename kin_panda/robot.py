@@ -30,6 +30,9 @@ BASE_POSITION_M = np.array([-0.6, 0.0, 0.0])
 """Robot base in the world frame, metres (panda-gym places the Panda here)."""
 Q0_RAD = np.array([0.0, 0.41, 0.0, -1.85, 0.0, 2.26, 0.79])
 """panda-gym's neutral configuration, the start of every episode, radians."""
+SMALL_BATCH = 24
+"""Up to this many arms, ``ee_positions`` loops over Pinocchio (1 us an arm) instead of the
+numpy kernel (about 40 us of fixed cost at N=1 on the 2-core machine)."""
 LINK_FRAMES = (
     "panda_link0",
     "panda_link1",
@@ -173,6 +176,8 @@ class PandaKinematics:
         q = np.asarray(q, dtype=np.float64)
         if q.ndim != 2 or q.shape[1] != 7:
             raise ValueError(f"q must have shape (N, 7), got {q.shape}")
+        if q.shape[0] <= SMALL_BATCH:
+            return np.array([self.ee_position(qi) for qi in q]).reshape(-1, 3)
         cos, sin = _cos_sin(q.T)  # (7, N)
         x, y, z = (np.full(q.shape[0], value) for value in self._ee_offset)
         for i in reversed(range(7)):

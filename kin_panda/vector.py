@@ -15,7 +15,9 @@ arrays and gives each sub-env its own random generator seeded like ``SyncVectorE
   what the agents use: a truncated step bootstraps from ``final_obs``.
 - ``NEXT_STEP`` (Gymnasium's default): the step after an end resets that sub-env, ignores its
   action and returns reward 0, not terminated, not truncated.
-- ``DISABLED``: nothing resets by itself; call ``reset(options={"reset_mask": mask})``.
+- ``DISABLED``: nothing resets by itself; call ``reset(options={"reset_mask": mask})``. A
+  sub-env stepped after its episode ended just carries on from where it is (the evaluator uses
+  this: it steps all targets K times and reads each one's first termination).
 
 ``infos["distance"]`` and ``infos["is_success"]`` always describe the transition just taken
 (for an ended episode, its final state), with the ``_distance`` / ``_is_success`` masks of
@@ -136,9 +138,6 @@ class KinPandaReachVectorEnv(VectorEnv):
     ]:
         actions = validate_action(actions, (self.num_envs,))  # before any state changes
         stepping = ~self._needs_reset
-        if self.autoreset_mode == AutoresetMode.DISABLED and not stepping.all():
-            ended = np.flatnonzero(~stepping).tolist()
-            raise ValueError(f"sub-envs {ended} ended; reset them with options['reset_mask']")
 
         q = apply_action(self._q, actions, self._lower, self._upper, self.max_joint_delta_rad)
         self._q = q if stepping.all() else np.where(stepping[:, None], q, self._q)
@@ -164,7 +163,7 @@ class KinPandaReachVectorEnv(VectorEnv):
                 infos["final_obs"] = self._observation()
                 infos["_final_obs"] = ended
                 self._reset_envs(np.flatnonzero(ended))
-        else:
+        elif self.autoreset_mode == AutoresetMode.NEXT_STEP:
             self._needs_reset |= ended
         return self._observation(), rewards, terminated, truncated, infos
 

@@ -85,6 +85,12 @@ def test_batched_fk_matches_pinocchio_on_10k_configurations(robot):
     assert np.abs(robot.ee_positions(q) - reference).max() < 1e-9
 
 
+def test_small_batches_take_the_pinocchio_path_and_agree(robot):
+    q = np.random.default_rng(2).uniform(robot.lower, robot.upper, size=(5, 7))
+    np.testing.assert_array_equal(robot.ee_positions(q), [robot.ee_position(qi) for qi in q])
+    assert robot.ee_positions(q[:0]).shape == (0, 3)
+
+
 def test_fk_returns_copies_not_views(robot):
     first = robot.ee_position(robot.q0)
     robot.ee_position(robot.upper)

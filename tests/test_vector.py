@@ -108,13 +108,15 @@ def test_next_step_autoreset_follows_gymnasium():
     assert not np.array_equal(vec.goal, goals_before)
 
 
-def test_disabled_autoreset_needs_a_masked_reset():
+def test_disabled_autoreset_never_resets_by_itself():
     vec = KinPandaReachVectorEnv(num_envs=2, max_episode_steps=1, autoreset_mode="Disabled")
     vec.reset(seed=0)
-    vec.step(np.zeros((2, 7), dtype=np.float32))
-    with pytest.raises(ValueError, match="reset_mask"):
-        vec.step(np.zeros((2, 7), dtype=np.float32))
     goals = vec.goal
+    vec.step(np.zeros((2, 7), dtype=np.float32))
+    _, _, _, truncated, infos = vec.step(np.ones((2, 7), dtype=np.float32))
+    assert truncated.all() and "final_obs" not in infos
+    np.testing.assert_array_equal(vec.goal, goals)  # same episodes, carried on
+    assert not np.allclose(vec.q, vec.robot.q0)
     vec.reset(options={"reset_mask": np.array([True, False])})
     assert not np.array_equal(vec.goal[0], goals[0])
     np.testing.assert_array_equal(vec.goal[1], goals[1])
