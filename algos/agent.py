@@ -1,0 +1,263 @@
+"""What every agent shares: env plumbing, episode statistics, the non-finite guard, files.
+
+An agent is built as ``Agent(config, env=...)`` and exposes ``learn``, ``predict``, ``save`` and
+``load``; PPO and SAC differ only in their config, networks and update.
+"""
+
+from __future__ import annotations
+
+import collections
+import io
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium.vector import AutoresetMode, SyncVectorEnv, VectorEnv
+
+import kin_panda  # noqa: F401  (registers KinPandaReach-v0)
+from algos.config import atomic_write_bytes, config_from_dict, config_to_dict
+
+FILE_FORMAT = "kin-panda-agent"
+FILE_VERSION = 1
+
+Callback = Callable[["Agent", dict[str, float]], bool | None]
+"""Called after every rollout/update with the metrics; returning ``False`` stops training."""
+
+
+class NonFiniteError(RuntimeError):
+    """Training produced NaN or inf (in a loss, a gradient or a parameter): the run diverged."""
+
+    def __init__(self, what: str, update: int) -> None:
+        super().__init__(f"non-finite {what} at update {update}: training diverged")
+        self.what = what
+        self.update = update
+
+
+class AgentFileError(ValueError):
+    """A file that is not a readable kin-panda checkpoint of the expected algorithm."""
+
+
+def check_finite(what: str, tensor: torch.Tensor, update: int) -> None:
+    """Raise :class:`NonFiniteError` naming ``what`` unless every element is finite."""
+    if not bool(torch.isfinite(tensor).all()):
+        raise NonFiniteError(what, update)
+
+
+def check_parameters_finite(module: torch.nn.Module, update: int) -> None:
+    """One fused check over all parameters; names the first bad one only when there is one."""
+    params = [p.detach() for p in module.parameters()]
+    total = torch.stack([p.sum() for p in params]).sum()
+    if not bool(torch.isfinite(total)):
+        for name, param in module.named_parameters():
+            check_finite(f"parameter {name}", param.detach(), update)
+
+
+def make_vector_env(env: str | gym.Env | VectorEnv, n_envs: int) -> VectorEnv:
+    """A vector env with same-step autoreset from an env id, a single env, or a vector env.
+
+    An id with a native batched implementation (``KinPandaReach-v0``) gets it; other ids get a
+    ``SyncVectorEnv``. Algorithms bootstrap truncated steps from ``infos["final_obs"]``.
+    """
+    if isinstance(env, str):
+        spec = gym.spec(env)
+        if spec.vector_entry_point is not None:
+            return gym.make_vec(env, num_envs=n_envs, vectorization_mode="vector_entry_point")
+        return gym.make_vec(
+            env,
+            num_envs=n_envs,
+            vectorization_mode="sync",
+            vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP},
+        )
+    if isinstance(env, VectorEnv):
+        if env.num_envs != n_envs:
+            raise ValueError(f"n_envs={n_envs} but the vector env has {env.num_envs} sub-envs")
+        mode = env.metadata.get("autoreset_mode")
+        if mode != AutoresetMode.SAME_STEP:
+            raise ValueError(f"the vector env must autoreset in SAME_STEP mode, got {mode}")
+        return env
+    if isinstance(env, gym.Env):
+        if n_envs != 1:
+            raise ValueError(f"n_envs={n_envs} needs an env id or a vector env, not one env")
+        return SyncVectorEnv([lambda: env], autoreset_mode=AutoresetMode.SAME_STEP)
+    raise TypeError(f"env must be an id, a gymnasium.Env or a VectorEnv, got {type(env)}")
+
+
+def final_observations(infos: dict[str, Any], mask: np.ndarray) -> np.ndarray:
+    """(M, obs_dim) true final observations of the sub-envs in ``mask`` (SAME_STEP autoreset).
+
+    The native env returns a dense (N, obs_dim) array; ``SyncVectorEnv`` an object array.
+    """
+    final = infos["final_obs"][mask]
+    if final.dtype == object:
+        final = np.stack(final)
+    return final.astype(np.float32)
+
+
+class EpisodeStats:
+    """Running returns and lengths per sub-env; windows of the last ``window`` episodes."""
+
+    def __init__(self, n_envs: int, window: int = 100) -> None:
+        self.returns = np.zeros(n_envs)
+        self.lengths = np.zeros(n_envs, dtype=np.int64)
+        self.recent_returns: collections.deque[float] = collections.deque(maxlen=window)
+        self.recent_lengths: collections.deque[int] = collections.deque(maxlen=window)
+        self.recent_success: collections.deque[bool] = collections.deque(maxlen=window)
+        self.episodes = 0
+
+    def update(
+        self, rewards: np.ndarray, terminated: np.ndarray, truncated: np.ndarray, infos: dict
+    ) -> None:
+        """Record one step of every sub-env ((N,) arrays; success from ``infos["is_success"]``)."""
+        success = infos.get("is_success", terminated)
+        self.update_rollout(rewards[None], terminated[None], truncated[None], success[None])
+
+    def update_rollout(
+        self,
+        rewards: np.ndarray,
+        terminated: np.ndarray,
+        truncated: np.ndarray,
+        success: np.ndarray,
+    ) -> None:
+        """Record T steps of every sub-env at once, from (T, N) arrays.
+
+        Episodes are appended in the order they ended; an episode that started in an earlier
+        call carries its return and length over.
+        """
+        T = rewards.shape[0]
+        done = terminated | truncated
+        cumulative = np.cumsum(rewards, axis=0, dtype=np.float64)  # (T, N)
+        before = np.zeros(self.returns.shape)  # cumulative reward when the episode began
+        began = np.full(self.lengths.shape, -1)  # step before the episode's first in this call
+        for t, i in zip(*np.nonzero(done), strict=True):  # row-major: in time order
+            self.recent_returns.append(float(self.returns[i] + cumulative[t, i] - before[i]))
+            self.recent_lengths.append(int(self.lengths[i] + t - began[i]))
+            self.recent_success.append(bool(success[t, i]))
+            self.returns[i], self.lengths[i] = 0.0, 0
+            before[i], began[i] = cumulative[t, i], t
+            self.episodes += 1
+        self.returns += cumulative[-1] - before
+        self.lengths += T - 1 - began
+
+    def summary(self) -> dict[str, float]:
+        """SB3's rollout/ep_rew_mean, ep_len_mean and success_rate over the window."""
+
+        def mean(values: collections.deque) -> float:
+            return float(np.mean(values)) if values else float("nan")
+
+        return {
+            "episodes": float(self.episodes),
+            "ep_rew_mean": mean(self.recent_returns),
+            "ep_len_mean": mean(self.recent_lengths),
+            "success_rate": mean(self.recent_success),
+        }
+
+
+class Agent:
+    """Base of the agents: config, env, generator, save / load. Subclasses define the rest."""
+
+    algo: ClassVar[str]
+    config_class: ClassVar[type]
+
+    def __init__(self, config: Any, env: str | gym.Env | VectorEnv | None) -> None:
+        self.config = config
+        self.device = torch.device(config.device)
+        random_seed = int(np.random.SeedSequence().entropy % 2**31)
+        self.seed = config.seed if config.seed is not None else random_seed
+        torch.manual_seed(self.seed)  # network initialisation
+        self.generator = torch.Generator().manual_seed(self.seed)  # sampling, minibatches
+        self.num_timesteps = 0
+        self.num_updates = 0
+        self.env: VectorEnv | None = None
+        if env is not None:
+            self.env = make_vector_env(env, config.n_envs)
+        self._obs: np.ndarray | None = None
+        self._start_time = time.perf_counter()
+
+    # --- spaces -------------------------------------------------------------------------------
+    @staticmethod
+    def _dims(env: VectorEnv) -> tuple[int, int]:
+        obs_space, act_space = env.single_observation_space, env.single_action_space
+        if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
+            raise ValueError(f"observations must be a flat Box, got {obs_space}")
+        if not isinstance(act_space, gym.spaces.Box) or len(act_space.shape) != 1:
+            raise ValueError(f"actions must be a flat Box, got {act_space}")
+        if not (np.all(act_space.low == -1.0) and np.all(act_space.high == 1.0)):
+            raise ValueError(f"actions must be normalised to [-1, 1], got {act_space}")
+        return obs_space.shape[0], act_space.shape[0]
+
+    def _reset_env(self) -> np.ndarray:
+        assert self.env is not None
+        if self._obs is None:
+            self._obs, _ = self.env.reset(seed=self.seed)
+            self.env.action_space.seed(self.seed)
+        return self._obs
+
+    # --- files --------------------------------------------------------------------------------
+    def _state(self) -> dict[str, Any]:
+        raise NotImplementedError
+
+    def _load_state(self, state: dict[str, Any]) -> None:
+        raise NotImplementedError
+
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """Config, weights, optimiser state and counters in one file, written atomically."""
+        payload = {
+            "format": FILE_FORMAT,
+            "version": FILE_VERSION,
+            "algo": self.algo,
+            "config": config_to_dict(self.config),
+            "num_timesteps": self.num_timesteps,
+            "num_updates": self.num_updates,
+            "seed": self.seed,
+            "generator": self.generator.get_state(),
+            "state": self._state(),
+        }
+        buffer = io.BytesIO()
+        torch.save(payload, buffer)
+        atomic_write_bytes(path, buffer.getvalue())
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str], env: str | gym.Env | VectorEnv | None = None):
+        """An agent from :meth:`save`'s file; ``env`` to continue training (else predict only).
+
+        A missing, truncated, foreign or other-algorithm file raises :class:`AgentFileError`.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise AgentFileError(f"{path}: no such checkpoint file")
+        try:
+            payload = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as error:  # torch raises many kinds for a bad file
+            reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error)
+            message = f"{path}: not a readable kin-panda checkpoint ({reason})"
+            raise AgentFileError(message) from None
+        if not isinstance(payload, dict) or payload.get("format") != FILE_FORMAT:
+            raise AgentFileError(f"{path}: not a kin-panda checkpoint")
+        if payload.get("algo") != cls.algo:
+            raise AgentFileError(f"{path}: a {payload.get('algo')} checkpoint, not {cls.algo}")
+        if payload.get("version") != FILE_VERSION:
+            raise AgentFileError(f"{path}: checkpoint version {payload.get('version')} unknown")
+        config = config_from_dict(cls.config_class, payload["config"])
+        agent = cls(config, env=env)
+        agent.num_timesteps = int(payload["num_timesteps"])
+        agent.num_updates = int(payload["num_updates"])
+        agent.seed = int(payload["seed"])
+        agent.generator.set_state(payload["generator"])
+        try:
+            agent._load_state(payload["state"])
+        except (KeyError, RuntimeError) as error:
+            raise AgentFileError(f"{path}: weights do not fit the config ({error})") from None
+        return agent
+
+    # --- metrics ------------------------------------------------------------------------------
+    def _timing(self, steps_this_update: int, update_start: float) -> dict[str, float]:
+        now = time.perf_counter()
+        return {
+            "steps_per_s": steps_this_update / max(now - update_start, 1e-9),
+            "wall_s": now - self._start_time,
+        }

@@ -1,0 +1,128 @@
+"""Hyperparameter dataclasses: validation, presets, files. Shared by every algorithm.
+
+Each algorithm declares one frozen dataclass (SB3's field names and defaults) and a dict of
+presets, which are data: a preset is a set of field overrides applied to the defaults. A config
+is loaded from a preset name or a JSON / YAML file; unknown fields and rejected values fail
+before anything runs, naming the field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tempfile
+import types
+import typing
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+
+C = TypeVar("C")
+
+
+def require(condition: bool, field: str, value: Any, rule: str) -> None:
+    """Raise ``ValueError("field=value: must be rule")`` unless ``condition``."""
+    if not condition:
+        raise ValueError(f"{field}={value!r}: must be {rule}")
+
+
+def config_to_dict(config: Any) -> dict[str, Any]:
+    """The config as plain JSON-able data (tuples become lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(config)))
+
+
+def _coerce(annotation: Any, value: Any) -> Any:
+    """Convert file/CLI data to the field's type: lists to tuples, ints to floats."""
+    origin = typing.get_origin(annotation)
+    if origin in (typing.Union, types.UnionType):
+        options = typing.get_args(annotation)
+        if value is None and type(None) in options:
+            return None
+        for option in options:
+            if option is type(None):
+                continue
+            try:
+                return _coerce(option, value)
+            except (TypeError, ValueError):
+                continue
+        return value
+    if origin is tuple and isinstance(value, list | tuple):
+        return tuple(value)
+    if annotation is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    return value
+
+
+def config_from_dict(cls: type[C], data: Mapping[str, Any], base: C | None = None) -> C:
+    """``cls`` from a mapping of field values (on top of ``base`` or the defaults)."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ValueError(
+            f"unknown {cls.__name__} field(s) {unknown}; known fields: {sorted(fields)}"
+        )
+    hints = typing.get_type_hints(cls)
+    values = {name: _coerce(hints[name], value) for name, value in data.items()}
+    if base is None:
+        return cls(**values)
+    return dataclasses.replace(base, **values)  # type: ignore[type-var]
+
+
+def load_config(cls: type[C], source: str | os.PathLike[str], presets: Mapping[str, Any]) -> C:
+    """A config from a preset name (``presets``) or a ``.json`` / ``.yaml`` / ``.yml`` file.
+
+    A file may hold the fields at its top level, or under ``"config"`` (what the training and
+    tuning commands write, beside their metadata), optionally with a ``"preset"`` to start from.
+    """
+    text = str(source)
+    if text in presets:
+        return config_from_dict(cls, presets[text])
+    path = Path(text)
+    if not path.suffix:
+        raise ValueError(f"unknown preset {text!r}; presets: {sorted(presets)} (or a config file)")
+    if not path.is_file():
+        raise ValueError(f"config file {text!r} does not exist")
+    try:
+        raw = path.read_text()
+        data = yaml.safe_load(raw) if path.suffix in (".yaml", ".yml") else json.loads(raw)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, yaml.YAMLError) as error:
+        raise ValueError(f"config file {text!r} cannot be read: {error}") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"config file {text!r} must hold a mapping of fields")
+    if "config" in data and isinstance(data["config"], dict):
+        data = data["config"]
+    data = dict(data)
+    preset = data.pop("preset", None)
+    if preset is not None and preset not in presets:
+        raise ValueError(f"config file {text!r} names unknown preset {preset!r}")
+    base = config_from_dict(cls, presets[preset]) if preset is not None else None
+    return config_from_dict(cls, data, base)
+
+
+def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
+    """Write ``data`` to ``path`` so that a reader sees the old file or the new one, never half.
+
+    The bytes go to a temporary file in the same folder, are flushed to disk, then renamed over
+    ``path`` (``os.replace`` is atomic on POSIX and Windows).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save_config(config: Any, path: str | os.PathLike[str], **metadata: Any) -> None:
+    """Write ``{"config": ..., **metadata}`` as JSON, atomically; :func:`load_config` reads it."""
+    payload = {"config": config_to_dict(config), **metadata}
+    atomic_write_bytes(path, (json.dumps(payload, indent=2) + "\n").encode())

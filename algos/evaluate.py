@@ -1,0 +1,135 @@
+"""The paper's evaluation protocol: many random targets, K steps each, deterministic actions.
+
+All targets are stepped at once on the batched env (autoreset disabled): each target is one
+episode from q0, a success is a termination (distance < 5 cm) within ``max_steps``, and the
+steps needed are the step of that first termination. The policy may be one of our agents, an SB3
+model (anything with ``predict(obs, deterministic=True)``) or a plain function obs -> action.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+from gymnasium.vector import AutoresetMode
+
+from kin_panda import EVAL_MAX_EPISODE_STEPS
+from kin_panda.reach import GOAL_HIGH_M, GOAL_LOW_M
+from kin_panda.vector import KinPandaReachVectorEnv
+
+EVAL_SEED = 2_024_121
+"""Default seed of the evaluation targets: a fixed set, apart from any training seed."""
+N_TARGETS = 100_000
+"""The paper's evaluation size."""
+
+PolicyFn = Callable[[np.ndarray], np.ndarray]
+
+
+def as_policy_fn(policy: Any) -> PolicyFn:
+    """(B, obs_dim) -> (B, 7) deterministic actions from an agent, an SB3 model or a function."""
+    predict = getattr(policy, "predict", None)
+    if predict is not None:
+
+        def act(obs: np.ndarray) -> np.ndarray:
+            out = predict(obs, deterministic=True)
+            return out[0] if isinstance(out, tuple) else out  # SB3 returns (actions, state)
+
+        return act
+    if callable(policy):
+        return policy
+    raise TypeError(f"policy must have predict() or be callable, got {type(policy)}")
+
+
+def evaluation_targets(n_targets: int = N_TARGETS, seed: int = EVAL_SEED) -> np.ndarray:
+    """(n_targets, 3) uniform goals in the goal box, reproducible from ``seed``."""
+    if n_targets < 1:
+        raise ValueError(f"n_targets must be >= 1, got {n_targets}")
+    return np.random.default_rng(seed).uniform(GOAL_LOW_M, GOAL_HIGH_M, (n_targets, 3))
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    """What one evaluation measured."""
+
+    success_rate: float
+    """Fraction of targets reached (distance < threshold) within max_steps."""
+    n_targets: int
+    max_steps: int
+    steps_histogram: tuple[int, ...]
+    """Successes that took 1, 2, ..., max_steps steps."""
+    mean_steps_on_success: float
+    """Mean steps needed, over successes (nan if none)."""
+    final_distance_mean_m: float
+    final_distance_median_m: float
+    final_distance_p90_m: float
+    """Distance at episode end (at success, or after max_steps), metres."""
+    ceiling: float | None = None
+    """Fraction of the same targets reachable at all in max_steps (kin_panda.oracle), if asked."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def evaluate(
+    policy: Any,
+    n_targets: int = N_TARGETS,
+    max_steps: int = EVAL_MAX_EPISODE_STEPS,
+    seed: int = EVAL_SEED,
+    goals: np.ndarray | None = None,
+    with_ceiling: bool = False,
+    chunk_size: int = 100_000,
+) -> EvalResult:
+    """Success rate and steps of ``policy`` on ``n_targets`` targets (or ``goals``), K steps each.
+
+    The default is the paper's test: 100,000 targets from ``EVAL_SEED``, 5 steps, deterministic.
+    """
+    act = as_policy_fn(policy)
+    goals = evaluation_targets(n_targets, seed) if goals is None else np.asarray(goals, float)
+    success = np.zeros(len(goals), dtype=bool)
+    steps_needed = np.zeros(len(goals), dtype=np.int64)
+    final_distance = np.zeros(len(goals))
+    for start in range(0, len(goals), chunk_size):
+        part = slice(start, start + chunk_size)
+        success[part], steps_needed[part], final_distance[part] = _run_chunk(
+            act, goals[part], max_steps
+        )
+    ceiling = None
+    if with_ceiling:
+        from kin_panda.oracle import success_ceiling
+
+        ceiling = success_ceiling(goals=goals, max_steps=max_steps)
+    histogram = np.bincount(steps_needed[success], minlength=max_steps + 1)[1:]
+    return EvalResult(
+        success_rate=float(success.mean()),
+        n_targets=len(goals),
+        max_steps=max_steps,
+        steps_histogram=tuple(int(c) for c in histogram),
+        mean_steps_on_success=float(steps_needed[success].mean()) if success.any() else np.nan,
+        final_distance_mean_m=float(final_distance.mean()),
+        final_distance_median_m=float(np.median(final_distance)),
+        final_distance_p90_m=float(np.quantile(final_distance, 0.9)),
+        ceiling=ceiling,
+    )
+
+
+def _run_chunk(
+    act: PolicyFn, goals: np.ndarray, max_steps: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    env = KinPandaReachVectorEnv(
+        num_envs=len(goals), max_episode_steps=max_steps, autoreset_mode=AutoresetMode.DISABLED
+    )
+    obs, info = env.reset(options={"goal": goals})
+    success = np.zeros(len(goals), dtype=bool)
+    steps_needed = np.zeros(len(goals), dtype=np.int64)
+    final_distance = info["distance"].copy()
+    for step in range(1, max_steps + 1):
+        actions = np.asarray(act(obs), dtype=np.float32)
+        obs, _, terminated, _, info = env.step(actions)
+        newly = terminated & ~success
+        steps_needed[newly] = step
+        running = ~success  # episodes still going record their distance
+        final_distance[running] = info["distance"][running]
+        success |= newly
+    return success, steps_needed, final_distance

@@ -1,0 +1,142 @@
+"""MLPs and SB3's initialisation."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from itertools import pairwise
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU}
+FUNCTIONAL_ACTIVATIONS = {"tanh": torch.tanh, "relu": torch.relu, "elu": F.elu}
+"""The same activations as functions: a module call costs about 4 us here, more than the op."""
+
+
+def mlp(in_dim: int, hidden: Sequence[int], activation: str) -> tuple[nn.Sequential, int]:
+    """Linear + activation for each hidden size; returns the trunk and its output width."""
+    layers: list[nn.Module] = []
+    width = in_dim
+    for size in hidden:
+        layers += [nn.Linear(width, size), ACTIVATIONS[activation]()]
+        width = size
+    return nn.Sequential(*layers), width
+
+
+def orthogonal_init(module: nn.Module, gain: float) -> None:
+    """SB3's ``init_weights``: orthogonal weights with ``gain``, zero biases, for every Linear."""
+    for layer in module.modules():
+        if isinstance(layer, nn.Linear):
+            nn.init.orthogonal_(layer.weight, gain=gain)
+            nn.init.zeros_(layer.bias)
+
+
+HIDDEN_GAIN = math.sqrt(2.0)
+"""SB3's orthogonal gain for hidden layers (and the features extractor)."""
+
+
+class StackedMLP(nn.Module):
+    """``n`` independent MLPs of the same shape evaluated together, one ``baddbmm`` per layer.
+
+    Member i is exactly an MLP ``Linear(in, h1) -> act -> ... [-> Linear(., out_dim)]`` with its
+    own parameters (slice i of each stacked weight); stacking only cuts the number of torch ops,
+    which is what small networks on CPU pay for. PPO stacks its actor and critic trunks, SAC its
+    twin critics.
+    """
+
+    def __init__(
+        self,
+        n: int,
+        in_dim: int,
+        hidden: Sequence[int],
+        activation: str,
+        out_dim: int | None = None,
+    ) -> None:
+        super().__init__()
+        sizes = [in_dim, *hidden] + ([out_dim] if out_dim is not None else [])
+        self.weights = nn.ParameterList(
+            nn.Parameter(torch.empty(n, fan_in, fan_out)) for fan_in, fan_out in pairwise(sizes)
+        )
+        self.biases = nn.ParameterList(
+            nn.Parameter(torch.empty(n, 1, fan_out)) for fan_out in sizes[1:]
+        )
+        self.activation = FUNCTIONAL_ACTIVATIONS[activation]
+        self.n, self.out_width = n, sizes[-1]
+        # (weight, bias, activate) per layer, read once: ParameterList indexing is slow. The
+        # Parameter objects stay the same through load_state_dict (it copies in place).
+        self._layers = [
+            (w, b, i < len(sizes) - 2 or out_dim is None)
+            for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True))
+        ]
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """PyTorch's ``nn.Linear`` default, per member (kaiming-uniform weights, uniform bias)."""
+        for weight, bias in zip(self.weights, self.biases, strict=True):
+            fan_in = weight.shape[1]
+            bound = 1.0 / math.sqrt(fan_in)
+            for i in range(self.n):
+                linear_weight = torch.empty(weight.shape[2], fan_in)  # (out, in) as nn.Linear
+                nn.init.kaiming_uniform_(linear_weight, a=math.sqrt(5))
+                with torch.no_grad():
+                    weight[i].copy_(linear_weight.T)
+                    bias[i].uniform_(-bound, bound)
+
+    def orthogonal_(self, gains: Sequence[float]) -> None:
+        """SB3's orthogonal init: layer l of every member gets gain ``gains[l]``, zero biases."""
+        for weight, bias, gain in zip(self.weights, self.biases, gains, strict=True):
+            for i in range(self.n):
+                linear_weight = torch.empty(weight.shape[2], weight.shape[1])
+                nn.init.orthogonal_(linear_weight, gain=gain)
+                with torch.no_grad():
+                    weight[i].copy_(linear_weight.T)
+            nn.init.zeros_(bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, in) shared by all members, or (n, B, in) per member -> (n, B, out)."""
+        if x.ndim == 2:
+            x = x.expand(self.n, *x.shape)
+        for weight, bias, activate in self._layers:
+            x = torch.baddbmm(bias, x, weight)
+            if activate:
+                x = self.activation(x)
+        return x
+
+
+NUMPY_ACTIVATIONS = {
+    "tanh": np.tanh,
+    "relu": lambda x: np.maximum(x, 0.0),
+    "elu": lambda x: np.where(x > 0.0, x, np.expm1(np.minimum(x, 0.0))),
+}
+
+
+def numpy_layers(
+    weights: Sequence[torch.Tensor], biases: Sequence[torch.Tensor]
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(in, out) weights and (out,) biases as float32 NumPy copies, for :func:`numpy_mlp`."""
+    return [
+        (w.detach().cpu().numpy().astype(np.float32), b.detach().cpu().numpy().astype(np.float32))
+        for w, b in zip(weights, biases, strict=True)
+    ]
+
+
+def numpy_mlp(
+    layers: Sequence[tuple[np.ndarray, np.ndarray]], x: np.ndarray, activation: str, n_hidden: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """``x @ W + b`` through ``layers``, the activation after the first ``n_hidden``.
+
+    Returns (output, last hidden features). Rollouts act through a NumPy snapshot of the actor
+    because a NumPy call costs about 1 us on a small array and a torch call about 4: at one env
+    this made the per-step policy 3x cheaper. The weights are frozen during a rollout anyway.
+    """
+    act = NUMPY_ACTIVATIONS[activation]
+    hidden = x
+    for i, (w, b) in enumerate(layers):
+        x = x @ w + b
+        if i < n_hidden:
+            x = act(x)
+            hidden = x
+    return x, hidden

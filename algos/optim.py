@@ -1,0 +1,118 @@
+"""Optimisation on one flat buffer: parameters, gradients, global clipping and Adam.
+
+Small networks on CPU pay per tensor op, not per number: stepping ten parameter tensors costs
+ten times the Python and dispatch overhead of stepping one. ``FlatParameters`` moves a module's
+parameters into one contiguous buffer (each stays a view, so modules and ``state_dict`` work as
+before) and ``Adam`` updates that buffer in seven in-place ops, the same arithmetic as
+``torch.optim.Adam`` (tested against it).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from torch import nn
+
+
+class FlatParameters:
+    """Parameters moved into one contiguous buffer, with their gradients in another.
+
+    Every parameter keeps its identity (modules, ``state_dict`` and ``load_state_dict`` work as
+    before) but becomes a view of ``self.param``, and its ``.grad`` a view of ``self.grad``. The
+    optimiser then steps one tensor, the global gradient norm is one reduction and zeroing the
+    gradients one fill: on the 5,000-parameter PPO net that took the optimiser, clipping and
+    zeroing from about 450 us a minibatch to about 50 (measured with torch 2.13 on 2 CPU cores).
+
+    Gradients must be zeroed with :meth:`zero_grad` (in place), never ``set_to_none``, and the
+    module must not be moved to another device afterwards (that would break the views).
+    """
+
+    def __init__(self, params: Sequence[nn.Parameter]) -> None:
+        params = list(params)
+        if not params:
+            raise ValueError("no parameters to flatten")
+        dtype, device = params[0].dtype, params[0].device
+        total = sum(p.numel() for p in params)
+        flat = torch.empty(total, dtype=dtype, device=device)
+        grad = torch.zeros(total, dtype=dtype, device=device)
+        offset = 0
+        with torch.no_grad():
+            for p in params:
+                n = p.numel()
+                flat[offset : offset + n].copy_(p.reshape(-1))
+                p.data = flat[offset : offset + n].view_as(p)
+                p.grad = grad[offset : offset + n].view_as(p)
+                offset += n
+        self.params = params
+        self.param = nn.Parameter(flat)
+        self.param.grad = grad
+        self.grad = grad
+
+    def zero_grad(self) -> None:
+        self.grad.zero_()
+
+    def clip_grad_norm_(self, max_norm: float) -> torch.Tensor:
+        """Scale the gradients to a global L2 norm of at most ``max_norm`` (as
+        ``torch.nn.utils.clip_grad_norm_``, same 1e-6); returns the norm before clipping."""
+        norm = torch.linalg.vector_norm(self.grad)
+        self.grad.mul_(torch.clamp(max_norm / (norm + 1e-6), max=1.0))
+        return norm
+
+
+class Adam:
+    """Adam (Kingma and Ba, 2015) on a :class:`FlatParameters` buffer.
+
+    The update of ``torch.optim.Adam`` without weight decay or amsgrad (the single-tensor
+    implementation, op for op): ``m <- b1 m + (1 - b1) g``, ``v <- b2 v + (1 - b2) g^2``,
+    ``p <- p - lr / (1 - b1^t) * m / (sqrt(v) / sqrt(1 - b2^t) + eps)``. SB3 builds its PPO
+    optimiser with ``eps=1e-5`` and its SAC optimisers with PyTorch's default ``1e-8``.
+    """
+
+    def __init__(
+        self,
+        flat: FlatParameters,
+        lr: float,
+        betas: tuple[float, float] = (0.9, 0.999),
+        eps: float = 1e-8,
+    ) -> None:
+        self.flat, self.lr, self.betas, self.eps = flat, lr, betas, eps
+        self.exp_avg = torch.zeros_like(flat.param)
+        self.exp_avg_sq = torch.zeros_like(flat.param)
+        self.steps = 0
+
+    @torch.no_grad()
+    def step(self) -> None:
+        beta1, beta2 = self.betas
+        grad = self.flat.grad
+        self.steps += 1
+        self.exp_avg.lerp_(grad, 1 - beta1)
+        self.exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+        bias_correction1 = 1 - beta1**self.steps
+        bias_correction2_sqrt = math.sqrt(1 - beta2**self.steps)
+        denom = (self.exp_avg_sq.sqrt() / bias_correction2_sqrt).add_(self.eps)
+        self.flat.param.addcdiv_(self.exp_avg, denom, value=-self.lr / bias_correction1)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "exp_avg": self.exp_avg.clone(),
+            "exp_avg_sq": self.exp_avg_sq.clone(),
+            "steps": self.steps,
+            "lr": self.lr,
+            "betas": self.betas,
+            "eps": self.eps,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if state["exp_avg"].shape != self.exp_avg.shape:
+            raise RuntimeError(
+                f"optimiser state of {tuple(state['exp_avg'].shape)} parameters, "
+                f"expected {tuple(self.exp_avg.shape)}"
+            )
+        self.exp_avg.copy_(state["exp_avg"])
+        self.exp_avg_sq.copy_(state["exp_avg_sq"])
+        self.steps = int(state["steps"])
+        self.lr, self.eps = float(state["lr"]), float(state["eps"])
+        self.betas = (float(state["betas"][0]), float(state["betas"][1]))
