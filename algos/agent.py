@@ -198,14 +198,17 @@ class Agent:
         return self._obs
 
     # --- files --------------------------------------------------------------------------------
-    def _state(self) -> dict[str, Any]:
+    def _state(self, **options: Any) -> dict[str, Any]:
         raise NotImplementedError
 
     def _load_state(self, state: dict[str, Any]) -> None:
         raise NotImplementedError
 
-    def save(self, path: str | os.PathLike[str]) -> None:
-        """Config, weights, optimiser state and counters in one file, written atomically."""
+    def save(self, path: str | os.PathLike[str], **options: Any) -> None:
+        """Config, weights, optimiser state and counters in one file, written atomically.
+
+        ``options`` go to the algorithm (SAC: ``include_buffer=True`` adds the replay buffer).
+        """
         payload = {
             "format": FILE_FORMAT,
             "version": FILE_VERSION,
@@ -215,7 +218,7 @@ class Agent:
             "num_updates": self.num_updates,
             "seed": self.seed,
             "generator": self.generator.get_state(),
-            "state": self._state(),
+            "state": self._state(**options),
         }
         buffer = io.BytesIO()
         torch.save(payload, buffer)

@@ -1,17 +1,22 @@
 """Our agents against Stable-Baselines3's, trained with identical hyperparameters in one run.
 
-    python -m algos.bench                 # PPO: ours vs SB3 at n_envs=1, then ours batched
-    python -m algos.bench --curves        # also success at 20K/50K/100K steps over seeds
+    python -m algos.bench                 # PPO and SAC: ours vs SB3, then our PPO batched
+    python -m algos.bench --algo sac      # one of them
+    python -m algos.bench --curves        # also PPO's success at 20K/50K/100K over seeds
+    python -m algos.bench --no-speed --curves --presets sac:sb3 --jobs 2
     python -m algos.bench --quick         # a smoke run
 
-Speed: env steps per second of ``learn`` (whole rollouts, the same number for both libraries),
-the median of ``--repeats`` runs, the runs of ours and SB3's interleaved so that machine noise
-falls on both; ratios are taken between medians of the same run. Each process uses one torch
+Speed: env steps per second of ``learn`` (PPO: whole rollouts, the same number for both
+libraries; SAC: after ``learning_starts``, one gradient step per env step at SB3's defaults, so
+env steps/s is also gradient steps/s), the median of ``--repeats`` runs, the runs of ours and
+SB3's interleaved so that machine noise falls on both; ratios are taken between medians of the
+same run. Each process uses one torch
 thread (``--torch-threads``), which is fastest for these small networks on CPU.
 
-Learning: ``--curves`` trains each config on ``--seeds`` seeds and evaluates the checkpoints
-at the first rollout boundary past 20K, 50K and 100K steps on the paper's test (100,000 targets,
-5 steps, deterministic policy), printing the mean and the min-max over seeds.
+Learning: ``--curves`` trains each config (``algo:preset``) on ``--seeds`` seeds and evaluates
+it at 20K, 50K and 100K env steps (PPO: the first rollout boundary past each) on the paper's
+test (100,000 targets, 5 steps, deterministic policy), printing the mean and the min-max over
+seeds; ``--jobs`` runs the (config, seed) pairs in parallel processes.
 """
 
 from __future__ import annotations
@@ -22,15 +27,19 @@ import statistics
 import time
 from collections.abc import Callable, Sequence
 
+import gymnasium as gym
 import numpy as np
 import torch
 
 import kin_panda
 from algos.agent import Agent
+from algos.buffers import ReplayBuffer
 from algos.evaluate import evaluate
 from algos.ppo import PPO, PPOConfig, ppo_config
+from algos.sac import SAC, SACConfig, sac_config
 
 CHECKPOINTS = (20_000, 50_000, 100_000)
+PPO_CURVES = ("ppo:sb3", "ppo:batched-8", "ppo:batched-64")
 
 
 def sb3_ppo(config: PPOConfig):
@@ -69,6 +78,83 @@ def sb3_ppo(config: PPOConfig):
     )
 
 
+def sb3_sac(config: SACConfig):
+    """SB3's SAC with the same hyperparameters (the fields both libraries have)."""
+    import stable_baselines3 as sb3
+    from stable_baselines3.common.env_util import make_vec_env
+
+    activation = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU, "elu": torch.nn.ELU}
+    ent_coef: float | str = config.ent_coef
+    if config.learn_ent_coef:
+        ent_coef = "auto" if config.ent_coef == 1.0 else f"auto_{config.ent_coef}"
+    return sb3.SAC(
+        "MlpPolicy",
+        make_vec_env(kin_panda.ENV_ID, n_envs=config.n_envs, seed=config.seed),
+        learning_rate=config.learning_rate,
+        buffer_size=config.buffer_size,
+        learning_starts=config.learning_starts,
+        batch_size=config.batch_size,
+        tau=config.tau,
+        gamma=config.gamma,
+        train_freq=config.train_freq,
+        gradient_steps=config.gradient_steps,
+        ent_coef=ent_coef,
+        target_update_interval=config.target_update_interval,
+        target_entropy="auto" if config.target_entropy is None else config.target_entropy,
+        use_sde=config.use_sde,
+        sde_sample_freq=config.sde_sample_freq,
+        use_sde_at_warmup=config.use_sde_at_warmup,
+        policy_kwargs={
+            "net_arch": list(config.net_arch),
+            "activation_fn": activation[config.activation],
+            "log_std_init": config.log_std_init,
+            "clip_mean": config.clip_mean,
+        },
+        seed=config.seed,
+        device="cpu",
+    )
+
+
+def sac_rate(model, warmup: int, steps: int, sb3_model: bool) -> float:
+    """Env steps/s of ``learn(steps)`` once ``warmup`` steps (past learning_starts) are done."""
+    model.learn(warmup)
+    start = time.perf_counter()
+    if sb3_model:
+        model.learn(steps, reset_num_timesteps=False)
+    else:
+        model.learn(steps)
+    return steps / (time.perf_counter() - start)
+
+
+def sac_speed_table(steps: int, repeats: int, with_sb3: bool) -> list[tuple[str, float]]:
+    """(row, median env steps/s after learning_starts) at SB3's defaults, n_envs=1."""
+    config = sac_config("sb3", seed=0)
+    warmup = config.learning_starts + 50
+    ours, theirs = [], []
+    for _ in range(repeats):
+        ours.append(sac_rate(SAC(config, env=kin_panda.ENV_ID), warmup, steps, False))
+        if with_sb3:
+            theirs.append(sac_rate(sb3_sac(config), warmup, steps, True))
+    rows = [("ours, sb3 preset, n_envs=1", statistics.median(ours))]
+    if with_sb3:
+        rows.append(("SB3, the same hyperparameters", statistics.median(theirs)))
+    return rows
+
+
+def buffer_memory(with_sb3: bool) -> list[tuple[str, float]]:
+    """(row, MB) of the replay buffer at SB3's default buffer_size for this task."""
+    config = SACConfig()
+    rows = [("ours", ReplayBuffer(config.buffer_size, 13, 7).nbytes / 1e6)]
+    if with_sb3:
+        from stable_baselines3.common.buffers import ReplayBuffer as SB3ReplayBuffer
+
+        env = gym.make(kin_panda.ENV_ID)
+        theirs = SB3ReplayBuffer(config.buffer_size, env.observation_space, env.action_space)
+        arrays = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
+        rows.append(("SB3", sum(getattr(theirs, name).nbytes for name in arrays) / 1e6))
+    return rows
+
+
 def training_rate(make: Callable[[], object], steps: int) -> float:
     """Env steps/s of ``learn(steps)`` on a fresh model (built outside the timing)."""
     model = make()
@@ -77,7 +163,7 @@ def training_rate(make: Callable[[], object], steps: int) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def speed_table(steps: int, repeats: int, with_sb3: bool) -> list[tuple[str, float]]:
+def ppo_speed_table(steps: int, repeats: int, with_sb3: bool) -> list[tuple[str, float]]:
     """(row, median steps/s): the sb3 preset (ours, SB3's), then ours batched."""
     config = ppo_config("sb3", seed=0)
     ours: list[float] = []
@@ -100,8 +186,9 @@ def speed_table(steps: int, repeats: int, with_sb3: bool) -> list[tuple[str, flo
 
 
 def learning_curve(agent: Agent, checkpoints: Sequence[int], n_targets: int) -> list[float]:
-    """Success rates on the paper's test at the first rollout boundary past each checkpoint."""
-    pending, rates = list(checkpoints), []
+    """Success rates on the paper's test at the first callback at or past each checkpoint
+    (PPO: a rollout boundary; SAC: every 1,000 env steps, so exactly at 20K, 50K, 100K)."""
+    pending, rates = sorted(checkpoints), []
 
     def callback(agent: Agent, metrics: dict[str, float]) -> bool:
         while pending and agent.num_timesteps >= pending[0]:
@@ -113,20 +200,61 @@ def learning_curve(agent: Agent, checkpoints: Sequence[int], n_targets: int) -> 
     return rates
 
 
-def curves_table(presets: Sequence[str], seeds: Sequence[int], n_targets: int) -> None:
-    header = " | ".join(f"{c // 1000}K" for c in CHECKPOINTS)
+def make_agent(spec: str, seed: int) -> Agent:
+    """``"ppo:sb3"`` or ``"sac:paper-best"`` -> that agent on KinPandaReach-v0."""
+    algo, _, preset = spec.partition(":")
+    if algo == "ppo":
+        return PPO(ppo_config(preset, seed=seed), env=kin_panda.ENV_ID)
+    if algo == "sac":
+        return SAC(sac_config(preset, seed=seed), env=kin_panda.ENV_ID)
+    raise ValueError(f"unknown config {spec!r}: use ppo:<preset> or sac:<preset>")
+
+
+def curve_job(job: tuple[str, int, tuple[int, ...], int]) -> list[float]:
+    """One (config, seed) learning curve, in a worker process with one torch thread."""
+    spec, seed, checkpoints, n_targets = job
+    torch.set_num_threads(1)
+    return learning_curve(make_agent(spec, seed), checkpoints, n_targets)
+
+
+def curves_table(
+    specs: Sequence[str],
+    seeds: Sequence[int],
+    n_targets: int,
+    checkpoints: Sequence[int] = CHECKPOINTS,
+    jobs: int = 1,
+) -> None:
+    """Mean [min, max] over seeds of the success rate at each checkpoint, per config."""
+    for spec in specs:
+        make_agent(spec, 0)  # fail fast on a bad name, before hours of training
+    work = [(spec, seed, tuple(checkpoints), n_targets) for spec in specs for seed in seeds]
+    if jobs > 1:
+        import multiprocessing
+
+        with multiprocessing.get_context("spawn").Pool(jobs) as pool:
+            results = pool.map(curve_job, work, chunksize=1)
+    else:
+        results = [curve_job(job) for job in work]
+    header = " | ".join(f"{c / 1000:g}K" for c in checkpoints)
     print(f"\n## Success on the 5-step test ({n_targets:,} targets), seeds {list(seeds)}")
-    print(f"| config | {header} | per seed at {CHECKPOINTS[-1] // 1000}K |")
-    print("|---" * (len(CHECKPOINTS) + 2) + "|")
-    for preset in presets:
-        agents = [PPO(ppo_config(preset, seed=s), env=kin_panda.ENV_ID) for s in seeds]
-        per_seed = np.array([learning_curve(a, CHECKPOINTS, n_targets) for a in agents])
+    print(f"| config | {header} | per seed at {checkpoints[-1] / 1000:g}K |")
+    print("|---" * (len(checkpoints) + 2) + "|")
+    for i, spec in enumerate(specs):
+        per_seed = np.array(results[i * len(seeds) : (i + 1) * len(seeds)])
         cells = [
             f"{100 * col.mean():.2f} [{100 * col.min():.2f}, {100 * col.max():.2f}]"
             for col in per_seed.T
         ]
         last = ", ".join(f"{100 * v:.2f}" for v in per_seed[:, -1])
-        print(f"| PPO {preset} | {' | '.join(cells)} | {last} |", flush=True)
+        print(f"| {spec} | {' | '.join(cells)} | {last} |", flush=True)
+
+
+def print_rates(rows: list[tuple[str, float]]) -> None:
+    peer = dict(rows).get("SB3, the same hyperparameters")
+    print("| run | env steps/s | vs SB3 |\n|---|---|---|")
+    for name, rate in rows:
+        ratio = f"{rate / peer:.2f}x" if peer else "-"
+        print(f"| {name} | {rate:,.0f} | {ratio} |", flush=True)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -136,13 +264,20 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--steps", type=int, default=3 * 2048, help="env steps per timed run")
     parser.add_argument("--torch-threads", type=int, default=1, help="torch.set_num_threads")
     parser.add_argument("--no-sb3", action="store_true", help="skip the SB3 rows")
+    parser.add_argument("--algo", choices=["ppo", "sac", "all"], default="all",
+                        help="which speed tables")  # fmt: skip
+    parser.add_argument("--sac-steps", type=int, default=500, help="SAC env steps per run")
     parser.add_argument("--curves", action="store_true", help="also the learning curves")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--presets", nargs="+", default=["sb3", "batched-8", "batched-64"])
+    parser.add_argument("--presets", nargs="+", default=list(PPO_CURVES),
+                        help="configs for --curves, as algo:preset")  # fmt: skip
+    parser.add_argument("--checkpoints", type=int, nargs="+", default=list(CHECKPOINTS))
+    parser.add_argument("--jobs", type=int, default=1, help="parallel processes for --curves")
+    parser.add_argument("--no-speed", action="store_true", help="only the curves")
     parser.add_argument("--eval-targets", type=int, default=100_000)
     args = parser.parse_args(argv)
     if args.quick:
-        args.repeats, args.steps, args.eval_targets = 1, 2048, 2_000
+        args.repeats, args.steps, args.eval_targets, args.sac_steps = 1, 2048, 2_000, 50
     torch.set_num_threads(args.torch_threads)
     with_sb3 = not args.no_sb3
     if with_sb3:
@@ -151,18 +286,25 @@ def main(argv: list[str] | None = None) -> None:
         except ImportError:
             print("stable-baselines3 is not installed (pip install -e '.[bench]'): no SB3 rows")
             with_sb3 = False
-    print(f"# PPO training throughput on {kin_panda.ENV_ID}")
-    print(f"{platform.node()}: {platform.processor() or platform.machine()}, torch "
-          f"{torch.__version__} with {torch.get_num_threads()} thread(s); "
-          f"median of {args.repeats} runs of {args.steps:,} env steps")  # fmt: skip
-    rows = speed_table(args.steps, args.repeats, with_sb3)
-    peer = dict(rows).get("SB3, the same hyperparameters")
-    print("| run | env steps/s | vs SB3 |\n|---|---|---|")
-    for name, rate in rows:
-        ratio = f"{rate / peer:.2f}x" if peer else "-"
-        print(f"| {name} | {rate:,.0f} | {ratio} |", flush=True)
+    machine = (
+        f"{platform.node()}: {platform.processor() or platform.machine()}, torch "
+        f"{torch.__version__} with {torch.get_num_threads()} thread(s)"
+    )
+    if args.no_speed:
+        args.algo = "none"
+    if args.algo in ("ppo", "all"):
+        print(f"# PPO training throughput on {kin_panda.ENV_ID}")
+        print(f"{machine}; median of {args.repeats} runs of {args.steps:,} env steps")
+        print_rates(ppo_speed_table(args.steps, args.repeats, with_sb3))
+    if args.algo in ("sac", "all"):
+        print(f"\n# SAC training throughput on {kin_panda.ENV_ID} (after learning_starts)")
+        print(f"{machine}; median of {args.repeats} runs of {args.sac_steps:,} env steps")
+        print_rates(sac_speed_table(args.sac_steps, args.repeats, with_sb3))
+        print("\n| replay buffer at buffer_size=1,000,000 | MB |\n|---|---|")
+        for name, megabytes in buffer_memory(with_sb3):
+            print(f"| {name} | {megabytes:,.0f} |")
     if args.curves:
-        curves_table(args.presets, args.seeds, args.eval_targets)
+        curves_table(args.presets, args.seeds, args.eval_targets, args.checkpoints, args.jobs)
 
 
 if __name__ == "__main__":

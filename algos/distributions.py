@@ -44,26 +44,30 @@ class StateDependentNoise(nn.Module):
     (latent_dim, action_dim) matrix per env, resampled by the algorithm on SB3's schedule, and
     ``sigma = exp(log_std)`` a learned (latent_dim, action_dim) parameter (SB3's ``full_std``).
     The action's distribution given s is Gaussian with variance ``sum_i z_i^2 sigma_ij^2``;
-    z is detached there, as in SB3 (``learn_features=False``).
+    z is detached there, as in SB3 (``learn_features=False``). ``Theta = sigma * N(0, 1)`` is a
+    reparametrised draw, as SB3's ``rsample``: SAC's actor loss reaches sigma through it.
     """
 
     def __init__(self, latent_dim: int, action_dim: int, log_std_init: float) -> None:
         super().__init__()
         self.log_std = nn.Parameter(torch.full((latent_dim, action_dim), float(log_std_init)))
-        self.exploration = torch.zeros(1, latent_dim, action_dim)  # (n, latent, A) Theta
+        self.unit_draws = torch.zeros(1, latent_dim, action_dim)  # (n, latent, A) N(0, 1)
 
     def resample(self, n: int, generator: torch.Generator | None = None) -> None:
         """Draw ``n`` fresh matrices Theta (one per env), as SB3's ``reset_noise(n)``."""
-        std = self.log_std.detach().exp()
-        draws = torch.randn((n, *std.shape), generator=generator, dtype=std.dtype)
-        self.exploration = draws * std  # (n, latent, A)
+        shape = (n, *self.log_std.shape)
+        self.unit_draws = torch.randn(shape, generator=generator, dtype=self.log_std.dtype)
+
+    def exploration(self) -> torch.Tensor:
+        """(n, latent, A) the current matrices Theta (differentiable in log_std)."""
+        return self.unit_draws * self.log_std.exp()
 
     def noise(self, latent: torch.Tensor) -> torch.Tensor:
         """(B, A) ``z(s) @ Theta`` with env b's own Theta (or one shared when there is one)."""
-        latent = latent.detach()
-        if self.exploration.shape[0] == 1:
-            return latent @ self.exploration[0]
-        return torch.bmm(latent.unsqueeze(1), self.exploration).squeeze(1)
+        latent, theta = latent.detach(), self.exploration()
+        if theta.shape[0] == 1:
+            return latent @ theta[0]
+        return torch.bmm(latent.unsqueeze(1), theta).squeeze(1)
 
     def action_std(self, latent: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
         """(B, A) standard deviation ``sqrt(z^2 @ sigma^2 + eps)`` of the action given s."""

@@ -95,11 +95,17 @@ class StackedMLP(nn.Module):
                     weight[i].copy_(linear_weight.T)
             nn.init.zeros_(bias)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """(B, in) shared by all members, or (n, B, in) per member -> (n, B, out)."""
+    def forward(self, x: torch.Tensor, frozen: bool = False) -> torch.Tensor:
+        """(B, in) shared by all members, or (n, B, in) per member -> (n, B, out).
+
+        ``frozen``: the parameters as constants (gradients reach ``x`` only), for a loss that
+        must not train this network, such as SAC's actor loss through the critics.
+        """
         if x.ndim == 2:
             x = x.expand(self.n, *x.shape)
         for weight, bias, activate in self._layers:
+            if frozen:
+                weight, bias = weight.detach(), bias.detach()
             x = torch.baddbmm(bias, x, weight)
             if activate:
                 x = self.activation(x)
@@ -116,9 +122,13 @@ NUMPY_ACTIVATIONS = {
 def numpy_layers(
     weights: Sequence[torch.Tensor], biases: Sequence[torch.Tensor]
 ) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(in, out) weights and (out,) biases as float32 NumPy copies, for :func:`numpy_mlp`."""
+    """(in, out) weights and (out,) biases as float32 NumPy arrays for :func:`numpy_mlp`.
+
+    On CPU these are views of the torch tensors, not copies: they follow the optimiser's
+    in-place steps, so an agent that trains between env steps (SAC) takes them once.
+    """
     return [
-        (w.detach().cpu().numpy().astype(np.float32), b.detach().cpu().numpy().astype(np.float32))
+        (w.detach().cpu().numpy(), b.detach().cpu().numpy())
         for w, b in zip(weights, biases, strict=True)
     ]
 

@@ -81,6 +81,7 @@ class Adam:
         self.flat, self.lr, self.betas, self.eps = flat, lr, betas, eps
         self.exp_avg = torch.zeros_like(flat.param)
         self.exp_avg_sq = torch.zeros_like(flat.param)
+        self._denom = torch.empty_like(flat.param)  # scratch: no allocation per step
         self.steps = 0
 
     @torch.no_grad()
@@ -92,7 +93,8 @@ class Adam:
         self.exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
         bias_correction1 = 1 - beta1**self.steps
         bias_correction2_sqrt = math.sqrt(1 - beta2**self.steps)
-        denom = (self.exp_avg_sq.sqrt() / bias_correction2_sqrt).add_(self.eps)
+        denom = torch.sqrt(self.exp_avg_sq, out=self._denom)
+        denom.div_(bias_correction2_sqrt).add_(self.eps)
         self.flat.param.addcdiv_(self.exp_avg, denom, value=-self.lr / bias_correction1)
 
     def state_dict(self) -> dict[str, Any]:
@@ -116,3 +118,11 @@ class Adam:
         self.steps = int(state["steps"])
         self.lr, self.eps = float(state["lr"]), float(state["eps"])
         self.betas = (float(state["betas"][0]), float(state["betas"][1]))
+
+
+@torch.no_grad()
+def polyak_update(target: torch.Tensor, source: torch.Tensor, tau: float) -> None:
+    """``target <- (1 - tau) target + tau source`` in place, op for op as SB3's
+    ``polyak_update`` (here on whole flat buffers, so one call moves every parameter)."""
+    target.mul_(1.0 - tau)
+    target.add_(source, alpha=tau)

@@ -379,7 +379,7 @@ class PPO(Agent):
             noise = (torch.randn((T, N, A), generator=self.generator) * std).numpy()
         else:
             sde.resample(N, self.generator)
-            theta = sde.exploration.numpy()  # (N, latent, A)
+            theta = sde.exploration().detach().numpy()  # (N, latent, A)
         obs_buf = np.empty((T, N, self.obs_dim), dtype=np.float32)
         actions = np.empty((T, N, A), dtype=np.float32)
         rewards = np.empty((T, N), dtype=np.float32)
@@ -390,7 +390,7 @@ class PPO(Agent):
         for t in range(T):
             if sde is not None and cfg.sde_sample_freq > 0 and t % cfg.sde_sample_freq == 0:
                 sde.resample(N, self.generator)
-                theta = sde.exploration.numpy()
+                theta = sde.exploration().detach().numpy()
             obs_buf[t] = obs
             mean, latent = numpy_mlp(layers, obs, cfg.activation, n_hidden)
             if sde is None:
@@ -506,7 +506,9 @@ class PPO(Agent):
             }
 
     # --- files ----------------------------------------------------------------------------------
-    def _state(self) -> dict[str, Any]:
+    def _state(self, **options: Any) -> dict[str, Any]:
+        if options:
+            raise TypeError(f"PPO.save takes no options, got {sorted(options)}")
         return {"policy": self.policy.state_dict(), "optimizer": self.optimizer.state_dict()}
 
     def _load_state(self, state: dict[str, Any]) -> None:

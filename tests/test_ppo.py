@@ -7,7 +7,7 @@ import os
 import numpy as np
 import pytest
 import torch
-from gymnasium.vector import VectorWrapper
+from helpers import NaNRewards, RecordFinalObs
 from torch import nn
 
 from algos.agent import AgentFileError, EpisodeStats, NonFiniteError, check_parameters_finite
@@ -160,23 +160,14 @@ def test_numpy_actor_matches_the_torch_actor():
     with torch.no_grad():
         torch_mean, _, _ = agent.policy(torch.from_numpy(obs))
     np.testing.assert_allclose(mean, torch_mean.numpy(), atol=1e-6)
-    assert numpy_layers([torch.ones(2, 3)], [torch.zeros(3)])[0][0].dtype == np.float32
+    weight = torch.ones(2, 3)
+    layers = numpy_layers([weight], [torch.zeros(3)])
+    assert layers[0][0].dtype == np.float32
+    weight.add_(1.0)  # views, not copies: they follow in-place optimiser steps
+    assert layers[0][0][0, 0] == 2.0
 
 
 # --- rollouts --------------------------------------------------------------------------------
-class RecordFinalObs(VectorWrapper):
-    def __init__(self, env):
-        super().__init__(env)
-        self.finals = []
-
-    def step(self, actions):
-        out = self.env.step(actions)
-        infos = out[4]
-        if "final_obs" in infos:
-            self.finals.append(infos["final_obs"][infos["_final_obs"]].copy())
-        return out
-
-
 def test_rollout_bootstraps_truncation_from_the_true_final_observation():
     env = RecordFinalObs(KinPandaReachVectorEnv(num_envs=2, max_episode_steps=7))
     agent = PPO(PPOConfig(n_steps=32, batch_size=32, n_envs=2, gae_lambda=0.0, seed=1), env=env)
@@ -373,12 +364,6 @@ def test_loading_foreign_or_corrupt_files_fails_clearly(tmp_path):
 
 
 # --- the non-finite guard --------------------------------------------------------------------
-class NaNRewards(VectorWrapper):
-    def step(self, actions):
-        obs, rewards, terminated, truncated, infos = self.env.step(actions)
-        return obs, np.full_like(rewards, np.nan), terminated, truncated, infos
-
-
 def test_non_finite_weights_loss_or_parameters_stop_training_with_a_clear_error():
     agent = small_agent()
     with torch.no_grad():

@@ -1,0 +1,504 @@
+"""SAC for continuous actions (Haarnoja et al., 2018), behaving as Stable-Baselines3 2.x's SAC.
+
+Read top to bottom: the config (SB3's names and defaults), the presets, the actor and the twin
+critics, the loss terms as pure functions, then the agent: act in the batched env (uniform
+random actions before ``learning_starts``), store transitions in the replay buffer, and every
+``train_freq`` env steps take ``gradient_steps`` updates in SB3's order: temperature, critics,
+actor, then the Polyak-averaged target critics.
+
+SB3 behaviours kept on purpose (``../shared/PROTOCOL.md``): 256-256 ReLU actor and twin critics
+with PyTorch's default init, a state-dependent log std clamped to [-20, 2], tanh squashing with
+the ``log(1 - tanh^2 + 1e-6)`` correction, ``ent_coef="auto"`` learning log alpha from alpha = 1
+against a target entropy of -dim(A), one Adam per network with PyTorch's default eps, the
+temperature used in an update read before its own step, time limits bootstrapped (the buffer's
+``terminated`` is 1 only for true terminals), gSDE with SB3's sampling rules, and SB3's counting
+of ``target_update_interval`` (see ``SACConfig.target_update_per_call``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn.functional as F
+from gymnasium.vector import VectorEnv
+from torch import nn
+from tqdm.auto import tqdm
+
+from algos.agent import (
+    Agent,
+    Callback,
+    EpisodeStats,
+    NonFiniteError,
+    check_parameters_finite,
+    final_observations,
+)
+from algos.buffers import ReplayBuffer
+from algos.config import config_from_dict, require
+from algos.distributions import StateDependentNoise, squashed_gaussian_log_prob
+from algos.networks import ACTIVATIONS, StackedMLP, numpy_layers, numpy_mlp
+from algos.optim import Adam, FlatParameters, polyak_update
+
+LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
+"""SB3's clamp of the actor's log std (without gSDE)."""
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    """SAC hyperparameters; field names and defaults are SB3's (``stable_baselines3.SAC``).
+
+    SB3's ``ent_coef="auto"`` (learned from 1.0) is ``learn_ent_coef=True, ent_coef=1.0``; its
+    ``"auto_0.1"`` is ``learn_ent_coef=True, ent_coef=0.1``; a fixed float is
+    ``learn_ent_coef=False``. SB3's ``target_entropy="auto"`` is ``target_entropy=None``.
+    """
+
+    learning_rate: float = 3e-4
+    """Adam step size of the actor, the critics and the temperature."""
+    buffer_size: int = 1_000_000
+    """Replay buffer capacity, in transitions."""
+    learning_starts: int = 100
+    """Env steps of uniform random actions before the first update."""
+    batch_size: int = 256
+    """Minibatch size of each gradient step."""
+    tau: float = 0.005
+    """Polyak coefficient of the target critics (1: hard copy)."""
+    gamma: float = 0.99
+    """Discount factor."""
+    train_freq: int = 1
+    """Update every this many steps of the vector env (each step is n_envs transitions)."""
+    gradient_steps: int = 1
+    """Gradient steps per update (-1: as many as transitions collected since the last)."""
+    ent_coef: float = 1.0
+    """The temperature alpha: its initial value if learned, else its fixed value."""
+    learn_ent_coef: bool = True
+    """Learn log alpha against ``target_entropy`` (SB3's ``ent_coef="auto"``)."""
+    target_update_interval: int = 1
+    """Update the target critics every this many gradient steps."""
+    target_entropy: float | None = None
+    """Entropy the temperature aims at (None: -dim(A), SB3's "auto")."""
+    use_sde: bool = False
+    """Generalised state-dependent exploration instead of independent Gaussian noise."""
+    sde_sample_freq: int = -1
+    """Resample gSDE's noise every this many env steps (-1: at every update window)."""
+    use_sde_at_warmup: bool = False
+    """Explore with gSDE instead of uniform actions before learning_starts."""
+    target_update_per_call: bool = True
+    """SB3's counting: ``target_update_interval`` counts the gradient steps of one update call
+    (``gradient_step % interval == 0`` with the index restarting at 0 each call; see
+    DLR-RM/stable-baselines3#2158), so with gradient_steps=1 the targets move every step.
+    False counts every gradient step since the start, what the docs describe."""
+    n_envs: int = 1
+    """Parallel sub-envs of the batched env."""
+    net_arch: tuple[int, ...] = (256, 256)
+    """Hidden sizes of the actor and of each critic."""
+    activation: str = "relu"
+    """Hidden activation: relu (SB3's SAC default), tanh or elu."""
+    log_std_init: float = -3.0
+    """Initial log std of gSDE's sigma (SB3's SAC default; unused without gSDE)."""
+    clip_mean: float = 2.0
+    """With gSDE, the action mean is clipped to [-clip_mean, clip_mean] before tanh (SB3)."""
+    seed: int | None = None
+    """Seed of the networks, the sampling, the buffer and the env (None: random)."""
+    device: str = "cpu"
+    """Torch device."""
+
+    def __post_init__(self) -> None:
+        require(self.learning_rate > 0 and math.isfinite(self.learning_rate),
+                "learning_rate", self.learning_rate, "a finite number > 0")  # fmt: skip
+        for name in ("buffer_size", "batch_size", "train_freq", "target_update_interval",
+                     "n_envs"):  # fmt: skip
+            value = getattr(self, name)
+            require(isinstance(value, int) and not isinstance(value, bool) and value >= 1,
+                    name, value, "an integer >= 1")  # fmt: skip
+        require(isinstance(self.learning_starts, int) and self.learning_starts >= 0,
+                "learning_starts", self.learning_starts, "an integer >= 0")  # fmt: skip
+        require(isinstance(self.gradient_steps, int) and
+                (self.gradient_steps >= 1 or self.gradient_steps == -1),
+                "gradient_steps", self.gradient_steps, "an integer >= 1, or -1")  # fmt: skip
+        require(0 < self.tau <= 1, "tau", self.tau, "in (0, 1]")
+        require(0 < self.gamma <= 1, "gamma", self.gamma, "in (0, 1]")
+        if self.learn_ent_coef:
+            require(self.ent_coef > 0 and math.isfinite(self.ent_coef), "ent_coef",
+                    self.ent_coef, "> 0 when learned (its log is the parameter)")  # fmt: skip
+        else:
+            require(self.ent_coef >= 0 and math.isfinite(self.ent_coef), "ent_coef",
+                    self.ent_coef, "a finite number >= 0")  # fmt: skip
+        require(self.target_entropy is None or math.isfinite(self.target_entropy),
+                "target_entropy", self.target_entropy, "None or finite")  # fmt: skip
+        require(self.sde_sample_freq == -1 or self.sde_sample_freq >= 1,
+                "sde_sample_freq", self.sde_sample_freq, "-1 or an integer >= 1")  # fmt: skip
+        require(len(self.net_arch) >= 1 and all(w >= 1 for w in self.net_arch),
+                "net_arch", self.net_arch, "one or more positive widths")  # fmt: skip
+        require(self.activation in ACTIVATIONS, "activation", self.activation,
+                f"one of {sorted(ACTIVATIONS)}")  # fmt: skip
+        require(math.isfinite(self.log_std_init), "log_std_init", self.log_std_init, "finite")
+        require(self.clip_mean > 0, "clip_mean", self.clip_mean, "> 0")
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # SB3's own defaults: the dataclass defaults themselves.
+    "sb3": {},
+    # The paper's table 4, default column: a fixed temperature of 0.2 and 1,000 warm-up steps
+    # (SB3 learns alpha from 1.0 and starts at 100).
+    "paper-default": {"learning_starts": 1000, "ent_coef": 0.2, "learn_ent_coef": False},
+    # The paper's table 4, best column (TPE's pick).
+    "paper-best": {
+        "buffer_size": 79_709, "learning_starts": 7_126, "batch_size": 104, "tau": 0.03448,
+        "gamma": 0.92097, "learning_rate": 0.000728, "ent_coef": 0.008345,
+        "learn_ent_coef": False, "target_update_interval": 40, "gradient_steps": 10,
+        "use_sde": True,
+    },
+}  # fmt: skip
+
+
+class Actor(nn.Module):
+    """Squashed Gaussian policy: MLP trunk, then mean and log std heads (or gSDE), then tanh."""
+
+    def __init__(self, obs_dim: int, action_dim: int, config: SACConfig) -> None:
+        super().__init__()
+        self.action_dim = action_dim
+        self.trunk = StackedMLP(1, obs_dim, config.net_arch, config.activation)
+        width = self.trunk.out_width
+        # Without gSDE the mean and log-std heads are one Linear(width, 2A): PyTorch's default
+        # init depends on fan_in only, so it is the same distribution as two Linear(width, A).
+        out = action_dim if config.use_sde else 2 * action_dim
+        self.head = nn.Linear(width, out)
+        self.sde = (
+            StateDependentNoise(width, action_dim, config.log_std_init) if config.use_sde else None
+        )
+        self.clip_mean = config.clip_mean
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, A) pre-tanh mean and (B, A) std of the Gaussian."""
+        latent = self.trunk(obs)[0]
+        out = F.linear(latent, self.head.weight, self.head.bias)
+        if self.sde is not None:
+            return out.clamp(-self.clip_mean, self.clip_mean), self.sde.action_std(latent)
+        mean, log_std = out.split(self.action_dim, dim=-1)
+        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX).exp()
+
+    def sample(
+        self, obs: torch.Tensor, generator: torch.Generator
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """A reparametrised (B, A) action in (-1, 1) and its (B,) log-prob."""
+        latent = self.trunk(obs)[0]
+        out = F.linear(latent, self.head.weight, self.head.bias)
+        if self.sde is not None:
+            mean = out.clamp(-self.clip_mean, self.clip_mean)
+            std = self.sde.action_std(latent)
+            pre_tanh = mean + self.sde.noise(latent)
+        else:
+            mean, log_std = out.split(self.action_dim, dim=-1)
+            std = log_std.clamp(LOG_STD_MIN, LOG_STD_MAX).exp()
+            pre_tanh = mean + std * torch.randn(mean.shape, generator=generator)
+        return torch.tanh(pre_tanh), squashed_gaussian_log_prob(pre_tanh, mean, std)
+
+    def numpy_layers(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Trunk and head as NumPy views, for acting in the env between updates."""
+        weights = [w[0] for w in self.trunk.weights] + [self.head.weight.T]
+        biases = [b[0, 0] for b in self.trunk.biases] + [self.head.bias]
+        return numpy_layers(weights, biases)
+
+
+class TwinCritics(nn.Module):
+    """Two Q(s, a) MLPs evaluated as one ``StackedMLP``: (B, obs), (B, A) -> (2, B)."""
+
+    def __init__(self, obs_dim: int, action_dim: int, config: SACConfig) -> None:
+        super().__init__()
+        self.q = StackedMLP(2, obs_dim + action_dim, config.net_arch, config.activation, 1)
+
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor, frozen: bool = False):
+        return self.q(torch.cat([obs, actions], dim=-1), frozen=frozen).squeeze(-1)
+
+
+# --- the loss terms ---------------------------------------------------------------------------
+def soft_target(
+    rewards: torch.Tensor,
+    terminated: torch.Tensor,
+    next_q: torch.Tensor,
+    next_log_prob: torch.Tensor,
+    ent_coef: torch.Tensor | float,
+    gamma: float,
+) -> torch.Tensor:
+    """``r + gamma (1 - terminated) (min_i Q'_i(s', a') - alpha log pi(a'|s'))``; next_q (2, B)."""
+    soft_value = next_q.min(dim=0).values - ent_coef * next_log_prob
+    return rewards + gamma * (1.0 - terminated) * soft_value
+
+
+def critic_loss(q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """SB3's ``0.5 * sum_i MSE(Q_i(s, a), target)`` for (2, B) q-values."""
+    return 0.5 * ((q - target) ** 2).mean(dim=1).sum()
+
+
+def actor_loss(q_pi: torch.Tensor, log_prob: torch.Tensor, ent_coef: torch.Tensor | float):
+    """``mean(alpha log pi(a|s) - min_i Q_i(s, a))`` with a ~ pi reparametrised; q_pi (2, B)."""
+    return (ent_coef * log_prob - q_pi.min(dim=0).values).mean()
+
+
+def temperature_loss(
+    log_ent_coef: torch.Tensor, log_prob: torch.Tensor, target_entropy: float
+) -> torch.Tensor:
+    """SB3's ``-mean(log alpha * (log pi + target_entropy))``: alpha rises when the policy's
+    entropy (-log pi) is below the target, and falls when above."""
+    return -(log_ent_coef * (log_prob.detach() + target_entropy)).mean()
+
+
+class SAC(Agent):
+    """SAC agent: ``SAC(config, env="KinPandaReach-v0").learn(100_000)``."""
+
+    algo = "sac"
+    config_class = SACConfig
+
+    def __init__(
+        self, config: SACConfig | None = None, env: str | gym.Env | VectorEnv | None = None
+    ) -> None:
+        config = config or SACConfig()
+        super().__init__(config, env)
+        if self.env is None:  # predict-only (a loaded checkpoint): the task's dimensions
+            self.obs_dim, self.action_dim = 13, 7
+        else:
+            self.obs_dim, self.action_dim = self._dims(self.env)
+        self.actor = Actor(self.obs_dim, self.action_dim, config).to(self.device)
+        self.critic = TwinCritics(self.obs_dim, self.action_dim, config).to(self.device)
+        self.critic_target = TwinCritics(self.obs_dim, self.action_dim, config).to(self.device)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.critic_target.requires_grad_(False)
+        self.actor_flat = FlatParameters(list(self.actor.parameters()))
+        self.critic_flat = FlatParameters(list(self.critic.parameters()))
+        self.target_flat = FlatParameters(list(self.critic_target.parameters()))
+        lr = config.learning_rate
+        self.actor_optimizer = Adam(self.actor_flat, lr=lr)
+        self.critic_optimizer = Adam(self.critic_flat, lr=lr)
+        self.log_ent_coef = nn.Parameter(torch.tensor([math.log(max(config.ent_coef, 1e-300))]))
+        self.ent_coef_flat = FlatParameters([self.log_ent_coef])
+        self.ent_coef_optimizer = Adam(self.ent_coef_flat, lr=lr)
+        self.target_entropy = (
+            float(-self.action_dim) if config.target_entropy is None else config.target_entropy
+        )
+        self.buffer = ReplayBuffer(config.buffer_size, self.obs_dim, self.action_dim)
+        self.stats = EpisodeStats(config.n_envs)
+        self.num_gradient_steps = 0
+        self._rng = np.random.default_rng(self.seed)  # warm-up actions, rollout noise
+        self._losses: list[torch.Tensor] = []  # per gradient step, since the last metrics
+        self._window_steps = 0  # env steps since the last update (for gradient_steps=-1)
+
+    # --- inference ------------------------------------------------------------------------------
+    @torch.no_grad()
+    def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        """Actions in (-1, 1) for one (obs_dim,) or a batch (B, obs_dim) of observations."""
+        obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
+        single = obs_t.ndim == 1
+        obs_t = obs_t.unsqueeze(0) if single else obs_t
+        if deterministic:
+            action = torch.tanh(self.actor(obs_t)[0])
+        else:
+            action = self.actor.sample(obs_t, self.generator)[0]
+        action = action.cpu().numpy()
+        return action[0] if single else action
+
+    def ent_coef(self) -> float:
+        """The current temperature alpha."""
+        if self.config.learn_ent_coef:
+            return float(self.log_ent_coef.detach().exp())
+        return self.config.ent_coef
+
+    # --- training -------------------------------------------------------------------------------
+    def learn(
+        self,
+        total_timesteps: int,
+        callback: Callback | None = None,
+        progress_bar: bool = False,
+        log_interval: int = 1000,
+    ) -> SAC:
+        """Train for at least ``total_timesteps`` more env steps.
+
+        ``callback(agent, metrics)`` runs every ``log_interval`` env steps (and at the end) with
+        the metrics of the steps since the last call; returning ``False`` stops.
+        """
+        if self.env is None:
+            raise ValueError("this agent has no env: pass env= to SAC(...) or SAC.load(...)")
+        require(total_timesteps >= 1, "total_timesteps", total_timesteps, ">= 1")
+        require(log_interval >= 1, "log_interval", log_interval, ">= 1")
+        cfg, N = self.config, self.config.n_envs
+        target = self.num_timesteps + total_timesteps
+        obs = self._reset_env()
+        layers = self.actor.numpy_layers()  # views: they follow every optimiser step
+        n_hidden = len(cfg.net_arch)
+        theta: np.ndarray | None = None
+        window_start, window_steps0, window_grads0 = time.perf_counter(), self.num_timesteps, 0
+        grads_time = 0.0
+        next_log = self.num_timesteps + log_interval
+        with tqdm(total=total_timesteps, disable=not progress_bar, unit="step") as bar:
+            while self.num_timesteps < target:
+                # --- act ------------------------------------------------------------------
+                warmup = self.num_timesteps < cfg.learning_starts
+                if warmup and not (cfg.use_sde and cfg.use_sde_at_warmup):
+                    actions = self._rng.uniform(-1.0, 1.0, (N, self.action_dim))
+                    actions = actions.astype(np.float32)
+                else:
+                    sde = self.actor.sde
+                    k = self._window_steps  # SB3: noise reset per collection window
+                    if sde is not None and (
+                        theta is None
+                        or k == 0
+                        or (cfg.sde_sample_freq > 0 and k % cfg.sde_sample_freq == 0)
+                    ):
+                        sde.resample(N, self.generator)
+                        theta = sde.exploration().detach().numpy()
+                    out, latent = numpy_mlp(layers, obs, cfg.activation, n_hidden)
+                    if sde is not None:
+                        mean = np.clip(out, -cfg.clip_mean, cfg.clip_mean)
+                        pre = mean + np.matmul(latent[:, None, :], theta)[:, 0]
+                    else:
+                        mean, log_std = out[:, : self.action_dim], out[:, self.action_dim :]
+                        std = np.exp(np.clip(log_std, LOG_STD_MIN, LOG_STD_MAX))
+                        noise = self._rng.standard_normal(mean.shape, dtype=np.float32)
+                        pre = mean + std * noise
+                    actions = np.tanh(pre).astype(np.float32)
+                    if not np.isfinite(actions).all():
+                        raise NonFiniteError("action", self.num_gradient_steps)
+                new_obs, rewards, terminated, truncated, infos = self.env.step(actions)
+                ended = terminated | truncated
+                next_obs = new_obs
+                if ended.any():
+                    next_obs = new_obs.copy()
+                    next_obs[ended] = final_observations(infos, ended)
+                self.buffer.add(obs, actions, rewards, next_obs, terminated)
+                self.stats.update(rewards, terminated, truncated, infos)
+                obs = new_obs
+                self._obs = obs
+                self.num_timesteps += N
+                self._window_steps += 1
+                bar.update(N)
+
+                # --- learn ----------------------------------------------------------------
+                if self._window_steps >= cfg.train_freq:
+                    collected = self._window_steps * N
+                    self._window_steps = 0
+                    if self.num_timesteps > cfg.learning_starts:
+                        steps = cfg.gradient_steps if cfg.gradient_steps > 0 else collected
+                        start = time.perf_counter()
+                        self._train(steps)
+                        grads_time += time.perf_counter() - start
+                        window_grads0 += steps
+
+                # --- report ---------------------------------------------------------------
+                if self.num_timesteps >= next_log or self.num_timesteps >= target:
+                    next_log = self.num_timesteps + log_interval
+                    check_parameters_finite(self.actor, self.num_gradient_steps)
+                    check_parameters_finite(self.critic, self.num_gradient_steps)
+                    now = time.perf_counter()
+                    metrics = {
+                        "timesteps": float(self.num_timesteps),
+                        "gradient_steps": float(self.num_gradient_steps),
+                        **self.stats.summary(),
+                        **self._loss_summary(),
+                        "ent_coef": self.ent_coef(),
+                        "steps_per_s": (self.num_timesteps - window_steps0)
+                        / max(now - window_start, 1e-9),
+                        "gradient_steps_per_s": window_grads0 / grads_time
+                        if grads_time > 0
+                        else float("nan"),
+                        "wall_s": now - self._start_time,
+                    }
+                    window_start, window_steps0, window_grads0 = now, self.num_timesteps, 0
+                    grads_time = 0.0
+                    if callback is not None and callback(self, metrics) is False:
+                        break
+        return self
+
+    def _train(self, gradient_steps: int) -> None:
+        """``gradient_steps`` updates in SB3's order: temperature, critics, actor, targets."""
+        cfg = self.config
+        for step in range(gradient_steps):
+            if self.actor.sde is not None:
+                self.actor.sde.resample(1, self.generator)  # one Theta for the batch (SB3)
+            batch = self.buffer.sample(cfg.batch_size, self.generator)
+            actions_pi, log_prob = self.actor.sample(batch.obs, self.generator)
+
+            if cfg.learn_ent_coef:
+                ent_coef = self.log_ent_coef.detach().exp()  # read before its own step
+                ent_loss = temperature_loss(self.log_ent_coef, log_prob, self.target_entropy)
+                self.ent_coef_flat.zero_grad()
+                ent_loss.backward()
+                self.ent_coef_optimizer.step()
+            else:
+                ent_coef, ent_loss = cfg.ent_coef, torch.zeros(())
+
+            with torch.no_grad():
+                next_actions, next_log_prob = self.actor.sample(batch.next_obs, self.generator)
+                next_q = self.critic_target(batch.next_obs, next_actions)
+                target = soft_target(batch.rewards, batch.terminated, next_q, next_log_prob,
+                                     ent_coef, cfg.gamma)  # fmt: skip
+            q_loss = critic_loss(self.critic(batch.obs, batch.actions), target)
+            self.critic_flat.zero_grad()
+            q_loss.backward()
+            self.critic_optimizer.step()
+
+            # The critics as constants: the actor's loss trains the actor only.
+            q_pi = self.critic(batch.obs, actions_pi, frozen=True)
+            pi_loss = actor_loss(q_pi, log_prob, ent_coef)
+            self.actor_flat.zero_grad()
+            pi_loss.backward()
+            self.actor_optimizer.step()
+
+            losses = torch.stack([q_loss.detach(), pi_loss.detach(), ent_loss.detach()])
+            if not bool(torch.isfinite(losses).all()):
+                names = ("critic loss", "actor loss", "temperature loss")
+                bad = names[int(torch.nonzero(~torch.isfinite(losses))[0, 0])]
+                raise NonFiniteError(bad, self.num_gradient_steps)
+            self._losses.append(losses)
+            counter = step if cfg.target_update_per_call else self.num_gradient_steps
+            if counter % cfg.target_update_interval == 0:
+                polyak_update(self.target_flat.param, self.critic_flat.param, cfg.tau)
+            self.num_gradient_steps += 1
+        self.num_updates += 1
+
+    def _loss_summary(self) -> dict[str, float]:
+        if not self._losses:
+            nan = float("nan")
+            return {"critic_loss": nan, "actor_loss": nan, "ent_coef_loss": nan}
+        mean = torch.stack(self._losses).mean(dim=0).tolist()
+        self._losses.clear()
+        return {"critic_loss": mean[0], "actor_loss": mean[1], "ent_coef_loss": mean[2]}
+
+    # --- files ----------------------------------------------------------------------------------
+    def _state(self, include_buffer: bool = False) -> dict[str, Any]:
+        state = {
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "critic_target": self.critic_target.state_dict(),
+            "log_ent_coef": self.log_ent_coef.detach().clone(),
+            "actor_optimizer": self.actor_optimizer.state_dict(),
+            "critic_optimizer": self.critic_optimizer.state_dict(),
+            "ent_coef_optimizer": self.ent_coef_optimizer.state_dict(),
+            "num_gradient_steps": self.num_gradient_steps,
+        }
+        if include_buffer:
+            state["buffer"] = self.buffer.state_dict()
+        return state
+
+    def _load_state(self, state: dict[str, Any]) -> None:
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.critic_target.load_state_dict(state["critic_target"])
+        with torch.no_grad():
+            self.log_ent_coef.copy_(state["log_ent_coef"])
+        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
+        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        self.ent_coef_optimizer.load_state_dict(state["ent_coef_optimizer"])
+        self.num_gradient_steps = int(state["num_gradient_steps"])
+        if "buffer" in state:
+            self.buffer.load_state_dict(state["buffer"])
+
+
+def sac_config(preset: str = "sb3", **overrides: Any) -> SACConfig:
+    """A preset with field overrides: ``sac_config("paper-best", n_envs=8, seed=0)``."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; presets: {sorted(PRESETS)}")
+    return config_from_dict(SACConfig, {**PRESETS[preset], **overrides})

@@ -1,0 +1,335 @@
+"""SAC: config against SB3, the loss terms on hand numbers, the buffer, gSDE, files, learning."""
+
+import inspect
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import stable_baselines3 as sb3
+import torch
+from helpers import NaNRewards, RecordFinalObs
+from scipy.stats import norm
+from torch import nn
+
+import kin_panda  # noqa: F401
+from algos.agent import AgentFileError, NonFiniteError
+from algos.buffers import ReplayBuffer
+from algos.distributions import StateDependentNoise, squashed_gaussian_log_prob
+from algos.evaluate import evaluate
+from algos.optim import polyak_update
+from algos.ppo import PPO, PPOConfig
+from algos.sac import (
+    SAC,
+    SACConfig,
+    actor_loss,
+    critic_loss,
+    sac_config,
+    soft_target,
+    temperature_loss,
+)
+from kin_panda.vector import KinPandaReachVectorEnv
+
+SMALL = {"learning_starts": 50, "batch_size": 32, "net_arch": (32, 32), "seed": 0}
+SB3_ONLY = {"self", "policy", "env", "action_noise", "replay_buffer_class"}
+SB3_ONLY |= {"replay_buffer_kwargs", "optimize_memory_usage", "stats_window_size"}
+SB3_ONLY |= {"tensorboard_log", "policy_kwargs", "verbose", "seed", "device", "_init_setup_model"}
+
+
+# --- the config ------------------------------------------------------------------------------
+def test_every_sb3_sac_argument_is_a_field_with_sb3s_default():
+    signature = inspect.signature(sb3.SAC.__init__).parameters
+    ours = SACConfig()
+    for name, parameter in signature.items():
+        if name in SB3_ONLY:
+            continue
+        default = parameter.default
+        if name == "ent_coef":
+            assert default == "auto" and ours.learn_ent_coef and ours.ent_coef == 1.0
+        elif name == "target_entropy":
+            assert default == "auto" and ours.target_entropy is None
+        elif name == "n_steps":
+            assert default == 1  # SB3's n-step returns: off by default; ours are 1-step
+        else:
+            assert getattr(ours, name) == default, name
+
+
+def test_policy_defaults_match_sb3s_sac_policy():
+    model = sb3.SAC("MlpPolicy", gym.make("KinPandaReach-v0"), device="cpu")
+    ours = SACConfig()
+    assert model.policy.net_arch == list(ours.net_arch)
+    assert model.actor.latent_pi[1].__class__ is nn.ReLU and ours.activation == "relu"
+    assert model.policy.actor_kwargs["log_std_init"] == ours.log_std_init == -3
+    assert model.policy.actor_kwargs["clip_mean"] == ours.clip_mean == 2.0
+    assert model.critic.n_critics == 2
+    assert model.actor.optimizer.defaults["eps"] == 1e-8  # PyTorch's default, which we use
+    assert model.target_entropy == -7.0 == SAC(ours).target_entropy
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("learning_rate", 0.0),
+        ("buffer_size", 0),
+        ("learning_starts", -1),
+        ("batch_size", 0),
+        ("tau", 0.0),
+        ("tau", 1.5),
+        ("gamma", 0.0),
+        ("train_freq", 0),
+        ("gradient_steps", 0),
+        ("gradient_steps", -2),
+        ("ent_coef", -0.1),
+        ("target_update_interval", 0),
+        ("target_entropy", float("nan")),
+        ("sde_sample_freq", 0),
+        ("net_arch", ()),
+        ("activation", "gelu"),
+        ("clip_mean", 0.0),
+    ],
+)
+def test_impossible_values_raise_naming_field_and_value(field, value):
+    with pytest.raises(ValueError) as error:
+        SACConfig(**{field: value})
+    assert str(error.value).startswith(f"{field}={value!r}: must be ")
+
+
+def test_a_learned_temperature_needs_a_positive_start():
+    with pytest.raises(ValueError, match=r"ent_coef=0\.0: must be > 0 when learned"):
+        SACConfig(ent_coef=0.0)
+    assert SACConfig(ent_coef=0.0, learn_ent_coef=False).ent_coef == 0.0
+
+
+def test_presets_are_the_protocols_tables():
+    assert sac_config("sb3") == SACConfig()
+    default = sac_config("paper-default")
+    assert (default.learning_starts, default.ent_coef, default.learn_ent_coef) == (1000, 0.2, False)
+    best = sac_config("paper-best")
+    assert (best.buffer_size, best.learning_starts, best.batch_size) == (79_709, 7_126, 104)
+    assert (best.tau, best.gamma, best.learning_rate) == (0.03448, 0.92097, 0.000728)
+    assert (best.ent_coef, best.learn_ent_coef) == (0.008345, False)
+    assert (best.target_update_interval, best.gradient_steps, best.use_sde) == (40, 10, True)
+
+
+# --- the maths -------------------------------------------------------------------------------
+def test_squashed_gaussian_log_prob_is_the_density_of_tanh_of_a_gaussian():
+    """Against the numerical derivative of the CDF P(tanh(u) <= a) = Phi((atanh a - m) / s)."""
+    mean, std = np.array([0.3, -1.0, 0.0]), np.array([0.5, 1.2, 2.0])
+    u = np.array([0.1, -0.4, 1.5])
+    a, h = np.tanh(u), 1e-6
+    cdf = lambda x: norm.cdf((np.arctanh(x) - mean) / std)  # noqa: E731
+    density = (cdf(a + h) - cdf(a - h)) / (2 * h)
+    ours = squashed_gaussian_log_prob(
+        torch.tensor(u)[None], torch.tensor(mean)[None], torch.tensor(std)[None], eps=0.0
+    )
+    assert ours.item() == pytest.approx(np.log(density).sum(), rel=1e-6)
+    # SB3's 1e-6 inside the log keeps |a| -> 1 finite.
+    extreme = squashed_gaussian_log_prob(
+        torch.tensor([[30.0]]), torch.zeros(1, 1), torch.ones(1, 1)
+    )
+    assert torch.isfinite(extreme).all()
+
+
+def test_soft_target_on_hand_numbers():
+    rewards, terminated = torch.tensor([1.0, 2.0]), torch.tensor([0.0, 1.0])
+    next_q = torch.tensor([[3.0, 5.0], [4.0, 1.0]])  # (critic, batch): minimum [3, 1]
+    next_log_prob = torch.tensor([-1.0, 0.5])
+    target = soft_target(rewards, terminated, next_q, next_log_prob, 0.1, 0.9)
+    # [1 + 0.9 * (3 + 0.1), 2 + 0 (terminal: no bootstrap)]
+    torch.testing.assert_close(target, torch.tensor([3.79, 2.0]))
+
+
+def test_critic_and_actor_losses_on_hand_numbers():
+    q = torch.tensor([[1.0, 2.0], [3.0, 0.0]])
+    assert critic_loss(q, torch.tensor([1.0, 1.0])).item() == pytest.approx(0.5 * (0.5 + 2.5))
+    log_prob = torch.tensor([-2.0, 0.0])
+    # mean(0.5 * log_prob - min_i q_i) = mean([-1 - 1, 0 - 0]) = -1
+    assert actor_loss(q, log_prob, 0.5).item() == pytest.approx(-1.0)
+
+
+def test_polyak_update_on_hand_numbers():
+    target, source = torch.tensor([1.0, 2.0]), torch.tensor([3.0, 4.0])
+    polyak_update(target, source, 0.1)
+    torch.testing.assert_close(target, torch.tensor([1.2, 2.2]))
+    polyak_update(target, source, 1.0)
+    torch.testing.assert_close(target, source)
+
+
+@pytest.mark.parametrize(("log_prob", "direction"), [([1.0, 3.0], -1), ([10.0, 12.0], 1)])
+def test_temperature_rises_below_the_target_entropy_and_falls_above(log_prob, direction):
+    log_alpha = torch.tensor([math.log(0.5)], requires_grad=True)
+    loss = temperature_loss(log_alpha, torch.tensor(log_prob), target_entropy=-7.0)
+    loss.backward()
+    # d loss / d log alpha = -mean(log_prob + target); a descent step moves by -grad.
+    assert log_alpha.grad.item() == pytest.approx(-(np.mean(log_prob) - 7.0))
+    assert np.sign(-log_alpha.grad.item()) == direction
+    balanced = temperature_loss(log_alpha, torch.tensor([7.0, 7.0]), -7.0)  # entropy -7
+    assert balanced.item() == 0.0
+
+
+def test_gsde_noise_variance_is_its_formula():
+    torch.manual_seed(0)
+    sde = StateDependentNoise(4, 2, log_std_init=-1.0)
+    with torch.no_grad():
+        sde.log_std.add_(torch.randn(4, 2) * 0.3)
+    latent = torch.tensor([[0.5, -1.0, 2.0, 0.1]])
+    sde.resample(200_000, torch.Generator().manual_seed(1))
+    noise = sde.noise(latent.expand(200_000, 4)).detach()
+    expected = (latent**2 @ sde.log_std.exp() ** 2).squeeze(0)
+    torch.testing.assert_close(noise.var(dim=0), expected, rtol=0.02, atol=0)
+    torch.testing.assert_close(sde.action_std(latent)[0] ** 2, expected + 1e-6)
+    # Theta is a reparametrised draw: a loss on the noise reaches sigma.
+    sde.resample(1)
+    sde.noise(latent).sum().backward()
+    assert sde.log_std.grad is not None and sde.log_std.grad.abs().sum() > 0
+
+
+# --- the replay buffer -----------------------------------------------------------------------
+def test_replay_buffer_wraps_samples_and_round_trips():
+    buffer = ReplayBuffer(5, obs_dim=2, action_dim=1)
+    assert buffer.nbytes == 5 * (2 * 2 + 1 + 2) * 4
+    for step in range(3):  # 3 steps of 2 sub-envs = 6 rows into 5: the oldest is overwritten
+        obs = np.full((2, 2), step, dtype=np.float32) + [[0.0], [0.5]]
+        buffer.add(obs, obs[:, :1], np.array([step, -step], np.float32), obs + 1,
+                   np.array([False, True]))  # fmt: skip
+    assert buffer.size == 5 and buffer.pos == 1
+    assert sorted(buffer.rows[:, 0].tolist()) == [0.5, 1.0, 1.5, 2.0, 2.5]
+    batch = buffer.sample(64, torch.Generator().manual_seed(0))
+    assert batch.obs.shape == (64, 2) and batch.actions.shape == (64, 1)
+    assert batch.rewards.shape == batch.terminated.shape == (64,)
+    torch.testing.assert_close(batch.next_obs, batch.obs + 1)
+    assert set(batch.terminated.tolist()) == {0.0, 1.0}
+    other = ReplayBuffer(5, 2, 1)
+    other.load_state_dict(buffer.state_dict())
+    torch.testing.assert_close(other.rows, buffer.rows)
+    with pytest.raises(ValueError, match="empty"):
+        ReplayBuffer(3, 2, 1).sample(1, torch.Generator())
+    assert ReplayBuffer(1_000_000, 13, 7).nbytes == 140_000_000  # the task at SB3's default
+
+
+def test_the_buffer_stores_final_observations_and_masks_timeouts():
+    env = RecordFinalObs(KinPandaReachVectorEnv(num_envs=2, max_episode_steps=3))
+    agent = SAC(SACConfig(**{**SMALL, "learning_starts": 1000, "n_envs": 2}), env=env)
+    agent.learn(12)  # 6 vector steps, all random: two time limits per sub-env, no update
+    rows = agent.buffer.split(agent.buffer.rows[: agent.buffer.size])
+    obs, next_obs = rows.obs.reshape(6, 2, -1), rows.next_obs.reshape(6, 2, -1)
+    finals = iter(np.concatenate(env.finals))
+    for t in range(6):
+        for i in range(2):
+            if (t + 1) % 3 == 0:  # truncated: the true final obs, and no terminal flag
+                np.testing.assert_array_equal(next_obs[t, i].numpy(), next(finals))
+                assert not torch.equal(next_obs[t, i], obs[t + 1, i]) if t < 5 else True
+            elif t < 5:
+                torch.testing.assert_close(next_obs[t, i], obs[t + 1, i])
+    assert rows.terminated.sum() == 0  # random arms rarely reach; time limits never count
+
+
+# --- training --------------------------------------------------------------------------------
+METRICS = {"timesteps", "gradient_steps", "episodes", "ep_rew_mean", "ep_len_mean"}
+METRICS |= {"success_rate", "critic_loss", "actor_loss", "ent_coef_loss", "ent_coef"}
+METRICS |= {"steps_per_s", "gradient_steps_per_s", "wall_s"}
+
+
+def test_smoke_updates_give_finite_metrics():
+    seen = []
+    agent = SAC(SACConfig(**SMALL), env="KinPandaReach-v0")
+    agent.learn(300, callback=lambda a, m: seen.append(m), log_interval=100)
+    assert [m["timesteps"] for m in seen] == [100.0, 200.0, 300.0]
+    assert set(seen[-1]) == METRICS
+    assert seen[-1]["gradient_steps"] == 250 == agent.num_gradient_steps
+    assert all(math.isfinite(seen[-1][k]) for k in METRICS - {"success_rate"})
+    assert seen[-1]["ent_coef"] < 1.0  # alpha has moved from its start
+
+
+def test_gsde_and_fixed_temperature_train():
+    seen = []
+    config = SACConfig(**SMALL, use_sde=True, sde_sample_freq=4, learn_ent_coef=False,
+                       ent_coef=0.05, gradient_steps=2, target_update_interval=3)  # fmt: skip
+    agent = SAC(config, env="KinPandaReach-v0")
+    agent.learn(200, callback=lambda a, m: seen.append(m), log_interval=200)
+    assert seen[-1]["ent_coef"] == 0.05 and seen[-1]["gradient_steps"] == 300
+    assert math.isfinite(seen[-1]["critic_loss"])
+    assert agent.actor.sde.log_std.grad is not None
+
+
+def test_target_update_counting_follows_sb3_or_the_global_count():
+    def moves(per_call: bool) -> int:
+        config = SACConfig(**SMALL, gradient_steps=1, target_update_interval=4,
+                           target_update_per_call=per_call)  # fmt: skip
+        agent = SAC(config, env="KinPandaReach-v0")
+        agent.learn(51)  # warm-up, then gradient step 0; each further env step runs one
+        count = 0
+        original = agent.target_flat.param.detach().clone()
+        for _ in range(4):
+            before = agent.target_flat.param.detach().clone()
+            agent.learn(1)
+            count += int(not torch.equal(before, agent.target_flat.param))
+        assert not torch.equal(original, agent.target_flat.param)
+        return count
+
+    # SB3: the index of range(1) is 0 at every call, so the targets move at every step.
+    # Global: gradient steps 1, 2, 3, 4 follow step 0, and only the 4th is a multiple of 4.
+    assert moves(True) == 4 and moves(False) == 1
+
+
+def test_same_seed_same_numbers():
+    def run(seed):
+        seen = []
+        SAC(SACConfig(**{**SMALL, "seed": seed}), env="KinPandaReach-v0").learn(
+            200, callback=lambda a, m: seen.append(m), log_interval=100
+        )
+        return [{k: v for k, v in m.items() if "per_s" not in k and k != "wall_s"} for m in seen]
+
+    assert run(0) == run(0)
+    assert run(0) != run(1)
+
+
+def test_predict_single_and_batched():
+    agent = SAC(SACConfig(**SMALL))
+    obs = np.random.default_rng(0).normal(size=(4, 13)).astype(np.float32)
+    batch = agent.predict(obs)
+    assert batch.shape == (4, 7) and np.abs(batch).max() < 1.0
+    np.testing.assert_allclose(agent.predict(obs[1]), batch[1], atol=1e-7)
+
+
+def test_save_load_round_trip_with_and_without_the_buffer(tmp_path):
+    agent = SAC(SACConfig(**SMALL), env="KinPandaReach-v0")
+    agent.learn(100)
+    agent.save(tmp_path / "sac.pt")
+    agent.save(tmp_path / "sac_buffer.pt", include_buffer=True)
+    assert (tmp_path / "sac_buffer.pt").stat().st_size > (tmp_path / "sac.pt").stat().st_size
+    loaded = SAC.load(tmp_path / "sac.pt")
+    obs = np.random.default_rng(1).normal(size=(3, 13)).astype(np.float32)
+    np.testing.assert_array_equal(loaded.predict(obs), agent.predict(obs))
+    assert loaded.num_gradient_steps == agent.num_gradient_steps and loaded.buffer.size == 0
+    with_buffer = SAC.load(tmp_path / "sac_buffer.pt", env="KinPandaReach-v0")
+    assert with_buffer.buffer.size == 100
+    torch.testing.assert_close(with_buffer.buffer.rows[:100], agent.buffer.rows[:100])
+    with_buffer.learn(50)
+    PPO(PPOConfig(n_steps=64, batch_size=32)).save(tmp_path / "ppo.pt")
+    with pytest.raises(AgentFileError, match="a ppo checkpoint, not sac"):
+        SAC.load(tmp_path / "ppo.pt")
+
+
+def test_a_diverging_run_stops_with_a_clear_error():
+    agent = SAC(SACConfig(**SMALL), env=NaNRewards(KinPandaReachVectorEnv(num_envs=1)))
+    with pytest.raises(NonFiniteError, match="non-finite critic loss at update 0"):
+        agent.learn(100)
+
+
+# --- learning --------------------------------------------------------------------------------
+LEARNING_CONFIG = {
+    "n_envs": 4, "learning_starts": 1000, "net_arch": (64, 64), "gamma": 0.92, "tau": 0.03,
+    "ent_coef": 0.01, "learn_ent_coef": False, "seed": 0,
+}  # fmt: skip
+"""The learning test's config: 4 sub-envs (one gradient step per 4 transitions), 64-64 networks,
+1,000 random steps, and the paper's tuned direction (a shorter horizon, a small fixed
+temperature, faster targets). 20,000 env steps take about 30 s on 2 cores and reach about 80%
+on seed 0; SB3's defaults need about 50,000 steps for that (BENCHMARKS.md)."""
+
+
+@pytest.mark.slow
+def test_sac_learns_to_reach():
+    agent = SAC(sac_config("sb3", **LEARNING_CONFIG), env="KinPandaReach-v0")
+    agent.learn(20_000)
+    assert evaluate(agent).success_rate >= 0.60
