@@ -35,8 +35,9 @@ import kin_panda
 from algos.agent import Agent
 from algos.buffers import ReplayBuffer
 from algos.evaluate import evaluate
+from algos.networks import StackedMLP
 from algos.ppo import PPO, PPOConfig, ppo_config
-from algos.sac import SAC, SACConfig, sac_config
+from algos.sac import SAC, SACConfig, TwinCritics, sac_config
 
 CHECKPOINTS = (20_000, 50_000, 100_000)
 PPO_CURVES = ("ppo:sb3", "ppo:batched-8", "ppo:batched-64")
@@ -139,6 +140,51 @@ def sac_speed_table(steps: int, repeats: int, with_sb3: bool) -> list[tuple[str,
     if with_sb3:
         rows.append(("SB3, the same hyperparameters", statistics.median(theirs)))
     return rows
+
+
+def sac_step_costs(repeats: int, steps: int = 50) -> list[tuple[str, float]]:
+    """(row, median ms): one full SAC gradient step at SB3's defaults against the bare forward
+    and backward passes it contains, and the twin critics as one stacked module against two."""
+    agent = SAC(sac_config("sb3", seed=0), env=kin_panda.ENV_ID)
+    agent.learn(agent.config.learning_starts + 200)
+    batch = agent.buffer.sample(agent.config.batch_size, agent.generator)
+    critic_pair = [TwinCritics(13, 7, SACConfig(net_arch=agent.config.net_arch)) for _ in "ab"]
+    for critic in critic_pair:  # two single-member stacks: the unfused layout
+        critic.q = StackedMLP(1, 20, agent.config.net_arch, "relu", 1)
+
+    def full() -> None:
+        agent._train(1)
+
+    def passes() -> None:
+        actions, log_prob = agent.actor.sample(batch.obs, agent.generator)
+        with torch.no_grad():
+            next_actions, _ = agent.actor.sample(batch.next_obs, agent.generator)
+            agent.critic_target(batch.next_obs, next_actions)
+        agent.critic(batch.obs, batch.actions).sum().backward()
+        (agent.critic(batch.obs, actions, frozen=True).sum() + log_prob.sum()).backward()
+
+    def stacked() -> None:
+        agent.critic(batch.obs, batch.actions).sum().backward()
+
+    def separate() -> None:
+        for critic in critic_pair:
+            critic(batch.obs, batch.actions).sum().backward()
+
+    def median_ms(run: Callable[[], None]) -> float:
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            for _ in range(steps):
+                run()
+            times.append((time.perf_counter() - start) / steps * 1e3)
+        return statistics.median(times)
+
+    return [
+        ("one gradient step (temperature, critics, actor, targets)", median_ms(full)),
+        ("its forward and backward passes alone", median_ms(passes)),
+        ("twin critics forward + backward, one stacked module", median_ms(stacked)),
+        ("twin critics forward + backward, two modules", median_ms(separate)),
+    ]
 
 
 def buffer_memory(with_sb3: bool) -> list[tuple[str, float]]:
@@ -300,6 +346,9 @@ def main(argv: list[str] | None = None) -> None:
         print(f"\n# SAC training throughput on {kin_panda.ENV_ID} (after learning_starts)")
         print(f"{machine}; median of {args.repeats} runs of {args.sac_steps:,} env steps")
         print_rates(sac_speed_table(args.sac_steps, args.repeats, with_sb3))
+        print("\n| SAC gradient step, batch 256, 256-256 | ms |\n|---|---|")
+        for name, ms in sac_step_costs(args.repeats):
+            print(f"| {name} | {ms:.2f} |", flush=True)
         print("\n| replay buffer at buffer_size=1,000,000 | MB |\n|---|---|")
         for name, megabytes in buffer_memory(with_sb3):
             print(f"| {name} | {megabytes:,.0f} |")

@@ -10,6 +10,8 @@ import stable_baselines3 as sb3
 import torch
 from helpers import NaNRewards, RecordFinalObs
 from scipy.stats import norm
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from torch import nn
 
 import kin_panda  # noqa: F401
@@ -333,3 +335,72 @@ def test_sac_learns_to_reach():
     agent = SAC(sac_config("sb3", **LEARNING_CONFIG), env="KinPandaReach-v0")
     agent.learn(20_000)
     assert evaluate(agent).success_rate >= 0.60
+
+
+# --- against SB3 -----------------------------------------------------------------------------
+def copy_into_sb3(agent: SAC, model) -> None:
+    """Our weights into an SB3 SAC policy (nn.Linear stores (out, in); we store (in, out))."""
+    with torch.no_grad():
+        for layer, (w, b) in enumerate(
+            zip(agent.actor.trunk.weights, agent.actor.trunk.biases, strict=True)
+        ):
+            model.actor.latent_pi[2 * layer].weight.copy_(w[0].T)
+            model.actor.latent_pi[2 * layer].bias.copy_(b[0, 0])
+        head = agent.actor.head
+        model.actor.mu.weight.copy_(head.weight[:7])
+        model.actor.mu.bias.copy_(head.bias[:7])
+        model.actor.log_std.weight.copy_(head.weight[7:])
+        model.actor.log_std.bias.copy_(head.bias[7:])
+        for ours, theirs in (
+            (agent.critic, model.critic),
+            (agent.critic_target, model.critic_target),
+        ):
+            for i, q in enumerate((theirs.qf0, theirs.qf1)):
+                for layer, (w, b) in enumerate(zip(ours.q.weights, ours.q.biases, strict=True)):
+                    q[2 * layer].weight.copy_(w[i].T)
+                    q[2 * layer].bias.copy_(b[i, 0])
+
+
+def test_one_gradient_step_equals_sb3s():
+    """The same weights, the same minibatch and the same Gaussian draws through one gradient
+    step of ours and of SB3's SAC.train: temperature, critics, actor and targets all agree,
+    which pins the update order, the targets, the losses and the squashing correction."""
+    config = SACConfig(net_arch=(32, 32), batch_size=16, tau=0.1, seed=0)
+    agent = SAC(config, env="KinPandaReach-v0")
+
+    def sb3_model():
+        model = sb3.SAC("MlpPolicy", gym.make("KinPandaReach-v0"), batch_size=16, tau=0.1,
+                        policy_kwargs={"net_arch": [32, 32]}, device="cpu", seed=0)  # fmt: skip
+        model.set_logger(configure(None, []))
+        return model
+
+    model = sb3_model()
+    copy_into_sb3(agent, model)
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(16, 13)).astype(np.float32)
+    actions = rng.uniform(-1, 1, (16, 7)).astype(np.float32)
+    rewards = -rng.uniform(0, 0.3, 16).astype(np.float32)
+    next_obs = rng.normal(size=(16, 13)).astype(np.float32)
+    terminated = np.arange(16) % 5 == 0
+    agent.buffer.add(obs, actions, rewards, next_obs, terminated)
+    batch = agent.buffer.split(agent.buffer.rows[:16])
+    samples = ReplayBufferSamples(batch.obs, batch.actions, batch.next_obs,
+                                  batch.terminated[:, None], batch.rewards[:, None])  # fmt: skip
+    model.replay_buffer.sample = lambda *args, **kwargs: samples
+    agent.buffer.sample = lambda *args, **kwargs: batch  # the same 16 rows, in order
+    agent.generator.manual_seed(123)
+    torch.manual_seed(123)  # SB3 draws its Gaussian noise from the global generator
+    model.train(gradient_steps=1, batch_size=16)
+    agent._train(1)
+
+    torch.testing.assert_close(agent.log_ent_coef.detach(), model.log_ent_coef.detach())
+    assert agent.log_ent_coef.item() != 0.0  # it moved
+    after = sb3_model()
+    copy_into_sb3(agent, after)  # ours after the step, in SB3's layout
+    for ours, theirs in (
+        (after.actor, model.actor),
+        (after.critic, model.critic),
+        (after.critic_target, model.critic_target),
+    ):
+        for (name, p), q in zip(ours.named_parameters(), theirs.parameters(), strict=True):
+            torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6, msg=name)
