@@ -197,6 +197,17 @@ class Agent:
             self.env.action_space.seed(self.seed)
         return self._obs
 
+    # --- what every agent implements ------------------------------------------------------------
+    def learn(
+        self, total_timesteps: int, callback: Callback | None = None, progress_bar: bool = False
+    ) -> Agent:
+        """Train for at least ``total_timesteps`` more env steps, calling ``callback``."""
+        raise NotImplementedError
+
+    def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
+        """Actions in [-1, 1] for one observation or a batch of them."""
+        raise NotImplementedError
+
     # --- files --------------------------------------------------------------------------------
     def _state(self, **options: Any) -> dict[str, Any]:
         raise NotImplementedError

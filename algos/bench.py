@@ -26,6 +26,7 @@ import platform
 import statistics
 import time
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -201,11 +202,11 @@ def buffer_memory(with_sb3: bool) -> list[tuple[str, float]]:
     return rows
 
 
-def training_rate(make: Callable[[], object], steps: int) -> float:
+def training_rate(make: Callable[[], Any], steps: int) -> float:
     """Env steps/s of ``learn(steps)`` on a fresh model (built outside the timing)."""
     model = make()
     start = time.perf_counter()
-    model.learn(steps)  # type: ignore[attr-defined]
+    model.learn(steps)
     return steps / (time.perf_counter() - start)
 
 
@@ -242,7 +243,7 @@ def learning_curve(agent: Agent, checkpoints: Sequence[int], n_targets: int) -> 
             pending.pop(0)
         return bool(pending)
 
-    agent.learn(max(checkpoints) * 2, callback=callback)  # type: ignore[attr-defined]
+    agent.learn(max(checkpoints) * 2, callback=callback)
     return rates
 
 
