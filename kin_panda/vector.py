@@ -99,7 +99,10 @@ class KinPandaReachVectorEnv(VectorEnv):
 
         n = self.num_envs
         self._lower, self._upper, self._q0 = self.robot.lower, self.robot.upper, self.robot.q0
-        self._rngs = [seeding.np_random()[0] for _ in range(n)]
+        # Each sub-env's generator is made at its first random goal: an evaluation that passes
+        # 100,000 goals explicitly never pays the ~20 us a generator costs to build.
+        self._seeds: list[int | None] = [None] * n
+        self._rngs: list[np.random.Generator | None] = [None] * n
         self._goal_block = np.empty((n, GOAL_BLOCK, 3))  # goals drawn ahead, per sub-env
         self._goal_cursor = np.full(n, GOAL_BLOCK)  # next unused row; GOAL_BLOCK: none left
         self._q = np.tile(self._q0, (n, 1))  # (N, 7) rad
@@ -117,7 +120,7 @@ class KinPandaReachVectorEnv(VectorEnv):
             seeds = [seed + i for i in range(self.num_envs)] if isinstance(seed, int) else seed
             if len(seeds) != self.num_envs:
                 raise ValueError(f"seed must be an int or {self.num_envs} seeds, got {len(seeds)}")
-            self._rngs = [seeding.np_random(s)[0] for s in seeds]
+            self._seeds, self._rngs = list(seeds), [None] * self.num_envs
             self._goal_cursor[:] = GOAL_BLOCK
         mask = np.ones(self.num_envs, dtype=bool)
         if options is not None and "reset_mask" in options:
@@ -197,7 +200,10 @@ class KinPandaReachVectorEnv(VectorEnv):
     def _next_goals(self, indices: np.ndarray) -> np.ndarray:
         """(len(indices), 3) the next goal of each sub-env's own stream, as a single env draws."""
         for i in indices[self._goal_cursor[indices] == GOAL_BLOCK]:
-            self._goal_block[i] = sample_goal(self._rngs[i], GOAL_BLOCK)
+            rng = self._rngs[i]
+            if rng is None:
+                rng = self._rngs[i] = seeding.np_random(self._seeds[i])[0]
+            self._goal_block[i] = sample_goal(rng, GOAL_BLOCK)
             self._goal_cursor[i] = 0
         goals = self._goal_block[indices, self._goal_cursor[indices]]
         self._goal_cursor[indices] += 1
