@@ -1,7 +1,7 @@
 """Our agents against Stable-Baselines3's, trained with identical hyperparameters in one run.
 
     python -m algos.bench                 # PPO and SAC: ours vs SB3, then our PPO batched
-    python -m algos.bench --algo sac      # one of them
+    python -m algos.bench --algo sac      # one of them (ppo, sac, eval: the paper's test)
     python -m algos.bench --curves        # also PPO's success at 20K/50K/100K over seeds
     python -m algos.bench --no-speed --curves --presets sac:sb3 --jobs 2
     python -m algos.bench --quick         # a smoke run
@@ -35,10 +35,11 @@ import torch
 import kin_panda
 from algos.agent import Agent
 from algos.buffers import ReplayBuffer
-from algos.evaluate import evaluate
+from algos.evaluate import N_TARGETS, evaluate, evaluation_targets
 from algos.networks import StackedMLP
 from algos.ppo import PPO, PPOConfig, ppo_config
 from algos.sac import SAC, SACConfig, TwinCritics, sac_config
+from kin_panda import EVAL_MAX_EPISODE_STEPS
 
 CHECKPOINTS = (20_000, 50_000, 100_000)
 PPO_CURVES = ("ppo:sb3", "ppo:batched-8", "ppo:batched-64")
@@ -188,6 +189,34 @@ def sac_step_costs(repeats: int, steps: int = 50) -> list[tuple[str, float]]:
     ]
 
 
+def eval_speed_table(repeats: int, naive_targets: int) -> list[tuple[str, float]]:
+    """(row, seconds): the paper's test (100,000 targets, 5 steps) for a 64-64 PPO policy,
+    batched, against the protocol run naively (one env, one target at a time), measured on
+    ``naive_targets`` targets and scaled to 100,000."""
+    agent = PPO(ppo_config("sb3", seed=0))
+    goals = evaluation_targets(N_TARGETS)
+    batched = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        evaluate(agent, goals=goals)
+        batched.append(time.perf_counter() - start)
+    env = gym.make(kin_panda.ENV_ID, max_episode_steps=EVAL_MAX_EPISODE_STEPS)
+    naive = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for goal in goals[:naive_targets]:
+            obs, _ = env.reset(options={"goal": goal})
+            terminated = truncated = False
+            while not (terminated or truncated):
+                obs, _, terminated, truncated, _ = env.step(agent.predict(obs))
+        naive.append((time.perf_counter() - start) * N_TARGETS / naive_targets)
+    return [
+        ("batched evaluator, 100,000 targets x 5 steps", statistics.median(batched)),
+        (f"naive loop, one target at a time (timed on {naive_targets:,}, scaled)",
+         statistics.median(naive)),
+    ]  # fmt: skip
+
+
 def buffer_memory(with_sb3: bool) -> list[tuple[str, float]]:
     """(row, MB) of the replay buffer at SB3's default buffer_size for this task."""
     config = SACConfig()
@@ -311,7 +340,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--steps", type=int, default=3 * 2048, help="env steps per timed run")
     parser.add_argument("--torch-threads", type=int, default=1, help="torch.set_num_threads")
     parser.add_argument("--no-sb3", action="store_true", help="skip the SB3 rows")
-    parser.add_argument("--algo", choices=["ppo", "sac", "all"], default="all",
+    parser.add_argument("--naive-targets", type=int, default=2_000, help="for --algo eval")
+    parser.add_argument("--algo", choices=["ppo", "sac", "eval", "all"], default="all",
                         help="which speed tables")  # fmt: skip
     parser.add_argument("--sac-steps", type=int, default=500, help="SAC env steps per run")
     parser.add_argument("--curves", action="store_true", help="also the learning curves")
@@ -325,6 +355,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.quick:
         args.repeats, args.steps, args.eval_targets, args.sac_steps = 1, 2048, 2_000, 50
+        args.naive_targets = 200
     torch.set_num_threads(args.torch_threads)
     with_sb3 = not args.no_sb3
     if with_sb3:
@@ -343,6 +374,13 @@ def main(argv: list[str] | None = None) -> None:
         print(f"# PPO training throughput on {kin_panda.ENV_ID}")
         print(f"{machine}; median of {args.repeats} runs of {args.steps:,} env steps")
         print_rates(ppo_speed_table(args.steps, args.repeats, with_sb3))
+    if args.algo in ("eval", "all"):
+        print(f"\n# The paper's test ({N_TARGETS:,} targets, 5 steps), a 64-64 PPO policy")
+        print(f"{machine}; median of {args.repeats} runs")
+        rows = eval_speed_table(args.repeats, args.naive_targets)
+        print("| run | seconds | vs batched |\n|---|---|---|")
+        for name, seconds in rows:
+            print(f"| {name} | {seconds:,.2f} | {seconds / rows[0][1]:,.0f}x |", flush=True)
     if args.algo in ("sac", "all"):
         print(f"\n# SAC training throughput on {kin_panda.ENV_ID} (after learning_starts)")
         print(f"{machine}; median of {args.repeats} runs of {args.sac_steps:,} env steps")

@@ -77,3 +77,13 @@ def test_policies_of_every_kind():
 def test_the_ceiling_bounds_the_success_rate():
     result = evaluate(towards_goal, n_targets=200, with_ceiling=True)
     assert result.ceiling is not None and result.success_rate <= result.ceiling <= 1.0
+
+
+def test_a_reloaded_checkpoint_scores_the_same(tmp_path):
+    from algos.ppo import PPO, PPOConfig
+
+    agent = PPO(PPOConfig(n_steps=256, batch_size=64, seed=0), env=kin_panda.ENV_ID)
+    agent.learn(512)
+    agent.save(tmp_path / "ppo.pt")
+    again = PPO.load(tmp_path / "ppo.pt")
+    assert evaluate(again, n_targets=2_000) == evaluate(agent, n_targets=2_000)
