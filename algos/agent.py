@@ -175,6 +175,8 @@ class Agent:
         self.env: VectorEnv | None = None
         if env is not None:
             self.env = make_vector_env(env, config.n_envs)
+        # Without an env (a checkpoint loaded to predict) the dimensions are KinPandaReach-v0's.
+        self.obs_dim, self.action_dim = (13, 7) if self.env is None else self._dims(self.env)
         self._obs: np.ndarray | None = None
         self._start_time = time.perf_counter()
 

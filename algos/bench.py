@@ -42,6 +42,7 @@ from algos.sac import SAC, SACConfig, TwinCritics, sac_config
 from kin_panda import EVAL_MAX_EPISODE_STEPS
 
 CHECKPOINTS = (20_000, 50_000, 100_000)
+SB3_ACTIVATIONS = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU, "elu": torch.nn.ELU}
 PPO_CURVES = ("ppo:sb3", "ppo:batched-8", "ppo:batched-64")
 
 
@@ -51,7 +52,6 @@ def sb3_ppo(config: PPOConfig):
     from stable_baselines3.common.env_util import make_vec_env
 
     net = list(config.net_arch)
-    activation = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU, "elu": torch.nn.ELU}
     return sb3.PPO(
         "MlpPolicy",
         make_vec_env(kin_panda.ENV_ID, n_envs=config.n_envs, seed=config.seed),
@@ -72,7 +72,7 @@ def sb3_ppo(config: PPOConfig):
         target_kl=config.target_kl,
         policy_kwargs={
             "net_arch": {"pi": net, "vf": net},
-            "activation_fn": activation[config.activation],
+            "activation_fn": SB3_ACTIVATIONS[config.activation],
             "log_std_init": config.log_std_init,
             "ortho_init": config.ortho_init,
         },
@@ -86,7 +86,6 @@ def sb3_sac(config: SACConfig):
     import stable_baselines3 as sb3
     from stable_baselines3.common.env_util import make_vec_env
 
-    activation = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU, "elu": torch.nn.ELU}
     ent_coef: float | str = config.ent_coef
     if config.learn_ent_coef:
         ent_coef = "auto" if config.ent_coef == 1.0 else f"auto_{config.ent_coef}"
@@ -109,7 +108,7 @@ def sb3_sac(config: SACConfig):
         use_sde_at_warmup=config.use_sde_at_warmup,
         policy_kwargs={
             "net_arch": list(config.net_arch),
-            "activation_fn": activation[config.activation],
+            "activation_fn": SB3_ACTIVATIONS[config.activation],
             "log_std_init": config.log_std_init,
             "clip_mean": config.clip_mean,
         },

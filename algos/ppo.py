@@ -297,10 +297,6 @@ class PPO(Agent):
     ) -> None:
         config = config or PPOConfig()
         super().__init__(config, env)
-        if self.env is None:  # predict-only (a loaded checkpoint): the task's dimensions
-            self.obs_dim, self.action_dim = 13, 7
-        else:
-            self.obs_dim, self.action_dim = self._dims(self.env)
         self.policy = ActorCritic(self.obs_dim, self.action_dim, config).to(self.device)
         # One contiguous buffer for all trained parameters: one Adam tensor, one norm.
         self.flat = FlatParameters([p for p in self.policy.parameters() if p.requires_grad])

@@ -259,10 +259,6 @@ class SAC(Agent):
     ) -> None:
         config = config or SACConfig()
         super().__init__(config, env)
-        if self.env is None:  # predict-only (a loaded checkpoint): the task's dimensions
-            self.obs_dim, self.action_dim = 13, 7
-        else:
-            self.obs_dim, self.action_dim = self._dims(self.env)
         self.actor = Actor(self.obs_dim, self.action_dim, config).to(self.device)
         self.critic = TwinCritics(self.obs_dim, self.action_dim, config).to(self.device)
         self.critic_target = TwinCritics(self.obs_dim, self.action_dim, config).to(self.device)
