@@ -199,6 +199,15 @@ class Agent:
             self.env.action_space.seed(self.seed)
         return self._obs
 
+    def _learning_target(self, total_timesteps: int) -> int:
+        """The step count ``learn`` trains up to; checks there is an env to train in."""
+        if self.env is None:
+            name = type(self).__name__
+            raise ValueError(f"this agent has no env: pass env= to {name}(...) or {name}.load(...)")
+        if total_timesteps < 1:
+            raise ValueError(f"total_timesteps={total_timesteps!r}: must be >= 1")
+        return self.num_timesteps + total_timesteps
+
     # --- what every agent implements ------------------------------------------------------------
     def learn(
         self, total_timesteps: int, callback: Callback | None = None, progress_bar: bool = False

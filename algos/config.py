@@ -29,6 +29,21 @@ def require(condition: bool, field: str, value: Any, rule: str) -> None:
         raise ValueError(f"{field}={value!r}: must be {rule}")
 
 
+def require_int(field: str, value: Any, minimum: int, rule: str | None = None) -> None:
+    """Raise unless ``value`` is an int (not a bool) >= ``minimum``."""
+    ok = isinstance(value, int) and not isinstance(value, bool) and value >= minimum
+    require(ok, field, value, rule or f"an integer >= {minimum}")
+
+
+def config_from_preset(
+    cls: type[C], presets: Mapping[str, Mapping[str, Any]], preset: str, overrides: Mapping
+) -> C:
+    """``cls`` from the named preset with field ``overrides`` on top."""
+    if preset not in presets:
+        raise ValueError(f"unknown preset {preset!r}; presets: {sorted(presets)}")
+    return config_from_dict(cls, {**presets[preset], **overrides})
+
+
 def config_to_dict(config: Any) -> dict[str, Any]:
     """The config as plain JSON-able data (tuples become lists)."""
     return json.loads(json.dumps(dataclasses.asdict(config)))

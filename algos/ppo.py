@@ -37,7 +37,7 @@ from algos.agent import (
     check_parameters_finite,
     final_observations,
 )
-from algos.config import config_from_dict, require
+from algos.config import config_from_preset, require, require_int
 from algos.distributions import (
     StateDependentNoise,
     diag_gaussian_entropy,
@@ -110,9 +110,7 @@ class PPOConfig:
         require(self.learning_rate > 0 and math.isfinite(self.learning_rate),
                 "learning_rate", self.learning_rate, "a finite number > 0")  # fmt: skip
         for name in ("n_steps", "batch_size", "n_epochs", "n_envs"):
-            value = getattr(self, name)
-            require(isinstance(value, int) and not isinstance(value, bool) and value >= 1,
-                    name, value, "an integer >= 1")  # fmt: skip
+            require_int(name, getattr(self, name), 1)
         require(0 < self.gamma <= 1, "gamma", self.gamma, "in (0, 1]")
         require(0 <= self.gae_lambda <= 1, "gae_lambda", self.gae_lambda, "in [0, 1]")
         require(self.clip_range > 0, "clip_range", self.clip_range, "> 0")
@@ -332,10 +330,7 @@ class PPO(Agent):
 
         ``callback(agent, metrics)`` runs after every update; returning ``False`` stops.
         """
-        if self.env is None:
-            raise ValueError("this agent has no env: pass env= to PPO(...) or PPO.load(...)")
-        require(total_timesteps >= 1, "total_timesteps", total_timesteps, ">= 1")
-        target = self.num_timesteps + total_timesteps
+        target = self._learning_target(total_timesteps)
         with tqdm(total=total_timesteps, disable=not progress_bar, unit="step") as bar:
             while self.num_timesteps < target:
                 start = time.perf_counter()
@@ -514,6 +509,4 @@ class PPO(Agent):
 
 def ppo_config(preset: str = "sb3", **overrides: Any) -> PPOConfig:
     """A preset with field overrides: ``ppo_config("paper-best", n_envs=8, seed=0)``."""
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; presets: {sorted(PRESETS)}")
-    return config_from_dict(PPOConfig, {**PRESETS[preset], **overrides})
+    return config_from_preset(PPOConfig, PRESETS, preset, overrides)

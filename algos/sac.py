@@ -39,7 +39,7 @@ from algos.agent import (
     final_observations,
 )
 from algos.buffers import ReplayBuffer
-from algos.config import config_from_dict, require
+from algos.config import config_from_preset, require, require_int
 from algos.distributions import StateDependentNoise, squashed_gaussian_log_prob
 from algos.networks import ACTIVATIONS, StackedMLP, numpy_layers, numpy_mlp
 from algos.optim import Adam, FlatParameters, polyak_update
@@ -112,14 +112,10 @@ class SACConfig:
                 "learning_rate", self.learning_rate, "a finite number > 0")  # fmt: skip
         for name in ("buffer_size", "batch_size", "train_freq", "target_update_interval",
                      "n_envs"):  # fmt: skip
-            value = getattr(self, name)
-            require(isinstance(value, int) and not isinstance(value, bool) and value >= 1,
-                    name, value, "an integer >= 1")  # fmt: skip
-        require(isinstance(self.learning_starts, int) and self.learning_starts >= 0,
-                "learning_starts", self.learning_starts, "an integer >= 0")  # fmt: skip
-        require(isinstance(self.gradient_steps, int) and
-                (self.gradient_steps >= 1 or self.gradient_steps == -1),
-                "gradient_steps", self.gradient_steps, "an integer >= 1, or -1")  # fmt: skip
+            require_int(name, getattr(self, name), 1)
+        require_int("learning_starts", self.learning_starts, 0)
+        if self.gradient_steps != -1:
+            require_int("gradient_steps", self.gradient_steps, 1, "an integer >= 1, or -1")
         require(0 < self.tau <= 1, "tau", self.tau, "in (0, 1]")
         require(0 < self.gamma <= 1, "gamma", self.gamma, "in (0, 1]")
         if self.learn_ent_coef:
@@ -173,28 +169,28 @@ class Actor(nn.Module):
         )
         self.clip_mean = config.clip_mean
 
-    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, A) pre-tanh mean and (B, A) std of the Gaussian."""
+    def gaussian(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(B, A) pre-tanh mean, (B, A) std of the Gaussian and (B, width) trunk features."""
         latent = self.trunk(obs)[0]
         out = F.linear(latent, self.head.weight, self.head.bias)
         if self.sde is not None:
-            return out.clamp(-self.clip_mean, self.clip_mean), self.sde.action_std(latent)
+            return out.clamp(-self.clip_mean, self.clip_mean), self.sde.action_std(latent), latent
         mean, log_std = out.split(self.action_dim, dim=-1)
-        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX).exp()
+        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX).exp(), latent
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, A) pre-tanh mean and (B, A) std of the Gaussian."""
+        mean, std, _ = self.gaussian(obs)
+        return mean, std
 
     def sample(
         self, obs: torch.Tensor, generator: torch.Generator
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """A reparametrised (B, A) action in (-1, 1) and its (B,) log-prob."""
-        latent = self.trunk(obs)[0]
-        out = F.linear(latent, self.head.weight, self.head.bias)
+        mean, std, latent = self.gaussian(obs)
         if self.sde is not None:
-            mean = out.clamp(-self.clip_mean, self.clip_mean)
-            std = self.sde.action_std(latent)
             pre_tanh = mean + self.sde.noise(latent)
         else:
-            mean, log_std = out.split(self.action_dim, dim=-1)
-            std = log_std.clamp(LOG_STD_MIN, LOG_STD_MAX).exp()
             pre_tanh = mean + std * torch.randn(mean.shape, generator=generator)
         return torch.tanh(pre_tanh), squashed_gaussian_log_prob(pre_tanh, mean, std)
 
@@ -282,6 +278,7 @@ class SAC(Agent):
         self._rng = np.random.default_rng(self.seed)  # warm-up actions, rollout noise
         self._losses: list[torch.Tensor] = []  # per gradient step, since the last metrics
         self._window_steps = 0  # env steps since the last update (for gradient_steps=-1)
+        self._theta: np.ndarray | None = None  # gSDE's matrices for acting, (N, latent, A)
 
     # --- inference ------------------------------------------------------------------------------
     @torch.no_grad()
@@ -316,48 +313,18 @@ class SAC(Agent):
         ``callback(agent, metrics)`` runs every ``log_interval`` env steps (and at the end) with
         the metrics of the steps since the last call; returning ``False`` stops.
         """
-        if self.env is None:
-            raise ValueError("this agent has no env: pass env= to SAC(...) or SAC.load(...)")
-        require(total_timesteps >= 1, "total_timesteps", total_timesteps, ">= 1")
         require(log_interval >= 1, "log_interval", log_interval, ">= 1")
+        target = self._learning_target(total_timesteps)
         cfg, N = self.config, self.config.n_envs
-        target = self.num_timesteps + total_timesteps
         obs = self._reset_env()
         layers = self.actor.numpy_layers()  # views: they follow every optimiser step
-        n_hidden = len(cfg.net_arch)
-        theta: np.ndarray | None = None
-        window_start, window_steps0, window_grads0 = time.perf_counter(), self.num_timesteps, 0
+        self._theta = None  # gSDE's exploration matrices for acting, drawn at the first act
+        window_start, window_steps0, window_grads = time.perf_counter(), self.num_timesteps, 0
         grads_time = 0.0
         next_log = self.num_timesteps + log_interval
         with tqdm(total=total_timesteps, disable=not progress_bar, unit="step") as bar:
             while self.num_timesteps < target:
-                # --- act ------------------------------------------------------------------
-                warmup = self.num_timesteps < cfg.learning_starts
-                if warmup and not (cfg.use_sde and cfg.use_sde_at_warmup):
-                    actions = self._rng.uniform(-1.0, 1.0, (N, self.action_dim))
-                    actions = actions.astype(np.float32)
-                else:
-                    sde = self.actor.sde
-                    k = self._window_steps  # SB3: noise reset per collection window
-                    if sde is not None and (
-                        theta is None
-                        or k == 0
-                        or (cfg.sde_sample_freq > 0 and k % cfg.sde_sample_freq == 0)
-                    ):
-                        sde.resample(N, self.generator)
-                        theta = sde.exploration().detach().numpy()
-                    out, latent = numpy_mlp(layers, obs, cfg.activation, n_hidden)
-                    if sde is not None:
-                        mean = np.clip(out, -cfg.clip_mean, cfg.clip_mean)
-                        pre = mean + np.matmul(latent[:, None, :], theta)[:, 0]
-                    else:
-                        mean, log_std = out[:, : self.action_dim], out[:, self.action_dim :]
-                        std = np.exp(np.clip(log_std, LOG_STD_MIN, LOG_STD_MAX))
-                        noise = self._rng.standard_normal(mean.shape, dtype=np.float32)
-                        pre = mean + std * noise
-                    actions = np.tanh(pre).astype(np.float32)
-                    if not np.isfinite(actions).all():
-                        raise NonFiniteError("action", self.num_gradient_steps)
+                actions = self._act(obs, layers)
                 new_obs, rewards, terminated, truncated, infos = self.env.step(actions)
                 ended = terminated | truncated
                 next_obs = new_obs
@@ -381,7 +348,7 @@ class SAC(Agent):
                         start = time.perf_counter()
                         self._train(steps)
                         grads_time += time.perf_counter() - start
-                        window_grads0 += steps
+                        window_grads += steps
 
                 # --- report ---------------------------------------------------------------
                 if self.num_timesteps >= next_log or self.num_timesteps >= target:
@@ -397,16 +364,45 @@ class SAC(Agent):
                         "ent_coef": self.ent_coef(),
                         "steps_per_s": (self.num_timesteps - window_steps0)
                         / max(now - window_start, 1e-9),
-                        "gradient_steps_per_s": window_grads0 / grads_time
+                        "gradient_steps_per_s": window_grads / grads_time
                         if grads_time > 0
                         else float("nan"),
                         "wall_s": now - self._start_time,
                     }
-                    window_start, window_steps0, window_grads0 = now, self.num_timesteps, 0
+                    window_start, window_steps0, window_grads = now, self.num_timesteps, 0
                     grads_time = 0.0
                     if callback is not None and callback(self, metrics) is False:
                         break
         return self
+
+    def _act(self, obs: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+        """(N, A) actions for the env: uniform before ``learning_starts`` (unless gSDE at
+        warm-up), else a tanh-squashed Gaussian sample through the NumPy actor ``layers``."""
+        cfg = self.config
+        if self.num_timesteps < cfg.learning_starts and not (cfg.use_sde and cfg.use_sde_at_warmup):
+            actions = self._rng.uniform(-1.0, 1.0, (cfg.n_envs, self.action_dim))
+            return actions.astype(np.float32)
+        sde = self.actor.sde
+        k = self._window_steps  # SB3: noise reset per collection window
+        if sde is not None and (
+            self._theta is None
+            or k == 0
+            or (cfg.sde_sample_freq > 0 and k % cfg.sde_sample_freq == 0)
+        ):
+            sde.resample(cfg.n_envs, self.generator)
+            self._theta = sde.exploration().detach().numpy()
+        out, latent = numpy_mlp(layers, obs, cfg.activation, len(cfg.net_arch))
+        if sde is not None:
+            mean = np.clip(out, -cfg.clip_mean, cfg.clip_mean)
+            pre = mean + np.matmul(latent[:, None, :], self._theta)[:, 0]
+        else:
+            mean, log_std = out[:, : self.action_dim], out[:, self.action_dim :]
+            std = np.exp(np.clip(log_std, LOG_STD_MIN, LOG_STD_MAX))
+            pre = mean + std * self._rng.standard_normal(mean.shape, dtype=np.float32)
+        actions = np.tanh(pre).astype(np.float32)
+        if not np.isfinite(actions).all():
+            raise NonFiniteError("action", self.num_gradient_steps)
+        return actions
 
     def _train(self, gradient_steps: int) -> None:
         """``gradient_steps`` updates in SB3's order: temperature, critics, actor, targets."""
@@ -495,6 +491,4 @@ class SAC(Agent):
 
 def sac_config(preset: str = "sb3", **overrides: Any) -> SACConfig:
     """A preset with field overrides: ``sac_config("paper-best", n_envs=8, seed=0)``."""
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; presets: {sorted(PRESETS)}")
-    return config_from_dict(SACConfig, {**PRESETS[preset], **overrides})
+    return config_from_preset(SACConfig, PRESETS, preset, overrides)
