@@ -326,8 +326,8 @@ LEARNING_CONFIG = {
 }  # fmt: skip
 """The learning test's config: 4 sub-envs (one gradient step per 4 transitions), 64-64 networks,
 1,000 random steps, and the paper's tuned direction (a shorter horizon, a small fixed
-temperature, faster targets). 20,000 env steps take about 30 s on 2 cores and reach about 80%
-on seed 0; SB3's defaults need about 50,000 steps for that (BENCHMARKS.md)."""
+temperature, faster targets). 20,000 env steps take about 30 s on 2 cores; SB3's defaults are
+still near 5% at 50,000 steps (BENCHMARKS.md)."""
 
 
 @pytest.mark.slow
