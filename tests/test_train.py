@@ -1,0 +1,236 @@
+"""The training command: parsing, validation before training, run folders, resume, refusal."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from algos.agent import NonFiniteError
+from algos.evaluate import evaluate
+from algos.ppo import PPO
+from algos.train import (
+    build_jobs,
+    main,
+    make_variants,
+    parse_int_list,
+    parse_set,
+    read_metrics,
+    train_run,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = {"preset": "sb3", "n_steps": 256, "batch_size": 64, "n_epochs": 2}
+TIMING = {"steps_per_s", "wall_s"}  # the only metrics a machine's speed changes
+
+
+@pytest.fixture
+def tiny_config(tmp_path):
+    path = tmp_path / "tiny.yaml"
+    path.write_text("\n".join(f"{k}: {v}" for k, v in TINY.items()) + "\n")
+    return str(path)
+
+
+def run_cli(tiny_config, out, *extra):
+    args = ["--algo", "ppo", "--config", tiny_config, "--timesteps", "1024",
+            "--checkpoints", "512,1024", "--seeds", "0-1", "--eval-targets", "500",
+            "--out", str(out), "--name", "exp", *extra]  # fmt: skip
+    return main(args)
+
+
+def test_parsing():
+    assert parse_int_list("0-4") == [0, 1, 2, 3, 4]
+    assert parse_int_list("20K,50000,100k") == [20_000, 50_000, 100_000]
+    assert parse_int_list("0-2,7,1") == [0, 1, 2, 7]
+    with pytest.raises(ValueError, match="not an integer"):
+        parse_int_list("1.5")
+    with pytest.raises(ValueError, match="runs backwards"):
+        parse_int_list("4-1")
+    assert parse_set("clip_range=0.1,0.2,0.3") == ("clip_range", [0.1, 0.2, 0.3])
+    assert parse_set("normalize_advantage=true,false") == ("normalize_advantage", [True, False])
+    assert parse_set("net_arch=[64,64],[256, 256]") == ("net_arch", [[64, 64], [256, 256]])
+    assert parse_set("target_kl=none,0.01") == ("target_kl", [None, 0.01])
+    assert parse_set("learning_rate=1e-3") == ("learning_rate", [0.001])
+    with pytest.raises(ValueError, match="expected field=value"):
+        parse_set("clip_range")
+
+
+def test_variants_cross_configs_and_sets():
+    variants = make_variants(["sb3", "paper-best"], [("clip_range", [0.1, 0.2]), ("n_epochs", [5])])
+    assert [v.label for v in variants] == [
+        "sb3,clip_range=0.1,n_epochs=5", "sb3,clip_range=0.2,n_epochs=5",
+        "paper-best,clip_range=0.1,n_epochs=5", "paper-best,clip_range=0.2,n_epochs=5",
+    ]  # fmt: skip
+    assert [v.label for v in make_variants(["sb3"], [])] == ["sb3"]
+    with pytest.raises(ValueError, match="field twice"):
+        make_variants(["sb3"], [("gamma", [0.9]), ("gamma", [0.99])])
+
+
+@pytest.mark.parametrize(
+    ("sets", "message"),
+    [
+        ([("no_such_field", [1])], r"unknown PPOConfig field\(s\) \['no_such_field'\]"),
+        ([("clip_range", [0.2, -1.0])], "clip_range=-1.0: must be > 0"),
+        ([("batch_size", [4096])], "batch_size"),
+        ([("seed", [1])], "give seeds with --seeds"),
+    ],
+)
+def test_every_variant_is_validated_before_anything_runs(tmp_path, sets, message):
+    with pytest.raises(ValueError, match=message):
+        build_jobs("ppo", make_variants(["sb3"], sets), [0], 1000, [1000], 10, 0, tmp_path / "x")
+    assert not (tmp_path / "x").exists()
+
+
+def test_cli_bad_input_is_one_clear_line(tmp_path, capsys):
+    for args, message in [
+        (["--set", "gamma=2"], "gamma=2.0: must be in (0, 1]"),
+        (["--config", "nope"], "unknown preset 'nope'"),
+        (["--config", str(tmp_path / "missing.json")], "does not exist"),
+        (["--checkpoints", "200000"], "each must be in 1..100000"),
+        (["--seeds", "a"], "seed 'a' is not an integer"),
+    ]:
+        with pytest.raises(SystemExit) as exit_info:
+            main(["--algo", "ppo", "--out", str(tmp_path / "runs"), *args])
+        assert exit_info.value.code == 2
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()  # nothing was created
+
+
+def test_a_tiny_experiment_end_to_end(tiny_config, tmp_path, capsys):
+    assert run_cli(tiny_config, tmp_path) == 0
+    root = tmp_path / "exp"
+    assert "success on the 5-step test" in capsys.readouterr().out
+    experiment = json.loads((root / "experiment.json").read_text())
+    assert experiment["request"]["seeds"] == [0, 1]
+    assert {"torch", "numpy", "python"} <= set(experiment["versions"])
+    assert "algos.train" in experiment["command"]
+    for seed in (0, 1):
+        run = root / "tiny" / f"seed_{seed}"
+        config = json.loads((run / "config.json").read_text())
+        assert config["config"]["n_steps"] == 256 and config["config"]["seed"] == seed
+        rows = read_metrics(run / "metrics.csv")
+        assert [r["timesteps"] for r in rows] == [256.0, 512.0, 768.0, 1024.0]
+        assert {"ep_rew_mean", "policy_loss", "value_loss"} <= set(rows[0])
+        result = json.loads((run / "result.json").read_text())
+        assert result["status"] == "complete"
+        assert [e["checkpoint"] for e in result["evaluations"]] == [512, 1024]
+        # a checkpoint evaluated after reload gives the recorded numbers
+        agent = PPO.load(run / "checkpoints" / "step_1024.pt")
+        again = evaluate(agent, n_targets=500)
+        recorded = json.loads((run / "eval" / "step_1024.json").read_text())
+        assert again.success_rate == recorded["success_rate"]
+        assert list(again.steps_histogram) == recorded["steps_histogram"]
+        assert (run / "tensorboard").is_dir() == _has_tensorboard()
+    summary = json.loads((root / "summary.json").read_text())
+    cell = summary["variants"]["tiny"]["success"]["1024"]
+    assert cell["n"] == 2 and cell["ci_low"] <= cell["mean"] <= cell["ci_high"]
+    assert (root / "curves.png").stat().st_size > 10_000
+    assert "tiny" in (root / "table.csv").read_text()
+
+
+def test_same_seed_same_numbers(tiny_config, tmp_path):
+    run_cli(tiny_config, tmp_path / "a")
+    run_cli(tiny_config, tmp_path / "b")
+    for seed in (0, 1):
+        a, b = (read_metrics(tmp_path / x / "exp" / "tiny" / f"seed_{seed}" / "metrics.csv")
+                for x in ("a", "b"))  # fmt: skip
+        assert [{k: v for k, v in r.items() if k not in TIMING} for r in a] == [
+            {k: v for k, v in r.items() if k not in TIMING} for r in b
+        ]
+        evals = [json.loads((tmp_path / x / "exp" / "tiny" / f"seed_{seed}" / "eval" /
+                             "step_1024.json").read_text()) for x in ("a", "b")]  # fmt: skip
+        assert evals[0] == evals[1]
+
+
+def test_rerun_resumes_and_a_different_request_is_refused(tiny_config, tmp_path, capsys):
+    run_cli(tiny_config, tmp_path)
+    run = tmp_path / "exp" / "tiny" / "seed_1"
+    before = read_metrics(run / "metrics.csv")
+    # Undo the second half of seed 1, as a kill after its first checkpoint would leave it,
+    # with a metrics row cut short.
+    for path in (run / "result.json", run / "checkpoints" / "step_1024.pt",
+                 run / "eval" / "step_1024.json"):  # fmt: skip
+        path.unlink()
+    with (run / "metrics.csv").open("a") as handle:
+        handle.write("1280.0,5.0,12")
+    untouched = (tmp_path / "exp" / "tiny" / "seed_0" / "result.json").stat().st_mtime_ns
+    capsys.readouterr()
+    assert run_cli(tiny_config, tmp_path) == 0
+    assert "resuming" in capsys.readouterr().out
+    result = json.loads((run / "result.json").read_text())
+    assert result["resumed_from"] == 512 and result["timesteps"] == 1024
+    assert [e["checkpoint"] for e in result["evaluations"]] == [512, 1024]
+    after = read_metrics(run / "metrics.csv")
+    assert [r["timesteps"] for r in after] == [256.0, 512.0, 768.0, 1024.0]
+    assert after[:2] == before[:2]  # rows up to the checkpoint kept as they were
+    assert (tmp_path / "exp" / "tiny" / "seed_0" / "result.json").stat().st_mtime_ns == untouched
+
+    experiment = (tmp_path / "exp" / "experiment.json").read_text()
+    with pytest.raises(SystemExit):
+        run_cli(tiny_config, tmp_path, "--set", "gamma=0.9")
+    assert "holds a different experiment" in capsys.readouterr().err
+    assert (tmp_path / "exp" / "experiment.json").read_text() == experiment
+
+
+def test_a_diverging_run_is_recorded_and_the_experiment_goes_on(tmp_path, monkeypatch):
+    class Diverging(PPO):
+        def learn(self, total_timesteps, callback=None, progress_bar=False):
+            super().learn(256, callback=callback)
+            raise NonFiniteError("policy loss", self.num_updates)
+
+    monkeypatch.setattr("algos.train.agent_class", lambda algo: Diverging)
+    variants = make_variants(["sb3"], [("n_steps", [256]), ("batch_size", [64])])
+    (job,) = build_jobs("ppo", variants, [0], 1024, [256, 1024], 100, 0, tmp_path)
+    result = train_run(job)
+    assert result["status"] == "diverged" and "policy loss" in result["error"]
+    assert [e["checkpoint"] for e in result["evaluations"]] == [256]
+
+
+def test_ctrl_c_keeps_checkpoints_and_the_rerun_finishes(tiny_config, tmp_path):
+    command = [sys.executable, "-m", "algos.train", "--algo", "ppo", "--config", tiny_config,
+               "--timesteps", "20000", "--checkpoints", "512,20000", "--eval-targets", "200",
+               "--out", str(tmp_path), "--name", "exp", "--no-tensorboard"]  # fmt: skip
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    process = subprocess.Popen(command, stderr=subprocess.PIPE, text=True, env=env)
+    first = tmp_path / "exp" / "tiny" / "seed_0" / "checkpoints" / "step_512.pt"
+    deadline = time.monotonic() + 120
+    while not first.exists() and time.monotonic() < deadline and process.poll() is None:
+        time.sleep(0.05)
+    assert first.exists(), "the first checkpoint never appeared"
+    process.send_signal(signal.SIGINT)
+    _, err = process.communicate(timeout=60)
+    assert process.returncode == 130, err
+    assert "rerun the same command to resume" in err
+    assert not (tmp_path / "exp" / "tiny" / "seed_0" / "result.json").exists()
+    rows = read_metrics(tmp_path / "exp" / "tiny" / "seed_0" / "metrics.csv")
+    assert rows and rows[-1]["timesteps"] < 20000
+    # the same command again continues from the checkpoint rather than starting over
+    rerun = subprocess.run(command, capture_output=True, text=True, env=env, timeout=300)
+    assert rerun.returncode == 0, rerun.stderr
+    result = json.loads((tmp_path / "exp" / "tiny" / "seed_0" / "result.json").read_text())
+    assert result["resumed_from"] == 512 and result["status"] == "complete"
+
+
+def _has_tensorboard():
+    try:
+        import tensorboard  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def test_summary_numbers_match_the_runs(tiny_config, tmp_path):
+    run_cli(tiny_config, tmp_path)
+    summary = json.loads((tmp_path / "exp" / "summary.json").read_text())
+    rates = [
+        json.loads(
+            (tmp_path / "exp" / "tiny" / f"seed_{s}" / "eval" / "step_512.json").read_text()
+        )["success_rate"]
+        for s in (0, 1)
+    ]
+    assert summary["variants"]["tiny"]["success"]["512"]["mean"] == pytest.approx(np.mean(rates))
