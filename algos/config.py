@@ -141,3 +141,68 @@ def save_config(config: Any, path: str | os.PathLike[str], **metadata: Any) -> N
     """Write ``{"config": ..., **metadata}`` as JSON, atomically; :func:`load_config` reads it."""
     payload = {"config": config_to_dict(config), **metadata}
     atomic_write_bytes(path, (json.dumps(payload, indent=2) + "\n").encode())
+
+
+@dataclasses.dataclass(frozen=True)
+class Param:
+    """One searchable config field: a float or integer range, or a set of choices.
+
+    Each algorithm declares its search space as a tuple of these beside its config; the tuner
+    asks an Optuna trial for each (``suggest``), so the space lives in one place, not in the
+    objective. ``log=True`` samples uniformly in log space (ranges that span decades).
+    """
+
+    name: str
+    low: float | None = None
+    high: float | None = None
+    log: bool = False
+    integer: bool = False
+    choices: tuple[Any, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.choices:
+            require(self.low is None and self.high is None, self.name, self.choices,
+                    "either choices or a range, not both")  # fmt: skip
+            return
+        require(self.low is not None and self.high is not None and self.low < self.high,
+                self.name, (self.low, self.high), "a range with low < high")  # fmt: skip
+        require(not self.log or self.low > 0, self.name, self.low, "> 0 on a log scale")
+
+    @property
+    def extremes(self) -> tuple[Any, ...]:
+        """The values at the edges of the space: both bounds, or every choice."""
+        if self.choices:
+            return self.choices
+        if self.integer:
+            return (int(self.low), int(self.high))  # type: ignore[arg-type]
+        return (self.low, self.high)
+
+    def suggest(self, trial: Any) -> Any:
+        """The value an Optuna trial samples for this field."""
+        if self.choices:
+            return trial.suggest_categorical(self.name, list(self.choices))
+        if self.integer:
+            return trial.suggest_int(self.name, int(self.low), int(self.high), log=self.log)  # type: ignore[arg-type]
+        return trial.suggest_float(self.name, self.low, self.high, log=self.log)
+
+    def describe(self) -> str:
+        if self.choices:
+            return " / ".join(str(c) for c in self.choices)
+        scale = " (log)" if self.log else ""
+        return f"{self.low:g} .. {self.high:g}{scale}"
+
+
+def check_space(cls: type[C], space: tuple[Param, ...], base: C) -> None:
+    """Raise ``ValueError`` naming a field whose search bounds ``cls`` would reject on ``base``."""
+    fields = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    for param in space:
+        if param.name not in fields:
+            raise ValueError(f"search space: {cls.__name__} has no field {param.name!r}")
+        for value in param.extremes:
+            try:
+                config_from_dict(cls, {param.name: value}, base)
+            except ValueError as error:
+                raise ValueError(
+                    f"search space: {param.name} bound {value!r} is outside what "
+                    f"{cls.__name__} accepts ({error})"
+                ) from None

@@ -37,7 +37,7 @@ from algos.agent import (
     check_parameters_finite,
     final_observations,
 )
-from algos.config import config_from_preset, require, require_int
+from algos.config import Param, config_from_preset, require, require_int
 from algos.distributions import (
     StateDependentNoise,
     diag_gaussian_entropy,
@@ -156,6 +156,34 @@ PRESETS: dict[str, dict[str, Any]] = {
     "batched-8": {"n_envs": 8, "n_steps": 256, "batch_size": 256, "learning_rate": 1e-3},
     "batched-64": {"n_envs": 64, "n_steps": 32, "batch_size": 512, "learning_rate": 1e-3},
 }  # fmt: skip
+
+
+# The paper's table 3 search space; log scales where a range spans decades. The tuner samples these
+# fields on top of a base config (the `paper-default` preset unless told otherwise).
+SEARCH_SPACE: tuple[Param, ...] = (
+    Param("learning_rate", 1e-5, 1e-1, log=True),
+    Param("n_steps", 64, 4096, log=True, integer=True),
+    Param("batch_size", 16, 256, log=True, integer=True),
+    Param("gamma", 0.95, 0.999),
+    Param("ent_coef", 0.0, 0.1),
+    Param("vf_coef", 0.2, 1.0),
+    Param("max_grad_norm", 0.1, 10.0, log=True),
+    Param("gae_lambda", 0.8, 0.99),
+    Param("clip_range", 0.1, 0.4),
+)
+
+
+def fit_sampled(base: PPOConfig, params: dict[str, Any]) -> dict[str, Any]:
+    """Map a sampled point the config would reject onto the nearest valid one.
+
+    A minibatch cannot be larger than the rollout (n_steps x n_envs): such a ``batch_size`` is
+    cut to the rollout, so the point trains with whole-rollout minibatches, as SB3 would after its
+    warning. Nothing else in the space can be invalid.
+    """
+    rollout = params.get("n_steps", base.n_steps) * base.n_envs
+    if params.get("batch_size", base.batch_size) > rollout:
+        return {**params, "batch_size": rollout}
+    return params
 
 
 class PPOLoss(NamedTuple):

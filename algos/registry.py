@@ -7,31 +7,44 @@ one entry, not one branch per command.
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
+from algos import ppo, sac
 from algos.agent import Agent
-from algos.config import config_from_dict, load_config
-from algos.ppo import PPO
-from algos.ppo import PRESETS as PPO_PRESETS
-from algos.sac import PRESETS as SAC_PRESETS
-from algos.sac import SAC
+from algos.config import Param, config_from_dict, load_config
 
-ALGOS: dict[str, tuple[type[Agent], dict[str, dict[str, Any]]]] = {
-    "ppo": (PPO, PPO_PRESETS),
-    "sac": (SAC, SAC_PRESETS),
+
+@dataclass(frozen=True)
+class Algorithm:
+    agent_class: type[Agent]
+    presets: dict[str, dict[str, Any]]
+    search_space: tuple[Param, ...]
+    fit_sampled: Callable[[Any, dict[str, Any]], dict[str, Any]]
+    """Maps a sampled point the config would reject onto a valid one (documented per algo)."""
+
+
+ALGOS: dict[str, Algorithm] = {
+    "ppo": Algorithm(ppo.PPO, ppo.PRESETS, ppo.SEARCH_SPACE, ppo.fit_sampled),
+    "sac": Algorithm(sac.SAC, sac.PRESETS, sac.SEARCH_SPACE, sac.fit_sampled),
 }
+
+
+def algorithm(algo: str) -> Algorithm:
+    """The table entry of ``algo``; a clear error for an unknown name."""
+    if algo not in ALGOS:
+        raise ValueError(f"unknown algorithm {algo!r}; algorithms: {sorted(ALGOS)}")
+    return ALGOS[algo]
 
 
 def agent_class(algo: str) -> type[Agent]:
     """``PPO`` or ``SAC`` from its name; a clear error for any other name."""
-    if algo not in ALGOS:
-        raise ValueError(f"unknown algorithm {algo!r}; algorithms: {sorted(ALGOS)}")
-    return ALGOS[algo][0]
+    return algorithm(algo).agent_class
 
 
 def presets(algo: str) -> dict[str, dict[str, Any]]:
-    agent_class(algo)
-    return ALGOS[algo][1]
+    return algorithm(algo).presets
 
 
 def resolve_config(

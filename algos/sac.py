@@ -39,7 +39,7 @@ from algos.agent import (
     final_observations,
 )
 from algos.buffers import ReplayBuffer
-from algos.config import config_from_preset, require, require_int
+from algos.config import Param, config_from_preset, require, require_int
 from algos.distributions import StateDependentNoise, squashed_gaussian_log_prob
 from algos.networks import ACTIVATIONS, StackedMLP, numpy_layers, numpy_mlp
 from algos.optim import Adam, FlatParameters, polyak_update
@@ -150,6 +150,27 @@ PRESETS: dict[str, dict[str, Any]] = {
         "use_sde": True,
     },
 }  # fmt: skip
+
+
+# The paper's table 4 search space; log scales where a range spans decades. ent_coef is a fixed
+# temperature here (learn_ent_coef=False in the base, as in the paper's default and best columns).
+SEARCH_SPACE: tuple[Param, ...] = (
+    Param("buffer_size", 1_000, 1_000_000, log=True, integer=True),
+    Param("learning_starts", 100, 10_000, log=True, integer=True),
+    Param("batch_size", 16, 256, log=True, integer=True),
+    Param("tau", 0.001, 0.1, log=True),
+    Param("gamma", 0.9, 0.999),
+    Param("learning_rate", 1e-5, 1e-1, log=True),
+    Param("ent_coef", 0.0, 0.2),
+    Param("target_update_interval", 1, 100, log=True, integer=True),
+    Param("gradient_steps", 1, 20, integer=True),
+    Param("use_sde", choices=(False, True)),
+)
+
+
+def fit_sampled(base: SACConfig, params: dict[str, Any]) -> dict[str, Any]:
+    """Every point of SAC's space is a valid config (buffer_size >= 1,000 > any batch_size)."""
+    return params
 
 
 class Actor(nn.Module):

@@ -1,0 +1,173 @@
+"""What a study leaves in its folder: the best config, the trials as CSV, the study's plots and
+the summary of best against default."""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+import warnings
+from pathlib import Path
+from typing import Any
+
+import optuna
+from optuna.trial import TrialState
+
+from algos.config import atomic_write_bytes, config_from_dict, save_config
+from algos.registry import algorithm
+
+IMPORTANCE = optuna.importance.PedAnovaImportanceEvaluator
+"""PED-ANOVA, Optuna 5's default importance evaluator (the paper's Optuna used fANOVA, which
+needs scikit-learn); its arguments are given explicitly in :func:`write_plots`."""
+
+
+def best_trial(study: optuna.Study) -> optuna.trial.FrozenTrial | None:
+    complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+    return max(complete, key=lambda t: t.value) if complete else None
+
+
+def baseline_trial(study: optuna.Study) -> optuna.trial.FrozenTrial | None:
+    done = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL)
+    for t in study.get_trials(deepcopy=False, states=done):
+        if t.user_attrs.get("baseline") and not t.user_attrs.get("interrupted"):
+            return t
+    return None
+
+
+def write_best_config(study: optuna.Study, algo: str, path: Path) -> Path | None:
+    """The best trial's full config as the JSON that ``algos.train --config`` loads unchanged."""
+    best = best_trial(study)
+    if best is None:
+        return None
+    cls = algorithm(algo).agent_class.config_class
+    config = config_from_dict(cls, best.user_attrs["config"])
+    save_config(
+        config,
+        path,
+        algo=algo,
+        study=study.study_name,
+        trial=best.number,
+        score=best.value,
+        settings=study.user_attrs.get("settings"),
+    )
+    return path
+
+
+def write_trials_csv(study: optuna.Study, algo: str, path: Path) -> Path:
+    """One row per trial: number, state, score, wall time, every searched field, the reason a
+    trial failed or was pruned, and whether it is the baseline."""
+    names = [p.name for p in algorithm(algo).search_space]
+    out = io.StringIO()
+    writer = csv.writer(out)
+    writer.writerow(["number", "state", "score", "wall_s", *names, "baseline", "reason"])
+    for t in study.get_trials(deepcopy=False):
+        reason = t.user_attrs.get("fail_reason") or t.user_attrs.get("pruned_reason") or ""
+        writer.writerow(
+            [
+                t.number,
+                t.state.name,
+                "" if t.value is None else f"{t.value:.6f}",
+                f"{t.user_attrs.get('wall_s', math.nan):.1f}",
+                *(t.params.get(n, "") for n in names),
+                bool(t.user_attrs.get("baseline")),
+                reason,
+            ]
+        )
+    atomic_write_bytes(path, out.getvalue().encode())
+    return path
+
+
+def write_plots(study: optuna.Study, folder: Path) -> dict[str, Path | str]:
+    """optimization_history.png, parallel_coordinate.png and param_importances.png (matplotlib
+    back end of ``optuna.visualization``); a plot that cannot be drawn yet (too few complete
+    trials) is named with the reason instead."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from optuna.visualization import matplotlib as ovm
+
+    evaluator = IMPORTANCE(target_quantile=0.1, region_quantile=1.0, evaluate_on_local=True)
+    plots = {
+        "optimization_history": lambda: ovm.plot_optimization_history(study),
+        "parallel_coordinate": lambda: ovm.plot_parallel_coordinate(study),
+        "param_importances": lambda: ovm.plot_param_importances(study, evaluator=evaluator),
+    }
+    written: dict[str, Path | str] = {}
+    complete = len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)))
+    for name, draw in plots.items():
+        if complete < 2:
+            written[name] = f"not drawn: {complete} complete trial(s), need 2"
+            continue
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # optuna's ExperimentalWarning for matplotlib
+                axes = draw()
+            figure = axes.flatten()[0].figure if hasattr(axes, "flatten") else axes.figure
+            figure.set_size_inches(10, 5.5)
+            figure.tight_layout()
+            path = folder / f"{name}.png"
+            tmp = folder / f".{name}.tmp.png"
+            figure.savefig(tmp, dpi=110)
+            os.replace(tmp, path)
+            written[name] = path
+        except (ValueError, RuntimeError) as error:
+            written[name] = f"not drawn: {error}"
+        finally:
+            plt.close("all")
+    return written
+
+
+def summary_table(study: optuna.Study, algo: str) -> str:
+    """Markdown: each searched field's default (the baseline trial) and best value, the scores."""
+    best, base = best_trial(study), baseline_trial(study)
+    states = {s.name: 0 for s in (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL)}
+    for t in study.get_trials(deepcopy=False):
+        if t.state.name in states:
+            states[t.state.name] += 1
+    lines = [
+        f"study {study.study_name!r}: {sum(states.values())} finished trials "
+        f"({', '.join(f'{n.lower()} {c}' for n, c in states.items())})",
+        "",
+        "| field | default (baseline trial) | best |",
+        "|---|---|---|",
+    ]
+
+    def show(trial: optuna.trial.FrozenTrial | None, name: str) -> str:
+        if trial is None or name not in trial.params:
+            return "-"
+        value = trial.params[name]
+        return f"{value:.4g}" if isinstance(value, float) else str(value)
+
+    for param in algorithm(algo).search_space:
+        lines.append(f"| {param.name} | {show(base, param.name)} | {show(best, param.name)} |")
+
+    def score(trial: optuna.trial.FrozenTrial | None) -> str:
+        if trial is None:
+            return "-"
+        if trial.state != TrialState.COMPLETE:
+            return f"{trial.state.name.lower()}"
+        return f"{trial.value:.4f} (trial {trial.number})"
+
+    metric = study.user_attrs.get("settings", {}).get("metric", "success")
+    lines.append(f"| **score ({metric})** | {score(base)} | {score(best)} |")
+    return "\n".join(lines)
+
+
+def dashboard_hint(storage_url: str) -> str:
+    return f"optuna-dashboard {storage_url}"
+
+
+def write_outputs(study: optuna.Study, algo: str, folder: Path) -> dict[str, Any]:
+    """Every output file; returns what was written (paths, or why a plot was not drawn)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    written: dict[str, Any] = {
+        "best_config": write_best_config(study, algo, folder / "best_config.json"),
+        "trials": write_trials_csv(study, algo, folder / "trials.csv"),
+    }
+    written.update(write_plots(study, folder))
+    table = summary_table(study, algo)
+    atomic_write_bytes(folder / "summary.md", (table + "\n").encode())
+    written["summary"] = folder / "summary.md"
+    return written

@@ -1,0 +1,233 @@
+"""Tune PPO or SAC with Optuna's TPE sampler: ``python -m hpo.run``.
+
+    python -m hpo.run                                # the default study: PPO, ~10 min, 2 workers
+    python -m hpo.run --algo sac --n-trials 50 --timesteps 20000 --workers 2
+    python -m hpo.run --storage sqlite:///runs/hpo/studies.db --study-name mine
+
+A warm-up of random trials (``--n-startup-trials``), then TPE, over the paper's search space on
+top of a base config; the base config itself runs first, as a known baseline trial. Each trial
+trains for ``--timesteps`` env steps and is scored by the 5-step success rate on a fixed set of
+``--eval-targets`` targets, with ``--n-evaluations`` evaluations reported for pruning.
+
+The study lives in its storage (by default Optuna's journal file under ``runs/hpo/<study>/``);
+rerunning the same command resumes it until ``--n-trials`` trials exist, counted over all
+workers. Ctrl-C stops cleanly: finished trials are kept, the interrupted ones run again on the
+rerun. The folder receives best_config.json (``python -m algos.train --config`` loads it),
+trials.csv, summary.md and the plots.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import multiprocessing
+import os
+import platform
+import shlex
+import signal
+import sys
+import time
+from collections.abc import Sequence
+from datetime import UTC, datetime
+from pathlib import Path
+
+import optuna
+import torch
+from tqdm import tqdm
+
+from algos.train import machine, parse_int_list, versions
+from hpo.outputs import dashboard_hint, write_outputs
+from hpo.study import (
+    METRICS,
+    PRUNERS,
+    StudyError,
+    StudySettings,
+    ensure_baseline,
+    make_pruner,
+    make_sampler,
+    open_storage,
+    open_study,
+    run_worker,
+)
+
+DEFAULT_TRIALS = 40
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = StudySettings()
+    p = argparse.ArgumentParser(prog="python -m hpo.run", description=__doc__.split("\n\n")[0])
+    p.add_argument("--algo", choices=["ppo", "sac"], default=d.algo)
+    p.add_argument("--n-trials", type=int, default=DEFAULT_TRIALS,
+                   help="total trials of the study, over all workers and reruns")  # fmt: skip
+    p.add_argument("--timesteps", type=str, default=str(d.timesteps), help="env steps per trial")
+    p.add_argument("--base", default=d.base,
+                   help="preset or config file the sampled fields go on top of")  # fmt: skip
+    p.add_argument("--n-startup-trials", type=int, default=d.n_startup_trials,
+                   help="random warm-up trials before TPE")  # fmt: skip
+    p.add_argument("--pruner", choices=PRUNERS, default=d.pruner)
+    p.add_argument("--n-evaluations", type=int, default=d.n_evaluations,
+                   help="evaluations per trial (the last is the score)")  # fmt: skip
+    p.add_argument("--metric", choices=METRICS, default=d.metric)
+    p.add_argument("--eval-targets", type=int, default=d.eval_targets)
+    p.add_argument("--seeds", type=str, default="0", help="training seeds of every trial")
+    p.add_argument("--sampler-seed", type=int, default=d.sampler_seed)
+    p.add_argument("--multivariate", action="store_true", help="TPE's multivariate mode")
+    p.add_argument("--constant-liar", action="store_true", help="TPE's constant liar")
+    p.add_argument("--workers", type=int, default=2, help="processes on this machine")
+    p.add_argument("--storage", default=None,
+                   help="RDB URL or journal .log path (default: the folder's journal)")  # fmt: skip
+    p.add_argument("--study-name", default=None, help="default: kin-panda-<algo>")
+    p.add_argument("--out", type=Path, default=Path("runs/hpo"), help="parent of study folders")
+    return p
+
+
+def _worker_process(
+    storage: str | None,
+    folder: str,
+    name: str,
+    settings: StudySettings,
+    n_trials: int,
+    index: int,
+) -> None:
+    """A spawned worker: its own storage connection, a sampler seeded apart from the others."""
+    torch.set_num_threads(1)
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    backend, _ = open_storage(storage, Path(folder))
+    study = optuna.load_study(
+        study_name=name,
+        storage=backend,
+        sampler=make_sampler(settings, worker=index),
+        pruner=make_pruner(settings),
+    )
+    with contextlib.suppress(KeyboardInterrupt):  # the trial is recorded as interrupted
+        run_worker(study, settings, n_trials, Path(folder) / "slots.lock")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    try:
+        timesteps = parse_int_list(args.timesteps, "--timesteps")
+        if len(timesteps) != 1:
+            raise ValueError(f"--timesteps {args.timesteps!r}: one number")
+        if args.n_trials < 1:
+            raise ValueError(f"--n-trials={args.n_trials}: must be >= 1")
+        if args.workers < 1:
+            raise ValueError(f"--workers={args.workers}: must be >= 1")
+        settings = StudySettings(
+            algo=args.algo,
+            base=args.base,
+            timesteps=timesteps[0],
+            n_evaluations=args.n_evaluations,
+            eval_targets=args.eval_targets,
+            seeds=tuple(parse_int_list(args.seeds, "seed")),
+            metric=args.metric,
+            n_startup_trials=args.n_startup_trials,
+            sampler_seed=args.sampler_seed,
+            multivariate=args.multivariate,
+            constant_liar=args.constant_liar,
+            pruner=args.pruner,
+        )
+        name = args.study_name or f"kin-panda-{args.algo}"
+        folder = args.out / name
+        storage, storage_url = open_storage(args.storage, folder)
+        record = {
+            "command": shlex.join([sys.executable, "-m", "hpo.run", *argv]),
+            "versions": versions(),
+            "machine": machine(),
+            "created": datetime.now(UTC).isoformat(timespec="seconds"),
+        }
+        study = open_study(storage, name, settings, record)
+    except (ValueError, StudyError) as error:
+        parser.error(str(error))
+    folder.mkdir(parents=True, exist_ok=True)
+    ensure_baseline(study, settings)
+    already = _finished(study)
+    print(
+        f"study {name!r} ({args.algo}, {settings.timesteps:,} env steps per trial) in "
+        f"{storage_url}: {already} of {args.n_trials} trials done; {args.workers} worker(s)",
+        flush=True,
+    )
+    start = time.perf_counter()
+    interrupted = _run_workers(study, settings, args, storage, folder, name)
+    written = write_outputs(study, args.algo, folder)
+    print()
+    print((folder / "summary.md").read_text())
+    print(f"\nwall time {time.perf_counter() - start:,.0f} s on {platform.node()}")
+    print(f"written to {folder}/:")
+    for what, where in written.items():
+        print(f"  {what}: {where}")
+    print(f"open the study: {dashboard_hint(storage_url)}")
+    if written["best_config"] is not None:
+        print(
+            f"train the best config: python -m algos.train --algo {args.algo} --config "
+            f"{written['best_config']} --seeds 0-4 --checkpoints 20000,50000,100000"
+        )
+    if interrupted:
+        print("interrupted: finished trials are kept; rerun the same command to resume",
+              file=sys.stderr)  # fmt: skip
+        return 130
+    return 0
+
+
+def _run_workers(
+    study: optuna.Study,
+    settings: StudySettings,
+    args: argparse.Namespace,
+    storage_arg: object,
+    folder: Path,
+    name: str,
+) -> bool:
+    """This process is worker 0 (with the progress bar); ``--workers - 1`` more are spawned.
+    Returns True when interrupted."""
+    context = multiprocessing.get_context("spawn")
+    children = [
+        context.Process(
+            target=_worker_process,
+            args=(args.storage, str(folder), name, settings, args.n_trials, index),
+        )
+        for index in range(1, args.workers)
+    ]
+    for child in children:
+        child.start()
+    bar = tqdm(total=args.n_trials, initial=_finished(study), unit="trial", desc="trials")
+
+    def on_trial(_: optuna.trial.FrozenTrial) -> None:
+        bar.n = _finished(study)
+        best = [t.value for t in study.get_trials(deepcopy=False) if t.value is not None]
+        if best:
+            bar.set_postfix(best=f"{max(best):.4f}", refresh=False)
+        bar.refresh()
+
+    interrupted = False
+    try:
+        run_worker(study, settings, args.n_trials, folder / "slots.lock", on_trial=on_trial)
+        while any(child.is_alive() for child in children):
+            time.sleep(1.0)
+            on_trial(None)  # type: ignore[arg-type]
+    except KeyboardInterrupt:
+        interrupted = True
+        for child in children:
+            if child.is_alive():
+                os.kill(child.pid, signal.SIGINT)  # type: ignore[arg-type]
+    finally:
+        for child in children:
+            child.join(timeout=120)
+        on_trial(None)  # type: ignore[arg-type]
+        bar.close()
+    return interrupted
+
+
+def _finished(study: optuna.Study) -> int:
+    done = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED,
+            optuna.trial.TrialState.FAIL)  # fmt: skip
+    return sum(
+        not t.user_attrs.get("interrupted") for t in study.get_trials(deepcopy=False, states=done)
+    )
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,409 @@
+"""The study: storage, sampler, pruner, the objective and the worker loop.
+
+A study tunes one algorithm's config: the fields of its search space
+(``algos.ppo.SEARCH_SPACE`` / ``algos.sac.SEARCH_SPACE``, the paper's tables 3 and 4) are sampled
+on top of a base config, and each trial trains for a budget of env steps and is scored by the
+paper's 5-step test on a fixed target set. Everything a trial depends on is in
+:class:`StudySettings`, which is recorded in the study; a rerun with other settings is refused.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import socket
+import time
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import optuna
+from optuna.storages import JournalStorage, RDBStorage
+from optuna.storages.journal import JournalFileBackend, JournalFileOpenLock
+from optuna.trial import TrialState
+
+import kin_panda
+from algos.agent import NonFiniteError
+from algos.config import check_space, config_from_dict, config_to_dict
+from algos.evaluate import evaluate
+from algos.registry import algorithm, resolve_config
+
+PRUNERS = ("median", "none", "halving")
+METRICS = ("success", "reward")
+
+
+class StudyError(ValueError):
+    """A study that cannot be opened or does not match the request: nothing was changed."""
+
+
+@dataclasses.dataclass(frozen=True)
+class StudySettings:
+    """What every trial of a study shares. Stored in the study; a rerun must match it."""
+
+    algo: str = "ppo"
+    base: str = "paper-default"
+    """The config the sampled fields go on top of (a preset or a config file)."""
+    timesteps: int = 50_000
+    """Env steps per trial."""
+    n_evaluations: int = 4
+    """Evaluations per trial, evenly spaced; all but the last are intermediate (pruning)."""
+    eval_targets: int = 10_000
+    eval_seed: int = 2_024_121
+    seeds: tuple[int, ...] = (0,)
+    """Training seeds of every trial; the score is their mean."""
+    metric: str = "success"
+    """``success``: 5-step success rate; ``reward``: training ep_rew_mean at the end."""
+    n_startup_trials: int = 10
+    """TPE's warm-up: random trials before TPE (the paper's warm-up phase)."""
+    sampler_seed: int = 0
+    multivariate: bool = False
+    constant_liar: bool = False
+    pruner: str = "median"
+
+    def __post_init__(self) -> None:
+        algorithm(self.algo)  # unknown algorithm: a clear error
+        checks = [
+            (self.timesteps >= 1, "timesteps", ">= 1"),
+            (1 <= self.n_evaluations <= self.timesteps, "n_evaluations", "in 1..timesteps"),
+            (self.eval_targets >= 1, "eval_targets", ">= 1"),
+            (len(self.seeds) >= 1 and min(self.seeds) >= 0, "seeds", "one or more seeds >= 0"),
+            (self.metric in METRICS, "metric", f"one of {METRICS}"),
+            (self.n_startup_trials >= 0, "n_startup_trials", ">= 0"),
+            (self.pruner in PRUNERS, "pruner", f"one of {PRUNERS}"),
+        ]
+        for ok, name, rule in checks:
+            if not ok:
+                raise ValueError(f"{name}={getattr(self, name)!r}: must be {rule}")
+
+    @property
+    def evaluation_steps(self) -> list[int]:
+        """Env steps at which a trial is evaluated (the last is its score)."""
+        n = self.n_evaluations
+        return [round(self.timesteps * (i + 1) / n) for i in range(n)]
+
+    def to_dict(self) -> dict[str, Any]:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+
+def make_sampler(settings: StudySettings, worker: int = 0) -> optuna.samplers.TPESampler:
+    """Optuna's TPE with every non-deprecated argument given (Optuna 5 changed several defaults:
+    multivariate and constant_liar are on there; here they follow ``settings``, off by default
+    as in the Optuna the paper used). The arguments Optuna 4.9 deprecated (consider_prior,
+    prior_weight, consider_magic_clip, consider_endpoints, gamma, weights) keep their defaults
+    and are recorded by :func:`sampler_record`. Worker ``k`` seeds its sampler with
+    ``sampler_seed + k``, so parallel workers do not draw the same random trials."""
+    return optuna.samplers.TPESampler(
+        n_startup_trials=settings.n_startup_trials,
+        n_ei_candidates=24,
+        seed=settings.sampler_seed + worker,
+        multivariate=settings.multivariate,
+        group=False,
+        constant_liar=settings.constant_liar,
+    )
+
+
+def sampler_record(settings: StudySettings) -> dict[str, Any]:
+    return {
+        "class": "TPESampler",
+        "n_startup_trials": settings.n_startup_trials,
+        "n_ei_candidates": 24,
+        "seed": f"{settings.sampler_seed} + worker index",
+        "multivariate": settings.multivariate,
+        "group": False,
+        "constant_liar": settings.constant_liar,
+        "defaults kept (deprecated in Optuna 4.9)": {
+            "consider_prior": True,
+            "prior_weight": 1.0,
+            "consider_magic_clip": True,
+            "consider_endpoints": False,
+            "gamma": "default_gamma: min(ceil(0.1 * n), 25)",
+            "weights": "default_weights",
+        },
+    }
+
+
+def make_pruner(settings: StudySettings) -> optuna.pruners.BasePruner:
+    """The pruner, every argument given. Steps are env steps, so ``n_warmup_steps=0`` lets the
+    first intermediate evaluation prune."""
+    if settings.pruner == "median":
+        return optuna.pruners.MedianPruner(
+            n_startup_trials=5, n_warmup_steps=0, interval_steps=1, n_min_trials=1
+        )
+    if settings.pruner == "halving":
+        return optuna.pruners.SuccessiveHalvingPruner(
+            min_resource=settings.evaluation_steps[0],
+            reduction_factor=3,
+            min_early_stopping_rate=0,
+            bootstrap_count=0,
+        )
+    return optuna.pruners.NopPruner()
+
+
+def pruner_record(settings: StudySettings) -> dict[str, Any]:
+    if settings.pruner == "median":
+        return {"class": "MedianPruner", "n_startup_trials": 5, "n_warmup_steps": 0,
+                "interval_steps": 1, "n_min_trials": 1}  # fmt: skip
+    if settings.pruner == "halving":
+        return {"class": "SuccessiveHalvingPruner", "reduction_factor": 3,
+                "min_resource": settings.evaluation_steps[0], "min_early_stopping_rate": 0,
+                "bootstrap_count": 0}  # fmt: skip
+    return {"class": "NopPruner"}
+
+
+# --- storage ----------------------------------------------------------------------------------
+def open_storage(storage: str | None, folder: Path) -> tuple[optuna.storages.BaseStorage, str]:
+    """The storage object and a printable URL.
+
+    ``None``: the embedded default, Optuna's journal file ``folder/journal.log`` (no server;
+    safe for several processes on one machine). Otherwise an RDB URL (``sqlite:///...``,
+    ``postgresql://...``) or a path ending in ``.log`` (a journal file). A storage that cannot
+    be opened raises :class:`StudyError` naming it.
+    """
+    if storage is None or (storage.endswith(".log") and "://" not in storage):
+        path = folder / "journal.log" if storage is None else Path(storage)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            backend = JournalFileBackend(str(path), lock_obj=JournalFileOpenLock(str(path)))
+            return JournalStorage(backend), str(path)
+        except OSError as error:
+            raise StudyError(f"journal file {path} cannot be opened: {error}") from None
+    if "://" not in storage:
+        raise StudyError(
+            f"storage {storage!r} is neither a URL (sqlite:///..., postgresql://...) "
+            "nor a journal file path ending in .log"
+        )
+    try:
+        with warnings.catch_warnings():  # heartbeats are "experimental" in Optuna's terms
+            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+            return RDBStorage(storage, heartbeat_interval=60, grace_period=180), storage
+    except ImportError as error:
+        raise StudyError(f"storage {storage!r} needs a database driver: {error}") from None
+    except Exception as error:  # sqlalchemy raises many kinds for a bad or unreachable URL
+        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error)
+        raise StudyError(f"storage {storage!r} cannot be opened: {reason}") from None
+
+
+def open_study(
+    storage: optuna.storages.BaseStorage, name: str, settings: StudySettings, record: dict
+) -> optuna.Study:
+    """Create the study, or load it and check it was made with the same settings.
+
+    ``record`` (command, versions, ...) is stored once, at creation. Before anything is written,
+    the search space is checked against the config dataclass.
+    """
+    algo = algorithm(settings.algo)
+    cls = algo.agent_class.config_class
+    base = resolve_config(settings.algo, settings.base)
+    check_space(cls, algo.search_space, base)
+    existing = {s.study_name: s for s in optuna.get_all_study_summaries(storage)}
+    if name in existing:
+        attrs = existing[name].user_attrs
+        old = attrs.get("settings")
+        if old is None:
+            raise StudyError(f"study {name!r} exists but was not made by hpo.run; pick a new name")
+        if old.get("algo") != settings.algo:
+            raise StudyError(
+                f"study {name!r} tunes {old.get('algo')}, not {settings.algo}: pick another "
+                "--study-name"
+            )
+        if old != settings.to_dict():
+            new = settings.to_dict()
+            differ = sorted(k for k in new if old.get(k) != new.get(k))
+            raise StudyError(
+                f"study {name!r} was made with other settings ({', '.join(differ)} differ: "
+                f"{', '.join(f'{k}={old.get(k)!r}' for k in differ)}); rerun with those or "
+                "pick another --study-name"
+            )
+        if attrs.get("base_config") != config_to_dict(base):
+            raise StudyError(f"study {name!r}: the base config {settings.base!r} has changed")
+    study = optuna.create_study(
+        storage=storage,
+        study_name=name,
+        direction="maximize",
+        sampler=make_sampler(settings),
+        pruner=make_pruner(settings),
+        load_if_exists=True,
+    )
+    if "settings" not in study.user_attrs:
+        study.set_user_attr("settings", settings.to_dict())
+        study.set_user_attr("base_config", config_to_dict(base))
+        study.set_user_attr("sampler", sampler_record(settings))
+        study.set_user_attr("pruner", pruner_record(settings))
+        study.set_user_attr("search_space", {p.name: p.describe() for p in algo.search_space})
+        for key, value in record.items():
+            study.set_user_attr(key, value)
+    return study
+
+
+# --- one trial --------------------------------------------------------------------------------
+def baseline_params(settings: StudySettings) -> dict[str, Any]:
+    """The base config's values of the searched fields: the study's first, known trial."""
+    base = resolve_config(settings.algo, settings.base)
+    return {p.name: getattr(base, p.name) for p in algorithm(settings.algo).search_space}
+
+
+def trial_config(settings: StudySettings, trial: optuna.Trial | optuna.trial.FixedTrial) -> Any:
+    """The config a trial trains: the base with the sampled fields (mapped if need be)."""
+    algo = algorithm(settings.algo)
+    base = resolve_config(settings.algo, settings.base)
+    params = {p.name: p.suggest(trial) for p in algo.search_space}
+    fitted = algo.fit_sampled(base, params)
+    return config_from_dict(algo.agent_class.config_class, fitted, base)
+
+
+def objective(trial: optuna.Trial, settings: StudySettings) -> float:
+    """Train the trial's config on every seed, evaluate at each evaluation step, report."""
+    config = trial_config(settings, trial)
+    trial.set_user_attr("config", config_to_dict(config))
+    cls = algorithm(settings.algo).agent_class
+    agents = [
+        cls(dataclasses.replace(config, seed=seed), env=kin_panda.ENV_ID) for seed in settings.seeds
+    ]
+    last_metrics: list[dict[str, float]] = [{} for _ in agents]
+    value = math.nan
+    for step in settings.evaluation_steps:
+        for i, agent in enumerate(agents):
+            if step > agent.num_timesteps:
+
+                def keep(agent: Any, metrics: dict[str, float], i: int = i) -> None:
+                    last_metrics[i] = metrics
+
+                agent.learn(step - agent.num_timesteps, callback=keep)
+        if settings.metric == "success":
+            scores = [
+                evaluate(a, n_targets=settings.eval_targets, seed=settings.eval_seed).success_rate
+                for a in agents
+            ]
+        else:
+            scores = [m.get("ep_rew_mean", math.nan) for m in last_metrics]
+        value = float(np.mean(scores))
+        if not math.isfinite(value):
+            raise NonFiniteError(f"score ({settings.metric})", step)
+        trial.report(value, step)
+        if step != settings.evaluation_steps[-1] and trial.should_prune():
+            raise optuna.TrialPruned(f"pruned at {step} env steps with {value:.4f}")
+    return value
+
+
+# --- workers ----------------------------------------------------------------------------------
+COUNTED = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL, TrialState.RUNNING,
+           TrialState.WAITING)  # fmt: skip
+
+
+def counted_trials(study: optuna.Study) -> int:
+    """Trials that count towards the total: all but those interrupted by Ctrl-C or by the death
+    of their worker (that slot is run again)."""
+    dead = set(study.user_attrs.get("dead_worker_trials", {}))
+    return sum(
+        not t.user_attrs.get("interrupted", False) and str(t.number) not in dead
+        for t in study.get_trials(deepcopy=False, states=COUNTED)
+    )
+
+
+def worker_id() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def reap_dead_workers(study: optuna.Study) -> list[int]:
+    """Fail the running trials of workers on this machine whose process is gone (a kill),
+    marked interrupted so their slot is run again; returns their numbers."""
+    host = socket.gethostname()
+    dead = dict(study.user_attrs.get("dead_worker_trials", {}))
+    reaped = []
+    for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        owner = t.user_attrs.get("worker", "")
+        owner_host, _, pid = owner.rpartition(":")
+        if owner_host != host or not pid.isdigit() or _alive(int(pid)):
+            continue
+        dead[str(t.number)] = f"worker {owner} died"
+        study.set_user_attr("dead_worker_trials", dead)  # before the state: never uncounted
+        study.tell(t.number, state=TrialState.FAIL, skip_if_finished=True)
+        reaped.append(t.number)
+    return reaped
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def ensure_baseline(study: optuna.Study, settings: StudySettings) -> None:
+    """Enqueue the base config as a trial unless one is done, running or waiting."""
+    for t in study.get_trials(deepcopy=False, states=COUNTED):
+        if t.user_attrs.get("baseline") and not t.user_attrs.get("interrupted"):
+            return
+    study.enqueue_trial(baseline_params(settings), user_attrs={"baseline": True})
+
+
+class TrialSlots:
+    """Hands out trials until the study holds ``n_trials`` counted ones, across processes.
+
+    Counting and asking happen under a file lock beside the study's folder, so two workers on
+    one machine never both take the last slot.
+    """
+
+    def __init__(self, study: optuna.Study, n_trials: int, lock_path: Path) -> None:
+        self.study = study
+        self.n_trials = n_trials
+        self.lock = JournalFileOpenLock(str(lock_path))
+
+    def next(self) -> optuna.Trial | None:
+        while not self.lock.acquire():
+            time.sleep(0.01)
+        try:
+            reap_dead_workers(self.study)
+            if counted_trials(self.study) >= self.n_trials:
+                return None
+            trial = self.study.ask()
+            trial.set_user_attr("worker", worker_id())
+            return trial
+        finally:
+            self.lock.release()
+
+
+def run_worker(
+    study: optuna.Study,
+    settings: StudySettings,
+    n_trials: int,
+    lock_path: Path,
+    on_trial: Callable[[optuna.trial.FrozenTrial], None] | None = None,
+) -> int:
+    """Run trials until the study holds ``n_trials``; returns how many this worker ran.
+
+    A trial that diverges (``NonFiniteError``), or raises any error, ends FAIL with its reason
+    in ``user_attrs["fail_reason"]`` and the worker goes on. Ctrl-C ends the running trial FAIL
+    marked ``interrupted`` (a rerun runs that slot again) and re-raises.
+    """
+    slots = TrialSlots(study, n_trials, lock_path)
+    ran = 0
+    while (trial := slots.next()) is not None:
+        start = time.perf_counter()
+        value, state = None, TrialState.COMPLETE
+        try:
+            value = objective(trial, settings)
+        except optuna.TrialPruned as pruned:
+            trial.set_user_attr("pruned_reason", str(pruned))
+            state = TrialState.PRUNED
+        except KeyboardInterrupt:
+            trial.set_user_attr("interrupted", True)
+            trial.set_user_attr("fail_reason", "interrupted (Ctrl-C)")
+            study.tell(trial, state=TrialState.FAIL)
+            raise
+        except Exception as error:  # the study survives a crashed trial, with the reason
+            trial.set_user_attr("fail_reason", f"{type(error).__name__}: {error}")
+            state = TrialState.FAIL
+        trial.set_user_attr("wall_s", time.perf_counter() - start)
+        frozen = study.tell(trial, value, state=state)
+        ran += 1
+        if on_trial is not None:
+            on_trial(frozen)
+    return ran

@@ -1,0 +1,223 @@
+"""The tuner: search spaces, the study's bookkeeping, the command end to end, workers, faults."""
+
+import json
+import socket
+import subprocess
+
+import numpy as np
+import optuna
+import pytest
+from optuna.trial import FixedTrial, TrialState
+
+from algos.agent import NonFiniteError
+from algos.config import Param, check_space, config_from_dict, load_config
+from algos.ppo import PRESETS as PPO_PRESETS
+from algos.ppo import PPOConfig, fit_sampled
+from algos.registry import algorithm, resolve_config
+from hpo.run import main
+from hpo.study import (
+    StudyError,
+    StudySettings,
+    TrialSlots,
+    baseline_params,
+    counted_trials,
+    open_storage,
+    open_study,
+    run_worker,
+    trial_config,
+)
+
+# PROTOCOL.md tables 3 and 4: (low, high) of every searched field.
+PAPER_SPACES = {
+    "ppo": {"learning_rate": (1e-5, 1e-1), "n_steps": (64, 4096), "batch_size": (16, 256),
+            "gamma": (0.95, 0.999), "ent_coef": (0.0, 0.1), "vf_coef": (0.2, 1.0),
+            "max_grad_norm": (0.1, 10.0), "gae_lambda": (0.8, 0.99), "clip_range": (0.1, 0.4)},
+    "sac": {"buffer_size": (1_000, 1_000_000), "learning_starts": (100, 10_000),
+            "batch_size": (16, 256), "tau": (0.001, 0.1), "gamma": (0.9, 0.999),
+            "learning_rate": (1e-5, 1e-1), "ent_coef": (0.0, 0.2),
+            "target_update_interval": (1, 100), "gradient_steps": (1, 20),
+            "use_sde": (False, True)},
+}  # fmt: skip
+TINY = ["--timesteps", "1024", "--n-evaluations", "2", "--eval-targets", "200",
+        "--n-startup-trials", "2"]  # fmt: skip
+
+
+def random_point(space, rng):
+    point = {}
+    for p in space:
+        if p.choices:
+            point[p.name] = p.choices[rng.integers(len(p.choices))]
+            continue
+        edge = rng.random()
+        if edge < 0.15:
+            value = p.low
+        elif edge < 0.3:
+            value = p.high
+        elif p.log:
+            value = float(np.exp(rng.uniform(np.log(p.low), np.log(p.high))))
+        else:
+            value = float(rng.uniform(p.low, p.high))
+        point[p.name] = round(value) if p.integer else value
+    return point
+
+
+@pytest.mark.parametrize("algo", ["ppo", "sac"])
+def test_spaces_are_the_papers_and_every_point_is_a_valid_config(algo):
+    space = algorithm(algo).search_space
+    described = {p.name: (p.choices if p.choices else (p.low, p.high)) for p in space}
+    assert described == {k: tuple(v) for k, v in PAPER_SPACES[algo].items()}
+    settings = StudySettings(algo=algo)
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        point = random_point(space, rng)
+        config = trial_config(settings, FixedTrial(point))
+        for name, value in point.items():
+            if not (algo == "ppo" and name == "batch_size"):
+                assert getattr(config, name) == value
+    assert {p.name for p in space if p.log} >= {"learning_rate"}  # decades: log scale
+
+
+def test_a_minibatch_larger_than_the_rollout_is_cut_to_it():
+    base = PPOConfig()
+    assert fit_sampled(base, {"n_steps": 64, "batch_size": 256})["batch_size"] == 64
+    assert fit_sampled(base, {"n_steps": 512, "batch_size": 256})["batch_size"] == 256
+    point = {p.name: p.low for p in algorithm("ppo").search_space} | {"batch_size": 200}
+    assert trial_config(StudySettings(), FixedTrial(point)).batch_size == 64
+
+
+def test_a_bound_the_dataclass_rejects_is_named():
+    with pytest.raises(ValueError, match=r"gamma bound 1.5 is outside what PPOConfig accepts"):
+        check_space(PPOConfig, (Param("gamma", 0.9, 1.5),), PPOConfig())
+    with pytest.raises(ValueError, match="no field 'gama'"):
+        check_space(PPOConfig, (Param("gama", 0.9, 0.99),), PPOConfig())
+
+
+def test_the_baseline_is_the_base_config():
+    assert baseline_params(StudySettings(algo="sac"))["ent_coef"] == 0.2
+    base = resolve_config("ppo", "paper-default")
+    config = trial_config(StudySettings(), FixedTrial(baseline_params(StudySettings())))
+    assert config == base
+
+
+def test_settings_are_validated():
+    with pytest.raises(ValueError, match="unknown algorithm 'dqn'"):
+        StudySettings(algo="dqn")
+    with pytest.raises(ValueError, match="pruner='hyperband'"):
+        StudySettings(pruner="hyperband")
+    with pytest.raises(ValueError, match="n_evaluations=0"):
+        StudySettings(n_evaluations=0)
+    assert StudySettings(timesteps=1000, n_evaluations=4).evaluation_steps == [250, 500, 750, 1000]
+
+
+def run(tmp_path, *extra):
+    return main(["--out", str(tmp_path), *TINY, *extra])
+
+
+def load(tmp_path, name="kin-panda-ppo"):
+    storage, _ = open_storage(None, tmp_path / name)
+    return optuna.load_study(study_name=name, storage=storage)
+
+
+def test_a_tiny_study_end_to_end_and_its_outputs(tmp_path, capsys):
+    assert run(tmp_path, "--n-trials", "4", "--workers", "1") == 0
+    out = capsys.readouterr().out
+    assert "| **score (success)** |" in out and "optuna-dashboard" in out
+    study = load(tmp_path)
+    trials = study.get_trials()
+    assert len(trials) == 4 and trials[0].user_attrs["baseline"]
+    assert trials[0].params == baseline_params(StudySettings())
+    assert study.user_attrs["sampler"]["class"] == "TPESampler"
+    assert study.user_attrs["pruner"]["class"] == "MedianPruner"
+    assert "hpo.run" in study.user_attrs["command"] and "torch" in study.user_attrs["versions"]
+    folder = tmp_path / "kin-panda-ppo"
+    for name in ("trials.csv", "summary.md", "optimization_history.png",
+                 "parallel_coordinate.png", "param_importances.png"):  # fmt: skip
+        assert (folder / name).stat().st_size > 0, name
+    assert len((folder / "trials.csv").read_text().splitlines()) == 5
+    # the best config loads in the training command unchanged
+    best = max((t for t in trials if t.state == TrialState.COMPLETE), key=lambda t: t.value)
+    loaded = load_config(PPOConfig, folder / "best_config.json", PPO_PRESETS)
+    assert loaded == config_from_dict(PPOConfig, best.user_attrs["config"])
+    assert loaded.n_steps == best.params["n_steps"] and loaded.gamma == best.params["gamma"]
+    assert json.loads((folder / "best_config.json").read_text())["trial"] == best.number
+
+
+def test_rerun_resumes_to_the_new_total_and_same_seed_same_study(tmp_path):
+    run(tmp_path / "a", "--n-trials", "3", "--workers", "1")
+    first = [(t.params, t.value) for t in load(tmp_path / "a").get_trials()]
+    run(tmp_path / "a", "--n-trials", "5", "--workers", "1")
+    after = load(tmp_path / "a").get_trials()
+    assert len(after) == 5 and [(t.params, t.value) for t in after[:3]] == first
+    run(tmp_path / "b", "--n-trials", "3", "--workers", "1")
+    assert [(t.params, t.value) for t in load(tmp_path / "b").get_trials()] == first
+
+
+def test_two_workers_reach_the_total_with_no_trial_lost_or_run_twice(tmp_path):
+    assert run(tmp_path, "--n-trials", "6", "--workers", "2", "--pruner", "none") == 0
+    trials = load(tmp_path).get_trials()
+    assert len(trials) == 6
+    assert all(t.state == TrialState.COMPLETE for t in trials)
+    assert sorted(t.number for t in trials) == list(range(6))
+    assert len({json.dumps(t.params, sort_keys=True) for t in trials}) == 6
+    assert len({t.user_attrs["worker"] for t in trials}) == 2  # both workers took trials
+
+
+def test_a_diverging_trial_fails_with_its_reason_and_the_study_completes(tmp_path, monkeypatch):
+    settings = StudySettings(timesteps=512, n_evaluations=1, eval_targets=100)
+    storage, _ = open_storage(None, tmp_path)
+    study = open_study(storage, "s", settings, {})
+    real = __import__("hpo.study", fromlist=["objective"]).objective
+
+    def objective(trial, settings):
+        if trial.number == 1:
+            raise NonFiniteError("policy loss", 3)
+        return real(trial, settings)
+
+    monkeypatch.setattr("hpo.study.objective", objective)
+    assert run_worker(study, settings, 3, tmp_path / "lock") == 3
+    states = [t.state for t in study.get_trials()]
+    assert states == [TrialState.COMPLETE, TrialState.FAIL, TrialState.COMPLETE]
+    assert "non-finite policy loss" in study.trials[1].user_attrs["fail_reason"]
+
+
+def test_a_dead_workers_trial_is_failed_and_its_slot_run_again(tmp_path):
+    settings = StudySettings(timesteps=512, n_evaluations=1, eval_targets=100)
+    storage, _ = open_storage(None, tmp_path)
+    study = open_study(storage, "s", settings, {})
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    orphan = study.ask()
+    orphan.set_user_attr("worker", f"{socket.gethostname()}:{dead.pid}")
+    assert counted_trials(study) == 1
+    slots = TrialSlots(study, 2, tmp_path / "lock")
+    trial = slots.next()
+    assert study.trials[0].state == TrialState.FAIL
+    assert "died" in study.user_attrs["dead_worker_trials"]["0"]
+    assert trial is not None and counted_trials(study) == 1  # the orphan no longer counts
+
+
+def test_bad_input_is_refused_before_any_trial(tmp_path, capsys):
+    run(tmp_path, "--n-trials", "1", "--workers", "1")
+    journal = (tmp_path / "kin-panda-ppo" / "journal.log").read_bytes()
+    for args, message in [
+        (["--algo", "sac", "--study-name", "kin-panda-ppo"], "tunes ppo, not sac"),
+        (["--timesteps", "2048"], "timesteps differ"),
+        (["--storage", "sqlite:////no/such/folder/x.db"], "cannot be opened"),
+        (["--storage", "nonsense"], "neither a URL"),
+        (["--base", "no-such-preset"], "unknown preset 'no-such-preset'"),
+        (["--n-trials", "0"], "--n-trials=0"),
+    ]:
+        with pytest.raises(SystemExit) as exit_info:
+            run(tmp_path, "--n-trials", "2", *args)
+        assert exit_info.value.code == 2
+        assert message in capsys.readouterr().err, args
+    assert (tmp_path / "kin-panda-ppo" / "journal.log").read_bytes() == journal
+    with pytest.raises(SystemExit):
+        main(["--algo", "dqn"])
+
+
+def test_open_study_refuses_a_foreign_study(tmp_path):
+    storage, _ = open_storage(None, tmp_path)
+    optuna.create_study(storage=storage, study_name="other")
+    with pytest.raises(StudyError, match=r"not made by hpo\.run"):
+        open_study(storage, "other", StudySettings(), {})
