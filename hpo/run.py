@@ -26,6 +26,7 @@ import platform
 import shlex
 import signal
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from datetime import UTC, datetime
@@ -50,7 +51,7 @@ from hpo.study import (
     run_worker,
 )
 
-DEFAULT_TRIALS = 40
+DEFAULT_TRIALS = 150
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -69,7 +70,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="evaluations per trial (the last is the score)")  # fmt: skip
     p.add_argument("--metric", choices=METRICS, default=d.metric)
     p.add_argument("--eval-targets", type=int, default=d.eval_targets)
-    p.add_argument("--seeds", type=str, default="0", help="training seeds of every trial")
+    p.add_argument("--seeds", type=str, default=",".join(map(str, d.seeds)),
+                   help="training seeds of every trial; the score is their mean")  # fmt: skip
     p.add_argument("--sampler-seed", type=int, default=d.sampler_seed)
     p.add_argument("--multivariate", action="store_true", help="TPE's multivariate mode")
     p.add_argument("--constant-liar", action="store_true", help="TPE's constant liar")
@@ -101,6 +103,10 @@ def _worker_process(
     )
     with contextlib.suppress(KeyboardInterrupt):  # the trial is recorded as interrupted
         run_worker(study, settings, n_trials, Path(folder) / "slots.lock")
+
+
+def _stop(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt  # SIGTERM stops as cleanly as Ctrl-C
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -144,6 +150,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, StudyError) as error:
         parser.error(str(error))
     folder.mkdir(parents=True, exist_ok=True)
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _stop)
     ensure_baseline(study, settings)
     already = _finished(study)
     print(

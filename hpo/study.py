@@ -47,13 +47,13 @@ class StudySettings:
     algo: str = "ppo"
     base: str = "paper-default"
     """The config the sampled fields go on top of (a preset or a config file)."""
-    timesteps: int = 50_000
-    """Env steps per trial."""
+    timesteps: int = 20_000
+    """Env steps per trial (20K: the paper's first checkpoint, where the defaults are weakest)."""
     n_evaluations: int = 4
     """Evaluations per trial, evenly spaced; all but the last are intermediate (pruning)."""
     eval_targets: int = 10_000
     eval_seed: int = 2_024_121
-    seeds: tuple[int, ...] = (0,)
+    seeds: tuple[int, ...] = (0, 1)
     """Training seeds of every trial; the score is their mean."""
     metric: str = "success"
     """``success``: 5-step success rate; ``reward``: training ep_rew_mean at the end."""

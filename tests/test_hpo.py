@@ -39,7 +39,7 @@ PAPER_SPACES = {
             "use_sde": (False, True)},
 }  # fmt: skip
 TINY = ["--timesteps", "1024", "--n-evaluations", "2", "--eval-targets", "200",
-        "--n-startup-trials", "2"]  # fmt: skip
+        "--n-startup-trials", "2", "--seeds", "0"]  # fmt: skip
 
 
 def random_point(space, rng):
