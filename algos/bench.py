@@ -2,8 +2,6 @@
 
     python -m algos.bench                 # PPO and SAC: ours vs SB3, then our PPO batched
     python -m algos.bench --algo sac      # one of them (ppo, sac, eval: the paper's test)
-    python -m algos.bench --curves        # also PPO's success at 20K/50K/100K over seeds
-    python -m algos.bench --no-speed --curves --presets sac:sb3 --jobs 2
     python -m algos.bench --quick         # a smoke run
 
 Speed: env steps per second of ``learn`` (PPO: whole rollouts, the same number for both
@@ -13,10 +11,8 @@ SB3's interleaved so that machine noise falls on both; ratios are taken between 
 same run. Each process uses one torch
 thread (``--torch-threads``), which is fastest for these small networks on CPU.
 
-Learning: ``--curves`` trains each config (``algo:preset``) on ``--seeds`` seeds and evaluates
-it at 20K, 50K and 100K env steps (PPO: the first rollout boundary past each) on the paper's
-test (100,000 targets, 5 steps, deterministic policy), printing the mean and the min-max over
-seeds; ``--jobs`` runs the (config, seed) pairs in parallel processes.
+Learning curves and success over seeds are ``python -m algos.train`` (checkpoints, the paper's
+test, bootstrap intervals).
 """
 
 from __future__ import annotations
@@ -25,15 +21,13 @@ import argparse
 import platform
 import statistics
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
-import numpy as np
 import torch
 
 import kin_panda
-from algos.agent import Agent
 from algos.buffers import ReplayBuffer
 from algos.evaluate import N_TARGETS, evaluate, evaluation_targets
 from algos.networks import StackedMLP
@@ -41,9 +35,7 @@ from algos.ppo import PPO, PPOConfig, ppo_config
 from algos.sac import SAC, SACConfig, TwinCritics, sac_config
 from kin_panda import EVAL_MAX_EPISODE_STEPS
 
-CHECKPOINTS = (20_000, 50_000, 100_000)
 SB3_ACTIVATIONS = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU, "elu": torch.nn.ELU}
-PPO_CURVES = ("ppo:sb3", "ppo:batched-8", "ppo:batched-64")
 
 
 def sb3_ppo(config: PPOConfig):
@@ -260,70 +252,6 @@ def ppo_speed_table(steps: int, repeats: int, with_sb3: bool) -> list[tuple[str,
     return rows
 
 
-def learning_curve(agent: Agent, checkpoints: Sequence[int], n_targets: int) -> list[float]:
-    """Success rates on the paper's test at the first callback at or past each checkpoint
-    (PPO: a rollout boundary; SAC: every 1,000 env steps, so exactly at 20K, 50K, 100K)."""
-    pending, rates = sorted(checkpoints), []
-
-    def callback(agent: Agent, metrics: dict[str, float]) -> bool:
-        while pending and agent.num_timesteps >= pending[0]:
-            rates.append(evaluate(agent, n_targets=n_targets).success_rate)
-            pending.pop(0)
-        return bool(pending)
-
-    agent.learn(max(checkpoints) * 2, callback=callback)
-    return rates
-
-
-def make_agent(spec: str, seed: int) -> Agent:
-    """``"ppo:sb3"`` or ``"sac:paper-best"`` -> that agent on KinPandaReach-v0."""
-    algo, _, preset = spec.partition(":")
-    if algo == "ppo":
-        return PPO(ppo_config(preset, seed=seed), env=kin_panda.ENV_ID)
-    if algo == "sac":
-        return SAC(sac_config(preset, seed=seed), env=kin_panda.ENV_ID)
-    raise ValueError(f"unknown config {spec!r}: use ppo:<preset> or sac:<preset>")
-
-
-def curve_job(job: tuple[str, int, tuple[int, ...], int]) -> list[float]:
-    """One (config, seed) learning curve, in a worker process with one torch thread."""
-    spec, seed, checkpoints, n_targets = job
-    torch.set_num_threads(1)
-    return learning_curve(make_agent(spec, seed), checkpoints, n_targets)
-
-
-def curves_table(
-    specs: Sequence[str],
-    seeds: Sequence[int],
-    n_targets: int,
-    checkpoints: Sequence[int] = CHECKPOINTS,
-    jobs: int = 1,
-) -> None:
-    """Mean [min, max] over seeds of the success rate at each checkpoint, per config."""
-    for spec in specs:
-        make_agent(spec, 0)  # fail fast on a bad name, before hours of training
-    work = [(spec, seed, tuple(checkpoints), n_targets) for spec in specs for seed in seeds]
-    if jobs > 1:
-        import multiprocessing
-
-        with multiprocessing.get_context("spawn").Pool(jobs) as pool:
-            results = pool.map(curve_job, work, chunksize=1)
-    else:
-        results = [curve_job(job) for job in work]
-    header = " | ".join(f"{c / 1000:g}K" for c in checkpoints)
-    print(f"\n## Success on the 5-step test ({n_targets:,} targets), seeds {list(seeds)}")
-    print(f"| config | {header} | per seed at {checkpoints[-1] / 1000:g}K |")
-    print("|---" * (len(checkpoints) + 2) + "|")
-    for i, spec in enumerate(specs):
-        per_seed = np.array(results[i * len(seeds) : (i + 1) * len(seeds)])
-        cells = [
-            f"{100 * col.mean():.2f} [{100 * col.min():.2f}, {100 * col.max():.2f}]"
-            for col in per_seed.T
-        ]
-        last = ", ".join(f"{100 * v:.2f}" for v in per_seed[:, -1])
-        print(f"| {spec} | {' | '.join(cells)} | {last} |", flush=True)
-
-
 def print_rates(rows: list[tuple[str, float]]) -> None:
     peer = dict(rows).get("SB3, the same hyperparameters")
     print("| run | env steps/s | vs SB3 |\n|---|---|---|")
@@ -343,17 +271,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--algo", choices=["ppo", "sac", "eval", "all"], default="all",
                         help="which speed tables")  # fmt: skip
     parser.add_argument("--sac-steps", type=int, default=500, help="SAC env steps per run")
-    parser.add_argument("--curves", action="store_true", help="also the learning curves")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--presets", nargs="+", default=list(PPO_CURVES),
-                        help="configs for --curves, as algo:preset")  # fmt: skip
-    parser.add_argument("--checkpoints", type=int, nargs="+", default=list(CHECKPOINTS))
-    parser.add_argument("--jobs", type=int, default=1, help="parallel processes for --curves")
-    parser.add_argument("--no-speed", action="store_true", help="only the curves")
-    parser.add_argument("--eval-targets", type=int, default=100_000)
     args = parser.parse_args(argv)
     if args.quick:
-        args.repeats, args.steps, args.eval_targets, args.sac_steps = 1, 2048, 2_000, 50
+        args.repeats, args.steps, args.sac_steps = 1, 2048, 50
         args.naive_targets = 200
     torch.set_num_threads(args.torch_threads)
     with_sb3 = not args.no_sb3
@@ -367,8 +287,6 @@ def main(argv: list[str] | None = None) -> None:
         f"{platform.node()}: {platform.processor() or platform.machine()}, torch "
         f"{torch.__version__} with {torch.get_num_threads()} thread(s)"
     )
-    if args.no_speed:
-        args.algo = "none"
     if args.algo in ("ppo", "all"):
         print(f"# PPO training throughput on {kin_panda.ENV_ID}")
         print(f"{machine}; median of {args.repeats} runs of {args.steps:,} env steps")
@@ -390,8 +308,6 @@ def main(argv: list[str] | None = None) -> None:
         print("\n| replay buffer at buffer_size=1,000,000 | MB |\n|---|---|")
         for name, megabytes in buffer_memory(with_sb3):
             print(f"| {name} | {megabytes:,.0f} |")
-    if args.curves:
-        curves_table(args.presets, args.seeds, args.eval_targets, args.checkpoints, args.jobs)
 
 
 if __name__ == "__main__":

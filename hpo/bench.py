@@ -2,11 +2,12 @@
 
     python -m hpo.bench --algo ppo --timesteps 100000 --trials 6 --workers 1 2
 
-Each row is a fresh study in a temporary folder (journal storage, no pruner, so every trial
-runs its whole budget; the sampled configs follow the sampler seed, so rows with the same number
-of workers train the same configs). The ratio compares each row with the one-worker row of the
-same run. Trial cost depends on the sampled configs (a PPO minibatch of 16 costs four times the
-updates of one of 64), so figures are for the stated seed and trial count.
+Each row is a fresh study in a temporary folder (journal storage, no pruner, one training seed
+per trial) whose trials are all the base config (``paper-default``), enqueued before the run: so
+every row does identical work, whatever the number of workers, and the ratio against the
+one-worker row of the same run is the parallel speed-up of ``hpo.run`` itself. (A real study's
+trials cost more or less than the base config: a PPO minibatch of 16 makes four times the
+updates of one of 64.)
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import optuna
 import torch
 
 from hpo.run import main as hpo_main
-from hpo.study import open_storage
+from hpo.study import StudySettings, baseline_params, open_storage, open_study
 
 
 def trials_per_hour(algo: str, timesteps: int, trials: int, workers: int, eval_targets: int):
@@ -31,15 +32,22 @@ def trials_per_hour(algo: str, timesteps: int, trials: int, workers: int, eval_t
     with tempfile.TemporaryDirectory() as folder:
         args = ["--algo", algo, "--timesteps", str(timesteps), "--n-trials", str(trials),
                 "--workers", str(workers), "--pruner", "none", "--eval-targets",
-                str(eval_targets), "--n-evaluations", "1", "--out", folder]  # fmt: skip
+                str(eval_targets), "--n-evaluations", "1", "--seeds", "0",
+                "--out", folder]  # fmt: skip
+        settings = StudySettings(algo=algo, timesteps=timesteps, n_evaluations=1,
+                                 eval_targets=eval_targets, seeds=(0,), pruner="none")  # fmt: skip
+        name = f"kin-panda-{algo}"
+        storage, _ = open_storage(None, Path(folder) / name)
+        study = open_study(storage, name, settings, {"command": "hpo.bench"})
+        for _ in range(trials):  # identical work in every row
+            study.enqueue_trial(baseline_params(settings), user_attrs={"baseline": True})
         start = time.perf_counter()
         with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
             code = hpo_main(args)
         elapsed = time.perf_counter() - start
         if code != 0:
             raise RuntimeError(f"hpo.run {' '.join(args)} exited with {code}")
-        storage, _ = open_storage(None, Path(folder) / f"kin-panda-{algo}")
-        study = optuna.load_study(study_name=f"kin-panda-{algo}", storage=storage)
+        study = optuna.load_study(study_name=name, storage=storage)
         walls = [t.user_attrs.get("wall_s", float("nan")) for t in study.get_trials()]
     return 3600 * trials / elapsed, sum(walls) / len(walls)
 
@@ -53,9 +61,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--eval-targets", type=int, default=10_000)
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
     print(f"# hpo.run trials per hour, {args.algo}, {args.timesteps:,} env steps per trial")
     print(f"{platform.node()}: {platform.machine()}, torch {torch.__version__}, 1 thread/worker;")
-    print(f"{args.trials} trials per study (the baseline and random warm-up), no pruner")
+    print(f"{args.trials} trials per study, all the base config (paper-default), no pruner")
     print("| workers | trials/hour | mean trial wall s | vs 1 worker |\n|---|---|---|---|")
     first = None
     for workers in args.workers:

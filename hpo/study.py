@@ -290,8 +290,8 @@ def objective(trial: optuna.Trial, settings: StudySettings) -> float:
 
 
 # --- workers ----------------------------------------------------------------------------------
-COUNTED = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL, TrialState.RUNNING,
-           TrialState.WAITING)  # fmt: skip
+COUNTED = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL, TrialState.RUNNING)
+"""States that hold a slot of the total. An enqueued (WAITING) trial takes one when it starts."""
 
 
 def counted_trials(study: optuna.Study) -> int:
@@ -338,7 +338,7 @@ def _alive(pid: int) -> bool:
 
 def ensure_baseline(study: optuna.Study, settings: StudySettings) -> None:
     """Enqueue the base config as a trial unless one is done, running or waiting."""
-    for t in study.get_trials(deepcopy=False, states=COUNTED):
+    for t in study.get_trials(deepcopy=False, states=(*COUNTED, TrialState.WAITING)):
         if t.user_attrs.get("baseline") and not t.user_attrs.get("interrupted"):
             return
     study.enqueue_trial(baseline_params(settings), user_attrs={"baseline": True})

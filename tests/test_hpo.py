@@ -14,6 +14,7 @@ from algos.config import Param, check_space, config_from_dict, load_config
 from algos.ppo import PRESETS as PPO_PRESETS
 from algos.ppo import PPOConfig, fit_sampled
 from algos.registry import algorithm, resolve_config
+from algos.train import main as train_main
 from hpo.run import main
 from hpo.study import (
     StudyError,
@@ -140,6 +141,10 @@ def test_a_tiny_study_end_to_end_and_its_outputs(tmp_path, capsys):
     assert loaded == config_from_dict(PPOConfig, best.user_attrs["config"])
     assert loaded.n_steps == best.params["n_steps"] and loaded.gamma == best.params["gamma"]
     assert json.loads((folder / "best_config.json").read_text())["trial"] == best.number
+    trained = train_main(["--algo", "ppo", "--config", str(folder / "best_config.json"),
+                          "--timesteps", "256", "--eval-targets", "100", "--out",
+                          str(tmp_path / "runs"), "--no-tensorboard"])  # fmt: skip
+    assert trained == 0 and (tmp_path / "runs" / "ppo-best_config" / "report.md").is_file()
 
 
 def test_rerun_resumes_to_the_new_total_and_same_seed_same_study(tmp_path):

@@ -400,3 +400,7 @@ def test_sb3_preset_learns_to_reach_in_100k_steps():
     result = evaluate(agent)
     assert result.n_targets == 100_000 and result.max_steps == 5
     assert result.success_rate >= 0.80
+    # A trained policy stays under the oracle's ceiling for the same targets (a subset: the
+    # ceiling costs about 1.3 s per 1,000 targets).
+    subset = evaluate(agent, n_targets=2_000, with_ceiling=True)
+    assert subset.ceiling is not None and subset.success_rate <= subset.ceiling

@@ -136,3 +136,17 @@ def test_bad_config_files_fail_clearly(tmp_path):
         load_config(PPOConfig, tmp_path / "missing.yaml", PRESETS)
     with pytest.raises(ValueError, match="unknown preset"):
         load_config(PPOConfig, "paper-worst", PRESETS)
+
+
+def test_files_written_atomically_get_the_usual_permissions(tmp_path):
+    import os
+    import stat
+
+    from algos.config import atomic_write_bytes
+
+    mask = os.umask(0o022)
+    try:
+        atomic_write_bytes(tmp_path / "x.json", b"{}")
+    finally:
+        os.umask(mask)
+    assert stat.S_IMODE((tmp_path / "x.json").stat().st_mode) == 0o644
