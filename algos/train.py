@@ -619,7 +619,8 @@ def report_markdown(summary: dict[str, Any], jobs: Sequence[RunJob], figure: Pat
         sooner = data.get("convergence_sooner_than_first")
         convergence = _fmt(data["convergence_steps"], 1, 0)
         if sooner is not None and math.isfinite(sooner):
-            convergence += f" ({100 * sooner:+.1f}% sooner)"
+            word = "sooner" if sooner >= 0 else "later"
+            convergence += f" ({100 * abs(sooner):.1f}% {word})"
         iqm = data["success"][str(checkpoints[-1])]["iqm"]
         lines.append(
             f"| {label} | {' | '.join(cells)} | {_fmt(data['mean_steps_on_success'], 1)} | "

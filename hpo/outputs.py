@@ -29,10 +29,11 @@ def best_trial(study: optuna.Study) -> optuna.trial.FrozenTrial | None:
 
 def baseline_trial(study: optuna.Study) -> optuna.trial.FrozenTrial | None:
     done = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL)
-    for t in study.get_trials(deepcopy=False, states=done):
-        if t.user_attrs.get("baseline") and not t.user_attrs.get("interrupted"):
-            return t
-    return None
+    baselines = [
+        t for t in study.get_trials(deepcopy=False, states=done) if t.user_attrs.get("baseline")
+    ]
+    finished = [t for t in baselines if t.state != TrialState.FAIL]  # not one interrupted
+    return (finished or baselines or [None])[0]
 
 
 def write_best_config(study: optuna.Study, algo: str, path: Path) -> Path | None:

@@ -230,11 +230,9 @@ def _run_workers(
 
 
 def _finished(study: optuna.Study) -> int:
-    done = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED,
-            optuna.trial.TrialState.FAIL)  # fmt: skip
-    return sum(
-        not t.user_attrs.get("interrupted") for t in study.get_trials(deepcopy=False, states=done)
-    )
+    """Trials towards the total that have finished (complete or pruned)."""
+    done = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
+    return len(study.get_trials(deepcopy=False, states=done))
 
 
 if __name__ == "__main__":

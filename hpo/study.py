@@ -14,6 +14,7 @@ import json
 import math
 import os
 import socket
+import threading
 import time
 import warnings
 from collections.abc import Callable
@@ -290,18 +291,19 @@ def objective(trial: optuna.Trial, settings: StudySettings) -> float:
 
 
 # --- workers ----------------------------------------------------------------------------------
-COUNTED = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL, TrialState.RUNNING)
-"""States that hold a slot of the total. An enqueued (WAITING) trial takes one when it starts."""
+COUNTED = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.RUNNING)
+"""States that hold a slot of the total. A failed trial (diverged, crashed, interrupted, or its
+worker killed) holds none: its slot is run again, with a new sample. An enqueued (WAITING) trial
+takes a slot when it starts."""
 
 
 def counted_trials(study: optuna.Study) -> int:
-    """Trials that count towards the total: all but those interrupted by Ctrl-C or by the death
-    of their worker (that slot is run again)."""
-    dead = set(study.user_attrs.get("dead_worker_trials", {}))
-    return sum(
-        not t.user_attrs.get("interrupted", False) and str(t.number) not in dead
-        for t in study.get_trials(deepcopy=False, states=COUNTED)
-    )
+    """Completed, pruned and running trials: what the requested total counts."""
+    return len(study.get_trials(deepcopy=False, states=COUNTED))
+
+
+def failed_trials(study: optuna.Study) -> int:
+    return len(study.get_trials(deepcopy=False, states=(TrialState.FAIL,)))
 
 
 def worker_id() -> str:
@@ -309,21 +311,38 @@ def worker_id() -> str:
 
 
 def reap_dead_workers(study: optuna.Study) -> list[int]:
-    """Fail the running trials of workers on this machine whose process is gone (a kill),
-    marked interrupted so their slot is run again; returns their numbers."""
+    """Fail the running trials of workers on this machine whose process is gone (a kill);
+    returns their numbers. (Workers on other machines are found by the database storage's
+    heartbeat instead: :func:`fail_stale`.)"""
     host = socket.gethostname()
-    dead = dict(study.user_attrs.get("dead_worker_trials", {}))
     reaped = []
     for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
         owner = t.user_attrs.get("worker", "")
         owner_host, _, pid = owner.rpartition(":")
         if owner_host != host or not pid.isdigit() or _alive(int(pid)):
             continue
-        dead[str(t.number)] = f"worker {owner} died"
-        study.set_user_attr("dead_worker_trials", dead)  # before the state: never uncounted
+        reasons = dict(study.user_attrs.get("dead_worker_trials", {}))
+        reasons[str(t.number)] = f"worker {owner} died"
+        study.set_user_attr("dead_worker_trials", reasons)
         study.tell(t.number, state=TrialState.FAIL, skip_if_finished=True)
         reaped.append(t.number)
     return reaped
+
+
+def fail_stale(study: optuna.Study) -> list[int]:
+    """With a heartbeat storage (RDB), fail the running trials whose worker stopped beating."""
+    if not _heartbeat_enabled(study._storage):
+        return []
+    before = {t.number for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))}
+    optuna.storages.fail_stale_trials(study)
+    after = {t.number for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))}
+    return sorted(before - after)
+
+
+def _heartbeat_enabled(storage: Any) -> bool:
+    """RDB storages made with a heartbeat interval (Optuna's BaseHeartbeat is not public)."""
+    enabled = getattr(storage, "is_heartbeat_enabled", None)
+    return bool(enabled()) if callable(enabled) else False
 
 
 def _alive(pid: int) -> bool:
@@ -337,23 +356,33 @@ def _alive(pid: int) -> bool:
 
 
 def ensure_baseline(study: optuna.Study, settings: StudySettings) -> None:
-    """Enqueue the base config as a trial unless one is done, running or waiting."""
+    """Enqueue the base config as a trial unless one holds a slot or is waiting (a baseline that
+    failed, say interrupted, is enqueued again)."""
     for t in study.get_trials(deepcopy=False, states=(*COUNTED, TrialState.WAITING)):
-        if t.user_attrs.get("baseline") and not t.user_attrs.get("interrupted"):
+        if t.user_attrs.get("baseline"):
             return
     study.enqueue_trial(baseline_params(settings), user_attrs={"baseline": True})
+
+
+class TooManyFailures(RuntimeError):
+    """More trials failed than the study allows: something other than a config is wrong."""
 
 
 class TrialSlots:
     """Hands out trials until the study holds ``n_trials`` counted ones, across processes.
 
-    Counting and asking happen under a file lock beside the study's folder, so two workers on
-    one machine never both take the last slot.
+    Counting and asking happen under a file lock in the study's folder, so two workers on one
+    machine never both take the last slot. Workers on several machines (a database storage)
+    each hold their own lock: two of them can then take the last slot at the same moment, and
+    the study ends one trial over the total at most per extra machine.
     """
 
-    def __init__(self, study: optuna.Study, n_trials: int, lock_path: Path) -> None:
+    def __init__(
+        self, study: optuna.Study, n_trials: int, lock_path: Path, max_failed: int | None = None
+    ) -> None:
         self.study = study
         self.n_trials = n_trials
+        self.max_failed = n_trials if max_failed is None else max_failed
         self.lock = JournalFileOpenLock(str(lock_path))
 
     def next(self) -> optuna.Trial | None:
@@ -361,13 +390,46 @@ class TrialSlots:
             time.sleep(0.01)
         try:
             reap_dead_workers(self.study)
+            fail_stale(self.study)
             if counted_trials(self.study) >= self.n_trials:
                 return None
+            if failed_trials(self.study) >= self.max_failed:
+                raise TooManyFailures(
+                    f"{failed_trials(self.study)} trials failed (the limit is {self.max_failed}); "
+                    "see fail_reason in trials.csv"
+                )
             trial = self.study.ask()
             trial.set_user_attr("worker", worker_id())
             return trial
         finally:
             self.lock.release()
+
+
+class Heartbeat:
+    """Records a running trial's heartbeat in a database storage from a background thread, as
+    ``Study.optimize`` does (ask/tell does not)."""
+
+    def __init__(self, study: optuna.Study, trial: optuna.Trial) -> None:
+        storage = study._storage
+        self.thread: threading.Thread | None = None
+        if not _heartbeat_enabled(storage):
+            return
+        interval = storage.get_heartbeat_interval()
+        self.stop = threading.Event()
+
+        def beat() -> None:
+            while True:
+                storage.record_heartbeat(trial._trial_id)
+                if self.stop.wait(interval):
+                    return
+
+        self.thread = threading.Thread(target=beat, daemon=True)
+        self.thread.start()
+
+    def close(self) -> None:
+        if self.thread is not None:
+            self.stop.set()
+            self.thread.join()
 
 
 def run_worker(
@@ -376,31 +438,36 @@ def run_worker(
     n_trials: int,
     lock_path: Path,
     on_trial: Callable[[optuna.trial.FrozenTrial], None] | None = None,
+    max_failed: int | None = None,
 ) -> int:
-    """Run trials until the study holds ``n_trials``; returns how many this worker ran.
+    """Run trials until the study holds ``n_trials`` completed, pruned or running ones; returns
+    how many this worker ran.
 
     A trial that diverges (``NonFiniteError``), or raises any error, ends FAIL with its reason
-    in ``user_attrs["fail_reason"]`` and the worker goes on. Ctrl-C ends the running trial FAIL
-    marked ``interrupted`` (a rerun runs that slot again) and re-raises.
+    in ``user_attrs["fail_reason"]`` and the worker goes on (its slot is run again) until
+    ``max_failed`` trials (default ``n_trials``) have failed. Ctrl-C ends the running trial FAIL
+    (reason "interrupted") and re-raises.
     """
-    slots = TrialSlots(study, n_trials, lock_path)
+    slots = TrialSlots(study, n_trials, lock_path, max_failed)
     ran = 0
     while (trial := slots.next()) is not None:
         start = time.perf_counter()
         value, state = None, TrialState.COMPLETE
+        heartbeat = Heartbeat(study, trial)
         try:
             value = objective(trial, settings)
         except optuna.TrialPruned as pruned:
             trial.set_user_attr("pruned_reason", str(pruned))
             state = TrialState.PRUNED
         except KeyboardInterrupt:
-            trial.set_user_attr("interrupted", True)
+            heartbeat.close()
             trial.set_user_attr("fail_reason", "interrupted (Ctrl-C)")
             study.tell(trial, state=TrialState.FAIL)
             raise
         except Exception as error:  # the study survives a crashed trial, with the reason
             trial.set_user_attr("fail_reason", f"{type(error).__name__}: {error}")
             state = TrialState.FAIL
+        heartbeat.close()
         trial.set_user_attr("wall_s", time.perf_counter() - start)
         frozen = study.tell(trial, value, state=state)
         ran += 1

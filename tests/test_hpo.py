@@ -19,6 +19,7 @@ from hpo.run import main
 from hpo.study import (
     StudyError,
     StudySettings,
+    TooManyFailures,
     TrialSlots,
     baseline_params,
     counted_trials,
@@ -179,10 +180,29 @@ def test_a_diverging_trial_fails_with_its_reason_and_the_study_completes(tmp_pat
         return real(trial, settings)
 
     monkeypatch.setattr("hpo.study.objective", objective)
-    assert run_worker(study, settings, 3, tmp_path / "lock") == 3
+    assert run_worker(study, settings, 3, tmp_path / "lock") == 4  # the failed slot ran again
     states = [t.state for t in study.get_trials()]
-    assert states == [TrialState.COMPLETE, TrialState.FAIL, TrialState.COMPLETE]
+    assert states == [
+        TrialState.COMPLETE,
+        TrialState.FAIL,
+        TrialState.COMPLETE,
+        TrialState.COMPLETE,
+    ]
     assert "non-finite policy loss" in study.trials[1].user_attrs["fail_reason"]
+
+
+def test_a_study_whose_every_trial_fails_stops(tmp_path, monkeypatch):
+    settings = StudySettings(timesteps=512, n_evaluations=1, eval_targets=100)
+    storage, _ = open_storage(None, tmp_path)
+    study = open_study(storage, "s", settings, {})
+
+    def objective(trial, settings):
+        raise RuntimeError("a bug, not a config")
+
+    monkeypatch.setattr("hpo.study.objective", objective)
+    with pytest.raises(TooManyFailures, match="3 trials failed"):
+        run_worker(study, settings, 3, tmp_path / "lock")
+    assert len(study.trials) == 3 and "a bug" in study.trials[0].user_attrs["fail_reason"]
 
 
 def test_a_dead_workers_trial_is_failed_and_its_slot_run_again(tmp_path):
