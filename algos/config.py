@@ -14,7 +14,7 @@ import os
 import tempfile
 import types
 import typing
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -199,15 +199,22 @@ class Param:
         return f"{self.low:g} .. {self.high:g}{scale}"
 
 
-def check_space(cls: type[C], space: tuple[Param, ...], base: C) -> None:
-    """Raise ``ValueError`` naming a field whose search bounds ``cls`` would reject on ``base``."""
+def check_space(
+    cls: type[C],
+    space: tuple[Param, ...],
+    base: C,
+    fit: Callable[[C, dict[str, Any]], dict[str, Any]] | None = None,
+) -> None:
+    """Raise ``ValueError`` naming a field whose search bounds ``cls`` would reject on ``base``
+    (after ``fit``, the algorithm's documented mapping of sampled points, when given)."""
     fields = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     for param in space:
         if param.name not in fields:
             raise ValueError(f"search space: {cls.__name__} has no field {param.name!r}")
         for value in param.extremes:
             try:
-                config_from_dict(cls, {param.name: value}, base)
+                point = {param.name: value}
+                config_from_dict(cls, fit(base, point) if fit else point, base)
             except ValueError as error:
                 raise ValueError(
                     f"search space: {param.name} bound {value!r} is outside what "

@@ -6,7 +6,6 @@ from __future__ import annotations
 import csv
 import io
 import math
-import os
 import warnings
 from pathlib import Path
 from typing import Any
@@ -108,16 +107,21 @@ def write_plots(study: optuna.Study, folder: Path) -> dict[str, Path | str]:
             figure = axes.flatten()[0].figure if hasattr(axes, "flatten") else axes.figure
             figure.set_size_inches(10, 5.5)
             figure.tight_layout()
-            path = folder / f"{name}.png"
-            tmp = folder / f".{name}.tmp.png"
-            figure.savefig(tmp, dpi=110)
-            os.replace(tmp, path)
-            written[name] = path
+            written[name] = save_figure(figure, folder / f"{name}.png")
         except (ValueError, RuntimeError) as error:
             written[name] = f"not drawn: {error}"
         finally:
             plt.close("all")
     return written
+
+
+def save_figure(figure: Any, path: Path, dpi: int = 110) -> Path:
+    """Save a matplotlib figure as PNG atomically (a private temporary name, then a rename), so
+    workers finishing together never see each other's half-written file."""
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png", dpi=dpi)
+    atomic_write_bytes(path, buffer.getvalue())
+    return path
 
 
 def summary_table(study: optuna.Study, algo: str) -> str:

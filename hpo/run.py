@@ -41,6 +41,7 @@ from hpo.outputs import dashboard_hint, write_outputs
 from hpo.study import (
     METRICS,
     PRUNERS,
+    HeartbeatOptions,
     StudyError,
     StudySettings,
     ensure_baseline,
@@ -79,12 +80,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--storage", default=None,
                    help="RDB URL or journal .log path (default: the folder's journal)")  # fmt: skip
     p.add_argument("--study-name", default=None, help="default: kin-panda-<algo>")
+    beat = HeartbeatOptions()
+    p.add_argument("--heartbeat-interval", type=int, default=beat.interval,
+                   help="database storages: seconds between a worker's heartbeats")  # fmt: skip
+    p.add_argument("--grace-period", type=int, default=beat.grace,
+                   help="database storages: silence after which a trial is failed")  # fmt: skip
+    p.add_argument("--retry-stale", type=int, default=beat.retry,
+                   help="database storages: re-run a stale trial's parameters N times")  # fmt: skip
     p.add_argument("--out", type=Path, default=Path("runs/hpo"), help="parent of study folders")
     return p
 
 
 def _worker_process(
     storage: str | None,
+    heartbeat: HeartbeatOptions,
     folder: str,
     name: str,
     settings: StudySettings,
@@ -94,7 +103,7 @@ def _worker_process(
     """A spawned worker: its own storage connection, a sampler seeded apart from the others."""
     torch.set_num_threads(1)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    backend, _ = open_storage(storage, Path(folder))
+    backend, _ = open_storage(storage, Path(folder), heartbeat)
     study = optuna.load_study(
         study_name=name,
         storage=backend,
@@ -139,7 +148,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         name = args.study_name or f"kin-panda-{args.algo}"
         folder = args.out / name
-        storage, storage_url = open_storage(args.storage, folder)
+        heartbeat = HeartbeatOptions(args.heartbeat_interval, args.grace_period, args.retry_stale)
+        args.heartbeat = heartbeat
+        storage, storage_url = open_storage(args.storage, folder, heartbeat)
         record = {
             "command": shlex.join([sys.executable, "-m", "hpo.run", *argv]),
             "versions": versions(),
@@ -195,7 +206,7 @@ def _run_workers(
     children = [
         context.Process(
             target=_worker_process,
-            args=(args.storage, str(folder), name, settings, args.n_trials, index),
+            args=(args.storage, args.heartbeat, str(folder), name, settings, args.n_trials, index),
         )
         for index in range(1, args.workers)
     ]

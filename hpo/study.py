@@ -156,7 +156,31 @@ def pruner_record(settings: StudySettings) -> dict[str, Any]:
 
 
 # --- storage ----------------------------------------------------------------------------------
-def open_storage(storage: str | None, folder: Path) -> tuple[optuna.storages.BaseStorage, str]:
+@dataclasses.dataclass(frozen=True)
+class HeartbeatOptions:
+    """How a database storage finds workers that died on another machine (Optuna's heartbeat).
+
+    Every ``interval`` s a running trial's worker records a heartbeat; a trial with none for
+    ``grace`` s is failed by the next worker that asks for a trial, and with ``retry`` > 0 its
+    parameters are enqueued again (up to ``retry`` times). The journal file has no heartbeat:
+    on one machine, a trial whose worker process is gone is failed at once instead.
+    """
+
+    interval: int = 60
+    grace: int = 120
+    retry: int = 0
+
+    def __post_init__(self) -> None:
+        if self.interval < 1 or self.grace <= self.interval or self.retry < 0:
+            raise ValueError(
+                f"heartbeat interval={self.interval}, grace={self.grace}, retry={self.retry}: "
+                "need interval >= 1, grace > interval, retry >= 0"
+            )
+
+
+def open_storage(
+    storage: str | None, folder: Path, heartbeat: HeartbeatOptions | None = None
+) -> tuple[optuna.storages.BaseStorage, str]:
     """The storage object and a printable URL.
 
     ``None``: the embedded default, Optuna's journal file ``folder/journal.log`` (no server;
@@ -180,7 +204,20 @@ def open_storage(storage: str | None, folder: Path) -> tuple[optuna.storages.Bas
     try:
         with warnings.catch_warnings():  # heartbeats are "experimental" in Optuna's terms
             warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-            return RDBStorage(storage, heartbeat_interval=60, grace_period=180), storage
+            beat = heartbeat or HeartbeatOptions()
+            retry = (
+                optuna.storages.RetryHeartbeatStaleTrialCallback(max_retry=beat.retry)
+                if beat.retry > 0
+                else None
+            )
+            rdb = RDBStorage(
+                storage,
+                engine_kwargs={"pool_pre_ping": True},
+                heartbeat_interval=beat.interval,
+                grace_period=beat.grace,
+                heartbeat_stale_trial_callback=retry,
+            )
+            return rdb, storage
     except ImportError as error:
         raise StudyError(f"storage {storage!r} needs a database driver: {error}") from None
     except Exception as error:  # sqlalchemy raises many kinds for a bad or unreachable URL
@@ -199,10 +236,10 @@ def open_study(
     algo = algorithm(settings.algo)
     cls = algo.agent_class.config_class
     base = resolve_config(settings.algo, settings.base)
-    check_space(cls, algo.search_space, base)
+    check_space(cls, algo.search_space, base, algo.fit_sampled)
     existing = {s.study_name: s for s in optuna.get_all_study_summaries(storage)}
     if name in existing:
-        attrs = existing[name].user_attrs
+        attrs = _settled_attrs(storage, name, existing[name].user_attrs)
         old = attrs.get("settings")
         if old is None:
             raise StudyError(f"study {name!r} exists but was not made by hpo.run; pick a new name")
@@ -230,14 +267,28 @@ def open_study(
         load_if_exists=True,
     )
     if "settings" not in study.user_attrs:
-        study.set_user_attr("settings", settings.to_dict())
+        # Several workers may create the study at the same moment (create_study is safe for
+        # that): each writes the same metadata, "settings" last, which marks it complete.
         study.set_user_attr("base_config", config_to_dict(base))
         study.set_user_attr("sampler", sampler_record(settings))
         study.set_user_attr("pruner", pruner_record(settings))
         study.set_user_attr("search_space", {p.name: p.describe() for p in algo.search_space})
         for key, value in record.items():
             study.set_user_attr(key, value)
+        study.set_user_attr("settings", settings.to_dict())
     return study
+
+
+def _settled_attrs(
+    storage: optuna.storages.BaseStorage, name: str, attrs: dict[str, Any], wait_s: float = 5.0
+) -> dict[str, Any]:
+    """The study's user attrs once its creator (maybe another worker, just now) has written
+    them: "settings" is written last."""
+    deadline = time.monotonic() + wait_s
+    while "settings" not in attrs and time.monotonic() < deadline:
+        time.sleep(0.1)
+        attrs = optuna.load_study(study_name=name, storage=storage).user_attrs
+    return attrs
 
 
 # --- one trial --------------------------------------------------------------------------------
@@ -334,15 +385,17 @@ def fail_stale(study: optuna.Study) -> list[int]:
     if not _heartbeat_enabled(study._storage):
         return []
     before = {t.number for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))}
-    optuna.storages.fail_stale_trials(study)
+    with warnings.catch_warnings():  # "experimental" in Optuna's terms
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        optuna.storages.fail_stale_trials(study)
     after = {t.number for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))}
     return sorted(before - after)
 
 
 def _heartbeat_enabled(storage: Any) -> bool:
     """RDB storages made with a heartbeat interval (Optuna's BaseHeartbeat is not public)."""
-    enabled = getattr(storage, "is_heartbeat_enabled", None)
-    return bool(enabled()) if callable(enabled) else False
+    interval = getattr(storage, "get_heartbeat_interval", None)
+    return callable(interval) and interval() is not None
 
 
 def _alive(pid: int) -> bool:
@@ -398,7 +451,9 @@ class TrialSlots:
                     f"{failed_trials(self.study)} trials failed (the limit is {self.max_failed}); "
                     "see fail_reason in trials.csv"
                 )
-            trial = self.study.ask()
+            with warnings.catch_warnings():  # heartbeats are beaten by Heartbeat, below
+                warnings.filterwarnings("ignore", "Heartbeat of storage", UserWarning)
+                trial = self.study.ask()
             trial.set_user_attr("worker", worker_id())
             return trial
         finally:

@@ -1,0 +1,197 @@
+"""Scale-out and faults: workers against PostgreSQL and the journal file, kills, Ctrl-C.
+
+The PostgreSQL tests need a server: ``.ci/run`` starts one (``.ci/postgres.sh``) and sets
+``KIN_PANDA_POSTGRES_URL`` and ``KIN_PANDA_REQUIRE_POSTGRES=1``, so CI never skips them; on a
+machine without a server they are skipped with the reason printed.
+"""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import optuna
+import pytest
+from optuna.trial import TrialState
+
+from hpo.study import HeartbeatOptions, StudySettings, TrialSlots, open_storage, open_study
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["--timesteps", "2048", "--n-evaluations", "2", "--eval-targets", "200",
+        "--n-startup-trials", "2", "--seeds", "0", "--pruner", "none"]  # fmt: skip
+
+
+@pytest.fixture
+def postgres_url():
+    url = os.environ.get("KIN_PANDA_POSTGRES_URL")
+    if url is None:
+        if os.environ.get("KIN_PANDA_REQUIRE_POSTGRES") == "1":
+            pytest.fail("KIN_PANDA_REQUIRE_POSTGRES=1 but KIN_PANDA_POSTGRES_URL is not set")
+        pytest.skip("no PostgreSQL server: set KIN_PANDA_POSTGRES_URL (.ci/postgres.sh start)")
+    return url
+
+
+def command(out, *extra):
+    return [sys.executable, "-m", "hpo.run", *TINY, "--out", str(out), *extra]
+
+
+def env():
+    return {**os.environ, "PYTHONPATH": str(ROOT)}
+
+
+def load(storage, folder, name):
+    backend, _ = open_storage(storage, folder)
+    return optuna.load_study(study_name=name, storage=backend)
+
+
+def study_exists(storage, folder, name):
+    if storage is None and not (folder / "journal.log").exists():
+        return False
+    backend, _ = open_storage(storage, folder)
+    summaries = optuna.get_all_study_summaries(backend)
+    return any(s.study_name == name and "settings" in s.user_attrs for s in summaries)
+
+
+def check_total(study, total):
+    """The total is reached, each finished trial once, and nothing is left running."""
+    trials = study.get_trials()
+    done = [t for t in trials if t.state in (TrialState.COMPLETE, TrialState.PRUNED)]
+    assert len(done) == total
+    assert not [t for t in trials if t.state in (TrialState.RUNNING, TrialState.WAITING)]
+    assert len({t.number for t in trials}) == len(trials)
+    return trials
+
+
+def test_workers_on_postgres_reach_the_total(postgres_url, tmp_path):
+    name = f"pg-{uuid.uuid4().hex[:8]}"
+    argv = command(tmp_path, "--storage", postgres_url, "--study-name", name, "--n-trials", "6",
+                   "--workers", "2")  # fmt: skip
+    done = subprocess.run(argv, capture_output=True, text=True, env=env(), timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    trials = check_total(load(postgres_url, tmp_path / name, name), 6)
+    assert len({t.user_attrs["worker"] for t in trials}) == 2
+    assert f"optuna-dashboard {postgres_url}" in done.stdout
+
+
+def test_workers_started_at_once_create_the_study_once(postgres_url, tmp_path):
+    name = f"pg-{uuid.uuid4().hex[:8]}"
+    argv = command(tmp_path, "--storage", postgres_url, "--study-name", name, "--n-trials", "4",
+                   "--workers", "1")  # fmt: skip
+    processes = [subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                  text=True, env=env()) for _ in range(3)]  # fmt: skip
+    for process in processes:
+        _, err = process.communicate(timeout=600)
+        assert process.returncode == 0, err[-2000:]
+    backend, _ = open_storage(postgres_url, tmp_path)
+    assert [s.study_name for s in optuna.get_all_study_summaries(backend)].count(name) == 1
+    check_total(load(postgres_url, tmp_path / name, name), 4)
+
+
+@pytest.mark.parametrize("kind", ["journal", "postgres"])
+def test_sigkill_of_a_worker_mid_trial(kind, tmp_path, request):
+    """Two commands share one study; one is killed with SIGKILL inside a trial. The other
+    fails the dead worker's trial, runs its slot again and reaches the total."""
+    if kind == "postgres":
+        storage = request.getfixturevalue("postgres_url")
+        name = f"pg-{uuid.uuid4().hex[:8]}"
+        extra = ["--storage", storage, "--study-name", name]
+    else:
+        storage, name, extra = None, "kin-panda-ppo", []
+    folder = tmp_path / name
+    argv = command(tmp_path, *extra, "--n-trials", "10", "--workers", "1")
+    survivor = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                text=True, env=env())  # fmt: skip
+    deadline = time.monotonic() + 120
+    while not study_exists(storage, folder, name):  # the survivor creates it
+        assert time.monotonic() < deadline and survivor.poll() is None
+        time.sleep(0.1)
+    victim = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              env=env())  # fmt: skip
+    owner = f"{socket.gethostname()}:{victim.pid}"
+    killed = None
+    while killed is None:
+        assert time.monotonic() < deadline, "the victim never started a trial"
+        assert victim.poll() is None, "the victim ended before it started a trial"
+        for t in load(storage, folder, name).get_trials(states=(TrialState.RUNNING,)):
+            if t.user_attrs.get("worker") == owner:
+                victim.send_signal(signal.SIGKILL)
+                killed = t.number
+        time.sleep(0.05)
+    victim.wait(timeout=60)
+    _, err = survivor.communicate(timeout=600)
+    assert survivor.returncode == 0, err[-2000:]
+    trials = check_total(load(storage, folder, name), 10)
+    dead = trials[killed]
+    assert dead.state == TrialState.FAIL
+    study = load(storage, folder, name)
+    assert "died" in study.user_attrs["dead_worker_trials"][str(killed)]
+
+
+def test_ctrl_c_keeps_finished_trials_and_the_rerun_resumes(tmp_path):
+    argv = command(tmp_path, "--n-trials", "5", "--workers", "2")
+    process = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                               text=True, env=env())  # fmt: skip
+    folder = tmp_path / "kin-panda-ppo"
+    deadline = time.monotonic() + 300
+    while True:
+        assert time.monotonic() < deadline, "no trial finished"
+        if (folder / "journal.log").exists():
+            study = load(None, folder, "kin-panda-ppo")
+            if study.get_trials(states=(TrialState.COMPLETE,)):
+                break
+        time.sleep(0.2)
+    process.send_signal(signal.SIGINT)
+    _, err = process.communicate(timeout=120)
+    assert process.returncode == 130, err[-2000:]
+    assert "rerun the same command to resume" in err
+    study = load(None, folder, "kin-panda-ppo")
+    kept = {t.number: t.value for t in study.get_trials(states=(TrialState.COMPLETE,))}
+    assert kept and not study.get_trials(states=(TrialState.RUNNING,))
+    rerun = subprocess.run(argv, capture_output=True, text=True, env=env(), timeout=600)
+    assert rerun.returncode == 0, rerun.stderr[-2000:]
+    trials = check_total(load(None, folder, "kin-panda-ppo"), 5)
+    assert {n: trials[n].value for n in kept} == kept  # finished trials kept as they were
+
+
+def test_a_silent_worker_on_another_machine_is_failed_by_the_heartbeat(postgres_url, tmp_path):
+    name = f"pg-{uuid.uuid4().hex[:8]}"
+    beat = HeartbeatOptions(interval=1, grace=2, retry=1)
+    storage, _ = open_storage(postgres_url, tmp_path, beat)
+    settings = StudySettings(timesteps=256, n_evaluations=1, eval_targets=50, seeds=(0,))
+    study = open_study(storage, name, settings, {})
+    orphan = study.ask({"gamma": optuna.distributions.FloatDistribution(0.95, 0.999)})
+    orphan.set_user_attr("worker", "another-machine:1234")  # the pid check cannot see it
+    storage.record_heartbeat(orphan._trial_id)
+    time.sleep(3.5)
+    slots = TrialSlots(study, 5, tmp_path / "lock")
+    trial = slots.next()
+    assert study.trials[orphan.number].state == TrialState.FAIL
+    retried = study.get_trials(states=(TrialState.WAITING, TrialState.RUNNING))
+    assert any(t.params.get("gamma") == orphan.params["gamma"] for t in retried)
+    assert trial is not None
+
+
+@pytest.mark.parametrize(
+    ("url", "message"),
+    [
+        ("postgresql://postgres@127.0.0.1:1/none", "cannot be opened"),
+        ("mysql://u@127.0.0.1/x", "needs a database driver"),
+        ("sqlite:////no/such/folder/x.db", "cannot be opened"),
+        ("notaurl", "neither a URL"),
+    ],
+)
+def test_a_storage_that_cannot_be_opened_is_one_clear_error(url, message, tmp_path, capsys):
+    from hpo.run import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--storage", url, "--out", str(tmp_path), *TINY])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+    assert not any(tmp_path.iterdir())
+    json.dumps(err)  # one plain message
