@@ -150,3 +150,17 @@ def test_files_written_atomically_get_the_usual_permissions(tmp_path):
     finally:
         os.umask(mask)
     assert stat.S_IMODE((tmp_path / "x.json").stat().st_mode) == 0o644
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("gamma", 1.0), ("gae_lambda", 0.0), ("gae_lambda", 1.0), ("ent_coef", 0.0),
+     ("vf_coef", 0.0), ("n_steps", 1), ("n_epochs", 1), ("sde_sample_freq", -1),
+     ("sde_sample_freq", 1), ("batch_size", 2048)],
+)  # fmt: skip
+def test_values_at_the_bounds_are_accepted(field, value):
+    overrides = {field: value}
+    if field == "n_steps":
+        overrides["batch_size"] = 1
+        overrides["normalize_advantage"] = False  # a minibatch of one cannot be normalised
+    assert getattr(PPOConfig(**overrides), field) == value

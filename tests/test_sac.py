@@ -404,3 +404,13 @@ def test_one_gradient_step_equals_sb3s():
     ):
         for (name, p), q in zip(ours.named_parameters(), theirs.parameters(), strict=True):
             torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6, msg=name)
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("gamma", 1.0), ("tau", 1.0), ("learning_starts", 0), ("train_freq", 1),
+     ("gradient_steps", -1), ("gradient_steps", 1), ("target_update_interval", 1),
+     ("sde_sample_freq", -1), ("buffer_size", 1)],
+)  # fmt: skip
+def test_values_at_the_bounds_are_accepted(field, value):
+    assert getattr(SACConfig(**{field: value}), field) == value

@@ -195,3 +195,27 @@ def test_a_storage_that_cannot_be_opened_is_one_clear_error(url, message, tmp_pa
     assert message in err and "Traceback" not in err
     assert not any(tmp_path.iterdir())
     json.dumps(err)  # one plain message
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--no-such-flag"], "unrecognized arguments: --no-such-flag"),
+        (["--timesteps", "lots"], "--timesteps 'lots' is not an integer"),
+        (["--workers", "0"], "--workers=0: must be >= 1"),
+        (["--timesteps", "4", "--n-evaluations", "5"], "n_evaluations=5: must be in 1..timesteps"),
+        (
+            ["--heartbeat-interval", "60", "--grace-period", "30"],
+            "need interval >= 1, grace > interval",
+        ),
+        (["--algo", "dqn"], "invalid choice: 'dqn'"),
+    ],
+)
+def test_bad_command_lines_are_one_clear_error(args, message, tmp_path, capsys):
+    from hpo.run import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--out", str(tmp_path), *args])
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())

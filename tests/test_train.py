@@ -93,6 +93,8 @@ def test_cli_bad_input_is_one_clear_line(tmp_path, capsys):
         (["--config", str(tmp_path / "missing.json")], "does not exist"),
         (["--checkpoints", "200000"], "each must be in 1..100000"),
         (["--seeds", "a"], "seed 'a' is not an integer"),
+        (["--nope"], "unrecognized arguments: --nope"),
+        (["--jobs", "0"], "--jobs=0: must be >= 1"),
     ]:
         with pytest.raises(SystemExit) as exit_info:
             main(["--algo", "ppo", "--out", str(tmp_path / "runs"), *args])
