@@ -158,6 +158,7 @@ def test_ctrl_c_keeps_finished_trials_and_the_rerun_resumes(tmp_path):
     assert {n: trials[n].value for n in kept} == kept  # finished trials kept as they were
 
 
+@pytest.mark.filterwarnings("ignore:Heartbeat of storage:UserWarning")  # the test asks by hand
 def test_a_silent_worker_on_another_machine_is_failed_by_the_heartbeat(postgres_url, tmp_path):
     name = f"pg-{uuid.uuid4().hex[:8]}"
     beat = HeartbeatOptions(interval=1, grace=2, retry=1)
