@@ -9,6 +9,7 @@ before anything runs, naming the field.
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import os
 import tempfile
@@ -136,6 +137,15 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def atomic_write_png(figure: Any, path: str | os.PathLike[str], dpi: float | None = None) -> Path:
+    """Save a matplotlib figure as PNG with :func:`atomic_write_bytes`: processes finishing
+    together never see each other's half-written file."""
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png", dpi=dpi)
+    atomic_write_bytes(path, buffer.getvalue())
+    return Path(path)
 
 
 def _umask() -> int:

@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
-import io
 import itertools
 import json
 import math
@@ -54,7 +53,13 @@ from tqdm import tqdm
 
 import kin_panda
 from algos.agent import Agent, NonFiniteError
-from algos.config import atomic_write_bytes, config_from_dict, config_to_dict, save_config
+from algos.config import (
+    atomic_write_bytes,
+    atomic_write_png,
+    config_from_dict,
+    config_to_dict,
+    save_config,
+)
 from algos.evaluate import EVAL_SEED, N_TARGETS, evaluate, evaluation_targets
 from algos.registry import ALGOS, agent_class, resolve_config
 from algos.stats import (
@@ -680,10 +685,8 @@ def plot_curves(jobs: Sequence[RunJob], path: Path) -> Path | None:
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png")
+    atomic_write_png(fig, path)
     plt.close(fig)
-    atomic_write_bytes(path, buffer.getvalue())
     return path
 
 

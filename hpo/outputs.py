@@ -13,7 +13,7 @@ from typing import Any
 import optuna
 from optuna.trial import TrialState
 
-from algos.config import atomic_write_bytes, config_from_dict, save_config
+from algos.config import atomic_write_bytes, atomic_write_png, config_from_dict, save_config
 from algos.registry import algorithm
 
 IMPORTANCE = optuna.importance.PedAnovaImportanceEvaluator
@@ -107,21 +107,12 @@ def write_plots(study: optuna.Study, folder: Path) -> dict[str, Path | str]:
             figure = axes.flatten()[0].figure if hasattr(axes, "flatten") else axes.figure
             figure.set_size_inches(10, 5.5)
             figure.tight_layout()
-            written[name] = save_figure(figure, folder / f"{name}.png")
+            written[name] = atomic_write_png(figure, folder / f"{name}.png", dpi=110)
         except (ValueError, RuntimeError) as error:
             written[name] = f"not drawn: {error}"
         finally:
             plt.close("all")
     return written
-
-
-def save_figure(figure: Any, path: Path, dpi: int = 110) -> Path:
-    """Save a matplotlib figure as PNG atomically (a private temporary name, then a rename), so
-    workers finishing together never see each other's half-written file."""
-    buffer = io.BytesIO()
-    figure.savefig(buffer, format="png", dpi=dpi)
-    atomic_write_bytes(path, buffer.getvalue())
-    return path
 
 
 def summary_table(study: optuna.Study, algo: str) -> str:

@@ -353,10 +353,6 @@ def counted_trials(study: optuna.Study) -> int:
     return len(study.get_trials(deepcopy=False, states=COUNTED))
 
 
-def failed_trials(study: optuna.Study) -> int:
-    return len(study.get_trials(deepcopy=False, states=(TrialState.FAIL,)))
-
-
 def worker_id() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
 
@@ -380,16 +376,13 @@ def reap_dead_workers(study: optuna.Study) -> list[int]:
     return reaped
 
 
-def fail_stale(study: optuna.Study) -> list[int]:
+def fail_stale(study: optuna.Study) -> None:
     """With a heartbeat storage (RDB), fail the running trials whose worker stopped beating."""
     if not _heartbeat_enabled(study._storage):
-        return []
-    before = {t.number for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))}
+        return
     with warnings.catch_warnings():  # "experimental" in Optuna's terms
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
         optuna.storages.fail_stale_trials(study)
-    after = {t.number for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))}
-    return sorted(before - after)
 
 
 def _heartbeat_enabled(storage: Any) -> bool:
@@ -444,11 +437,13 @@ class TrialSlots:
         try:
             reap_dead_workers(self.study)
             fail_stale(self.study)
-            if counted_trials(self.study) >= self.n_trials:
+            states = [t.state for t in self.study.get_trials(deepcopy=False)]  # one read
+            if sum(state in COUNTED for state in states) >= self.n_trials:
                 return None
-            if failed_trials(self.study) >= self.max_failed:
+            failed = states.count(TrialState.FAIL)
+            if failed >= self.max_failed:
                 raise TooManyFailures(
-                    f"{failed_trials(self.study)} trials failed (the limit is {self.max_failed}); "
+                    f"{failed} trials failed (the limit is {self.max_failed}); "
                     "see fail_reason in trials.csv"
                 )
             with warnings.catch_warnings():  # heartbeats are beaten by Heartbeat, below
