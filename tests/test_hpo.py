@@ -159,7 +159,9 @@ def test_rerun_resumes_to_the_new_total_and_same_seed_same_study(tmp_path):
 
 
 def test_two_workers_reach_the_total_with_no_trial_lost_or_run_twice(tmp_path):
-    assert run(tmp_path, "--n-trials", "6", "--workers", "2", "--pruner", "none") == 0
+    # trials long enough that the spawned worker is up before the first one has taken them all
+    assert run(tmp_path, "--n-trials", "6", "--workers", "2", "--pruner", "none",
+               "--timesteps", "4096") == 0  # fmt: skip
     trials = load(tmp_path).get_trials()
     assert len(trials) == 6
     assert all(t.state == TrialState.COMPLETE for t in trials)
