@@ -31,82 +31,10 @@ import kin_panda
 from algos.buffers import ReplayBuffer
 from algos.evaluate import N_TARGETS, evaluate, evaluation_targets
 from algos.networks import StackedMLP
-from algos.ppo import PPO, PPOConfig, ppo_config
+from algos.ppo import PPO, ppo_config
 from algos.sac import SAC, SACConfig, TwinCritics, sac_config
+from algos.sb3 import sb3_ppo, sb3_sac
 from kin_panda import EVAL_MAX_EPISODE_STEPS
-
-SB3_ACTIVATIONS = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU, "elu": torch.nn.ELU}
-
-
-def sb3_ppo(config: PPOConfig):
-    """SB3's PPO with the same hyperparameters (the fields both libraries have)."""
-    import stable_baselines3 as sb3
-    from stable_baselines3.common.env_util import make_vec_env
-
-    net = list(config.net_arch)
-    return sb3.PPO(
-        "MlpPolicy",
-        make_vec_env(kin_panda.ENV_ID, n_envs=config.n_envs, seed=config.seed),
-        learning_rate=config.learning_rate,
-        n_steps=config.n_steps,
-        batch_size=config.batch_size,
-        n_epochs=config.n_epochs,
-        gamma=config.gamma,
-        gae_lambda=config.gae_lambda,
-        clip_range=config.clip_range,
-        clip_range_vf=config.clip_range_vf,
-        normalize_advantage=config.normalize_advantage,
-        ent_coef=config.ent_coef,
-        vf_coef=config.vf_coef,
-        max_grad_norm=config.max_grad_norm,
-        use_sde=config.use_sde,
-        sde_sample_freq=config.sde_sample_freq,
-        target_kl=config.target_kl,
-        policy_kwargs={
-            "net_arch": {"pi": net, "vf": net},
-            "activation_fn": SB3_ACTIVATIONS[config.activation],
-            "log_std_init": config.log_std_init,
-            "ortho_init": config.ortho_init,
-        },
-        seed=config.seed,
-        device="cpu",
-    )
-
-
-def sb3_sac(config: SACConfig):
-    """SB3's SAC with the same hyperparameters (the fields both libraries have)."""
-    import stable_baselines3 as sb3
-    from stable_baselines3.common.env_util import make_vec_env
-
-    ent_coef: float | str = config.ent_coef
-    if config.learn_ent_coef:
-        ent_coef = "auto" if config.ent_coef == 1.0 else f"auto_{config.ent_coef}"
-    return sb3.SAC(
-        "MlpPolicy",
-        make_vec_env(kin_panda.ENV_ID, n_envs=config.n_envs, seed=config.seed),
-        learning_rate=config.learning_rate,
-        buffer_size=config.buffer_size,
-        learning_starts=config.learning_starts,
-        batch_size=config.batch_size,
-        tau=config.tau,
-        gamma=config.gamma,
-        train_freq=config.train_freq,
-        gradient_steps=config.gradient_steps,
-        ent_coef=ent_coef,
-        target_update_interval=config.target_update_interval,
-        target_entropy="auto" if config.target_entropy is None else config.target_entropy,
-        use_sde=config.use_sde,
-        sde_sample_freq=config.sde_sample_freq,
-        use_sde_at_warmup=config.use_sde_at_warmup,
-        policy_kwargs={
-            "net_arch": list(config.net_arch),
-            "activation_fn": SB3_ACTIVATIONS[config.activation],
-            "log_std_init": config.log_std_init,
-            "clip_mean": config.clip_mean,
-        },
-        seed=config.seed,
-        device="cpu",
-    )
 
 
 def sac_rate(model, warmup: int, steps: int, sb3_model: bool) -> float:

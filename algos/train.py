@@ -17,6 +17,11 @@ an ablation), each trained on the same seeds and evaluated on the same targets. 
         result.json                      written last: the run is complete
     runs/<name>/summary.json, table.csv, report.md, curves.png
 
+``--library sb3`` trains Stable-Baselines3's PPO or SAC with the same configs instead (the
+fields both libraries have, ``algos/sb3.py``), logged, checkpointed (``step_<c>.zip``) and
+evaluated through the same code, so ours and SB3's stand side by side on identical work. An
+interrupted SB3 run starts again from step 0 (SB3's SAC checkpoints hold no replay buffer).
+
 Every config is resolved and validated before anything trains. Rerunning the same command
 resumes: complete runs are kept, an interrupted run continues from its last checkpoint (weights,
 optimiser, counters and random generator; its episodes restart, so a resumed run is not
@@ -72,6 +77,8 @@ from algos.stats import (
 )
 
 EXPERIMENT_FORMAT = "kin-panda-experiment"
+LIBRARIES = ("ours", "sb3")
+"""Whose agent trains: ours (algos/) or Stable-Baselines3's with the same config."""
 CURVE_METRIC = "ep_rew_mean"
 """The training curve: SB3's rollout/ep_rew_mean (mean return of the last 100 episodes)."""
 
@@ -204,6 +211,8 @@ class RunJob:
     tensorboard: bool
     progress_bar: bool
     torch_threads: int
+    library: str = "ours"
+    """"ours" (algos/) or "sb3" (Stable-Baselines3's agent with the same config)."""
 
 
 def build_jobs(
@@ -218,9 +227,16 @@ def build_jobs(
     tensorboard: bool = True,
     progress_bar: bool = False,
     torch_threads: int = 1,
+    library: str = "ours",
 ) -> list[RunJob]:
     """Resolve and validate every run's config; raises ``ValueError`` before anything trains."""
     agent_class(algo)
+    if library not in LIBRARIES:
+        raise ValueError(f"--library={library!r}: choose from {list(LIBRARIES)}")
+    if library == "sb3":
+        from algos.sb3 import require_sb3
+
+        require_sb3()
     if timesteps < 1:
         raise ValueError(f"--timesteps={timesteps}: must be >= 1")
     if not checkpoints or min(checkpoints) < 1 or max(checkpoints) > timesteps:
@@ -253,6 +269,7 @@ def build_jobs(
                     tensorboard=tensorboard,
                     progress_bar=progress_bar,
                     torch_threads=torch_threads,
+                    library=library,
                 )
             )
     return jobs
@@ -338,6 +355,8 @@ def train_run(job: RunJob) -> dict[str, Any]:
     result_path = folder / "result.json"
     if result_path.is_file():
         return json.loads(result_path.read_text())
+    if job.library == "sb3":
+        return _train_sb3_run(job)
     cls = agent_class(job.algo)
     config = config_from_dict(cls.config_class, job.config)
     folder.mkdir(parents=True, exist_ok=True)
@@ -380,6 +399,22 @@ def train_run(job: RunJob) -> dict[str, Any]:
     finally:
         log.close()
     elapsed = time.perf_counter() - start
+    return _finish_run(job, status, error, agent.num_timesteps, evals, elapsed, start_steps,
+                       resumed_from)  # fmt: skip
+
+
+def _finish_run(
+    job: RunJob,
+    status: str,
+    error: str | None,
+    timesteps: int,
+    evals: dict[int, dict[str, Any]],
+    elapsed: float,
+    start_steps: int,
+    resumed_from: int | None,
+) -> dict[str, Any]:
+    """Write and return ``result.json``: the run's evaluations, convergence and speed."""
+    folder = Path(job.folder)
     rows = read_metrics(folder / "metrics.csv")
     curve = [(r["timesteps"], r[CURVE_METRIC]) for r in rows if CURVE_METRIC in r]
     convergence = (
@@ -387,19 +422,56 @@ def train_run(job: RunJob) -> dict[str, Any]:
     )
     result = {
         "algo": job.algo,
+        "library": job.library,
         "label": job.label,
         "seed": job.seed,
         "status": status,
         "error": error,
-        "timesteps": agent.num_timesteps,
+        "timesteps": timesteps,
         "evaluations": [evals[c] for c in sorted(evals)],
         "convergence_steps": convergence,
         "wall_s": elapsed,
-        "env_steps_per_s": (agent.num_timesteps - start_steps) / max(elapsed, 1e-9),
+        "env_steps_per_s": (timesteps - start_steps) / max(elapsed, 1e-9),
         "resumed_from": resumed_from,
     }
-    write_json(result_path, result)
+    write_json(folder / "result.json", result)
     return result
+
+
+def _train_sb3_run(job: RunJob) -> dict[str, Any]:
+    """:func:`train_run` for Stable-Baselines3's agent: same folder, metrics and evaluations."""
+    from algos import sb3
+
+    folder = Path(job.folder)
+    config = config_from_dict(agent_class(job.algo).config_class, job.config)
+    folder.mkdir(parents=True, exist_ok=True)
+    save_config(config, folder / "config.json", algo=job.algo, label=job.label, seed=job.seed)
+    for stale in (folder / "eval").glob("step_*.json"):  # an interrupted run starts again
+        stale.unlink()
+    model = sb3.make_sb3(job.algo, config)
+    log = MetricsLog(folder, None, job.tensorboard)
+    evals: dict[int, dict[str, Any]] = {}
+
+    def on_checkpoint(model: Any, c: int) -> None:
+        sb3.save_sb3(model, folder / "checkpoints" / f"step_{c}.zip")
+        evals[c] = _evaluation(folder, c, job, model)
+        log.scalar("eval/success_rate", evals[c]["success_rate"], model.num_timesteps)
+
+    def on_metrics(model: Any, row: dict[str, float]) -> None:
+        log.write({"timesteps": float(model.num_timesteps), **row})
+
+    start = time.perf_counter()
+    status, error = "complete", None
+    try:
+        sb3.learn_sb3(model, job.timesteps, job.checkpoints, on_checkpoint, on_metrics)
+    except ValueError as diverged:  # torch.distributions rejects NaN parameters
+        if "invalid values" not in str(diverged):
+            raise
+        status, error = "diverged", str(diverged).splitlines()[0]
+    finally:
+        log.close()
+    elapsed = time.perf_counter() - start
+    return _finish_run(job, status, error, model.num_timesteps, evals, elapsed, 0, None)
 
 
 def _evaluation(folder: Path, c: int, job: RunJob, agent: Agent | None = None) -> dict[str, Any]:
@@ -419,7 +491,9 @@ def _evaluation(folder: Path, c: int, job: RunJob, agent: Agent | None = None) -
 def versions() -> dict[str, str]:
     """Versions of Python and of the packages a result depends on, and the git commit."""
     found = {"python": platform.python_version()}
-    for package in ("kin-panda", "torch", "numpy", "gymnasium", "pin", "scipy", "optuna"):
+    packages = ("kin-panda", "torch", "numpy", "gymnasium", "pin", "scipy", "optuna",
+                "stable-baselines3")  # fmt: skip
+    for package in packages:
         try:
             found[package] = metadata.version(package)
         except metadata.PackageNotFoundError:
@@ -458,8 +532,13 @@ def request_record(
     checkpoints: Sequence[int],
     n_targets: int,
     eval_seed: int,
+    library: str = "ours",
 ) -> dict[str, Any]:
-    """What an experiment is: the part of experiment.json a rerun must match to resume."""
+    """What an experiment is: the part of experiment.json a rerun must match to resume.
+
+    ``library`` is recorded only when it is not "ours", so experiments of our agents written
+    before the option existed still resume.
+    """
     configs = {}
     for job in jobs:
         configs.setdefault(job.label, {k: v for k, v in job.config.items() if k != "seed"})
@@ -467,6 +546,7 @@ def request_record(
         json.dumps(
             {
                 "algo": algo,
+                **({"library": library} if library != "ours" else {}),
                 "variants": [
                     {"label": v.label, "source": v.source, "overrides": dict(v.overrides)}
                     for v in variants
@@ -611,7 +691,7 @@ def report_markdown(summary: dict[str, Any], jobs: Sequence[RunJob], figure: Pat
     checkpoints = summary["checkpoints"]
     head = " | ".join(steps_label(c) for c in checkpoints)
     lines = [
-        f"# {job.algo.upper()}: success on the 5-step test",
+        f"# {agent_name(job)}: success on the 5-step test",
         "",
         f"{job.n_targets:,} targets (seed {job.eval_seed}), deterministic policy; seeds {seeds}; "
         "each cell the mean over seeds with a 95% percentile bootstrap interval, in %.",
@@ -643,6 +723,11 @@ def report_markdown(summary: dict[str, Any], jobs: Sequence[RunJob], figure: Pat
     if figure is not None:
         lines += ["", f"![training curves]({figure.name})"]
     return "\n".join(lines) + "\n"
+
+
+def agent_name(job: RunJob) -> str:
+    """``PPO``, or ``PPO (Stable-Baselines3)`` for an SB3 run."""
+    return job.algo.upper() + (" (Stable-Baselines3)" if job.library == "sb3" else "")
 
 
 def steps_label(steps: int) -> str:
@@ -681,7 +766,7 @@ def plot_curves(jobs: Sequence[RunJob], path: Path) -> Path | None:
         return None
     ax.set_xlabel("env steps")
     ax.set_ylabel(f"mean episode reward ({CURVE_METRIC})")
-    ax.set_title(f"{jobs[0].algo.upper()} on {kin_panda.ENV_ID}: mean and 95% bootstrap band")
+    ax.set_title(f"{agent_name(jobs[0])} on {kin_panda.ENV_ID}: mean and 95% bootstrap band")
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
@@ -722,6 +807,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--name", type=str, default=None, help="experiment folder name")
     parser.add_argument("--no-tensorboard", action="store_true")
     parser.add_argument("--torch-threads", type=int, default=1, help="torch threads per run")
+    parser.add_argument("--library", choices=LIBRARIES, default="ours",
+                        help="whose agent trains: ours, or SB3's with the same config")  # fmt: skip
     return parser
 
 
@@ -740,6 +827,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ValueError(f"--jobs={args.jobs}: must be >= 1")
         variants = make_variants(args.config, sets)
         name = args.name or default_name(args.algo, variants, sets)
+        if args.library != "ours" and not args.name:
+            name += f"-{args.library}-library"
         root = args.out / name
         jobs = build_jobs(
             args.algo,
@@ -753,10 +842,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             tensorboard=not args.no_tensorboard,
             progress_bar=args.jobs == 1,
             torch_threads=args.torch_threads,
+            library=args.library,
         )
         request = request_record(
             args.algo, variants, jobs, seeds, timesteps[0], checkpoints, args.eval_targets,
-            args.eval_seed,
+            args.eval_seed, args.library,
         )  # fmt: skip
         resuming = open_experiment(root, request, argv)
     except ValueError as error:

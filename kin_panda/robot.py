@@ -14,6 +14,7 @@ from __future__ import annotations
 import functools
 import importlib.metadata
 import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -187,11 +188,40 @@ class PandaKinematics:
 
 
 def _cos_sin(angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """cos and sin of a float64 array through torch, whose SIMD kernels (Sleef, 1 ulp) ran 10x
-    faster than numpy's scalar float64 ones on the 2-core machine (BENCHMARKS.md); torch.from_numpy
-    shares the memory, so nothing is copied in."""
-    tensor = torch.from_numpy(np.ascontiguousarray(angles))
-    return torch.cos(tensor).numpy(), torch.sin(tensor).numpy()
+    """cos and sin of a float64 array, through torch when its kernels are accurate here.
+
+    torch's SIMD kernels (Sleef, 1 ulp) ran 10x faster than numpy's scalar float64 ones on the
+    2-core machine (BENCHMARKS.md); torch.from_numpy shares the memory, so nothing is copied in.
+    Which kernel torch dispatches to depends on the CPU and the build, so the fast path is
+    checked against numpy once per process (:func:`_torch_trig_is_accurate`) and numpy is used
+    wherever it is not accurate to 1e-15.
+    """
+    if _torch_trig_is_accurate():
+        tensor = torch.from_numpy(np.ascontiguousarray(angles))
+        return torch.cos(tensor).numpy(), torch.sin(tensor).numpy()
+    return np.cos(angles), np.sin(angles)
+
+
+@functools.cache
+def _torch_trig_is_accurate(tol: float = 1e-15) -> bool:
+    """Whether torch's float64 cos/sin agree with numpy's to ``tol`` over the joint range.
+
+    The probe is long enough to take torch's vectorised path (and its tail) on every CPU.
+    """
+    probe = np.linspace(-3.8, 3.8, 7 * 4099).reshape(7, -1)
+    tensor = torch.from_numpy(probe)
+    error = max(
+        np.abs(torch.cos(tensor).numpy() - np.cos(probe)).max(),
+        np.abs(torch.sin(tensor).numpy() - np.sin(probe)).max(),
+    )
+    if error > tol:
+        warnings.warn(
+            f"torch's float64 cos/sin differ from numpy's by {error:.1e} on this machine; "
+            "batched FK uses numpy's (slower, exact)",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    return bool(error <= tol)
 
 
 def _compile_rows(

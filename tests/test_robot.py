@@ -120,3 +120,23 @@ def test_link_positions_end_at_the_tool(robot):
     links = robot.link_positions(robot.q0)
     np.testing.assert_allclose(links[0], BASE_POSITION_M)
     np.testing.assert_allclose(links[-1], robot.ee_position(robot.q0))
+
+
+def test_batched_fk_falls_back_to_numpy_where_torch_trig_is_inaccurate(robot, monkeypatch):
+    import torch
+
+    from kin_panda import robot as robot_module
+
+    q = np.random.default_rng(3).uniform(robot.lower, robot.upper, size=(100, 7))
+    reference = np.array([robot.ee_position(qi) for qi in q])
+    true_cos = torch.cos
+    monkeypatch.setattr(torch, "cos", lambda x: true_cos(x) * (1 + 1e-8))
+    robot_module._torch_trig_is_accurate.cache_clear()
+    try:
+        with pytest.warns(RuntimeWarning, match="numpy's"):
+            assert not robot_module._torch_trig_is_accurate()
+        assert np.abs(robot.ee_positions(q) - reference).max() < 1e-12
+    finally:
+        robot_module._torch_trig_is_accurate.cache_clear()
+    monkeypatch.undo()
+    assert robot_module._torch_trig_is_accurate()

@@ -1,0 +1,186 @@
+"""Stable-Baselines3's PPO and SAC built from our configs: the peers our agents are checked against.
+
+The builders map every field both libraries have (SB3's names are ours), so an SB3 model and our
+agent built from one config do the same work. :func:`learn_sb3` trains such a model with the
+hooks ``algos.train`` needs (a metrics row per rollout, or per 1,000 steps for SAC as ours logs,
+and a function called at each checkpoint); the benchmark and the report use both. SB3 is an
+optional dependency (``pip install stable-baselines3``, in the ``dev`` and ``bench`` extras).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+import kin_panda
+from algos.ppo import PPOConfig
+from algos.sac import SACConfig
+
+SAC_METRICS_EVERY = 1000
+"""Env steps between two metrics rows of an SB3 SAC run (our SAC's ``log_interval``)."""
+
+
+def sb3_available() -> bool:
+    """Whether stable-baselines3 can be imported."""
+    try:
+        import stable_baselines3  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def require_sb3() -> None:
+    """Raise ``ValueError`` with the install command when stable-baselines3 is absent."""
+    if not sb3_available():
+        raise ValueError(
+            "stable-baselines3 is not installed: pip install stable-baselines3 "
+            "(or pip install -e '.[bench]')"
+        )
+
+
+SB3_ACTIVATIONS = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU, "elu": torch.nn.ELU}
+
+
+def sb3_ppo(config: PPOConfig):
+    """SB3's PPO with the same hyperparameters (the fields both libraries have)."""
+    import stable_baselines3 as sb3
+    from stable_baselines3.common.env_util import make_vec_env
+
+    net = list(config.net_arch)
+    return sb3.PPO(
+        "MlpPolicy",
+        make_vec_env(kin_panda.ENV_ID, n_envs=config.n_envs, seed=config.seed),
+        learning_rate=config.learning_rate,
+        n_steps=config.n_steps,
+        batch_size=config.batch_size,
+        n_epochs=config.n_epochs,
+        gamma=config.gamma,
+        gae_lambda=config.gae_lambda,
+        clip_range=config.clip_range,
+        clip_range_vf=config.clip_range_vf,
+        normalize_advantage=config.normalize_advantage,
+        ent_coef=config.ent_coef,
+        vf_coef=config.vf_coef,
+        max_grad_norm=config.max_grad_norm,
+        use_sde=config.use_sde,
+        sde_sample_freq=config.sde_sample_freq,
+        target_kl=config.target_kl,
+        policy_kwargs={
+            "net_arch": {"pi": net, "vf": net},
+            "activation_fn": SB3_ACTIVATIONS[config.activation],
+            "log_std_init": config.log_std_init,
+            "ortho_init": config.ortho_init,
+        },
+        seed=config.seed,
+        device="cpu",
+    )
+
+
+def sb3_sac(config: SACConfig):
+    """SB3's SAC with the same hyperparameters (the fields both libraries have)."""
+    import stable_baselines3 as sb3
+    from stable_baselines3.common.env_util import make_vec_env
+
+    ent_coef: float | str = config.ent_coef
+    if config.learn_ent_coef:
+        ent_coef = "auto" if config.ent_coef == 1.0 else f"auto_{config.ent_coef}"
+    return sb3.SAC(
+        "MlpPolicy",
+        make_vec_env(kin_panda.ENV_ID, n_envs=config.n_envs, seed=config.seed),
+        learning_rate=config.learning_rate,
+        buffer_size=config.buffer_size,
+        learning_starts=config.learning_starts,
+        batch_size=config.batch_size,
+        tau=config.tau,
+        gamma=config.gamma,
+        train_freq=config.train_freq,
+        gradient_steps=config.gradient_steps,
+        ent_coef=ent_coef,
+        target_update_interval=config.target_update_interval,
+        target_entropy="auto" if config.target_entropy is None else config.target_entropy,
+        use_sde=config.use_sde,
+        sde_sample_freq=config.sde_sample_freq,
+        use_sde_at_warmup=config.use_sde_at_warmup,
+        policy_kwargs={
+            "net_arch": list(config.net_arch),
+            "activation_fn": SB3_ACTIVATIONS[config.activation],
+            "log_std_init": config.log_std_init,
+            "clip_mean": config.clip_mean,
+        },
+        seed=config.seed,
+        device="cpu",
+    )
+
+
+def make_sb3(algo: str, config: PPOConfig | SACConfig) -> Any:
+    """SB3's model of ``algo`` ("ppo" or "sac") with ``config``'s hyperparameters."""
+    builders = {"ppo": sb3_ppo, "sac": sb3_sac}
+    if algo not in builders:
+        raise ValueError(f"no SB3 peer for algorithm {algo!r}; peers: {sorted(builders)}")
+    require_sb3()
+    return builders[algo](config)
+
+
+def save_sb3(model: Any, path: Path) -> None:
+    """``model.save`` to ``path`` (a .zip) atomically: a kill leaves the old file or none."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".zip")
+    os.close(handle)
+    try:
+        model.save(tmp)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def episode_metrics(model: Any) -> dict[str, float]:
+    """SB3's rollout/ep_rew_mean and ep_len_mean (the last 100 episodes; NaN before one ends)."""
+    infos = list(model.ep_info_buffer or [])
+    if not infos:
+        return {"ep_rew_mean": math.nan, "ep_len_mean": math.nan}
+    return {
+        "ep_rew_mean": float(np.mean([info["r"] for info in infos])),
+        "ep_len_mean": float(np.mean([info["l"] for info in infos])),
+    }
+
+
+def learn_sb3(
+    model: Any,
+    total_timesteps: int,
+    checkpoints: Sequence[int],
+    on_checkpoint: Callable[[Any, int], None],
+    on_metrics: Callable[[Any, dict[str, float]], None],
+) -> None:
+    """Train ``model`` for ``total_timesteps``; call ``on_checkpoint(model, c)`` as soon as
+    ``c`` env steps are done (from inside the rollout, so a checkpoint is exact to the env
+    step) and ``on_metrics(model, row)`` once per rollout (PPO) or per 1,000 steps (SAC)."""
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    pending = sorted(set(checkpoints))
+    per_steps = SAC_METRICS_EVERY if isinstance(model, SAC) else None
+
+    class Hooks(BaseCallback):
+        def _on_step(self) -> bool:
+            while pending and self.num_timesteps >= pending[0]:
+                on_checkpoint(self.model, pending.pop(0))
+            if per_steps is not None and self.num_timesteps % per_steps == 0:
+                on_metrics(self.model, episode_metrics(self.model))
+            return True
+
+        def _on_rollout_end(self) -> None:
+            if per_steps is None:
+                on_metrics(self.model, episode_metrics(self.model))
+
+    model.learn(total_timesteps, callback=Hooks())
+    for c in pending:  # a budget that stops short of a checkpoint (not reachable from train)
+        on_checkpoint(model, c)
