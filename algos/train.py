@@ -748,7 +748,8 @@ def plot_curves(jobs: Sequence[RunJob], path: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4.2), dpi=120)
+    with plt.style.context("default"):  # optuna's plots switch the global style to ggplot
+        fig, ax = plt.subplots(figsize=(7, 4.2), dpi=120)
     drawn = False
     for label in dict.fromkeys(job.label for job in jobs):
         curves = [load_curves(j) for j in jobs if j.label == label]
@@ -812,77 +813,122 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+@dataclasses.dataclass(frozen=True)
+class Experiment:
+    """A parsed and validated ``algos.train`` request: nothing is written until :meth:`open`."""
+
+    argv: tuple[str, ...]
+    root: Path
+    jobs: tuple[RunJob, ...]
+    request: dict[str, Any]
+    workers: int
+    ceiling: bool
+
+    def open(self) -> bool:
+        """Create or check experiment.json (``ValueError`` on another request); True: resuming."""
+        return open_experiment(self.root, self.request, self.argv)
+
+    def run(self) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+        """Train what is not complete, then summarise: (results, summary). Ctrl-C propagates."""
+        results = run_jobs(self.jobs, self.workers)
+        summary = summarise(self.jobs, results, self.root)
+        if self.ceiling:
+            job = self.jobs[0]
+            summary["ceiling"] = oracle_ceiling(self.root / "ceiling.json", job.n_targets,
+                                                job.eval_seed)  # fmt: skip
+            write_json(self.root / "summary.json", summary)
+            with (self.root / "report.md").open("a") as handle:
+                handle.write(
+                    f"\nOracle ceiling for these targets: {100 * summary['ceiling']:.2f}% "
+                    "(no policy can do better in 5 steps).\n"
+                )
+        return results, summary
+
+    def complete_runs(self) -> int:
+        return sum((Path(j.folder) / "result.json").is_file() for j in self.jobs)
+
+
+def oracle_ceiling(path: Path, n_targets: int, eval_seed: int) -> float:
+    """The oracle's 5-step ceiling on the test's targets, cached in ``path`` (slow to compute)."""
+    key = {"n_targets": n_targets, "eval_seed": eval_seed, "max_steps": 5}
+    if path.is_file():
+        cached = json.loads(path.read_text())
+        if all(cached.get(k) == v for k, v in key.items()):
+            return float(cached["ceiling"])
+    from kin_panda.oracle import success_ceiling
+
+    goals = evaluation_targets(n_targets, eval_seed)
+    ceiling = success_ceiling(goals=goals, max_steps=5)
+    write_json(path, {**key, "ceiling": ceiling})
+    return ceiling
+
+
+def prepare(argv: Sequence[str]) -> Experiment:
+    """Parse and validate an ``algos.train`` command line; ``ValueError`` names what is wrong
+    (argparse's own errors exit with status 2, as on the command line)."""
+    args = build_parser().parse_args(list(argv))
+    timesteps = parse_int_list(args.timesteps, "--timesteps")
+    if len(timesteps) != 1:
+        raise ValueError(f"--timesteps {args.timesteps!r}: one number")
+    checkpoints = parse_int_list(args.checkpoints or args.timesteps, "checkpoint")
+    seeds = parse_int_list(args.seeds, "seed")
+    sets = [parse_set(text) for text in args.set]
+    if args.jobs < 1:
+        raise ValueError(f"--jobs={args.jobs}: must be >= 1")
+    variants = make_variants(args.config, sets)
+    name = args.name or default_name(args.algo, variants, sets)
+    if args.library != "ours" and not args.name:
+        name += f"-{args.library}-library"
+    root = args.out / name
+    jobs = build_jobs(
+        args.algo,
+        variants,
+        seeds,
+        timesteps[0],
+        checkpoints,
+        args.eval_targets,
+        args.eval_seed,
+        root,
+        tensorboard=not args.no_tensorboard,
+        progress_bar=args.jobs == 1,
+        torch_threads=args.torch_threads,
+        library=args.library,
+    )
+    request = request_record(
+        args.algo, variants, jobs, seeds, timesteps[0], checkpoints, args.eval_targets,
+        args.eval_seed, args.library,
+    )  # fmt: skip
+    return Experiment(tuple(argv), root, tuple(jobs), request, args.jobs, args.ceiling)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
-    args = parser.parse_args(argv)
     try:
-        timesteps = parse_int_list(args.timesteps, "--timesteps")
-        if len(timesteps) != 1:
-            raise ValueError(f"--timesteps {args.timesteps!r}: one number")
-        checkpoints = parse_int_list(args.checkpoints or args.timesteps, "checkpoint")
-        seeds = parse_int_list(args.seeds, "seed")
-        sets = [parse_set(text) for text in args.set]
-        if args.jobs < 1:
-            raise ValueError(f"--jobs={args.jobs}: must be >= 1")
-        variants = make_variants(args.config, sets)
-        name = args.name or default_name(args.algo, variants, sets)
-        if args.library != "ours" and not args.name:
-            name += f"-{args.library}-library"
-        root = args.out / name
-        jobs = build_jobs(
-            args.algo,
-            variants,
-            seeds,
-            timesteps[0],
-            checkpoints,
-            args.eval_targets,
-            args.eval_seed,
-            root,
-            tensorboard=not args.no_tensorboard,
-            progress_bar=args.jobs == 1,
-            torch_threads=args.torch_threads,
-            library=args.library,
-        )
-        request = request_record(
-            args.algo, variants, jobs, seeds, timesteps[0], checkpoints, args.eval_targets,
-            args.eval_seed, args.library,
-        )  # fmt: skip
-        resuming = open_experiment(root, request, argv)
+        experiment = prepare(argv)
+        resuming = experiment.open()
     except ValueError as error:
         parser.error(str(error))
-    done = sum((Path(j.folder) / "result.json").is_file() for j in jobs)
+    request = experiment.request
     verb = "resuming" if resuming else "starting"
     print(
-        f"{verb} {root}: {len(variants)} variant(s) x {len(seeds)} seed(s), {done} of "
-        f"{len(jobs)} runs complete; {timesteps[0]:,} steps, checkpoints {checkpoints}",
+        f"{verb} {experiment.root}: {len(request['variants'])} variant(s) x "
+        f"{len(request['seeds'])} seed(s), {experiment.complete_runs()} of "
+        f"{len(experiment.jobs)} runs complete; {request['timesteps']:,} steps, checkpoints "
+        f"{request['checkpoints']}",
         flush=True,
     )
     try:
-        results = run_jobs(jobs, args.jobs)
+        results, _ = experiment.run()
     except KeyboardInterrupt:
-        done = sum((Path(j.folder) / "result.json").is_file() for j in jobs)
         print(
-            f"\ninterrupted: {done} of {len(jobs)} runs complete, checkpoints and metrics kept "
-            f"in {root}; rerun the same command to resume",
+            f"\ninterrupted: {experiment.complete_runs()} of {len(experiment.jobs)} runs "
+            f"complete, checkpoints and metrics kept in {experiment.root}; rerun the same "
+            "command to resume",
             file=sys.stderr,
         )
         return 130
-    summary = summarise(jobs, results, root)
-    if args.ceiling:
-        from kin_panda.oracle import success_ceiling
-
-        ceiling_path = root / "ceiling.json"
-        if not ceiling_path.is_file():
-            goals = evaluation_targets(args.eval_targets, args.eval_seed)
-            write_json(ceiling_path, {"ceiling": success_ceiling(goals=goals, max_steps=5)})
-        summary["ceiling"] = json.loads(ceiling_path.read_text())["ceiling"]
-        write_json(root / "summary.json", summary)
-        with (root / "report.md").open("a") as handle:
-            handle.write(
-                f"\nOracle ceiling for these targets: {100 * summary['ceiling']:.2f}% "
-                "(no policy can do better in 5 steps).\n"
-            )
+    root = experiment.root
     print((root / "report.md").read_text())
     print(f"written: {root}/ (report.md, table.csv, summary.json, curves.png, one folder per run)")
     if any(r["status"] != "complete" for r in results):
