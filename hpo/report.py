@@ -96,6 +96,8 @@ def parse_tuned(items: Sequence[str]) -> dict[str, Path]:
         if not equals or not path:
             raise ValueError(f"--tuned {item!r}: expected ALGO=PATH")
         algorithm(algo)
+        if find_best_config(Path(path)) is None:
+            raise ValueError(f"--tuned {item!r}: no best_config.json there (hpo.run writes one)")
         tuned[algo] = Path(path)
     return tuned
 
@@ -254,10 +256,9 @@ def paper_value(algo: str, config: str, checkpoint: int) -> float | None:
 
 def differs(ours: Aggregate, paper: float) -> bool:
     """The paper's single run falls outside our 95% interval over seeds."""
-    low, high = 100 * ours.ci_low, 100 * ours.ci_high
-    if math.isnan(low):  # one seed: no interval; compare with the value itself
+    if ours.n < 2:  # one seed: no interval; a point of success either way is the same
         return abs(100 * ours.mean - paper) > 1.0
-    return not low <= paper <= high
+    return not 100 * ours.ci_low <= paper <= 100 * ours.ci_high
 
 
 def reason(row: Row, checkpoint: int, paper: float) -> str:
@@ -555,9 +556,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.quick:
+    if args.quick:  # tiny budgets wherever the command line gives none
         for key, value in QUICK.items():
-            setattr(args, key, value)
+            if getattr(args, key) == parser.get_default(key):
+                setattr(args, key, value)
         args.run_study = True
     start = time.perf_counter()
     try:

@@ -236,3 +236,38 @@ def test_summary_numbers_match_the_runs(tiny_config, tmp_path):
         for s in (0, 1)
     ]
     assert summary["variants"]["tiny"]["success"]["512"]["mean"] == pytest.approx(np.mean(rates))
+
+
+def test_sb3_library_runs_through_the_same_pipeline(tiny_config, tmp_path):
+    """--library sb3: SB3's PPO on the same config, logged, checkpointed and evaluated alike;
+    the same seed gives the same numbers."""
+    pytest.importorskip("stable_baselines3")
+    outs = [tmp_path / "a", tmp_path / "b"]
+    for out in outs:
+        assert run_cli(tiny_config, out, "--library", "sb3", "--seeds", "0") == 0
+    run = outs[0] / "exp" / "tiny" / "seed_0"
+    assert {p.name for p in (run / "checkpoints").iterdir()} == {"step_512.zip", "step_1024.zip"}
+    result = json.loads((run / "result.json").read_text())
+    assert result["library"] == "sb3" and result["status"] == "complete"
+    assert [e["checkpoint"] for e in result["evaluations"]] == [512, 1024]
+    assert [e["timesteps"] for e in result["evaluations"]] == [512, 1024]  # exact, mid-rollout
+    rows = read_metrics(run / "metrics.csv")
+    assert [r["timesteps"] for r in rows] == [256, 512, 768, 1024]  # one row per rollout
+    request = json.loads((outs[0] / "exp" / "experiment.json").read_text())["request"]
+    assert request["library"] == "sb3"
+    assert "Stable-Baselines3" in (outs[0] / "exp" / "report.md").read_text()
+    other = json.loads((outs[1] / "exp" / "tiny" / "seed_0" / "result.json").read_text())
+    assert other["evaluations"] == result["evaluations"]
+    # The same request for our agent is another experiment: refused under the same name.
+    with pytest.raises(SystemExit):
+        run_cli(tiny_config, outs[0], "--seeds", "0")
+
+
+def test_sb3_library_needs_stable_baselines3(tiny_config, tmp_path, monkeypatch, capsys):
+    import algos.sb3
+
+    monkeypatch.setattr(algos.sb3, "sb3_available", lambda: False)
+    with pytest.raises(SystemExit):
+        run_cli(tiny_config, tmp_path, "--library", "sb3")
+    assert "pip install stable-baselines3" in capsys.readouterr().err
+    assert not (tmp_path / "exp").exists()

@@ -1,0 +1,125 @@
+"""hpo.report: the paper's table, our cells against it, the quick pipeline end to end."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from algos.stats import aggregate
+from hpo import report
+from hpo.report import (
+    PAPER_TABLE5,
+    Row,
+    differs,
+    main,
+    paper_value,
+    parse_tuned,
+    same_config,
+    success_table,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_paper_values_come_from_table_5():
+    assert paper_value("ppo", "paper-default", 20_000) == 8.72
+    assert paper_value("ppo", "tuned", 100_000) == 89.41
+    assert paper_value("sac", "paper-best", 20_000) == 79.69
+    assert paper_value("sac", "sb3-library", 50_000) == 74.64
+    assert paper_value("sac", "sb3", 5_000) is None  # the paper has no such column
+    protocol = (ROOT.parent / "shared" / "PROTOCOL.md").read_text()
+    if "| SAC TPE |" in protocol:  # the table as PROTOCOL.md prints it
+        for (algo, row), values in PAPER_TABLE5.items():
+            name = f"| {algo.upper()} {'TPE' if row == 'tpe' else 'default'} |"
+            line = next(x for x in protocol.splitlines() if x.startswith(name))
+            assert [float(v) for v in line.strip("|").split("|")[1:]] == list(values)
+
+
+def test_a_cell_differs_when_the_paper_is_outside_our_interval():
+    ours = aggregate([0.85, 0.86, 0.87, 0.88, 0.86])
+    assert not differs(ours, 86.5)
+    assert differs(ours, 89.5)
+    assert differs(aggregate([0.5]), 60.0) and not differs(aggregate([0.5]), 50.4)
+
+
+def _row(algo, config, values, checkpoint=100_000):
+    success = aggregate(values).to_dict()
+    summary = {
+        "checkpoints": [checkpoint],
+        "variants": {config: {"seeds": list(range(len(values))), "success": {
+            str(checkpoint): success}}},
+    }  # fmt: skip
+    return Row(algo, config, Path("."), {"request": {}}, summary, [])
+
+
+def test_success_table_puts_the_paper_beside_each_cell_and_explains_differences():
+    rows = [
+        _row("ppo", "paper-default", [0.86, 0.87, 0.88, 0.89, 0.90]),
+        _row("ppo", "tuned", [0.95, 0.96, 0.97]),
+    ]
+    lines, notes = success_table(rows, ceiling=0.92)
+    assert "(paper 87.29)" in lines[2] and "†" not in lines[2]
+    assert "(paper 89.41) †" in lines[3]
+    assert lines[-1].startswith("| oracle ceiling | - | 92.00")
+    assert len(notes) == 1 and "tuned at 100K" in notes[0] and "Likely:" in notes[0]
+
+
+def test_duplicate_presets_are_detected():
+    assert same_config("ppo", "sb3", "paper-default")  # PPO's table 3 defaults are SB3's
+    assert not same_config("sac", "sb3", "paper-default")
+
+
+def test_tuned_must_point_at_a_study(tmp_path):
+    with pytest.raises(ValueError, match="expected ALGO=PATH"):
+        parse_tuned(["results/hpo-default-ppo"])
+    with pytest.raises(ValueError, match="unknown algorithm"):
+        parse_tuned(["dqn=results/hpo-default-ppo"])
+    with pytest.raises(ValueError, match=r"no best_config\.json"):
+        parse_tuned([f"ppo={tmp_path}"])
+    assert parse_tuned([f"ppo={ROOT / 'results' / 'hpo-default-ppo'}"])["ppo"].is_dir()
+
+
+def test_bad_arguments_fail_before_anything_is_written(tmp_path, capsys):
+    out = tmp_path / "report"
+    for argv in (["--tuned", "ppo"], ["--seeds", "4-1"], ["--configs", "nope"]):
+        with pytest.raises(SystemExit) as exit_info:
+            main([*argv, "--out", str(out)])
+        assert exit_info.value.code == 2
+    assert not out.exists()
+    assert "runs backwards" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_quick_report_end_to_end_and_resume(tmp_path, capsys):
+    """What CI runs: every step on tiny budgets (a study per algorithm included), then a rerun
+    that trains nothing, then a changed request refused."""
+    out = tmp_path / "report"
+    assert main(["--quick", "--out", str(out)]) == 0
+    text = (out / "report.md").read_text()
+    needles = ("## PPO", "## SAC", "oracle ceiling", "### Convergence", "### The study",
+               "### Hyperparameters", "sb3-library", "Ours against SB3", "Versions:")  # fmt: skip
+    for needle in needles:
+        assert needle in text, needle
+    assert "| sb3 |" in text.split("## SAC")[1]  # SAC's sb3 preset is its own row
+    assert "| sb3 |" not in text.split("## SAC")[0].split("### Steps")[0]  # PPO's is a duplicate
+    for algo in ("ppo", "sac"):
+        assert (out / algo / "curves.png").is_file()
+        assert (out / algo / "study" / "parallel_coordinate.png").is_file()
+        assert json.loads((out / algo / "tuned.json").read_text())["study"] == "study"
+    results = sorted(out.glob("*/*/*/seed_*/result.json"))
+    assert len(results) == 2 * (4 + 5)  # seeds 0-1: PPO 4 configs, SAC 5
+    stamps = [p.stat().st_mtime_ns for p in results]
+    capsys.readouterr()
+
+    assert main(["--quick", "--out", str(out)]) == 0
+    assert [p.stat().st_mtime_ns for p in results] == stamps  # nothing trained again
+    assert len(json.loads((out / "report.json").read_text())["history"]) == 2
+
+    with pytest.raises(SystemExit):
+        main(["--quick", "--out", str(out), "--timesteps", "2000", "--checkpoints", "2000"])
+    assert "differ" in capsys.readouterr().err
+    assert [p.stat().st_mtime_ns for p in results] == stamps
+
+
+def test_quick_settings_are_small():
+    assert int(report.QUICK["timesteps"]) <= 2000 and report.QUICK["eval_targets"] <= 1000
