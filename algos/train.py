@@ -44,6 +44,7 @@ import shlex
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from datetime import UTC, datetime
@@ -598,6 +599,17 @@ def open_experiment(root: Path, request: dict[str, Any], argv: Sequence[str]) ->
     return False
 
 
+def stop_on_sigterm() -> None:
+    """SIGTERM raises KeyboardInterrupt, so ``kill`` stops as cleanly as Ctrl-C (a job started
+    in the background by a shell ignores SIGINT). Only from the main thread."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _raise_interrupt)
+
+
+def _raise_interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
 def _ignore_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides; workers die with it
 
@@ -909,6 +921,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         resuming = experiment.open()
     except ValueError as error:
         parser.error(str(error))
+    stop_on_sigterm()
     request = experiment.request
     verb = "resuming" if resuming else "starting"
     print(

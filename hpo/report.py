@@ -46,6 +46,7 @@ from algos.train import (
     plot_curves,
     prepare,
     steps_label,
+    stop_on_sigterm,
     versions,
     write_json,
 )
@@ -570,6 +571,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             experiment.open()
     except ValueError as error:
         parser.error(str(error))
+    stop_on_sigterm()
     try:
         for label, experiment in experiments:
             print(

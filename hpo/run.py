@@ -26,7 +26,6 @@ import platform
 import shlex
 import signal
 import sys
-import threading
 import time
 from collections.abc import Sequence
 from datetime import UTC, datetime
@@ -36,7 +35,7 @@ import optuna
 import torch
 from tqdm import tqdm
 
-from algos.train import machine, parse_int_list, versions
+from algos.train import machine, parse_int_list, stop_on_sigterm, versions
 from hpo.outputs import dashboard_hint, write_outputs
 from hpo.study import (
     METRICS,
@@ -114,10 +113,6 @@ def _worker_process(
         run_worker(study, settings, n_trials, Path(folder) / "slots.lock")
 
 
-def _stop(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt  # SIGTERM stops as cleanly as Ctrl-C
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
@@ -161,8 +156,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, StudyError) as error:
         parser.error(str(error))
     folder.mkdir(parents=True, exist_ok=True)
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, _stop)
+    stop_on_sigterm()
     ensure_baseline(study, settings)
     already = _finished(study)
     print(

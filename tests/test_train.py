@@ -193,7 +193,8 @@ def test_a_diverging_run_is_recorded_and_the_experiment_goes_on(tmp_path, monkey
     assert [e["checkpoint"] for e in result["evaluations"]] == [256]
 
 
-def test_ctrl_c_keeps_checkpoints_and_the_rerun_finishes(tiny_config, tmp_path):
+@pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "kill"])
+def test_ctrl_c_keeps_checkpoints_and_the_rerun_finishes(tiny_config, tmp_path, stop):
     command = [sys.executable, "-m", "algos.train", "--algo", "ppo", "--config", tiny_config,
                "--timesteps", "20000", "--checkpoints", "512,20000", "--eval-targets", "200",
                "--out", str(tmp_path), "--name", "exp", "--no-tensorboard"]  # fmt: skip
@@ -204,7 +205,7 @@ def test_ctrl_c_keeps_checkpoints_and_the_rerun_finishes(tiny_config, tmp_path):
     while not first.exists() and time.monotonic() < deadline and process.poll() is None:
         time.sleep(0.05)
     assert first.exists(), "the first checkpoint never appeared"
-    process.send_signal(signal.SIGINT)
+    process.send_signal(stop)
     _, err = process.communicate(timeout=60)
     assert process.returncode == 130, err
     assert "rerun the same command to resume" in err
