@@ -434,7 +434,7 @@ def study_section(algo: str, folder: Path) -> list[str]:
     return lines
 
 
-def render(out: Path, algos: Sequence[str], ceiling: float | None, history: list[dict]) -> str:
+def render(out: Path, algos: Sequence[str], history: list[dict]) -> str:
     """The whole report.md from the experiments under ``out``."""
     lines = [
         "# kin-panda: the paper's experiment, reproduced",
@@ -458,9 +458,15 @@ def render(out: Path, algos: Sequence[str], ceiling: float | None, history: list
             f"## {algo.upper()}",
             "",
             f"{evaluation['n_targets']:,} targets (seed {evaluation['seed']}); "
-            f"{first['request']['timesteps']:,} env steps per run.",
+            f"{first['request']['timesteps']:,} env steps per run. The oracle ceiling row is "
+            "the best any policy can do on these targets within 5 steps of 0.05 rad.",
             "",
         ]
+        ceiling = oracle_ceiling(
+            out / f"ceiling-{evaluation['n_targets']}-{evaluation['seed']}.json",
+            evaluation["n_targets"],
+            evaluation["seed"],
+        )
         table, notes = success_table(rows, ceiling)
         lines += table
         if notes:
@@ -484,11 +490,11 @@ def render(out: Path, algos: Sequence[str], ceiling: float | None, history: list
         lines += ["", "### The study", "", *study_section(algo, out / algo)]
         lines += ["", "### Hyperparameters", "", *hyperparameter_table(algo, tuned)]
         lines += ["", "### Wall-clock and throughput", "", *speed_table(rows), ""]
-    lines += provenance(out, history, ceiling)
+    lines += provenance(out, history)
     return "\n".join(lines) + "\n"
 
 
-def provenance(out: Path, history: list[dict], ceiling: float | None) -> list[str]:
+def provenance(out: Path, history: list[dict]) -> list[str]:
     """Commands, seeds, versions, machine, date and time taken."""
     lines = ["## How this report was made", ""]
     for entry in history:
@@ -503,10 +509,12 @@ def provenance(out: Path, history: list[dict], ceiling: float | None) -> list[st
         "commands whose experiments the report resumed: each experiment's command is in its "
         "`experiment.json`).",
     ]
-    if ceiling is not None:
+    lines += ["", "Each row's experiment, and the command that created it:", ""]
+    for path in sorted(out.glob("*/*/experiment.json")):
+        record = json.loads(path.read_text())
         lines.append(
-            f"Oracle ceiling on these targets: {100 * ceiling:.2f}% (no policy can do "
-            "better within 5 steps of 0.05 rad)."
+            f"- `{path.parent.relative_to(out)}` ({record.get('created', '?')}, git "
+            f"{record.get('versions', {}).get('git', '?')[:12]}): `{record.get('command', '?')}`"
         )
     if history:
         last = history[-1]
@@ -587,7 +595,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 130
-    ceiling = oracle_ceiling(args.out / "ceiling.json", args.eval_targets, args.eval_seed)
     history_path = args.out / "report.json"
     history = json.loads(history_path.read_text())["history"] if history_path.is_file() else []
     history.append(
@@ -600,7 +607,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         }
     )
     write_json(history_path, {"history": history})
-    text = render(args.out, sorted(ALGOS), ceiling, history)
+    text = render(args.out, sorted(ALGOS), history)
     atomic_write_bytes(args.out / "report.md", text.encode())
     print(text)
     print(f"written: {args.out}/report.md")
