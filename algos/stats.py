@@ -104,6 +104,37 @@ def smooth(values: Sequence[float], weight: float = SMOOTHING) -> np.ndarray:
     return out
 
 
+def mean_difference(
+    first: Sequence[float],
+    second: Sequence[float],
+    confidence: float = 0.95,
+    n_resamples: int = 10_000,
+    seed: int = 0,
+) -> tuple[float, float, float]:
+    """``mean(first) - mean(second)`` and its percentile bootstrap interval, the two samples
+    resampled independently (runs of two configs or libraries, not paired by seed)."""
+    x = np.asarray(first, dtype=float)
+    y = np.asarray(second, dtype=float)
+    x, y = x[np.isfinite(x)], y[np.isfinite(y)]
+    if x.size == 0 or y.size == 0:
+        nan = float("nan")
+        return nan, nan, nan
+    delta = float(x.mean() - y.mean())
+    if x.size < 2 or y.size < 2 or (np.ptp(x) == 0 and np.ptp(y) == 0):
+        return delta, delta, delta
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = scipy.stats.bootstrap(
+            (x, y),
+            lambda a, b, axis: a.mean(axis=axis) - b.mean(axis=axis),
+            confidence_level=confidence,
+            n_resamples=n_resamples,
+            method="percentile",
+            rng=np.random.default_rng(seed),
+        )
+    return delta, float(result.confidence_interval.low), float(result.confidence_interval.high)
+
+
 def steps_to_converge(
     steps: Sequence[float],
     values: Sequence[float],

@@ -35,7 +35,7 @@ import numpy as np
 from algos.config import atomic_write_bytes, config_to_dict
 from algos.evaluate import EVAL_SEED, N_TARGETS
 from algos.registry import ALGOS, algorithm, presets, resolve_config
-from algos.stats import Aggregate, aggregate, relative_reduction
+from algos.stats import Aggregate, aggregate, mean_difference, relative_reduction
 from algos.train import (
     CURVE_METRIC,
     Experiment,
@@ -262,38 +262,39 @@ def differs(ours: Aggregate, paper: float) -> bool:
     return not 100 * ours.ci_low <= paper <= 100 * ours.ci_high
 
 
-def reason(row: Row, checkpoint: int, paper: float) -> str:
-    """Why a cell differs from the paper, from what the runs show."""
+def reasons(row: Row, checkpoint: int, paper: float) -> list[str]:
+    """Why a cell differs from the paper, from what the runs show (the likely causes)."""
     ours = row.success(checkpoint)
     assert ours is not None
     values = [100 * v for v in ours.values]
-    parts = []
+    found = []
     if values and min(values) <= paper <= max(values):
-        parts.append(
-            f"the paper's value lies within our seeds' range [{min(values):.2f}, "
-            f"{max(values):.2f}]: one run, as the paper's is, can land there"
+        found.append(
+            "the paper's value lies within the range of our seeds: one run, as the paper's "
+            "is, can land there"
         )
     elif row.config == "tuned":
-        parts.append(
+        found.append(
             "our tuned config comes from our own study on the kinematic env (its budget and "
             "trials are below), not from the paper's"
         )
-    if 100 * ours.mean > paper:
-        parts.append(
-            "the kinematic env moves the joints exactly by each action (no dynamics, controller "
-            "lag or contacts as in PyBullet), an easier problem per step"
-        )
-    else:
-        parts.append(
-            "the learning problem differs from the paper's PyBullet one (kinematic steps, our "
-            "initial state and goal sampling), and the paper's number is one run with no spread"
-        )
     if row.algo == "sac" and row.config == "sb3" and checkpoint == 50_000:
-        parts.append(
+        found.append(
             "SB3's SAC default learns the temperature from 1.0, which keeps exploration high "
             "for longer than the paper's fixed 0.2 (paper-default)"
         )
-    return "; ".join(parts)
+    if 100 * ours.mean > paper:
+        found.append(
+            "above the paper: the kinematic env moves the joints exactly by each action (no "
+            "dynamics, controller lag or contacts as in PyBullet), an easier problem per step"
+        )
+    else:
+        found.append(
+            "below the paper: the learning problem differs from the paper's PyBullet one "
+            "(kinematic steps, our start state and goal sampling), and the paper's number is "
+            "one run with no spread"
+        )
+    return found
 
 
 def success_table(rows: Sequence[Row], ceiling: float | None) -> tuple[list[str], list[str]]:
@@ -301,7 +302,7 @@ def success_table(rows: Sequence[Row], ceiling: float | None) -> tuple[list[str]
     checkpoints = sorted({c for row in rows for c in row.checkpoints})
     head = " | ".join(steps_label(c) for c in checkpoints)
     lines = [f"| config | seeds | {head} |", "|---|---|" + "---|" * len(checkpoints)]
-    notes = []
+    grouped: dict[str, list[str]] = {}
     for row in rows:
         cells = []
         for c in checkpoints:
@@ -315,16 +316,16 @@ def success_table(rows: Sequence[Row], ceiling: float | None) -> tuple[list[str]
                 mark = " †" if differs(ours, paper) else ""
                 cell += f" (paper {paper:.2f}){mark}"
                 if mark:
-                    notes.append(
-                        f"- {row.config} at {steps_label(c)}: ours {100 * ours.mean:.2f}, the "
-                        f"paper {paper:.2f}. Likely: {reason(row, c, paper)}."
-                    )
+                    where = f"{row.config} {steps_label(c)} ({100 * ours.mean:.2f} vs {paper:.2f})"
+                    for why in reasons(row, c, paper):
+                        grouped.setdefault(why, []).append(where)
             cells.append(cell)
         lines.append(f"| {row.config} | {len(row.seeds)} | {' | '.join(cells)} |")
     if ceiling is not None:
         lines.append(
             f"| oracle ceiling | - | {' | '.join(f'{100 * ceiling:.2f}' for _ in checkpoints)} |"
         )
+    notes = [f"- {', '.join(cells)}: {why}." for why, cells in grouped.items()]
     return lines, notes
 
 
@@ -360,6 +361,32 @@ def convergence_table(algo: str, rows: Sequence[Row]) -> list[str]:
         text = "-" if math.isnan(sooner) else f"{100 * sooner:.1f}%"
         paper = f"{100 * PAPER_SOONER[algo]:.2f}%" if PAPER_ROW[row.config] == "tpe" else "-"
         lines.append(f"| {row.config} | {as_aggregate(data).format(1, 0)} | {text} | {paper} |")
+    return lines
+
+
+def library_table(rows: Sequence[Row]) -> list[str]:
+    """Our agent against SB3's on the same config, seeds and targets, checkpoint by checkpoint."""
+    by_config = {row.config: row for row in rows}
+    ours, theirs = by_config.get(SB3_CONFIG), by_config.get("sb3-library")
+    if ours is None or theirs is None:
+        return []
+    lines = [
+        f"Ours against SB3's agent, both on `{SB3_CONFIG}` (same seeds, same targets): success "
+        "%, and ours minus SB3's with a 95% bootstrap interval (the seeds resampled "
+        "independently; an interval that excludes 0 is a difference the seeds support).",
+        "",
+        "| checkpoint | ours | SB3 | ours - SB3 [95% CI] |",
+        "|---|---|---|---|",
+    ]
+    for c in ours.checkpoints:
+        a, b = ours.success(c), theirs.success(c)
+        if a is None or b is None:
+            continue
+        delta, low, high = mean_difference(a.values, b.values)
+        lines.append(
+            f"| {steps_label(c)} | {a.format(100)} | {b.format(100)} | "
+            f"{100 * delta:+.2f} [{100 * low:+.2f}, {100 * high:+.2f}] |"
+        )
     return lines
 
 
@@ -419,7 +446,7 @@ def study_section(algo: str, folder: Path) -> list[str]:
     settings = record.get("settings", {})
     lines = [
         f"The tuned config is trial {record.get('trial')} of study `{record.get('study')}` "
-        f"(score {record.get('score')}: {settings.get('metric', 'success')} on "
+        f"(score {record.get('score', math.nan):.4f}: {settings.get('metric', 'success')} on "
         f"{settings.get('eval_targets', '?'):,} targets after {settings.get('timesteps', '?'):,} "
         f"steps, seeds {settings.get('seeds')}; TPE after {settings.get('n_startup_trials')} "
         f"random trials, {settings.get('pruner')} pruner). Importance: "
@@ -470,7 +497,10 @@ def render(out: Path, algos: Sequence[str], history: list[dict]) -> str:
         table, notes = success_table(rows, ceiling)
         lines += table
         if notes:
-            lines += ["", "Where we differ from the paper:", "", *notes]
+            lines += ["", "Where we differ from the paper (†), and the likely reasons:", "", *notes]
+        comparison = library_table(rows)
+        if comparison:
+            lines += ["", "### Ours and Stable-Baselines3's", "", *comparison]
         lines += ["", "### Steps needed on successes", "", *steps_table(rows)]
         lines += [
             "",

@@ -61,7 +61,9 @@ def test_success_table_puts_the_paper_beside_each_cell_and_explains_differences(
     assert "(paper 87.29)" in lines[2] and "†" not in lines[2]
     assert "(paper 89.41) †" in lines[3]
     assert lines[-1].startswith("| oracle ceiling | - | 92.00")
-    assert len(notes) == 1 and "tuned at 100K" in notes[0] and "Likely:" in notes[0]
+    assert len(notes) == 2  # two reasons for the one cell that differs
+    assert all(note.startswith("- tuned 100K (96.00 vs 89.41): ") for note in notes)
+    assert "our own study" in notes[0] and "above the paper" in notes[1]
 
 
 def test_duplicate_presets_are_detected():

@@ -87,3 +87,22 @@ def test_mean_band_brackets_the_mean():
     assert (high - low)[1:].min() > 0
     one = mean_band(curves[:1])
     np.testing.assert_array_equal(one[1], one[2])
+
+
+def test_mean_difference_against_scipy_and_trivial_cases():
+    from algos.stats import mean_difference
+
+    a, b = [0.90, 0.91, 0.92, 0.93], [0.85, 0.86, 0.88]
+    delta, low, high = mean_difference(a, b)
+    assert delta == pytest.approx(np.mean(a) - np.mean(b))
+    reference = scipy.stats.bootstrap(
+        (np.array(a), np.array(b)),
+        lambda x, y, axis: x.mean(axis=axis) - y.mean(axis=axis),
+        n_resamples=10_000,
+        method="percentile",
+        rng=np.random.default_rng(0),
+    ).confidence_interval
+    assert (low, high) == pytest.approx((reference.low, reference.high))
+    assert low > 0  # these two samples do not overlap
+    assert mean_difference([0.5], [0.4]) == pytest.approx((0.1, 0.1, 0.1))
+    assert all(np.isnan(mean_difference([], [0.4])))
