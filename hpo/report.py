@@ -411,7 +411,10 @@ def speed_table(rows: Sequence[Row]) -> list[str]:
         lines += [
             "",
             f"Ours against SB3's agent on the same config ({SB3_CONFIG}): "
-            f"**{ratio:.2f}x** the env steps per second (means over seeds, same machine).",
+            f"**{ratio:.2f}x** the env steps per second (means over seeds). Rows ran at "
+            "different times on a shared 2-core machine, beside other jobs, so this ratio is "
+            "indicative; `python -m algos.bench` measures it with the two interleaved. A run's "
+            "wall-clock includes evaluating its checkpoints.",
         ]
     return lines
 

@@ -27,7 +27,8 @@ def test_paper_values_come_from_table_5():
     assert paper_value("sac", "paper-best", 20_000) == 79.69
     assert paper_value("sac", "sb3-library", 50_000) == 74.64
     assert paper_value("sac", "sb3", 5_000) is None  # the paper has no such column
-    protocol = (ROOT.parent / "shared" / "PROTOCOL.md").read_text()
+    protocol_md = ROOT.parent / "shared" / "PROTOCOL.md"  # beside the checkout, where present
+    protocol = protocol_md.read_text() if protocol_md.is_file() else ""
     if "| SAC TPE |" in protocol:  # the table as PROTOCOL.md prints it
         for (algo, row), values in PAPER_TABLE5.items():
             name = f"| {algo.upper()} {'TPE' if row == 'tpe' else 'default'} |"
