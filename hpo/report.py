@@ -262,12 +262,28 @@ def differs(ours: Aggregate, paper: float) -> bool:
     return not 100 * ours.ci_low <= paper <= 100 * ours.ci_high
 
 
-def reasons(row: Row, checkpoint: int, paper: float) -> list[str]:
-    """Why a cell differs from the paper, from what the runs show (the likely causes)."""
+def reasons(row: Row, checkpoint: int, paper: float, peer: Row | None = None) -> list[str]:
+    """Why a cell differs from the paper, from what the runs show (the likely causes).
+
+    ``peer`` is the same config run by the other library (ours for sb3-library and back).
+    """
     ours = row.success(checkpoint)
     assert ours is not None
     values = [100 * v for v in ours.values]
     found = []
+    other = peer.success(checkpoint) if peer is not None else None
+    if other is not None and max(100 * ours.mean, 100 * other.mean) < paper - 10:
+        found.append(
+            "both libraries' agents fall short alike on this config, so the cause is the "
+            "config on this env, not our implementation"
+            + (
+                " (a fixed temperature of 0.2, table 4's default column, outweighs rewards of "
+                "minus a distance of about 0.1-0.3 m a step; SB3's own default learns the "
+                "temperature: the sb3 row)"
+                if row.algo == "sac"
+                else ""
+            )
+        )
     if values and min(values) <= paper <= max(values):
         found.append(
             "the paper's value lies within the range of our seeds: one run, as the paper's "
@@ -303,6 +319,11 @@ def success_table(rows: Sequence[Row], ceiling: float | None) -> tuple[list[str]
     head = " | ".join(steps_label(c) for c in checkpoints)
     lines = [f"| config | seeds | {head} |", "|---|---|" + "---|" * len(checkpoints)]
     grouped: dict[str, list[str]] = {}
+    by_config = {row.config: row for row in rows}
+    peers = {
+        SB3_CONFIG: by_config.get("sb3-library"),
+        "sb3-library": by_config.get(SB3_CONFIG),
+    }
     for row in rows:
         cells = []
         for c in checkpoints:
@@ -317,7 +338,7 @@ def success_table(rows: Sequence[Row], ceiling: float | None) -> tuple[list[str]
                 cell += f" (paper {paper:.2f}){mark}"
                 if mark:
                     where = f"{row.config} {steps_label(c)} ({100 * ours.mean:.2f} vs {paper:.2f})"
-                    for why in reasons(row, c, paper):
+                    for why in reasons(row, c, paper, peers.get(row.config)):
                         grouped.setdefault(why, []).append(where)
             cells.append(cell)
         lines.append(f"| {row.config} | {len(row.seeds)} | {' | '.join(cells)} |")

@@ -126,3 +126,15 @@ def test_quick_report_end_to_end_and_resume(tmp_path, capsys):
 
 def test_quick_settings_are_small():
     assert int(report.QUICK["timesteps"]) <= 2000 and report.QUICK["eval_targets"] <= 1000
+
+
+def test_a_config_both_libraries_fail_on_is_blamed_on_the_config():
+    rows = [
+        _row("sac", "paper-default", [0.003, 0.003, 0.004]),
+        _row("sac", "sb3-library", [0.005, 0.004, 0.006]),
+    ]
+    _, notes = success_table(rows, ceiling=None)
+    both = [n for n in notes if "both libraries" in n]
+    assert len(both) == 1 and "paper-default 100K" in both[0] and "sb3-library 100K" in both[0]
+    _, alone = success_table(rows[:1], ceiling=None)  # without SB3's row there is no evidence
+    assert not any("both libraries" in n for n in alone)
