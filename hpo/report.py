@@ -279,7 +279,7 @@ def reasons(row: Row, checkpoint: int, paper: float, peer: Row | None = None) ->
             + (
                 " (a fixed temperature of 0.2, table 4's default column, outweighs rewards of "
                 "minus a distance of about 0.1-0.3 m a step; SB3's own default learns the "
-                "temperature: the sb3 row)"
+                "temperature instead: the `sb3` preset)"
                 if row.algo == "sac"
                 else ""
             )
@@ -651,15 +651,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
     history_path = args.out / "report.json"
     history = json.loads(history_path.read_text())["history"] if history_path.is_file() else []
-    history.append(
-        {
-            "date": datetime.now(UTC).isoformat(timespec="seconds"),
-            "command": shlex.join(["python", "-m", "hpo.report", *argv]),
-            "wall_s": time.perf_counter() - start,
-            "versions": versions(),
-            "machine": machine(),
-        }
-    )
+    if not args.render_only:  # a render trains nothing: the history is of the work done
+        history.append(
+            {
+                "date": datetime.now(UTC).isoformat(timespec="seconds"),
+                "command": shlex.join(["python", "-m", "hpo.report", *argv]),
+                "wall_s": time.perf_counter() - start,
+                "versions": versions(),
+                "machine": machine(),
+            }
+        )
     write_json(history_path, {"history": history})
     text = render(args.out, sorted(ALGOS), history)
     atomic_write_bytes(args.out / "report.md", text.encode())

@@ -117,6 +117,8 @@ def test_quick_report_end_to_end_and_resume(tmp_path, capsys):
     assert main(["--quick", "--out", str(out)]) == 0
     assert [p.stat().st_mtime_ns for p in results] == stamps  # nothing trained again
     assert len(json.loads((out / "report.json").read_text())["history"]) == 2
+    assert main(["--render-only", "--out", str(out)]) == 0  # draws, trains nothing, logs nothing
+    assert len(json.loads((out / "report.json").read_text())["history"]) == 2
 
     with pytest.raises(SystemExit):
         main(["--quick", "--out", str(out), "--timesteps", "2000", "--checkpoints", "2000"])
