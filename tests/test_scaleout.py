@@ -140,7 +140,7 @@ def test_ctrl_c_keeps_finished_trials_and_the_rerun_resumes(tmp_path):
     deadline = time.monotonic() + 300
     while True:
         assert time.monotonic() < deadline, "no trial finished"
-        if (folder / "journal.log").exists():
+        if study_exists(None, folder, "kin-panda-ppo"):  # the file comes before the study
             study = load(None, folder, "kin-panda-ppo")
             if study.get_trials(states=(TrialState.COMPLETE,)):
                 break
