@@ -356,12 +356,12 @@ def train_run(job: RunJob) -> dict[str, Any]:
     result_path = folder / "result.json"
     if result_path.is_file():
         return json.loads(result_path.read_text())
-    if job.library == "sb3":
-        return _train_sb3_run(job)
     cls = agent_class(job.algo)
     config = config_from_dict(cls.config_class, job.config)
     folder.mkdir(parents=True, exist_ok=True)
     save_config(config, folder / "config.json", algo=job.algo, label=job.label, seed=job.seed)
+    if job.library == "sb3":
+        return _train_sb3_run(job, config)
 
     done = [c for c in job.checkpoints if checkpoint_path(folder, c).is_file()]
     resumed_from = max(done) if done else None
@@ -439,14 +439,11 @@ def _finish_run(
     return result
 
 
-def _train_sb3_run(job: RunJob) -> dict[str, Any]:
+def _train_sb3_run(job: RunJob, config: Any) -> dict[str, Any]:
     """:func:`train_run` for Stable-Baselines3's agent: same folder, metrics and evaluations."""
     from algos import sb3
 
     folder = Path(job.folder)
-    config = config_from_dict(agent_class(job.algo).config_class, job.config)
-    folder.mkdir(parents=True, exist_ok=True)
-    save_config(config, folder / "config.json", algo=job.algo, label=job.label, seed=job.seed)
     for stale in (folder / "eval").glob("step_*.json"):  # an interrupted run starts again
         stale.unlink()
     model = sb3.make_sb3(job.algo, config)

@@ -40,6 +40,7 @@ from algos.train import (
     CURVE_METRIC,
     Experiment,
     RunJob,
+    Variant,
     machine,
     oracle_ceiling,
     parse_int_list,
@@ -220,7 +221,7 @@ class Row:
                 checkpoints=tuple(request["checkpoints"]),
                 n_targets=request["evaluation"]["n_targets"],
                 eval_seed=request["evaluation"]["seed"],
-                folder=str(self.root / label.replace(" ", "") / f"seed_{seed}"),
+                folder=str(self.root / Variant(label, label).folder_name / f"seed_{seed}"),
                 tensorboard=False,
                 progress_bar=False,
                 torch_threads=1,
@@ -499,8 +500,10 @@ def render(out: Path, algos: Sequence[str], history: list[dict]) -> str:
         "trained and evaluated through the same code.",
         "",
     ]
+    every_row: list[Row] = []
     for algo in algos:
         rows = load_rows(out, algo)
+        every_row += rows
         if not rows:
             continue
         first = rows[0].experiment
@@ -544,17 +547,17 @@ def render(out: Path, algos: Sequence[str], history: list[dict]) -> str:
         lines += ["", "### The study", "", *study_section(algo, out / algo)]
         lines += ["", "### Hyperparameters", "", *hyperparameter_table(algo, tuned)]
         lines += ["", "### Wall-clock and throughput", "", *speed_table(rows), ""]
-    lines += provenance(out, history)
+    lines += provenance(history, every_row)
     return "\n".join(lines) + "\n"
 
 
-def provenance(out: Path, history: list[dict]) -> list[str]:
+def provenance(history: list[dict], rows: Sequence[Row]) -> list[str]:
     """Commands, seeds, versions, machine, date and time taken."""
     lines = ["## How this report was made", ""]
     for entry in history:
         lines.append(f"- {entry['date']}: `{entry['command']}` ({entry['wall_s'] / 60:.1f} min)")
     total = sum(entry["wall_s"] for entry in history)
-    runs = [json.loads(p.read_text()) for p in sorted(out.glob("*/*/*/seed_*/result.json"))]
+    runs = [result for row in rows for result in row.results]
     cpu = sum(r["wall_s"] for r in runs)
     lines += [
         "",
@@ -564,10 +567,10 @@ def provenance(out: Path, history: list[dict]) -> list[str]:
         "`experiment.json`).",
     ]
     lines += ["", "Each row's experiment, and the command that created it:", ""]
-    for path in sorted(out.glob("*/*/experiment.json")):
-        record = json.loads(path.read_text())
+    for row in sorted(rows, key=lambda r: (r.algo, r.config)):
+        record = row.experiment
         lines.append(
-            f"- `{path.parent.relative_to(out)}` ({record.get('created', '?')}, git "
+            f"- `{row.algo}/{row.config}` ({record.get('created', '?')}, git "
             f"{record.get('versions', {}).get('git', '?')[:12]}): `{record.get('command', '?')}`"
         )
     if history:
