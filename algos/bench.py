@@ -64,8 +64,9 @@ def sac_speed_table(steps: int, repeats: int, with_sb3: bool) -> list[tuple[str,
 
 
 def sac_step_costs(repeats: int, steps: int = 50) -> list[tuple[str, float]]:
-    """(row, median ms): one full SAC gradient step at SB3's defaults against the bare forward
-    and backward passes it contains, and the twin critics as one stacked module against two."""
+    """(row, median ms): one full SAC gradient step at SB3's defaults against the matrix
+    products and the bare forward and backward passes it contains, those passes under bf16
+    autocast (this CPU may have AMX), and the twin critics as one stacked module against two."""
     agent = SAC(sac_config("sb3", seed=0), env=kin_panda.ENV_ID)
     agent.learn(agent.config.learning_starts + 200)
     batch = agent.buffer.sample(agent.config.batch_size, agent.generator)
@@ -100,12 +101,36 @@ def sac_step_costs(repeats: int, steps: int = 50) -> list[tuple[str, float]]:
             times.append((time.perf_counter() - start) / steps * 1e3)
         return statistics.median(times)
 
+    def bf16_passes() -> None:
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            passes()
+
     return [
         ("one gradient step (temperature, critics, actor, targets)", median_ms(full)),
+        ("its matrix products alone (time in mm/bmm kernels, torch.profiler)",
+         matmul_ms(full, steps)),
         ("its forward and backward passes alone", median_ms(passes)),
+        ("the same passes under bf16 autocast", median_ms(bf16_passes)),
         ("twin critics forward + backward, one stacked module", median_ms(stacked)),
         ("twin critics forward + backward, two modules", median_ms(separate)),
-    ]
+    ]  # fmt: skip
+
+
+MATMUL_OPS = frozenset({"aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm"})
+
+
+def matmul_ms(run: Callable[[], None], steps: int) -> float:
+    """Milliseconds per ``run()`` spent inside matrix-product kernels (self CPU time of the
+    mm/addmm/bmm/baddbmm ops under ``torch.profiler``): what any implementation of the same
+    fp32 arithmetic pays, the floor under everything else (elementwise ops, Adam, Python)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    run()
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(steps):
+            run()
+    micros = sum(e.self_cpu_time_total for e in prof.key_averages() if e.key in MATMUL_OPS)
+    return micros / steps / 1e3
 
 
 def eval_speed_table(repeats: int, naive_targets: int) -> list[tuple[str, float]]:
@@ -229,10 +254,19 @@ def main(argv: list[str] | None = None) -> None:
     if args.algo in ("sac", "all"):
         print(f"\n# SAC training throughput on {kin_panda.ENV_ID} (after learning_starts)")
         print(f"{machine}; median of {args.repeats} runs of {args.sac_steps:,} env steps")
-        print_rates(sac_speed_table(args.sac_steps, args.repeats, with_sb3))
+        rates = sac_speed_table(args.sac_steps, args.repeats, with_sb3)
+        print_rates(rates)
         print("\n| SAC gradient step, batch 256, 256-256 | ms |\n|---|---|")
-        for name, ms in sac_step_costs(args.repeats):
+        costs = dict(sac_step_costs(args.repeats))
+        for name, ms in costs.items():
             print(f"| {name} | {ms:.2f} |", flush=True)
+        if with_sb3:
+            # env steps/s = gradient steps/s here: SB3's time per env step over our matrix
+            # products is the most any fp32 implementation of this step could gain on SB3.
+            sb3_ms = 1e3 / dict(rates)["SB3, the same hyperparameters"]
+            floor = next(ms for name, ms in costs.items() if name.startswith("its matrix"))
+            print(f"\nSB3's {sb3_ms:.2f} ms per env step over our {floor:.2f} ms of matrix "
+                  f"products: at most {sb3_ms / floor:.2f}x over SB3 at fp32")  # fmt: skip
         print("\n| replay buffer at buffer_size=1,000,000 | MB |\n|---|---|")
         for name, megabytes in buffer_memory(with_sb3):
             print(f"| {name} | {megabytes:,.0f} |")

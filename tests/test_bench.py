@@ -1,0 +1,54 @@
+"""The benchmark command runs and prints every table it documents (timings are not tested)."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+
+from algos import bench
+
+
+def table(text: str, header: str) -> dict[str, str]:
+    """The rows of the first Markdown table from ``header`` on: first cell -> second cell."""
+    lines = text[text.index(header) :].splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("|"))
+    rows = {}
+    for line in lines[start + 1 :]:  # the table's own head is skipped
+        if not line.startswith("|"):
+            break
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        if not set(cells[0]) <= {"-"}:
+            rows[cells[0]] = cells[1]
+    return rows
+
+
+@pytest.mark.slow
+def test_quick_bench_prints_every_table(capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("stable_baselines3")
+    bench.main(["--quick"])
+    out = capsys.readouterr().out
+
+    ppo = table(out, "# PPO training throughput")
+    assert set(ppo) == {
+        "ours, sb3 preset, n_envs=1",
+        "SB3, the same hyperparameters",
+        "ours, batched-8 preset, n_envs=8",
+        "ours, batched-64 preset, n_envs=64",
+    }
+    sac = table(out, "# SAC training throughput")
+    assert set(sac) == {"ours, sb3 preset, n_envs=1", "SB3, the same hyperparameters"}
+    for rate in [*ppo.values(), *sac.values()]:
+        assert float(rate.replace(",", "")) > 0
+
+    step = table(out, "| SAC gradient step")
+    whole = float(step["one gradient step (temperature, critics, actor, targets)"])
+    matmul = float(step["its matrix products alone (time in mm/bmm kernels, torch.profiler)"])
+    assert 0 < matmul < whole  # the kernels are part of the step, never all of it
+    assert float(step["the same passes under bf16 autocast"]) > 0
+    bound = re.search(r"at most ([0-9.]+)x over SB3 at fp32", out)
+    assert bound is not None and float(bound.group(1)) > 0
+
+    memory = table(out, "| replay buffer at buffer_size=1,000,000")
+    assert float(memory["ours"]) == pytest.approx(1_000_000 * 35 * 4 / 1e6, rel=0.01)
+    assert "naive loop" in out
