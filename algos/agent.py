@@ -162,6 +162,9 @@ class Agent:
 
     algo: ClassVar[str]
     config_class: ClassVar[type]
+    resume_options: ClassVar[dict[str, Any]] = {}
+    """The :meth:`save` options of a checkpoint that training continues from (SAC: its replay
+    buffer, without which a resumed run would learn from an empty buffer)."""
 
     def __init__(self, config: Any, env: str | gym.Env | VectorEnv | None) -> None:
         self.config = config

@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -270,6 +270,7 @@ class SAC(Agent):
 
     algo = "sac"
     config_class = SACConfig
+    resume_options: ClassVar[dict[str, Any]] = {"include_buffer": True}
 
     def __init__(
         self, config: SACConfig | None = None, env: str | gym.Env | VectorEnv | None = None

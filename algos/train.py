@@ -12,7 +12,8 @@ an ablation), each trained on the same seeds and evaluated on the same targets. 
         config.json                      the full resolved config of this run
         metrics.csv                      training metrics, one row per rollout (SAC: 1,000 steps)
         tensorboard/                     the same, for TensorBoard (when it is installed)
-        checkpoints/step_<c>.pt          the agent at each checkpoint (written atomically)
+        checkpoints/step_<c>.pt          the agent at each checkpoint (SAC's with its replay buffer)
+        checkpoints/resume.pt            the latest resume point (every --save-every steps)
         eval/step_<c>.json               the paper's test of that checkpoint
         result.json                      written last: the run is complete
     runs/<name>/summary.json, table.csv, report.md, curves.png
@@ -23,9 +24,10 @@ evaluated through the same code, so ours and SB3's stand side by side on identic
 interrupted SB3 run starts again from step 0 (SB3's SAC checkpoints hold no replay buffer).
 
 Every config is resolved and validated before anything trains. Rerunning the same command
-resumes: complete runs are kept, an interrupted run continues from its last checkpoint (weights,
-optimiser, counters and random generator; its episodes restart, so a resumed run is not
-bit-identical to an uninterrupted one). A different request under the same name is refused.
+resumes: complete runs are kept, an interrupted run continues from its last checkpoint or resume
+point (``--save-every``), whichever is later: weights, optimiser, SAC's replay buffer, counters
+and random generator; its episodes restart, so a resumed run is not bit-identical to an
+uninterrupted one. A different request under the same name is refused.
 """
 
 from __future__ import annotations
@@ -58,7 +60,7 @@ import yaml
 from tqdm import tqdm
 
 import kin_panda
-from algos.agent import Agent, NonFiniteError
+from algos.agent import Agent, AgentFileError, NonFiniteError
 from algos.config import (
     atomic_write_bytes,
     atomic_write_png,
@@ -196,6 +198,11 @@ def make_variants(sources: Sequence[str], sets: Sequence[tuple[str, list[Any]]])
     return variants
 
 
+DEFAULT_SAVE_EVERY = 10_000
+"""Env steps between a run's resume points: a kill loses at most this much training (a SAC
+run of the paper's best config trains about 20 env steps/s here, so 10,000 steps is ~8 min)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class RunJob:
     """One (variant, seed) training run: everything a worker process needs."""
@@ -214,6 +221,8 @@ class RunJob:
     torch_threads: int
     library: str = "ours"
     """"ours" (algos/) or "sb3" (Stable-Baselines3's agent with the same config)."""
+    save_every: int = DEFAULT_SAVE_EVERY
+    """Env steps between resume points (``checkpoints/resume.pt``); 0: checkpoints only."""
 
 
 def build_jobs(
@@ -229,6 +238,7 @@ def build_jobs(
     progress_bar: bool = False,
     torch_threads: int = 1,
     library: str = "ours",
+    save_every: int = DEFAULT_SAVE_EVERY,
 ) -> list[RunJob]:
     """Resolve and validate every run's config; raises ``ValueError`` before anything trains."""
     agent_class(algo)
@@ -246,6 +256,8 @@ def build_jobs(
         raise ValueError(f"--seeds {list(seeds)}: need one or more seeds >= 0")
     if n_targets < 1:
         raise ValueError(f"--eval-targets={n_targets}: must be >= 1")
+    if save_every < 0:
+        raise ValueError(f"--save-every={save_every}: must be >= 0 (0: checkpoints only)")
     jobs = []
     for variant in variants:
         overrides = dict(variant.overrides)
@@ -271,6 +283,7 @@ def build_jobs(
                     progress_bar=progress_bar,
                     torch_threads=torch_threads,
                     library=library,
+                    save_every=save_every,
                 )
             )
     return jobs
@@ -341,6 +354,11 @@ def checkpoint_path(folder: Path, checkpoint: int) -> Path:
     return folder / "checkpoints" / f"step_{checkpoint}.pt"
 
 
+def resume_path(folder: Path) -> Path:
+    """The run's latest resume point between checkpoints (overwritten; removed when done)."""
+    return folder / "checkpoints" / "resume.pt"
+
+
 def write_json(path: Path, data: Any) -> None:
     atomic_write_bytes(path, (json.dumps(data, indent=2, allow_nan=True) + "\n").encode())
 
@@ -364,10 +382,8 @@ def train_run(job: RunJob) -> dict[str, Any]:
         return _train_sb3_run(job, config)
 
     done = [c for c in job.checkpoints if checkpoint_path(folder, c).is_file()]
-    resumed_from = max(done) if done else None
-    if resumed_from is not None:
-        agent: Agent = cls.load(checkpoint_path(folder, resumed_from), env=kin_panda.ENV_ID)
-    else:
+    agent, resumed_from = _resume(cls, folder, done)
+    if agent is None:
         agent = cls(config, env=kin_panda.ENV_ID)
     evals = {c: _evaluation(folder, c, job) for c in done}
     pending = [c for c in job.checkpoints if c not in done]
@@ -376,14 +392,20 @@ def train_run(job: RunJob) -> dict[str, Any]:
     status, error = "complete", None
 
     def checkpoint(agent: Agent, c: int) -> None:
-        agent.save(checkpoint_path(folder, c))
+        agent.save(checkpoint_path(folder, c), **agent.resume_options)
         evals[c] = _evaluation(folder, c, job, agent)
         log.scalar("eval/success_rate", evals[c]["success_rate"], agent.num_timesteps)
 
+    next_save = agent.num_timesteps + job.save_every
+
     def callback(agent: Agent, metrics: dict[str, float]) -> bool:
+        nonlocal next_save
         log.write({"timesteps": float(agent.num_timesteps), **metrics})
         while pending and agent.num_timesteps >= pending[0]:
             checkpoint(agent, pending.pop(0))
+        if job.save_every and agent.num_timesteps >= next_save and pending:
+            agent.save(resume_path(folder), **agent.resume_options)
+            next_save = agent.num_timesteps + job.save_every
         return True
 
     try:
@@ -399,9 +421,29 @@ def train_run(job: RunJob) -> dict[str, Any]:
         status, error = "diverged", str(diverged)
     finally:
         log.close()
+    if not pending:  # every checkpoint written: the resume point has served
+        resume_path(folder).unlink(missing_ok=True)
     elapsed = time.perf_counter() - start
     return _finish_run(job, status, error, agent.num_timesteps, evals, elapsed, start_steps,
                        resumed_from)  # fmt: skip
+
+
+def _resume(cls: type[Agent], folder: Path, done: list[int]) -> tuple[Agent | None, int | None]:
+    """The agent to continue from, and its step: the later of the last checkpoint and the
+    resume point (a resume point that cannot be read is ignored: checkpoints are kept apart)."""
+    agent, step = None, None
+    if done:
+        step = max(done)
+        agent = cls.load(checkpoint_path(folder, step), env=kin_panda.ENV_ID)
+    if resume_path(folder).is_file():
+        try:
+            latest = cls.load(resume_path(folder), env=kin_panda.ENV_ID)
+        except AgentFileError as error:
+            print(f"ignored: {error}", file=sys.stderr)
+        else:
+            if step is None or latest.num_timesteps > step:
+                agent, step = latest, latest.num_timesteps
+    return agent, step
 
 
 def _finish_run(
@@ -817,6 +859,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--name", type=str, default=None, help="experiment folder name")
     parser.add_argument("--no-tensorboard", action="store_true")
     parser.add_argument("--torch-threads", type=int, default=1, help="torch threads per run")
+    parser.add_argument("--save-every", type=int, default=DEFAULT_SAVE_EVERY,
+                        help="env steps between resume points, 0 for none (default: "
+                             f"{DEFAULT_SAVE_EVERY:,})")  # fmt: skip
     parser.add_argument("--library", choices=LIBRARIES, default="ours",
                         help="whose agent trains: ours, or SB3's with the same config")  # fmt: skip
     return parser
@@ -902,6 +947,7 @@ def prepare(argv: Sequence[str]) -> Experiment:
         progress_bar=args.jobs == 1,
         torch_threads=args.torch_threads,
         library=args.library,
+        save_every=args.save_every,
     )
     request = request_record(
         args.algo, variants, jobs, seeds, timesteps[0], checkpoints, args.eval_targets,

@@ -95,6 +95,7 @@ def test_cli_bad_input_is_one_clear_line(tmp_path, capsys):
         (["--seeds", "a"], "seed 'a' is not an integer"),
         (["--nope"], "unrecognized arguments: --nope"),
         (["--jobs", "0"], "--jobs=0: must be >= 1"),
+        (["--save-every", "-1"], "--save-every=-1: must be >= 0"),
     ]:
         with pytest.raises(SystemExit) as exit_info:
             main(["--algo", "ppo", "--out", str(tmp_path / "runs"), *args])
@@ -272,3 +273,52 @@ def test_sb3_library_needs_stable_baselines3(tiny_config, tmp_path, monkeypatch,
         run_cli(tiny_config, tmp_path, "--library", "sb3")
     assert "pip install stable-baselines3" in capsys.readouterr().err
     assert not (tmp_path / "exp").exists()
+
+
+def test_a_resumed_sac_run_learns_on_with_its_replay_buffer(tmp_path, monkeypatch):
+    # SAC's checkpoints and resume points (at its callback, every 1,000 steps) carry the
+    # buffer: without it a resumed run would sample its updates from the few transitions
+    # collected since the restart.
+    from algos.sac import SAC
+
+    class Killed(SAC):  # a kill at 2,000 steps, between the checkpoints at 1,000 and 3,000
+        def learn(self, total_timesteps, callback=None, progress_bar=False):
+            super().learn(2000 - self.num_timesteps, callback=callback)
+            raise KeyboardInterrupt
+
+    variants = make_variants(["sb3"], [("learning_starts", [50]), ("batch_size", [16]),
+                                       ("net_arch", [[16]])])  # fmt: skip
+    (job,) = build_jobs("sac", variants, [0], 3000, [1000, 3000], 100, 0, tmp_path,
+                        tensorboard=False, save_every=1000)  # fmt: skip
+    monkeypatch.setattr("algos.train.agent_class", lambda algo: Killed)
+    with pytest.raises(KeyboardInterrupt):
+        train_run(job)
+    checkpoints = Path(job.folder) / "checkpoints"
+    first = SAC.load(checkpoints / "step_1000.pt", env="KinPandaReach-v0")
+    assert first.num_timesteps == 1000 and first.buffer.size == 1000
+    latest = SAC.load(checkpoints / "resume.pt", env="KinPandaReach-v0")
+    assert latest.num_timesteps == 2000 and latest.buffer.size == 2000
+    np.testing.assert_array_equal(latest.buffer.rows[:1000], first.buffer.rows[:1000])
+
+    monkeypatch.undo()
+    result = train_run(job)  # the rerun goes on from the resume point, not the checkpoint
+    assert result["resumed_from"] == 2000 and result["status"] == "complete"
+    assert not (checkpoints / "resume.pt").exists()  # served: removed once the run is done
+    last = SAC.load(checkpoints / "step_3000.pt", env="KinPandaReach-v0")
+    assert last.buffer.size == 3000
+    np.testing.assert_array_equal(last.buffer.rows[:2000], latest.buffer.rows[:2000])
+    rows = read_metrics(Path(job.folder) / "metrics.csv")
+    assert [r["timesteps"] for r in rows] == [1000.0, 2000.0, 3000.0]
+
+
+def test_an_unreadable_resume_point_falls_back_to_the_checkpoint(tiny_config, tmp_path, capsys):
+    run_cli(tiny_config, tmp_path)
+    run = tmp_path / "exp" / "tiny" / "seed_1"
+    for path in (run / "result.json", run / "checkpoints" / "step_1024.pt",
+                 run / "eval" / "step_1024.json"):  # fmt: skip
+        path.unlink()
+    (run / "checkpoints" / "resume.pt").write_bytes(b"cut short by a full disk")
+    assert run_cli(tiny_config, tmp_path) == 0
+    assert "ignored:" in capsys.readouterr().err
+    result = json.loads((run / "result.json").read_text())
+    assert result["resumed_from"] == 512 and result["status"] == "complete"
