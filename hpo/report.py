@@ -569,9 +569,21 @@ def provenance(history: list[dict], rows: Sequence[Row]) -> list[str]:
     lines += ["", "Each row's experiment, and the command that created it:", ""]
     for row in sorted(rows, key=lambda r: (r.algo, r.config)):
         record = row.experiment
+        resumed = [
+            f"seed {r['seed']} from {r['resumed_from']:,} steps"
+            for r in sorted(row.results, key=lambda r: r["seed"])
+            if r.get("resumed_from")
+        ]
+        note = (
+            f"; interrupted and resumed, so not bit-identical to an uninterrupted run: "
+            f"{', '.join(resumed)}"
+            if resumed
+            else ""
+        )
         lines.append(
             f"- `{row.algo}/{row.config}` ({record.get('created', '?')}, git "
             f"{record.get('versions', {}).get('git', '?')[:12]}): `{record.get('command', '?')}`"
+            + note
         )
     if history:
         last = history[-1]

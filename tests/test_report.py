@@ -140,3 +140,15 @@ def test_a_config_both_libraries_fail_on_is_blamed_on_the_config():
     assert len(both) == 1 and "paper-default 100K" in both[0] and "sb3-library 100K" in both[0]
     _, alone = success_table(rows[:1], ceiling=None)  # without SB3's row there is no evidence
     assert not any("both libraries" in n for n in alone)
+
+
+def test_provenance_names_the_runs_that_were_resumed():
+    row = _row("sac", "sb3", [0.88, 0.89])
+    row.results.extend([{"seed": 1, "resumed_from": None, "wall_s": 10.0},
+                        {"seed": 0, "resumed_from": 30_000, "wall_s": 20.0}])  # fmt: skip
+    lines = report.provenance([], [row])
+    (line,) = [line for line in lines if line.startswith("- `sac/sb3`")]
+    assert line.endswith("not bit-identical to an uninterrupted run: seed 0 from 30,000 steps")
+    clean = _row("sac", "paper-default", [0.01, 0.02])
+    clean.results.append({"seed": 0, "resumed_from": None, "wall_s": 5.0})
+    assert not any("interrupted" in line for line in report.provenance([], [clean]))
