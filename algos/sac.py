@@ -265,6 +265,10 @@ def temperature_loss(
     return -(log_ent_coef * (log_prob.detach() + target_entropy)).mean()
 
 
+LOG_INTERVAL = 1000
+"""Env steps between two calls of ``SAC.learn``'s callback (and metrics rows), by default."""
+
+
 class SAC(Agent):
     """SAC agent: ``SAC(config, env="KinPandaReach-v0").learn(100_000)``."""
 
@@ -328,7 +332,7 @@ class SAC(Agent):
         total_timesteps: int,
         callback: Callback | None = None,
         progress_bar: bool = False,
-        log_interval: int = 1000,
+        log_interval: int = LOG_INTERVAL,
     ) -> SAC:
         """Train for at least ``total_timesteps`` more env steps.
 

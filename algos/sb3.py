@@ -21,10 +21,10 @@ import torch
 
 import kin_panda
 from algos.ppo import PPOConfig
-from algos.sac import SACConfig
+from algos.sac import LOG_INTERVAL, SACConfig
 
-SAC_METRICS_EVERY = 1000
-"""Env steps between two metrics rows of an SB3 SAC run (our SAC's ``log_interval``)."""
+SAC_METRICS_EVERY = LOG_INTERVAL
+"""Env steps between two metrics rows of an SB3 SAC run: our SAC's default ``log_interval``."""
 
 
 def sb3_available() -> bool:
@@ -160,19 +160,29 @@ def learn_sb3(
     on_checkpoint: Callable[[Any, int], None],
     on_metrics: Callable[[Any, dict[str, float]], None],
 ) -> None:
-    """Train ``model`` for ``total_timesteps``; call ``on_checkpoint(model, c)`` as soon as
-    ``c`` env steps are done (from inside the rollout, so a checkpoint is exact to the env
-    step) and ``on_metrics(model, row)`` once per rollout (PPO) or per 1,000 steps (SAC)."""
+    """Train ``model`` for ``total_timesteps``, calling ``on_metrics(model, row)`` once per
+    rollout (PPO) or per 1,000 steps (SAC) and ``on_checkpoint(model, c)`` where our agents
+    checkpoint ``c`` in ``algos.train``: at the first of those points at or past ``c``, after
+    its update. So both libraries' checkpoint at ``c`` is what ``learn(c)`` returns when ``c``
+    is on that grid (PPO at 20K with 2,048-step rollouts: 20,480 steps and 10 updates), and the
+    same work either way when it is not.
+    """
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import BaseCallback
 
     pending = sorted(set(checkpoints))
     per_steps = SAC_METRICS_EVERY if isinstance(model, SAC) else None
+    grid = per_steps or 1  # SAC: our callback's steps; PPO: every rollout
 
     class Hooks(BaseCallback):
+        def _on_rollout_start(self) -> None:
+            # Called before each rollout, so after the previous one's update (SAC: after the
+            # gradient steps of the env step just taken).
+            if self.num_timesteps % grid == 0:
+                while pending and self.num_timesteps >= pending[0]:
+                    on_checkpoint(self.model, pending.pop(0))
+
         def _on_step(self) -> bool:
-            while pending and self.num_timesteps >= pending[0]:
-                on_checkpoint(self.model, pending.pop(0))
             if per_steps is not None and self.num_timesteps % per_steps == 0:
                 on_metrics(self.model, episode_metrics(self.model))
             return True
@@ -182,5 +192,5 @@ def learn_sb3(
                 on_metrics(self.model, episode_metrics(self.model))
 
     model.learn(total_timesteps, callback=Hooks())
-    for c in pending:  # a budget that stops short of a checkpoint (not reachable from train)
+    for c in pending:  # the budget's end, after the last update
         on_checkpoint(model, c)

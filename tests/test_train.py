@@ -252,7 +252,7 @@ def test_sb3_library_runs_through_the_same_pipeline(tiny_config, tmp_path):
     result = json.loads((run / "result.json").read_text())
     assert result["library"] == "sb3" and result["status"] == "complete"
     assert [e["checkpoint"] for e in result["evaluations"]] == [512, 1024]
-    assert [e["timesteps"] for e in result["evaluations"]] == [512, 1024]  # exact, mid-rollout
+    assert [e["timesteps"] for e in result["evaluations"]] == [512, 1024]  # after 2 and 4 updates
     rows = read_metrics(run / "metrics.csv")
     assert [r["timesteps"] for r in rows] == [256, 512, 768, 1024]  # one row per rollout
     request = json.loads((outs[0] / "exp" / "experiment.json").read_text())["request"]
@@ -322,3 +322,52 @@ def test_an_unreadable_resume_point_falls_back_to_the_checkpoint(tiny_config, tm
     assert "ignored:" in capsys.readouterr().err
     result = json.loads((run / "result.json").read_text())
     assert result["resumed_from"] == 512 and result["status"] == "complete"
+
+
+@pytest.mark.parametrize("algo", ["ppo", "sac"])
+def test_both_libraries_checkpoint_the_same_work(algo, tmp_path):
+    """A checkpoint at c is the agent at the first callback point at or past c (PPO: every
+    rollout of 256 steps here, SAC: every 1,000 steps), after its update, in ours as in SB3's:
+    on the grid that is what learn(c) returns, off it the same later step in both."""
+    pytest.importorskip("stable_baselines3")
+    if algo == "ppo":
+        sets = [
+            "--config",
+            "sb3",
+            "--set",
+            "n_steps=256",
+            "--set",
+            "batch_size=64",
+            "--set",
+            "n_epochs=1",
+            "--checkpoints",
+            "512,600,1024",
+            "--timesteps",
+            "1024",
+        ]
+        expected = [512, 768, 1024]
+    else:
+        sets = [
+            "--config",
+            "sb3",
+            "--set",
+            "learning_starts=50",
+            "--set",
+            "batch_size=16",
+            "--set",
+            "net_arch=[16]",
+            "--checkpoints",
+            "1000,1500,2000",
+            "--timesteps",
+            "2000",
+        ]
+        expected = [1000, 2000, 2000]
+    steps = {}
+    for library in ("ours", "sb3"):
+        main(["--algo", algo, *sets, "--eval-targets", "100", "--out", str(tmp_path),
+              "--name", library, "--library", library, "--no-tensorboard"])  # fmt: skip
+        (result,) = [
+            json.loads(p.read_text()) for p in (tmp_path / library).glob("*/*/result.json")
+        ]
+        steps[library] = [e["timesteps"] for e in result["evaluations"]]
+    assert steps["ours"] == steps["sb3"] == expected
