@@ -441,7 +441,7 @@ def _resume(cls: type[Agent], folder: Path, done: list[int]) -> tuple[Agent | No
         except AgentFileError as error:
             print(f"ignored: {error}", file=sys.stderr)
         else:
-            if step is None or latest.num_timesteps > step:
+            if agent is None or latest.num_timesteps > agent.num_timesteps:
                 agent, step = latest, latest.num_timesteps
     return agent, step
 
