@@ -486,6 +486,39 @@ def study_section(algo: str, folder: Path) -> list[str]:
     return lines
 
 
+def missing_rows(out: Path, algo: str, rows: Sequence[Row]) -> list[str]:
+    """A line per row of :data:`CONFIGS` the report lacks: never started, or under way (how
+    far each run got, from its evaluations). PPO's ``sb3`` is no gap: it is ``paper-default``."""
+    present = {row.config for row in rows}
+    lines = []
+    for config in CONFIGS:
+        if config in present or (config == "sb3" and same_config(algo, "sb3", BASELINE)):
+            continue
+        root = out / algo / config
+        if not (root / "experiment.json").is_file():
+            lines.append(f"- `{config}`: not started")
+            continue
+        request = json.loads((root / "experiment.json").read_text())["request"]
+        label = request["variants"][0]["label"]
+        runs = []
+        for seed in request["seeds"]:
+            run = root / Variant(label, label).folder_name / f"seed_{seed}"
+            done = sorted(int(p.stem.removeprefix("step_")) for p in run.glob("eval/step_*.json"))
+            if (run / "result.json").is_file():
+                runs.append(f"seed {seed} complete")
+            elif done:
+                runs.append(f"seed {seed} evaluated up to {steps_label(done[-1])}")
+            else:
+                runs.append(f"seed {seed} {'started' if run.is_dir() else 'not started'}")
+        lines.append(f"- `{config}`: under way ({'; '.join(runs)}): `{request_command(root)}`")
+    return lines
+
+
+def request_command(root: Path) -> str:
+    """The command that created the experiment at ``root``, as its experiment.json records it."""
+    return json.loads((root / "experiment.json").read_text()).get("command", "?")
+
+
 def render(out: Path, algos: Sequence[str], history: list[dict]) -> str:
     """The whole report.md from the experiments under ``out``."""
     lines = [
@@ -525,6 +558,9 @@ def render(out: Path, algos: Sequence[str], history: list[dict]) -> str:
         lines += table
         if notes:
             lines += ["", "Where we differ from the paper (†), and the likely reasons:", "", *notes]
+        absent = missing_rows(out, algo, rows)
+        if absent:
+            lines += ["", "Not in this report yet (rerun the row's command to go on):", "", *absent]
         comparison = library_table(rows)
         if comparison:
             lines += ["", "### Ours and Stable-Baselines3's", "", *comparison]

@@ -152,3 +152,26 @@ def test_provenance_names_the_runs_that_were_resumed():
     clean = _row("sac", "paper-default", [0.01, 0.02])
     clean.results.append({"seed": 0, "resumed_from": None, "wall_s": 5.0})
     assert not any("interrupted" in line for line in report.provenance([], [clean]))
+
+
+def test_rows_not_yet_in_the_report_are_listed_with_their_progress(tmp_path):
+    root = tmp_path / "sac" / "paper-best"
+    request = {"variants": [{"label": "paper-best"}], "seeds": [0, 1, 2]}
+    root.mkdir(parents=True)
+    (root / "experiment.json").write_text(json.dumps({"request": request, "command": "cmd"}))
+    (root / "paper-best" / "seed_0" / "eval").mkdir(parents=True)
+    for step in (20_000, 50_000):
+        (root / "paper-best" / "seed_0" / "eval" / f"step_{step}.json").write_text("{}")
+    (root / "paper-best" / "seed_1").mkdir()
+    present = [_row("sac", "paper-default", [0.01, 0.02])]
+    lines = report.missing_rows(tmp_path, "sac", present)
+    assert lines == [
+        "- `sb3`: not started",
+        "- `paper-best`: under way (seed 0 evaluated up to 50K; seed 1 started; seed 2 not "
+        "started): `cmd`",
+        "- `tuned`: not started",
+        "- `sb3-library`: not started",
+    ]
+    # PPO's sb3 preset is paper-default: not a gap once paper-default is in.
+    assert not any("`sb3`" in line for line in report.missing_rows(tmp_path, "ppo", [
+        _row("ppo", "paper-default", [0.9, 0.91])]))  # fmt: skip
