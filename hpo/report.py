@@ -8,7 +8,8 @@ For each algorithm it trains the configs ``sb3`` and ``paper-default`` (the defa
 ``paper-best`` (the paper's TPE pick), ``tuned`` (the best config of one of our studies: a study
 folder or ``best_config.json`` given with ``--tuned``, else ``runs/hpo/kin-panda-<algo>``, else a
 study run here with ``--run-study``) and ``sb3-library`` (Stable-Baselines3's own agent on the
-paper's default config, when stable-baselines3 is installed) on the same seeds, each an
+paper's default config, and ``sb3-library-sb3`` on SB3's own defaults, when stable-baselines3
+is installed) on the same seeds, each an
 ``algos.train`` experiment with checkpoints evaluated on the paper's 5-step test. Then it writes
 ``<out>/report.md`` with its figures beside it. Every experiment resumes, so rerunning the
 command finishes what an interrupted one left; the report is drawn from every experiment under
@@ -53,12 +54,15 @@ from algos.train import (
 )
 from hpo.outputs import IMPORTANCE
 
-CONFIGS = ("sb3", "paper-default", "paper-best", "tuned", "sb3-library")
-"""The report's rows, in order: two defaults, the paper's pick, ours, SB3's agent."""
+CONFIGS = ("sb3", "paper-default", "paper-best", "tuned", "sb3-library", "sb3-library-sb3")
+"""The report's rows, in order: two defaults, the paper's pick, ours, SB3's agent on each of
+the two defaults."""
 BASELINE = "paper-default"
 """The default the paper tuned against: convergence is measured against it."""
-SB3_CONFIG = "paper-default"
-"""The config SB3's own agent runs: the paper's default, which the paper ran through SB3."""
+LIBRARY_ROWS = {"sb3-library": "paper-default", "sb3-library-sb3": "sb3"}
+"""Rows of Stable-Baselines3's own agent -> the config it runs, which is also the row of ours it
+stands beside: the paper's default (which the paper ran through SB3) and SB3's own defaults
+(for SAC they differ: the paper's table 4 fixes the temperature at 0.2, SB3 learns it)."""
 PAPER_TABLE5 = {
     ("ppo", "default"): (8.72, 49.65, 87.29),
     ("ppo", "tpe"): (71.69, 83.93, 89.41),
@@ -76,6 +80,7 @@ PAPER_ROW = {
     "paper-best": "tpe",
     "tuned": "tpe",
     "sb3-library": "default",
+    "sb3-library-sb3": "default",
 }
 QUICK = {
     "timesteps": "1000",
@@ -151,6 +156,12 @@ def adopt_study(best: Path, folder: Path) -> Path:
     return tuned
 
 
+def duplicate(algo: str, config: str) -> bool:
+    """Rows that would repeat another where ``sb3`` and ``paper-default`` are one config (PPO):
+    ``sb3`` repeats ``paper-default`` and ``sb3-library-sb3`` repeats ``sb3-library``."""
+    return config in ("sb3", "sb3-library-sb3") and same_config(algo, "sb3", BASELINE)
+
+
 def same_config(algo: str, first: str, second: str) -> bool:
     """Whether two presets resolve to the same config (PPO's sb3 and paper-default do)."""
     return config_to_dict(resolve_config(algo, first)) == config_to_dict(
@@ -173,7 +184,7 @@ def train_argv(algo: str, config: str, source: str, args: argparse.Namespace) ->
         "--name": config,
     }
     argv = [str(item) for pair in options.items() for item in pair]
-    if config == "sb3-library":
+    if config in LIBRARY_ROWS:
         argv += ["--library", "sb3"]
     return argv
 
@@ -210,7 +221,7 @@ class Row:
         """Enough of each run to draw its curve (:func:`algos.train.plot_curves`)."""
         request = self.experiment["request"]
         label = request["variants"][0]["label"]
-        name = "SB3 " + label if self.config == "sb3-library" else self.config
+        name = "SB3 " + label if self.config in LIBRARY_ROWS else self.config
         return [
             RunJob(
                 algo=self.algo,
@@ -321,10 +332,10 @@ def success_table(rows: Sequence[Row], ceiling: float | None) -> tuple[list[str]
     lines = [f"| config | seeds | {head} |", "|---|---|" + "---|" * len(checkpoints)]
     grouped: dict[str, list[str]] = {}
     by_config = {row.config: row for row in rows}
-    peers = {
-        SB3_CONFIG: by_config.get("sb3-library"),
-        "sb3-library": by_config.get(SB3_CONFIG),
-    }
+    peers = {}
+    for library_row, config in LIBRARY_ROWS.items():
+        peers[config] = by_config.get(library_row)
+        peers[library_row] = by_config.get(config)
     for row in rows:
         cells = []
         for c in checkpoints:
@@ -387,28 +398,33 @@ def convergence_table(algo: str, rows: Sequence[Row]) -> list[str]:
 
 
 def library_table(rows: Sequence[Row]) -> list[str]:
-    """Our agent against SB3's on the same config, seeds and targets, checkpoint by checkpoint."""
+    """Our agent against SB3's on the same config, seeds and targets, checkpoint by checkpoint:
+    one table per config both libraries ran."""
     by_config = {row.config: row for row in rows}
-    ours, theirs = by_config.get(SB3_CONFIG), by_config.get("sb3-library")
-    if ours is None or theirs is None:
-        return []
-    lines = [
-        f"Ours against SB3's agent, both on `{SB3_CONFIG}` (same seeds, same targets): success "
-        "%, and ours minus SB3's with a 95% bootstrap interval (the seeds resampled "
-        "independently; an interval that excludes 0 is a difference the seeds support).",
-        "",
-        "| checkpoint | ours | SB3 | ours - SB3 [95% CI] |",
-        "|---|---|---|---|",
-    ]
-    for c in ours.checkpoints:
-        a, b = ours.success(c), theirs.success(c)
-        if a is None or b is None:
+    lines: list[str] = []
+    for library_row, config in LIBRARY_ROWS.items():
+        ours, theirs = by_config.get(config), by_config.get(library_row)
+        if ours is None or theirs is None:
             continue
-        delta, low, high = mean_difference(a.values, b.values)
-        lines.append(
-            f"| {steps_label(c)} | {a.format(100)} | {b.format(100)} | "
-            f"{100 * delta:+.2f} [{100 * low:+.2f}, {100 * high:+.2f}] |"
-        )
+        lines += [
+            *([""] if lines else []),
+            f"Ours against SB3's agent, both on `{config}` (same seeds, same targets): "
+            "success %, and ours minus SB3's with a 95% bootstrap interval (the seeds "
+            "resampled independently; an interval that excludes 0 is a difference the seeds "
+            "support).",
+            "",
+            "| checkpoint | ours | SB3 | ours - SB3 [95% CI] |",
+            "|---|---|---|---|",
+        ]
+        for c in ours.checkpoints:
+            a, b = ours.success(c), theirs.success(c)
+            if a is None or b is None:
+                continue
+            delta, low, high = mean_difference(a.values, b.values)
+            lines.append(
+                f"| {steps_label(c)} | {a.format(100)} | {b.format(100)} | "
+                f"{100 * delta:+.2f} [{100 * low:+.2f}, {100 * high:+.2f}] |"
+            )
     return lines
 
 
@@ -428,15 +444,19 @@ def speed_table(rows: Sequence[Row]) -> list[str]:
             f"| {row.config} | {library} | {len(walls)} | {np.median(walls):,.0f} | "
             f"{rate.format(1, 0)} |"
         )
-    if "sb3-library" in rates and SB3_CONFIG in rates:
-        ratio = rates[SB3_CONFIG] / rates["sb3-library"]
+    ratios = [
+        f"**{rates[config] / rates[library_row]:.2f}x** on `{config}`"
+        for library_row, config in LIBRARY_ROWS.items()
+        if library_row in rates and config in rates
+    ]
+    if ratios:
         lines += [
             "",
-            f"Ours against SB3's agent on the same config ({SB3_CONFIG}): "
-            f"**{ratio:.2f}x** the env steps per second (means over seeds). Rows ran at "
-            "different times on a shared 2-core machine, beside other jobs, so this ratio is "
-            "indicative; `python -m algos.bench` measures it with the two interleaved. A run's "
-            "wall-clock includes evaluating its checkpoints.",
+            f"Ours against SB3's agent on the same config: {', '.join(ratios)} the env steps "
+            "per second (means over seeds). Rows ran at different times on a shared 2-core "
+            "machine, beside other jobs, so these ratios are indicative; `python -m "
+            "algos.bench` measures them with the two interleaved. A run's wall-clock includes "
+            "evaluating its checkpoints.",
         ]
     return lines
 
@@ -492,7 +512,7 @@ def missing_rows(out: Path, algo: str, rows: Sequence[Row]) -> list[str]:
     present = {row.config for row in rows}
     lines = []
     for config in CONFIGS:
-        if config in present or (config == "sb3" and same_config(algo, "sb3", BASELINE)):
+        if config in present or duplicate(algo, config):
             continue
         root = out / algo / config
         if not (root / "experiment.json").is_file():
@@ -529,8 +549,9 @@ def render(out: Path, algos: Sequence[str], history: list[dict]) -> str:
         "percentile bootstrap interval, and the paper's single run beside it; † marks a cell "
         "where the paper's number is outside our interval (reasons under the table). `sb3`: "
         "SB3's defaults; `paper-default` / `paper-best`: the paper's tables 3-4; `tuned`: our "
-        "study's best; `sb3-library`: Stable-Baselines3's own agent on `paper-default`, "
-        "trained and evaluated through the same code.",
+        "study's best; `sb3-library` and `sb3-library-sb3`: Stable-Baselines3's own agent "
+        "on `paper-default` and on `sb3`, trained, checkpointed and evaluated through the "
+        "same code as ours.",
         "",
     ]
     every_row: list[Row] = []
@@ -742,18 +763,20 @@ def plan(args: argparse.Namespace, tuned_paths: dict[str, Path]) -> list[tuple[s
                     )
                     continue
                 source = str(adopt_study(best, folder))
-            elif config == "sb3-library":
+            elif config in LIBRARY_ROWS:
                 if not sb3_available():
                     print(
-                        f"{algo}: stable-baselines3 is not installed; the sb3-library row is "
-                        "left out",
+                        f"{algo}: stable-baselines3 is not installed; the {config} row is left out",
                         file=sys.stderr,
                     )
                     continue
-                source = SB3_CONFIG
+                if duplicate(algo, config):
+                    print(f"{algo}: {config} would repeat sb3-library ({BASELINE} is sb3)")
+                    continue
+                source = LIBRARY_ROWS[config]
             elif config not in presets(algo):
                 raise ValueError(f"{algo} has no preset {config!r}")
-            elif config == "sb3" and same_config(algo, "sb3", BASELINE):
+            elif duplicate(algo, config):
                 print(f"{algo}: the sb3 preset is {BASELINE}'s config; its row is left out")
                 continue
             experiments.append(

@@ -109,8 +109,11 @@ def test_quick_report_end_to_end_and_resume(tmp_path, capsys):
         assert (out / algo / "curves.png").is_file()
         assert (out / algo / "study" / "parallel_coordinate.png").is_file()
         assert json.loads((out / algo / "tuned.json").read_text())["study"] == "study"
+    assert "| sb3-library-sb3 |" in text.split("## SAC")[1]  # SB3's agent on SB3's defaults
+    assert "| sb3-library-sb3 |" not in text.split("## SAC")[0]  # PPO: it is sb3-library
+    assert "both on `sb3`" in text.split("## SAC")[1]  # and the comparison with ours on sb3
     results = sorted(out.glob("*/*/*/seed_*/result.json"))
-    assert len(results) == 2 * (4 + 5)  # seeds 0-1: PPO 4 configs, SAC 5
+    assert len(results) == 2 * (4 + 6)  # seeds 0-1: PPO 4 rows, SAC 6
     stamps = [p.stat().st_mtime_ns for p in results]
     capsys.readouterr()
 
@@ -171,7 +174,8 @@ def test_rows_not_yet_in_the_report_are_listed_with_their_progress(tmp_path):
         "started): `cmd`",
         "- `tuned`: not started",
         "- `sb3-library`: not started",
+        "- `sb3-library-sb3`: not started",
     ]
     # PPO's sb3 preset is paper-default: not a gap once paper-default is in.
-    assert not any("`sb3`" in line for line in report.missing_rows(tmp_path, "ppo", [
-        _row("ppo", "paper-default", [0.9, 0.91])]))  # fmt: skip
+    ppo = report.missing_rows(tmp_path, "ppo", [_row("ppo", "paper-default", [0.9, 0.91])])
+    assert not any("`sb3`" in line or "sb3-library-sb3" in line for line in ppo)
