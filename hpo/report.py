@@ -282,6 +282,7 @@ def reasons(row: Row, checkpoint: int, paper: float, peer: Row | None = None) ->
     ours = row.success(checkpoint)
     assert ours is not None
     values = [100 * v for v in ours.values]
+    config = LIBRARY_ROWS.get(row.config, row.config)  # the config SB3's rows ran
     found = []
     other = peer.success(checkpoint) if peer is not None else None
     if other is not None and max(100 * ours.mean, 100 * other.mean) < paper - 10:
@@ -292,7 +293,7 @@ def reasons(row: Row, checkpoint: int, paper: float, peer: Row | None = None) ->
                 " (a fixed temperature of 0.2, table 4's default column, outweighs rewards of "
                 "minus a distance of about 0.1-0.3 m a step; SB3's own default learns the "
                 "temperature instead: the `sb3` preset)"
-                if row.algo == "sac"
+                if row.algo == "sac" and config == "paper-default"
                 else ""
             )
         )
@@ -306,7 +307,7 @@ def reasons(row: Row, checkpoint: int, paper: float, peer: Row | None = None) ->
             "our tuned config comes from our own study on the kinematic env (its budget and "
             "trials are below), not from the paper's"
         )
-    if row.algo == "sac" and row.config == "sb3" and checkpoint == 50_000:
+    if row.algo == "sac" and config == "sb3" and checkpoint == 50_000:
         found.append(
             "SB3's SAC default learns the temperature from 1.0, which keeps exploration high "
             "for longer than the paper's fixed 0.2 (paper-default)"

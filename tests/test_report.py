@@ -143,6 +143,18 @@ def test_a_config_both_libraries_fail_on_is_blamed_on_the_config():
     assert len(both) == 1 and "paper-default 100K" in both[0] and "sb3-library 100K" in both[0]
     _, alone = success_table(rows[:1], ceiling=None)  # without SB3's row there is no evidence
     assert not any("both libraries" in n for n in alone)
+    assert "fixed temperature of 0.2" in both[0]
+
+    # On SB3's own defaults the peers are sb3 and sb3-library-sb3, and the cause named is not
+    # the paper-default's fixed temperature.
+    rows = [_row("sac", "sb3", [0.04, 0.05, 0.06], 50_000),
+            _row("sac", "sb3-library-sb3", [0.05, 0.06, 0.07], 50_000)]  # fmt: skip
+    _, notes = success_table(rows, ceiling=None)
+    both = [n for n in notes if "both libraries" in n]
+    assert len(both) == 1 and "sb3 50K" in both[0] and "sb3-library-sb3 50K" in both[0]
+    assert "fixed temperature of 0.2" not in both[0]
+    learned = [n for n in notes if "learns the temperature from 1.0" in n]
+    assert len(learned) == 1 and "sb3-library-sb3 50K" in learned[0]
 
 
 def test_provenance_names_the_runs_that_were_resumed():
