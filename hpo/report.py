@@ -307,11 +307,6 @@ def reasons(row: Row, checkpoint: int, paper: float, peer: Row | None = None) ->
             "our tuned config comes from our own study on the kinematic env (its budget and "
             "trials are below), not from the paper's"
         )
-    if row.algo == "sac" and config == "sb3" and checkpoint == 50_000:
-        found.append(
-            "SB3's SAC default learns the temperature from 1.0, which keeps exploration high "
-            "for longer than the paper's fixed 0.2 (paper-default)"
-        )
     if 100 * ours.mean > paper:
         found.append(
             "above the paper: the kinematic env moves the joints exactly by each action (no "
@@ -453,8 +448,8 @@ def speed_table(rows: Sequence[Row]) -> list[str]:
     if ratios:
         lines += [
             "",
-            f"Ours against SB3's agent on the same config: {', '.join(ratios)} the env steps "
-            "per second (means over seeds). Rows ran at different times on a shared 2-core "
+            f"Ours against SB3's agent on the same config, in env steps per second (means "
+            f"over seeds): {', '.join(ratios)}. Rows ran at different times on a shared 2-core "
             "machine, beside other jobs, so these ratios are indicative; `python -m "
             "algos.bench` measures them with the two interleaved. A run's wall-clock includes "
             "evaluating its checkpoints.",

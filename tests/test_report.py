@@ -153,8 +153,6 @@ def test_a_config_both_libraries_fail_on_is_blamed_on_the_config():
     both = [n for n in notes if "both libraries" in n]
     assert len(both) == 1 and "sb3 50K" in both[0] and "sb3-library-sb3 50K" in both[0]
     assert "fixed temperature of 0.2" not in both[0]
-    learned = [n for n in notes if "learns the temperature from 1.0" in n]
-    assert len(learned) == 1 and "sb3-library-sb3 50K" in learned[0]
 
 
 def test_provenance_names_the_runs_that_were_resumed():
