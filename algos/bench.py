@@ -107,8 +107,7 @@ def sac_step_costs(repeats: int, steps: int = 50) -> list[tuple[str, float]]:
 
     return [
         ("one gradient step (temperature, critics, actor, targets)", median_ms(full)),
-        ("its matrix products alone (time in mm/bmm kernels, torch.profiler)",
-         matmul_ms(full, steps)),
+        (MATMUL_ROW, matmul_ms(full, steps)),
         ("its forward and backward passes alone", median_ms(passes)),
         ("the same passes under bf16 autocast", median_ms(bf16_passes)),
         ("twin critics forward + backward, one stacked module", median_ms(stacked)),
@@ -117,6 +116,7 @@ def sac_step_costs(repeats: int, steps: int = 50) -> list[tuple[str, float]]:
 
 
 MATMUL_OPS = frozenset({"aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm"})
+MATMUL_ROW = "its matrix products alone (time in mm/bmm kernels, torch.profiler)"
 
 
 def matmul_ms(run: Callable[[], None], steps: int) -> float:
@@ -264,7 +264,7 @@ def main(argv: list[str] | None = None) -> None:
             # env steps/s = gradient steps/s here: SB3's time per env step over our matrix
             # products is the most any fp32 implementation of this step could gain on SB3.
             sb3_ms = 1e3 / dict(rates)["SB3, the same hyperparameters"]
-            floor = next(ms for name, ms in costs.items() if name.startswith("its matrix"))
+            floor = costs[MATMUL_ROW]
             print(f"\nSB3's {sb3_ms:.2f} ms per env step over our {floor:.2f} ms of matrix "
                   f"products: at most {sb3_ms / floor:.2f}x over SB3 at fp32")  # fmt: skip
         print("\n| replay buffer at buffer_size=1,000,000 | MB |\n|---|---|")

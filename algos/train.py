@@ -391,12 +391,14 @@ def train_run(job: RunJob) -> dict[str, Any]:
     start, start_steps = time.perf_counter(), agent.num_timesteps
     status, error = "complete", None
 
+    next_save = agent.num_timesteps + job.save_every
+
     def checkpoint(agent: Agent, c: int) -> None:
+        nonlocal next_save
         agent.save(checkpoint_path(folder, c), **agent.resume_options)
+        next_save = agent.num_timesteps + job.save_every  # a checkpoint is a resume point too
         evals[c] = _evaluation(folder, c, job, agent)
         log.scalar("eval/success_rate", evals[c]["success_rate"], agent.num_timesteps)
-
-    next_save = agent.num_timesteps + job.save_every
 
     def callback(agent: Agent, metrics: dict[str, float]) -> bool:
         nonlocal next_save

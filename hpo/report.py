@@ -514,7 +514,8 @@ def missing_rows(out: Path, algo: str, rows: Sequence[Row]) -> list[str]:
         if not (root / "experiment.json").is_file():
             lines.append(f"- `{config}`: not started")
             continue
-        request = json.loads((root / "experiment.json").read_text())["request"]
+        record = json.loads((root / "experiment.json").read_text())
+        request = record["request"]
         label = request["variants"][0]["label"]
         runs = []
         for seed in request["seeds"]:
@@ -526,13 +527,9 @@ def missing_rows(out: Path, algo: str, rows: Sequence[Row]) -> list[str]:
                 runs.append(f"seed {seed} evaluated up to {steps_label(done[-1])}")
             else:
                 runs.append(f"seed {seed} {'started' if run.is_dir() else 'not started'}")
-        lines.append(f"- `{config}`: under way ({'; '.join(runs)}): `{request_command(root)}`")
+        command = record.get("command", "?")
+        lines.append(f"- `{config}`: under way ({'; '.join(runs)}): `{command}`")
     return lines
-
-
-def request_command(root: Path) -> str:
-    """The command that created the experiment at ``root``, as its experiment.json records it."""
-    return json.loads((root / "experiment.json").read_text()).get("command", "?")
 
 
 def render(out: Path, algos: Sequence[str], history: list[dict]) -> str:
