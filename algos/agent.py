@@ -7,10 +7,11 @@ An agent is built as ``Agent(config, env=...)`` and exposes ``learn``, ``predict
 from __future__ import annotations
 
 import collections
+import contextlib
 import io
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -55,6 +56,41 @@ def check_parameters_finite(module: torch.nn.Module, update: int) -> None:
     if not bool(torch.isfinite(total)):
         for name, param in module.named_parameters():
             check_finite(f"parameter {name}", param.detach(), update)
+
+
+SUBNORMAL = 1e-39
+"""A float32 below the smallest normal one (1.18e-38): zero when subnormals are flushed."""
+
+
+def flushing_denormals() -> bool:
+    """Whether this thread's CPU now treats subnormal floats as zero."""
+    return float(torch.tensor([SUBNORMAL], dtype=torch.float32).mul(1.0)) == 0.0
+
+
+@contextlib.contextmanager
+def denormals_as_zero(enabled: bool = True) -> Iterator[None]:
+    """Subnormal floats read and written as zero inside the block (the CPU's flush-to-zero and
+    denormals-are-zero modes, ``torch.set_flush_denormal``), then this thread's previous mode.
+
+    Why training needs it: Adam's first moment of a weight whose gradient is exactly zero (a
+    dead ReLU unit) shrinks by beta1 every step into the subnormal range and stays there, as
+    0.9 times the smallest subnormal rounds back to itself; after 20,000 steps of the paper's
+    best SAC 61% of the critics' first moments were subnormal, and an x86 CPU handles every
+    subnormal operand in microcode. Flushing made that run's gradient step 1.68x faster
+    (``BENCHMARKS.md``). Values below 1.18e-38 become 0, nothing else changes: an Adam step they
+    would take is ``lr * 1e-38 / eps``, far below a float32 weight's resolution.
+
+    The mode is per thread (PyTorch sets the CPU flag of the calling thread): with more than one
+    torch thread the intra-op worker threads keep their own, so ``algos.train``'s one thread
+    per process gets the whole effect. On a CPU without the modes this does nothing.
+    """
+    before = flushing_denormals()
+    changed = enabled != before and torch.set_flush_denormal(enabled)
+    try:
+        yield
+    finally:
+        if changed:
+            torch.set_flush_denormal(before)
 
 
 def make_vector_env(env: str | gym.Env | VectorEnv, n_envs: int) -> VectorEnv:
@@ -165,6 +201,9 @@ class Agent:
     resume_options: ClassVar[dict[str, Any]] = {}
     """The :meth:`save` options of a checkpoint that training continues from (SAC: its replay
     buffer, without which a resumed run would learn from an empty buffer)."""
+    flush_denormals: bool = True
+    """``learn`` runs under :func:`denormals_as_zero`; set ``agent.flush_denormals = False`` to
+    train with subnormal arithmetic, as PyTorch (and SB3) do by default."""
 
     def __init__(self, config: Any, env: str | gym.Env | VectorEnv | None) -> None:
         self.config = config

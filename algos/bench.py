@@ -11,6 +11,11 @@ SB3's interleaved so that machine noise falls on both; ratios are taken between 
 same run. Each process uses one torch
 thread (``--torch-threads``), which is fastest for these small networks on CPU.
 
+Our agents train with subnormal floats flushed to zero (``algos.agent.denormals_as_zero``);
+SB3 does not, so the SAC table also times SB3 in our mode, and a paper-best SAC's gradient step
+with and without flushing (``--subnormal-steps`` of training first, or
+``--subnormal-checkpoint`` a checkpoint such as ``algos.train``'s ``step_20000.pt``).
+
 Learning curves and success over seeds are ``python -m algos.train`` (checkpoints, the paper's
 test, bootstrap intervals).
 """
@@ -20,14 +25,17 @@ from __future__ import annotations
 import argparse
 import platform
 import statistics
+import tempfile
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import torch
 
 import kin_panda
+from algos.agent import denormals_as_zero
 from algos.buffers import ReplayBuffer
 from algos.evaluate import N_TARGETS, evaluate, evaluation_targets
 from algos.networks import StackedMLP
@@ -52,15 +60,61 @@ def sac_speed_table(steps: int, repeats: int, with_sb3: bool) -> list[tuple[str,
     """(row, median env steps/s after learning_starts) at SB3's defaults, n_envs=1."""
     config = sac_config("sb3", seed=0)
     warmup = config.learning_starts + 50
-    ours, theirs = [], []
+    ours, theirs, theirs_flushed = [], [], []
     for _ in range(repeats):
         ours.append(sac_rate(SAC(config, env=kin_panda.ENV_ID), warmup, steps, False))
         if with_sb3:
             theirs.append(sac_rate(sb3_sac(config), warmup, steps, True))
+            with denormals_as_zero():
+                theirs_flushed.append(sac_rate(sb3_sac(config), warmup, steps, True))
     rows = [("ours, sb3 preset, n_envs=1", statistics.median(ours))]
     if with_sb3:
         rows.append(("SB3, the same hyperparameters", statistics.median(theirs)))
+        rows.append((SB3_FLUSHED_ROW, statistics.median(theirs_flushed)))
     return rows
+
+
+SB3_FLUSHED_ROW = "SB3, the same, subnormals flushed as ours (denormals_as_zero)"
+
+
+def subnormal_costs(
+    repeats: int, train_steps: int, checkpoint: Path | None = None, steps: int = 50
+) -> list[tuple[str, float]]:
+    """(row, value): the paper's best SAC (batch 104, 10 gradient steps per env step) trained
+    ``train_steps`` env steps past learning_starts with subnormal arithmetic (PyTorch's default),
+    or a SAC ``checkpoint`` saved with its replay buffer; then the share of its critics' Adam
+    moments that are subnormal and the median ms of a gradient step from that state with and
+    without :func:`denormals_as_zero` (two copies, interleaved)."""
+    if checkpoint is not None:
+        agent = SAC.load(checkpoint, env=kin_panda.ENV_ID)
+        if agent.buffer.size == 0:
+            raise ValueError(f"{checkpoint} holds no replay buffer: nothing to train from")
+    else:
+        agent = SAC(sac_config("paper-best", seed=0), env=kin_panda.ENV_ID)
+        agent.flush_denormals = False
+        agent.learn(agent.config.learning_starts + train_steps)
+    moments = [agent.critic_optimizer.exp_avg, agent.critic_optimizer.exp_avg_sq]
+    tiny = torch.finfo(torch.float32).tiny
+    subnormal = sum(int(((m != 0) & (m.abs() < tiny)).sum()) for m in moments)
+    share = 100.0 * subnormal / sum(m.numel() for m in moments)
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "sac.pt"
+        agent.save(path, include_buffer=True)
+        copies = {flush: SAC.load(path, env=kin_panda.ENV_ID) for flush in (False, True)}
+    times: dict[bool, list[float]] = {False: [], True: []}
+    for _ in range(repeats):
+        for flush, copy in copies.items():
+            with denormals_as_zero(flush):
+                start = time.perf_counter()
+                copy._train(steps)
+                times[flush].append((time.perf_counter() - start) / steps * 1e3)
+    plain, flushed = statistics.median(times[False]), statistics.median(times[True])
+    return [
+        ("critics' Adam moments that are subnormal (%)", share),
+        ("one gradient step, subnormal arithmetic (ms)", plain),
+        ("one gradient step, subnormals as zero (ms)", flushed),
+        ("speed-up from flushing (x)", plain / flushed),
+    ]
 
 
 def sac_step_costs(repeats: int, steps: int = 50) -> list[tuple[str, float]]:
@@ -224,9 +278,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--algo", choices=["ppo", "sac", "eval", "all"], default="all",
                         help="which speed tables")  # fmt: skip
     parser.add_argument("--sac-steps", type=int, default=500, help="SAC env steps per run")
+    parser.add_argument("--subnormal-steps", type=int, default=1_500,
+                        help="paper-best SAC steps to train before timing")  # fmt: skip
+    parser.add_argument("--subnormal-checkpoint", type=Path, default=None,
+                        help="a SAC checkpoint with its buffer to time that from")  # fmt: skip
     args = parser.parse_args(argv)
     if args.quick:
         args.repeats, args.steps, args.sac_steps = 1, 2048, 50
+        args.subnormal_steps = 20
         args.naive_targets = 200
     torch.set_num_threads(args.torch_threads)
     with_sb3 = not args.no_sb3
@@ -256,6 +315,9 @@ def main(argv: list[str] | None = None) -> None:
         print(f"{machine}; median of {args.repeats} runs of {args.sac_steps:,} env steps")
         rates = sac_speed_table(args.sac_steps, args.repeats, with_sb3)
         print_rates(rates)
+        if with_sb3:
+            same_mode = dict(rates)["ours, sb3 preset, n_envs=1"] / dict(rates)[SB3_FLUSHED_ROW]
+            print(f"\nours over SB3 in the same floating-point mode: {same_mode:.2f}x")
         print("\n| SAC gradient step, batch 256, 256-256 | ms |\n|---|---|")
         costs = dict(sac_step_costs(args.repeats))
         for name, ms in costs.items():
@@ -267,6 +329,13 @@ def main(argv: list[str] | None = None) -> None:
             floor = costs[MATMUL_ROW]
             print(f"\nSB3's {sb3_ms:.2f} ms per env step over our {floor:.2f} ms of matrix "
                   f"products: at most {sb3_ms / floor:.2f}x over SB3 at fp32")  # fmt: skip
+        source = args.subnormal_checkpoint or (
+            f"paper-best SAC after {args.subnormal_steps:,} env steps of training"
+        )
+        print(f"\n| {source} | value |\n|---|---|")
+        costs = subnormal_costs(args.repeats, args.subnormal_steps, args.subnormal_checkpoint)
+        for name, value in costs:
+            print(f"| {name} | {value:.2f} |", flush=True)
         print("\n| replay buffer at buffer_size=1,000,000 | MB |\n|---|---|")
         for name, megabytes in buffer_memory(with_sb3):
             print(f"| {name} | {megabytes:,.0f} |")

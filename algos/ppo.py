@@ -35,6 +35,7 @@ from algos.agent import (
     NonFiniteError,
     check_finite,
     check_parameters_finite,
+    denormals_as_zero,
     final_observations,
 )
 from algos.config import Param, config_from_preset, require, require_int
@@ -359,7 +360,8 @@ class PPO(Agent):
         ``callback(agent, metrics)`` runs after every update; returning ``False`` stops.
         """
         target = self._learning_target(total_timesteps)
-        with tqdm(total=total_timesteps, disable=not progress_bar, unit="step") as bar:
+        bar = tqdm(total=total_timesteps, disable=not progress_bar, unit="step")
+        with denormals_as_zero(self.flush_denormals), bar:
             while self.num_timesteps < target:
                 start = time.perf_counter()
                 rollout = self._collect_rollout()

@@ -36,6 +36,7 @@ from algos.agent import (
     EpisodeStats,
     NonFiniteError,
     check_parameters_finite,
+    denormals_as_zero,
     final_observations,
 )
 from algos.buffers import ReplayBuffer
@@ -348,7 +349,8 @@ class SAC(Agent):
         window_start, window_steps0, window_grads = time.perf_counter(), self.num_timesteps, 0
         grads_time = 0.0
         next_log = self.num_timesteps + log_interval
-        with tqdm(total=total_timesteps, disable=not progress_bar, unit="step") as bar:
+        bar = tqdm(total=total_timesteps, disable=not progress_bar, unit="step")
+        with denormals_as_zero(self.flush_denormals), bar:
             while self.num_timesteps < target:
                 actions = self._act(obs, layers)
                 new_obs, rewards, terminated, truncated, infos = self.env.step(actions)

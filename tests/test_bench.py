@@ -37,7 +37,8 @@ def test_quick_bench_prints_every_table(capsys: pytest.CaptureFixture[str]) -> N
         "ours, batched-64 preset, n_envs=64",
     }
     sac = table(out, "# SAC training throughput")
-    assert set(sac) == {"ours, sb3 preset, n_envs=1", "SB3, the same hyperparameters"}
+    assert set(sac) == {"ours, sb3 preset, n_envs=1", "SB3, the same hyperparameters",
+                        bench.SB3_FLUSHED_ROW}  # fmt: skip
     for rate in [*ppo.values(), *sac.values()]:
         assert float(rate.replace(",", "")) > 0
 
@@ -49,6 +50,26 @@ def test_quick_bench_prints_every_table(capsys: pytest.CaptureFixture[str]) -> N
     bound = re.search(r"at most ([0-9.]+)x over SB3 at fp32", out)
     assert bound is not None and float(bound.group(1)) > 0
 
+    assert re.search(r"ours over SB3 in the same floating-point mode: [0-9.]+x", out)
+    subnormal = table(out, "| paper-best SAC after 20 env steps")
+    share = float(subnormal["critics' Adam moments that are subnormal (%)"])
+    assert 0 <= share <= 100 and float(subnormal["speed-up from flushing (x)"]) > 0
+
     memory = table(out, "| replay buffer at buffer_size=1,000,000")
     assert float(memory["ours"]) == pytest.approx(1_000_000 * 35 * 4 / 1e6, rel=0.01)
     assert "naive loop" in out
+
+
+def test_subnormal_timing_from_a_checkpoint(tmp_path) -> None:
+    from algos.sac import SAC, SACConfig
+
+    agent = SAC(
+        SACConfig(learning_starts=20, batch_size=8, net_arch=(8,), seed=0), "KinPandaReach-v0"
+    )
+    agent.learn(40)
+    agent.save(tmp_path / "with.pt", include_buffer=True)
+    agent.save(tmp_path / "without.pt")
+    rows = dict(bench.subnormal_costs(1, 0, tmp_path / "with.pt", steps=2))
+    assert rows["speed-up from flushing (x)"] > 0
+    with pytest.raises(ValueError, match="no replay buffer"):
+        bench.subnormal_costs(1, 0, tmp_path / "without.pt", steps=2)

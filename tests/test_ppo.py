@@ -10,7 +10,13 @@ import torch
 from helpers import NaNRewards, RecordFinalObs
 from torch import nn
 
-from algos.agent import AgentFileError, EpisodeStats, NonFiniteError, check_parameters_finite
+from algos.agent import (
+    AgentFileError,
+    EpisodeStats,
+    NonFiniteError,
+    check_parameters_finite,
+    flushing_denormals,
+)
 from algos.distributions import diag_gaussian_entropy, diag_gaussian_log_prob
 from algos.evaluate import evaluate
 from algos.networks import numpy_layers, numpy_mlp
@@ -250,6 +256,15 @@ def test_smoke_two_updates_give_finite_metrics():
     assert all(math.isfinite(v) for m in seen for v in m.values() if v == v)
     assert seen[-1]["episodes"] >= 4 and seen[-1]["ep_len_mean"] <= 50
     assert 0 <= seen[-1]["clip_fraction"] < 1 and seen[-1]["approx_kl"] > 0
+
+
+def test_learn_treats_subnormals_as_zero_unless_told_not_to():
+    modes = []
+    for flush in (True, False):
+        agent = small_agent(n_steps=64)
+        agent.flush_denormals = flush
+        agent.learn(64, callback=lambda a, m: modes.append(flushing_denormals()))
+    assert modes == [True, False] and not flushing_denormals()
 
 
 def test_gsde_trains():

@@ -15,7 +15,7 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from torch import nn
 
 import kin_panda  # noqa: F401
-from algos.agent import AgentFileError, NonFiniteError
+from algos.agent import AgentFileError, NonFiniteError, denormals_as_zero, flushing_denormals
 from algos.buffers import ReplayBuffer
 from algos.distributions import StateDependentNoise, squashed_gaussian_log_prob
 from algos.evaluate import evaluate
@@ -284,6 +284,41 @@ def test_same_seed_same_numbers():
 
     assert run(0) == run(0)
     assert run(0) != run(1)
+
+
+def subnormal_count(*tensors: torch.Tensor) -> int:
+    tiny = torch.finfo(torch.float32).tiny
+    return sum(int(((t != 0) & (t.abs() < tiny)).sum()) for t in tensors)
+
+
+def test_learn_treats_subnormals_as_zero_and_restores_the_mode():
+    """Adam's first moments of dead ReLU units sink into the subnormal floats (slow on x86):
+    ``learn`` flushes them unless ``flush_denormals`` is off, and leaves the caller's mode."""
+    config = SACConfig(**SMALL, gradient_steps=4, learning_rate=3e-3)
+    counts, modes = {}, {}
+    for flush in (False, True):
+        agent = SAC(config, env="KinPandaReach-v0")
+        agent.flush_denormals = flush
+        record = lambda a, m, flush=flush: modes.setdefault(flush, flushing_denormals())  # noqa: E731
+        agent.learn(400, callback=record, log_interval=400)
+        assert not flushing_denormals()
+        optimisers = (agent.critic_optimizer, agent.actor_optimizer)
+        counts[flush] = subnormal_count(*(o.exp_avg for o in optimisers),
+                                        *(o.exp_avg_sq for o in optimisers))  # fmt: skip
+    assert modes == {False: False, True: True}
+    assert counts[False] > 0 and counts[True] == 0
+
+
+def test_denormals_as_zero_nests_and_restores():
+    assert not flushing_denormals()
+    with denormals_as_zero():
+        assert flushing_denormals()
+        assert float(torch.tensor([1e-39]) * 1.0) == 0.0
+        with denormals_as_zero(False):
+            assert not flushing_denormals()
+        assert flushing_denormals()
+    assert not flushing_denormals()
+    assert float(torch.tensor([1e-39]) * 1.0) > 0.0
 
 
 def test_predict_single_and_batched():
