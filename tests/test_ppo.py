@@ -267,6 +267,16 @@ def test_learn_treats_subnormals_as_zero_unless_told_not_to():
     assert modes == [True, False] and not flushing_denormals()
 
 
+def test_flushing_subnormals_leaves_a_small_ppo_bit_identical():
+    params = []
+    for flush in (True, False):
+        agent = small_agent(n_steps=64)
+        agent.flush_denormals = flush
+        agent.learn(128)
+        params.append(agent.flat.param.detach().clone())
+    assert torch.equal(*params)
+
+
 def test_gsde_trains():
     seen = []
     agent = small_agent(use_sde=True, sde_sample_freq=4, n_envs=2, n_steps=64, log_std_init=-1)
