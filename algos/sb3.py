@@ -9,6 +9,7 @@ optional dependency (``pip install stable-baselines3``, in the ``dev`` and ``ben
 
 from __future__ import annotations
 
+import io
 import math
 import os
 import tempfile
@@ -20,6 +21,7 @@ import numpy as np
 import torch
 
 import kin_panda
+from algos.config import atomic_write_bytes
 from algos.ppo import PPOConfig
 from algos.sac import LOG_INTERVAL, SACConfig
 
@@ -128,8 +130,31 @@ def make_sb3(algo: str, config: PPOConfig | SACConfig) -> Any:
     return builders[algo](config)
 
 
-def save_sb3(model: Any, path: Path) -> None:
-    """``model.save`` to ``path`` (a .zip) atomically: a kill leaves the old file or none."""
+BUFFER_ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
+"""The arrays of SB3's ``ReplayBuffer`` (``optimize_memory_usage=False``) a resumed run needs."""
+
+
+def buffer_path(path: Path) -> Path:
+    """Where :func:`save_sb3` puts the replay buffer of the model saved at ``path``."""
+    return path.with_name(f"{path.stem}.buffer.npz")
+
+
+def save_sb3(model: Any, path: Path, include_buffer: bool = False) -> None:
+    """``model.save`` to ``path`` (a .zip) atomically: a kill leaves the old file or none.
+
+    ``include_buffer``: also the filled rows of an off-policy model's replay buffer, in
+    :func:`buffer_path` (written first, and stamped with the model's step count, so a kill
+    between the two files leaves a pair :func:`load_sb3` refuses to match). SB3's own
+    ``save_replay_buffer`` pickles the whole preallocated buffer: 144 MB at 1,000,000 rows,
+    however few are filled.
+    """
+    if include_buffer and getattr(model, "replay_buffer", None) is not None:
+        rb = model.replay_buffer
+        size = rb.buffer_size if rb.full else rb.pos
+        arrays = {name: getattr(rb, name)[:size] for name in BUFFER_ARRAYS}
+        handle = io.BytesIO()
+        np.savez(handle, **arrays, pos=rb.pos, full=rb.full, num_timesteps=model.num_timesteps)
+        atomic_write_bytes(buffer_path(path), handle.getvalue())
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".zip")
     os.close(handle)
@@ -140,6 +165,40 @@ def save_sb3(model: Any, path: Path) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def load_sb3(algo: str, config: PPOConfig | SACConfig, path: Path, include_buffer: bool = False):
+    """A model saved by :func:`save_sb3`, in a fresh env built as :func:`make_sb3` builds it,
+    ready to train on (``learn(..., reset_num_timesteps=False)``); ``include_buffer`` refills an
+    off-policy model's replay buffer from :func:`buffer_path`.
+
+    A file SB3 cannot read, or a buffer missing or from another step, raises ``ValueError``.
+    """
+    import stable_baselines3 as sb3
+    from stable_baselines3.common.env_util import make_vec_env
+
+    classes = {"ppo": sb3.PPO, "sac": sb3.SAC}
+    env = make_vec_env(kin_panda.ENV_ID, n_envs=config.n_envs, seed=config.seed)
+    try:
+        model = classes[algo].load(path, env=env, device="cpu")
+    except Exception as error:  # zipfile, pickle and torch raise many kinds for a bad file
+        raise ValueError(f"{path}: not a readable SB3 model ({error})") from None
+    if include_buffer and getattr(model, "replay_buffer", None) is not None:
+        try:
+            with np.load(buffer_path(path)) as saved:
+                stored = {key: saved[key] for key in saved.files}
+        except (OSError, ValueError) as error:
+            raise ValueError(f"{buffer_path(path)}: no readable replay buffer ({error})") from None
+        if int(stored["num_timesteps"]) != model.num_timesteps:
+            raise ValueError(
+                f"{buffer_path(path)} holds the buffer of step {int(stored['num_timesteps'])}, "
+                f"the model is at step {model.num_timesteps}"
+            )
+        rb = model.replay_buffer
+        for name in BUFFER_ARRAYS:
+            getattr(rb, name)[: len(stored[name])] = stored[name]
+        rb.pos, rb.full = int(stored["pos"]), bool(stored["full"])
+    return model
 
 
 def episode_metrics(model: Any) -> dict[str, float]:
@@ -159,13 +218,16 @@ def learn_sb3(
     checkpoints: Sequence[int],
     on_checkpoint: Callable[[Any, int], None],
     on_metrics: Callable[[Any, dict[str, float]], None],
+    on_point: Callable[[Any], None] | None = None,
 ) -> None:
-    """Train ``model`` for ``total_timesteps``, calling ``on_metrics(model, row)`` once per
-    rollout (PPO) or per 1,000 steps (SAC) and ``on_checkpoint(model, c)`` where our agents
-    checkpoint ``c`` in ``algos.train``: at the first of those points at or past ``c``, after
-    its update. So both libraries' checkpoint at ``c`` is what ``learn(c)`` returns when ``c``
-    is on that grid (PPO at 20K with 2,048-step rollouts: 20,480 steps and 10 updates), and the
-    same work either way when it is not.
+    """Train ``model`` for ``total_timesteps`` more steps, calling ``on_metrics(model, row)``
+    once per rollout (PPO) or per 1,000 steps (SAC) and ``on_checkpoint(model, c)`` where our
+    agents checkpoint ``c`` in ``algos.train``: at the first of those points at or past ``c``,
+    after its update. So both libraries' checkpoint at ``c`` is what ``learn(c)`` returns when
+    ``c`` is on that grid (PPO at 20K with 2,048-step rollouts: 20,480 steps and 10 updates), and
+    the same work either way when it is not. ``on_point(model)`` runs at every such point (after
+    any checkpoint there), where a resume point can be saved. A model with steps already (one
+    loaded by :func:`load_sb3`) goes on counting from them.
     """
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import BaseCallback
@@ -181,6 +243,8 @@ def learn_sb3(
             if self.num_timesteps % grid == 0:
                 while pending and self.num_timesteps >= pending[0]:
                     on_checkpoint(self.model, pending.pop(0))
+                if on_point is not None:
+                    on_point(self.model)
 
         def _on_step(self) -> bool:
             if per_steps is not None and self.num_timesteps % per_steps == 0:
@@ -191,6 +255,7 @@ def learn_sb3(
             if per_steps is None:
                 on_metrics(self.model, episode_metrics(self.model))
 
-    model.learn(total_timesteps, callback=Hooks())
+    if total_timesteps > 0:
+        model.learn(total_timesteps, callback=Hooks(), reset_num_timesteps=model.num_timesteps == 0)
     for c in pending:  # the budget's end, after the last update
         on_checkpoint(model, c)

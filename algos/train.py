@@ -21,7 +21,8 @@ an ablation), each trained on the same seeds and evaluated on the same targets. 
 ``--library sb3`` trains Stable-Baselines3's PPO or SAC with the same configs instead (the
 fields both libraries have, ``algos/sb3.py``), logged, checkpointed (``step_<c>.zip``) and
 evaluated through the same code, so ours and SB3's stand side by side on identical work. An
-interrupted SB3 run starts again from step 0 (SB3's SAC checkpoints hold no replay buffer).
+interrupted SB3 run resumes as ours do, from ``resume.zip`` or its last checkpoint (SAC with its
+replay buffer, ``step_<c>.buffer.npz`` beside each file).
 
 Every config is resolved and validated before anything trains. Rerunning the same command
 resumes: complete runs are kept, an interrupted run continues from its last checkpoint or resume
@@ -483,37 +484,91 @@ def _finish_run(
     return result
 
 
+def sb3_checkpoint_path(folder: Path, checkpoint: int) -> Path:
+    return folder / "checkpoints" / f"step_{checkpoint}.zip"
+
+
+def sb3_resume_path(folder: Path) -> Path:
+    """An SB3 run's latest resume point (with its buffer beside it, for SAC)."""
+    return folder / "checkpoints" / "resume.zip"
+
+
 def _train_sb3_run(job: RunJob, config: Any) -> dict[str, Any]:
-    """:func:`train_run` for Stable-Baselines3's agent: same folder, metrics and evaluations."""
+    """:func:`train_run` for Stable-Baselines3's agent: same folder, metrics, evaluations,
+    checkpoints and resume points (SAC's with its replay buffer, ``algos.sb3.save_sb3``)."""
     from algos import sb3
 
     folder = Path(job.folder)
-    for stale in (folder / "eval").glob("step_*.json"):  # an interrupted run starts again
-        stale.unlink()
-    model = sb3.make_sb3(job.algo, config)
-    log = MetricsLog(folder, None, job.tensorboard)
-    evals: dict[int, dict[str, Any]] = {}
+    include_buffer = job.algo == "sac"
+    done = [c for c in job.checkpoints if sb3_checkpoint_path(folder, c).is_file()]
+    for stale in (folder / "eval").glob("step_*.json"):  # evaluated, then its model lost
+        if int(stale.stem.removeprefix("step_")) not in done:
+            stale.unlink()
+    model, resumed_from = _resume_sb3(job, config, folder, done, include_buffer)
+    if model is None:
+        model = sb3.make_sb3(job.algo, config)
+    evals = {c: _evaluation(folder, c, job) for c in done}
+    log = MetricsLog(folder, model.num_timesteps if resumed_from else None, job.tensorboard)
+    start_steps = model.num_timesteps
+    next_save = model.num_timesteps + job.save_every
 
     def on_checkpoint(model: Any, c: int) -> None:
-        sb3.save_sb3(model, folder / "checkpoints" / f"step_{c}.zip")
+        nonlocal next_save
+        sb3.save_sb3(model, sb3_checkpoint_path(folder, c), include_buffer)
+        next_save = model.num_timesteps + job.save_every  # a checkpoint is a resume point too
         evals[c] = _evaluation(folder, c, job, model)
         log.scalar("eval/success_rate", evals[c]["success_rate"], model.num_timesteps)
+
+    def on_point(model: Any) -> None:
+        nonlocal next_save
+        pending = any(c not in evals for c in job.checkpoints)
+        if job.save_every and model.num_timesteps >= next_save and pending:
+            sb3.save_sb3(model, sb3_resume_path(folder), include_buffer)
+            next_save = model.num_timesteps + job.save_every
 
     def on_metrics(model: Any, row: dict[str, float]) -> None:
         log.write({"timesteps": float(model.num_timesteps), **row})
 
+    pending = [c for c in job.checkpoints if c not in done]
     start = time.perf_counter()
     status, error = "complete", None
     try:
-        sb3.learn_sb3(model, job.timesteps, job.checkpoints, on_checkpoint, on_metrics)
+        if pending:
+            sb3.learn_sb3(model, job.timesteps - model.num_timesteps, pending, on_checkpoint,
+                          on_metrics, on_point)  # fmt: skip
     except ValueError as diverged:  # torch.distributions rejects NaN parameters
         if "invalid values" not in str(diverged):
             raise
         status, error = "diverged", str(diverged).splitlines()[0]
     finally:
         log.close()
+    if all(c in evals for c in job.checkpoints):  # the resume point has served
+        for path in (sb3_resume_path(folder), sb3.buffer_path(sb3_resume_path(folder))):
+            path.unlink(missing_ok=True)
     elapsed = time.perf_counter() - start
-    return _finish_run(job, status, error, model.num_timesteps, evals, elapsed, 0, None)
+    return _finish_run(job, status, error, model.num_timesteps, evals, elapsed, start_steps,
+                       resumed_from)  # fmt: skip
+
+
+def _resume_sb3(
+    job: RunJob, config: Any, folder: Path, done: list[int], include_buffer: bool
+) -> tuple[Any, int | None]:
+    """:func:`_resume` for SB3's models: the later of the last checkpoint and the resume point."""
+    from algos import sb3
+
+    model, step = None, None
+    if done:
+        step = max(done)
+        model = sb3.load_sb3(job.algo, config, sb3_checkpoint_path(folder, step), include_buffer)
+    if sb3_resume_path(folder).is_file():
+        try:
+            latest = sb3.load_sb3(job.algo, config, sb3_resume_path(folder), include_buffer)
+        except ValueError as error:
+            print(f"ignored: {error}", file=sys.stderr)
+        else:
+            if model is None or latest.num_timesteps > model.num_timesteps:
+                model, step = latest, latest.num_timesteps
+    return model, step
 
 
 def _evaluation(folder: Path, c: int, job: RunJob, agent: Agent | None = None) -> dict[str, Any]:
@@ -521,7 +576,12 @@ def _evaluation(folder: Path, c: int, job: RunJob, agent: Agent | None = None) -
     path = folder / "eval" / f"step_{c}.json"
     if agent is None and path.is_file():
         return json.loads(path.read_text())
-    if agent is None:  # a checkpoint written just before a kill, not yet evaluated
+    if agent is None and job.library == "sb3":  # a checkpoint saved just before a kill
+        from algos import sb3
+
+        config = config_from_dict(agent_class(job.algo).config_class, job.config)
+        agent = sb3.load_sb3(job.algo, config, sb3_checkpoint_path(folder, c))
+    elif agent is None:
         agent = agent_class(job.algo).load(checkpoint_path(folder, c))
     result = evaluate(agent, n_targets=job.n_targets, seed=job.eval_seed)
     record = {"checkpoint": c, "timesteps": agent.num_timesteps, **result.to_dict()}

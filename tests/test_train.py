@@ -311,6 +311,73 @@ def test_a_resumed_sac_run_learns_on_with_its_replay_buffer(tmp_path, monkeypatc
     assert [r["timesteps"] for r in rows] == [1000.0, 2000.0, 3000.0]
 
 
+@pytest.mark.parametrize("algo", ["ppo", "sac"])
+def test_an_interrupted_sb3_run_resumes_from_its_resume_point(algo, tmp_path, monkeypatch, capsys):
+    """SB3's runs resume as ours do: from the later of the last checkpoint and the resume
+    point, SAC with its replay buffer (the rows collected before the kill kept)."""
+    pytest.importorskip("stable_baselines3")
+    import algos.sb3
+
+    if algo == "sac":
+        sets = [("learning_starts", [50]), ("batch_size", [16]), ("net_arch", [[16]])]
+        steps, checkpoints, kill_at = 3000, [1000, 3000], 2000
+    else:
+        sets = [("n_steps", [256]), ("batch_size", [64]), ("n_epochs", [1])]
+        steps, checkpoints, kill_at = 1536, [512, 1536], 1024
+    (job,) = build_jobs(algo, make_variants(["sb3"], sets), [0], steps, checkpoints, 100, 0,
+                        tmp_path, tensorboard=False, library="sb3", save_every=256)  # fmt: skip
+    save = algos.sb3.save_sb3
+
+    def killed(model, path, include_buffer=False):
+        save(model, path, include_buffer)
+        if model.num_timesteps >= kill_at:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(algos.sb3, "save_sb3", killed)
+    with pytest.raises(KeyboardInterrupt):
+        train_run(job)
+    monkeypatch.undo()
+    folder = Path(job.folder)
+    config = job_config(job)
+    resume = algos.sb3.load_sb3(algo, config, folder / "checkpoints" / "resume.zip", True)
+    assert resume.num_timesteps == kill_at
+    if algo == "sac":
+        first = algos.sb3.load_sb3(algo, config, folder / "checkpoints" / "step_1000.zip", True)
+        assert first.replay_buffer.pos == 1000 and resume.replay_buffer.pos == kill_at
+        np.testing.assert_array_equal(resume.replay_buffer.observations[:1000],
+                                      first.replay_buffer.observations[:1000])  # fmt: skip
+
+    result = train_run(job)
+    assert result["resumed_from"] == kill_at and result["status"] == "complete"
+    assert [e["checkpoint"] for e in result["evaluations"]] == checkpoints
+    assert not (folder / "checkpoints" / "resume.zip").exists()
+    rows = read_metrics(folder / "metrics.csv")
+    assert [r["timesteps"] for r in rows] == sorted({r["timesteps"] for r in rows})  # no repeats
+    assert rows[-1]["timesteps"] == steps
+    # A checkpoint saved but not evaluated (a kill in between) is evaluated from its file.
+    (folder / "result.json").unlink()
+    (folder / "eval" / f"step_{steps}.json").unlink()
+    again = train_run(job)
+    assert again["evaluations"] == result["evaluations"]
+    if algo == "sac":
+        last = algos.sb3.load_sb3(algo, config, folder / "checkpoints" / "step_3000.zip", True)
+        assert last.replay_buffer.pos == 3000
+        np.testing.assert_array_equal(last.replay_buffer.observations[:kill_at],
+                                      resume.replay_buffer.observations[:kill_at])  # fmt: skip
+        # A buffer from another step than its model is refused, not silently mixed in.
+        other = folder / "checkpoints" / "step_1000.buffer.npz"
+        other.replace(folder / "checkpoints" / "step_3000.buffer.npz")
+        with pytest.raises(ValueError, match="holds the buffer of step 1000"):
+            algos.sb3.load_sb3(algo, config, folder / "checkpoints" / "step_3000.zip", True)
+
+
+def job_config(job):
+    from algos.config import config_from_dict
+    from algos.train import agent_class
+
+    return config_from_dict(agent_class(job.algo).config_class, job.config)
+
+
 def test_an_unreadable_resume_point_falls_back_to_the_checkpoint(tiny_config, tmp_path, capsys):
     run_cli(tiny_config, tmp_path)
     run = tmp_path / "exp" / "tiny" / "seed_1"
