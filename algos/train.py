@@ -15,6 +15,7 @@ an ablation), each trained on the same seeds and evaluated on the same targets. 
         checkpoints/step_<c>.pt          the agent at each checkpoint (SAC's with its replay buffer)
         checkpoints/resume.pt            the latest resume point (every --save-every steps)
         eval/step_<c>.json               the paper's test of that checkpoint
+        resumes.json                     each resume of the run: from which step, when, git commit
         result.json                      written last: the run is complete
     runs/<name>/summary.json, table.csv, report.md, curves.png
 
@@ -386,6 +387,8 @@ def train_run(job: RunJob) -> dict[str, Any]:
     agent, resumed_from = _resume(cls, folder, done)
     if agent is None:
         agent = cls(config, env=kin_panda.ENV_ID)
+    else:
+        record_resume(folder, int(resumed_from))
     evals = {c: _evaluation(folder, c, job) for c in done}
     pending = [c for c in job.checkpoints if c not in done]
     log = MetricsLog(folder, agent.num_timesteps if resumed_from else None, job.tensorboard)
@@ -449,6 +452,19 @@ def _resume(cls: type[Agent], folder: Path, done: list[int]) -> tuple[Agent | No
     return agent, step
 
 
+def record_resume(folder: Path, step: int) -> list[dict[str, Any]]:
+    """Append this resume (from which step, when, with which code) to the run's
+    ``resumes.json`` and return every resume so far: a run resumed twice, perhaps across a
+    change of code, keeps both in its record."""
+    path = folder / "resumes.json"
+    resumes = json.loads(path.read_text()) if path.is_file() else []
+    commit = versions().get("git")
+    resumes.append({"from": step, "at": datetime.now(UTC).isoformat(timespec="seconds"),
+                    "git": commit})  # fmt: skip
+    write_json(path, resumes)
+    return resumes
+
+
 def _finish_run(
     job: RunJob,
     status: str,
@@ -461,6 +477,7 @@ def _finish_run(
 ) -> dict[str, Any]:
     """Write and return ``result.json``: the run's evaluations, convergence and speed."""
     folder = Path(job.folder)
+    resumes = folder / "resumes.json"
     rows = read_metrics(folder / "metrics.csv")
     curve = [(r["timesteps"], r[CURVE_METRIC]) for r in rows if CURVE_METRIC in r]
     convergence = (
@@ -479,6 +496,7 @@ def _finish_run(
         "wall_s": elapsed,
         "env_steps_per_s": (timesteps - start_steps) / max(elapsed, 1e-9),
         "resumed_from": resumed_from,
+        "resumes": json.loads(resumes.read_text()) if resumes.is_file() else [],
     }
     write_json(folder / "result.json", result)
     return result
@@ -507,6 +525,8 @@ def _train_sb3_run(job: RunJob, config: Any) -> dict[str, Any]:
     model, resumed_from = _resume_sb3(job, config, folder, done, include_buffer)
     if model is None:
         model = sb3.make_sb3(job.algo, config)
+    else:
+        record_resume(folder, int(resumed_from))
     evals = {c: _evaluation(folder, c, job) for c in done}
     log = MetricsLog(folder, model.num_timesteps if resumed_from else None, job.tensorboard)
     start_steps = model.num_timesteps

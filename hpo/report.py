@@ -601,6 +601,20 @@ def render(out: Path, algos: Sequence[str], history: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def resumed_steps(result: dict[str, Any], experiment: dict[str, Any]) -> str:
+    """ "20,000 and 30,000 steps (git abc123)": where a run was resumed, each time, with the
+    commit that went on when it was not the one that created the experiment. Runs finished
+    before ``resumes.json`` existed record only their last resume."""
+    created = (experiment.get("versions", {}).get("git") or "")[:12]
+    resumes = result.get("resumes") or [{"from": result["resumed_from"], "git": None}]
+    parts = []
+    for resume in resumes:
+        commit = (resume.get("git") or "")[:12]
+        changed = f" (git {commit})" if commit and commit != created else ""
+        parts.append(f"{resume['from']:,}{changed}")
+    return (" and ".join(parts) if len(parts) < 3 else ", ".join(parts)) + " steps"
+
+
 def provenance(history: list[dict], rows: Sequence[Row]) -> list[str]:
     """Commands, seeds, versions, machine, date and time taken."""
     lines = ["## How this report was made", ""]
@@ -620,7 +634,7 @@ def provenance(history: list[dict], rows: Sequence[Row]) -> list[str]:
     for row in sorted(rows, key=lambda r: (r.algo, r.config)):
         record = row.experiment
         resumed = [
-            f"seed {r['seed']} from {r['resumed_from']:,} steps"
+            f"seed {r['seed']} from {resumed_steps(r, record)}"
             for r in sorted(row.results, key=lambda r: r["seed"])
             if r.get("resumed_from")
         ]

@@ -303,6 +303,7 @@ def test_a_resumed_sac_run_learns_on_with_its_replay_buffer(tmp_path, monkeypatc
     monkeypatch.undo()
     result = train_run(job)  # the rerun goes on from the resume point, not the checkpoint
     assert result["resumed_from"] == 2000 and result["status"] == "complete"
+    assert [r["from"] for r in result["resumes"]] == [2000] and "git" in result["resumes"][0]
     assert not (checkpoints / "resume.pt").exists()  # served: removed once the run is done
     last = SAC.load(checkpoints / "step_3000.pt", env="KinPandaReach-v0")
     assert last.buffer.size == 3000
@@ -359,6 +360,7 @@ def test_an_interrupted_sb3_run_resumes_from_its_resume_point(algo, tmp_path, mo
     (folder / "eval" / f"step_{steps}.json").unlink()
     again = train_run(job)
     assert again["evaluations"] == result["evaluations"]
+    assert [r["from"] for r in again["resumes"]] == [kill_at, steps]  # both resumes kept
     if algo == "sac":
         last = algos.sb3.load_sb3(algo, config, folder / "checkpoints" / "step_3000.zip", True)
         assert last.replay_buffer.pos == 3000
