@@ -41,7 +41,7 @@ from algos.evaluate import N_TARGETS, evaluate, evaluation_targets
 from algos.networks import StackedMLP
 from algos.ppo import PPO, ppo_config
 from algos.sac import SAC, SACConfig, TwinCritics, sac_config
-from algos.sb3 import sb3_ppo, sb3_sac
+from algos.sb3 import copy_sac_into_sb3, sb3_ppo, sb3_sac
 from kin_panda import EVAL_MAX_EPISODE_STEPS
 
 
@@ -78,13 +78,19 @@ SB3_FLUSHED_ROW = "SB3, the same, subnormals flushed as ours (denormals_as_zero)
 
 
 def subnormal_costs(
-    repeats: int, train_steps: int, checkpoint: Path | None = None, steps: int = 50
+    repeats: int,
+    train_steps: int,
+    checkpoint: Path | None = None,
+    steps: int = 50,
+    with_sb3: bool = True,
 ) -> list[tuple[str, float]]:
     """(row, value): the paper's best SAC (batch 104, 10 gradient steps per env step) trained
     ``train_steps`` env steps past learning_starts with subnormal arithmetic (PyTorch's default),
     or a SAC ``checkpoint`` saved with its replay buffer; then the share of its critics' Adam
     moments that are subnormal and the median ms of a gradient step from that state with and
-    without :func:`denormals_as_zero` (two copies, interleaved)."""
+    without :func:`denormals_as_zero` (two copies, interleaved), and SB3's SAC given the same
+    state (``algos.sb3.copy_sac_into_sb3``: weights, Adam moments, buffer) in its own
+    arithmetic, interleaved with them: the two libraries' steps mid-run, not at the start."""
     if checkpoint is not None:
         agent = SAC.load(checkpoint, env=kin_panda.ENV_ID)
         if agent.buffer.size == 0:
@@ -101,20 +107,42 @@ def subnormal_costs(
         path = Path(folder) / "sac.pt"
         agent.save(path, include_buffer=True)
         copies = {flush: SAC.load(path, env=kin_panda.ENV_ID) for flush in (False, True)}
+    sb3_model = None
+    if with_sb3:
+        from stable_baselines3.common.logger import configure
+
+        sb3_model = sb3_sac(copies[False].config)
+        copy_sac_into_sb3(copies[False], sb3_model)
+        sb3_model.set_logger(configure(None, []))
     times: dict[bool, list[float]] = {False: [], True: []}
+    theirs: list[float] = []
     for _ in range(repeats):
         for flush, copy in copies.items():
             with denormals_as_zero(flush):
                 start = time.perf_counter()
                 copy._train(steps)
                 times[flush].append((time.perf_counter() - start) / steps * 1e3)
+        if sb3_model is not None:
+            start = time.perf_counter()
+            sb3_model.train(gradient_steps=steps, batch_size=sb3_model.batch_size)
+            theirs.append((time.perf_counter() - start) / steps * 1e3)
     plain, flushed = statistics.median(times[False]), statistics.median(times[True])
-    return [
+    rows = [
         ("critics' Adam moments that are subnormal (%)", share),
         ("one gradient step, subnormal arithmetic (ms)", plain),
-        ("one gradient step, subnormals as zero (ms)", flushed),
+        ("one gradient step, subnormals as zero: ours (ms)", flushed),
         ("speed-up from flushing (x)", plain / flushed),
     ]
+    if theirs:
+        sb3_ms = statistics.median(theirs)
+        rows += [
+            (SB3_SAME_STATE_ROW, sb3_ms),
+            ("ours over SB3 from this state (x)", sb3_ms / flushed),
+        ]
+    return rows
+
+
+SB3_SAME_STATE_ROW = "SB3's gradient step from the same state, its own arithmetic (ms)"
 
 
 def sac_step_costs(repeats: int, steps: int = 50) -> list[tuple[str, float]]:
@@ -333,7 +361,8 @@ def main(argv: list[str] | None = None) -> None:
             f"paper-best SAC after {args.subnormal_steps:,} env steps of training"
         )
         print(f"\n| {source} | value |\n|---|---|")
-        costs = subnormal_costs(args.repeats, args.subnormal_steps, args.subnormal_checkpoint)
+        costs = subnormal_costs(args.repeats, args.subnormal_steps, args.subnormal_checkpoint,
+                                with_sb3=with_sb3)  # fmt: skip
         for name, value in costs:
             print(f"| {name} | {value:.2f} |", flush=True)
         print("\n| replay buffer at buffer_size=1,000,000 | MB |\n|---|---|")

@@ -121,6 +121,104 @@ def sb3_sac(config: SACConfig):
     )
 
 
+def _sac_pairs(agent: Any, model: Any) -> dict[str, list[tuple[Any, Any, Callable]]]:
+    """Per optimiser: (our parameter, SB3's parameter, our layout -> SB3's) for every tensor."""
+
+    def transpose(member: int) -> Callable:
+        return lambda t: t[member].T  # (n, in, out) -> nn.Linear's (out, in)
+
+    def row(member: int) -> Callable:
+        return lambda t: t[member, 0]
+
+    def rows(lo: int, hi: int) -> Callable:
+        return lambda t: t[lo:hi]
+
+    same: Callable = lambda t: t  # noqa: E731
+    A = agent.action_dim
+    actor = dict(model.actor.named_parameters())
+    pairs: list[tuple[Any, Any, Callable]] = []
+    for layer, (w, b) in enumerate(
+        zip(agent.actor.trunk.weights, agent.actor.trunk.biases, strict=True)
+    ):
+        pairs += [(w, actor[f"latent_pi.{2 * layer}.weight"], transpose(0)),
+                  (b, actor[f"latent_pi.{2 * layer}.bias"], row(0))]  # fmt: skip
+    head = agent.actor.head
+    if agent.actor.sde is not None:
+        pairs += [(head.weight, actor["mu.0.weight"], same), (head.bias, actor["mu.0.bias"], same),
+                  (agent.actor.sde.log_std, actor["log_std"], same)]  # fmt: skip
+    else:
+        pairs += [(head.weight, actor["mu.weight"], rows(0, A)),
+                  (head.bias, actor["mu.bias"], rows(0, A)),
+                  (head.weight, actor["log_std.weight"], rows(A, 2 * A)),
+                  (head.bias, actor["log_std.bias"], rows(A, 2 * A))]  # fmt: skip
+
+    def critic_pairs(ours: Any, theirs: Any) -> list[tuple[Any, Any, Callable]]:
+        named = dict(theirs.named_parameters())
+        found = []
+        for i in range(2):
+            for layer, (w, b) in enumerate(zip(ours.q.weights, ours.q.biases, strict=True)):
+                found += [(w, named[f"qf{i}.{2 * layer}.weight"], transpose(i)),
+                          (b, named[f"qf{i}.{2 * layer}.bias"], row(i))]  # fmt: skip
+        return found
+
+    groups = {"actor": pairs, "critic": critic_pairs(agent.critic, model.critic)}
+    groups["critic_target"] = critic_pairs(agent.critic_target, model.critic_target)
+    if model.ent_coef_optimizer is not None:
+        groups["ent_coef"] = [(agent.log_ent_coef, model.log_ent_coef, same)]
+    return groups
+
+
+def copy_sac_into_sb3(agent: Any, model: Any) -> None:
+    """Our SAC's whole training state into SB3's SAC of the same config: weights, target
+    critics, temperature, every Adam moment and step count, and the replay buffer. SB3's next
+    gradient step then starts from where ours is (so the two can be timed from one state, and
+    ``tests/test_sac.py`` checks that one step of each agrees)."""
+    import torch
+
+    ours_optimisers = {"actor": agent.actor_optimizer, "critic": agent.critic_optimizer,
+                       "ent_coef": agent.ent_coef_optimizer}  # fmt: skip
+    theirs_optimisers = {"actor": model.actor.optimizer, "critic": model.critic.optimizer,
+                         "ent_coef": model.ent_coef_optimizer}  # fmt: skip
+    with torch.no_grad():
+        for group, pairs in _sac_pairs(agent, model).items():
+            optimiser = ours_optimisers.get(group)
+            moments = {}
+            if optimiser is not None:  # our moments, as views shaped like each parameter
+                offset = 0
+                for p in optimiser.flat.params:
+                    window = slice(offset, offset + p.numel())
+                    moments[id(p)] = (optimiser.exp_avg[window].view_as(p),
+                                      optimiser.exp_avg_sq[window].view_as(p))  # fmt: skip
+                    offset += p.numel()
+            for ours, theirs, layout in pairs:
+                theirs.copy_(layout(ours.detach()).reshape(theirs.shape))
+                if optimiser is None:
+                    continue
+                exp_avg, exp_avg_sq = moments[id(ours)]
+                theirs_optimisers[group].state[theirs] = {  # in SB3's memory layout
+                    "step": torch.tensor(float(optimiser.steps)),
+                    "exp_avg": torch.empty_like(theirs).copy_(
+                        layout(exp_avg).reshape(theirs.shape)
+                    ),
+                    "exp_avg_sq": torch.empty_like(theirs).copy_(
+                        layout(exp_avg_sq).reshape(theirs.shape)
+                    ),
+                }
+    rb, buffer = model.replay_buffer, agent.buffer
+    if rb.buffer_size != buffer.capacity:
+        raise ValueError(f"buffer sizes differ: SB3 {rb.buffer_size}, ours {buffer.capacity}")
+    part = buffer.split(buffer.rows[: buffer.size])
+    size = buffer.size
+    rb.observations[:size, 0] = part.obs.numpy()
+    rb.actions[:size, 0] = part.actions.numpy()
+    rb.rewards[:size, 0] = part.rewards.numpy()
+    rb.next_observations[:size, 0] = part.next_obs.numpy()
+    rb.dones[:size, 0] = part.terminated.numpy()  # ours stores true terminals only
+    rb.timeouts[:size, 0] = 0.0
+    rb.pos, rb.full = buffer.pos, buffer.size == buffer.capacity
+    model.num_timesteps = agent.num_timesteps
+
+
 def make_sb3(algo: str, config: PPOConfig | SACConfig) -> Any:
     """SB3's model of ``algo`` ("ppo" or "sac") with ``config``'s hyperparameters."""
     builders = {"ppo": sb3_ppo, "sac": sb3_sac}

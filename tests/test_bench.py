@@ -54,6 +54,7 @@ def test_quick_bench_prints_every_table(capsys: pytest.CaptureFixture[str]) -> N
     subnormal = table(out, "| paper-best SAC after 20 env steps")
     share = float(subnormal["critics' Adam moments that are subnormal (%)"])
     assert 0 <= share <= 100 and float(subnormal["speed-up from flushing (x)"]) > 0
+    assert float(subnormal["ours over SB3 from this state (x)"]) > 0
 
     memory = table(out, "| replay buffer at buffer_size=1,000,000")
     assert float(memory["ours"]) == pytest.approx(1_000_000 * 35 * 4 / 1e6, rel=0.01)
@@ -70,6 +71,6 @@ def test_subnormal_timing_from_a_checkpoint(tmp_path) -> None:
     agent.save(tmp_path / "with.pt", include_buffer=True)
     agent.save(tmp_path / "without.pt")
     rows = dict(bench.subnormal_costs(1, 0, tmp_path / "with.pt", steps=2))
-    assert rows["speed-up from flushing (x)"] > 0
+    assert rows["speed-up from flushing (x)"] > 0 and rows[bench.SB3_SAME_STATE_ROW] > 0
     with pytest.raises(ValueError, match="no replay buffer"):
         bench.subnormal_costs(1, 0, tmp_path / "without.pt", steps=2)

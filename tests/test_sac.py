@@ -30,6 +30,7 @@ from algos.sac import (
     soft_target,
     temperature_loss,
 )
+from algos.sb3 import copy_sac_into_sb3, sb3_sac
 from kin_panda.vector import KinPandaReachVectorEnv
 
 SMALL = {"learning_starts": 50, "batch_size": 32, "net_arch": (32, 32), "seed": 0}
@@ -373,44 +374,27 @@ def test_sac_learns_to_reach():
 
 
 # --- against SB3 -----------------------------------------------------------------------------
-def copy_into_sb3(agent: SAC, model) -> None:
-    """Our weights into an SB3 SAC policy (nn.Linear stores (out, in); we store (in, out))."""
-    with torch.no_grad():
-        for layer, (w, b) in enumerate(
-            zip(agent.actor.trunk.weights, agent.actor.trunk.biases, strict=True)
-        ):
-            model.actor.latent_pi[2 * layer].weight.copy_(w[0].T)
-            model.actor.latent_pi[2 * layer].bias.copy_(b[0, 0])
-        head = agent.actor.head
-        model.actor.mu.weight.copy_(head.weight[:7])
-        model.actor.mu.bias.copy_(head.bias[:7])
-        model.actor.log_std.weight.copy_(head.weight[7:])
-        model.actor.log_std.bias.copy_(head.bias[7:])
-        for ours, theirs in (
-            (agent.critic, model.critic),
-            (agent.critic_target, model.critic_target),
-        ):
-            for i, q in enumerate((theirs.qf0, theirs.qf1)):
-                for layer, (w, b) in enumerate(zip(ours.q.weights, ours.q.biases, strict=True)):
-                    q[2 * layer].weight.copy_(w[i].T)
-                    q[2 * layer].bias.copy_(b[i, 0])
-
-
-def test_one_gradient_step_equals_sb3s():
-    """The same weights, the same minibatch and the same Gaussian draws through one gradient
+@pytest.mark.parametrize("trained", [False, True])
+def test_one_gradient_step_equals_sb3s(trained):
+    """The same state, the same minibatch and the same Gaussian draws through one gradient
     step of ours and of SB3's SAC.train: temperature, critics, actor and targets all agree,
-    which pins the update order, the targets, the losses and the squashing correction."""
-    config = SACConfig(net_arch=(32, 32), batch_size=16, tau=0.1, seed=0)
+    which pins the update order, the targets, the losses and the squashing correction. From a
+    trained agent, ``copy_sac_into_sb3`` also carries the Adam moments and step counts over."""
+    config = SACConfig(net_arch=(32, 32), batch_size=16, tau=0.1, seed=0, learning_starts=50)
     agent = SAC(config, env="KinPandaReach-v0")
+    if trained:
+        agent.learn(200)
+        assert agent.critic_optimizer.steps == 150
 
     def sb3_model():
         model = sb3.SAC("MlpPolicy", gym.make("KinPandaReach-v0"), batch_size=16, tau=0.1,
-                        policy_kwargs={"net_arch": [32, 32]}, device="cpu", seed=0)  # fmt: skip
+                        learning_starts=50, policy_kwargs={"net_arch": [32, 32]}, device="cpu",
+                        seed=0)  # fmt: skip
         model.set_logger(configure(None, []))
         return model
 
     model = sb3_model()
-    copy_into_sb3(agent, model)
+    copy_sac_into_sb3(agent, model)
     rng = np.random.default_rng(0)
     obs = rng.normal(size=(16, 13)).astype(np.float32)
     actions = rng.uniform(-1, 1, (16, 7)).astype(np.float32)
@@ -431,7 +415,7 @@ def test_one_gradient_step_equals_sb3s():
     torch.testing.assert_close(agent.log_ent_coef.detach(), model.log_ent_coef.detach())
     assert agent.log_ent_coef.item() != 0.0  # it moved
     after = sb3_model()
-    copy_into_sb3(agent, after)  # ours after the step, in SB3's layout
+    copy_sac_into_sb3(agent, after)  # ours after the step, in SB3's layout
     for ours, theirs in (
         (after.actor, model.actor),
         (after.critic, model.critic),
@@ -439,6 +423,26 @@ def test_one_gradient_step_equals_sb3s():
     ):
         for (name, p), q in zip(ours.named_parameters(), theirs.parameters(), strict=True):
             torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6, msg=name)
+
+
+def test_copy_into_sb3_with_gsde_acts_alike():
+    config = SACConfig(net_arch=(32, 32), use_sde=True, learn_ent_coef=False, ent_coef=0.01,
+                       buffer_size=500, learning_starts=50, seed=0)  # fmt: skip
+    agent = SAC(config, env="KinPandaReach-v0")
+    agent.learn(100)
+    model = sb3_sac(config)
+    copy_sac_into_sb3(agent, model)
+    obs = np.random.default_rng(0).normal(size=(8, 13)).astype(np.float32)
+    np.testing.assert_allclose(model.predict(obs, deterministic=True)[0], agent.predict(obs),
+                               atol=1e-6)  # fmt: skip
+    assert model.replay_buffer.pos == 100 and not model.replay_buffer.full
+    stored = agent.buffer.split(agent.buffer.rows[:100])
+    np.testing.assert_array_equal(model.replay_buffer.observations[:100, 0], stored.obs.numpy())
+    for optimiser in (model.actor.optimizer, model.critic.optimizer):  # SB3's own layout, so
+        for p, state in optimiser.state.items():  # its Adam runs as fast as on its own state
+            assert state["exp_avg"].stride() == p.stride() == state["exp_avg_sq"].stride()
+    with pytest.raises(ValueError, match="buffer sizes differ"):
+        copy_sac_into_sb3(agent, sb3_sac(SACConfig(**{**SMALL, "use_sde": True})))
 
 
 @pytest.mark.parametrize(
