@@ -172,8 +172,13 @@ def copy_sac_into_sb3(agent: Any, model: Any) -> None:
     """Our SAC's whole training state into SB3's SAC of the same config: weights, target
     critics, temperature, every Adam moment and step count, and the replay buffer. SB3's next
     gradient step then starts from where ours is (so the two can be timed from one state, and
-    ``tests/test_sac.py`` checks that one step of each agrees)."""
+    ``tests/test_sac.py`` checks that one step of each agrees). One env only (n_envs=1)."""
     import torch
+
+    rb, buffer = model.replay_buffer, agent.buffer
+    if rb.buffer_size != buffer.capacity or rb.n_envs != 1:
+        raise ValueError(f"buffer sizes differ (or n_envs > 1): SB3 {rb.buffer_size} x "
+                         f"{rb.n_envs} envs, ours {buffer.capacity}")  # fmt: skip
 
     ours_optimisers = {"actor": agent.actor_optimizer, "critic": agent.critic_optimizer,
                        "ent_coef": agent.ent_coef_optimizer}  # fmt: skip
@@ -204,9 +209,6 @@ def copy_sac_into_sb3(agent: Any, model: Any) -> None:
                         layout(exp_avg_sq).reshape(theirs.shape)
                     ),
                 }
-    rb, buffer = model.replay_buffer, agent.buffer
-    if rb.buffer_size != buffer.capacity:
-        raise ValueError(f"buffer sizes differ: SB3 {rb.buffer_size}, ours {buffer.capacity}")
     part = buffer.split(buffer.rows[: buffer.size])
     size = buffer.size
     rb.observations[:size, 0] = part.obs.numpy()
