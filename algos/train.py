@@ -50,7 +50,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from datetime import UTC, datetime
 from importlib import metadata
 from pathlib import Path
@@ -62,7 +62,7 @@ import yaml
 from tqdm import tqdm
 
 import kin_panda
-from algos.agent import Agent, AgentFileError, NonFiniteError
+from algos.agent import Agent, NonFiniteError
 from algos.config import (
     atomic_write_bytes,
     atomic_write_png,
@@ -384,7 +384,10 @@ def train_run(job: RunJob) -> dict[str, Any]:
         return _train_sb3_run(job, config)
 
     done = [c for c in job.checkpoints if checkpoint_path(folder, c).is_file()]
-    agent, resumed_from = _resume(cls, folder, done)
+    last = (max(done), checkpoint_path(folder, max(done))) if done else None
+    agent, resumed_from = _resume(
+        lambda path: cls.load(path, env=kin_panda.ENV_ID), last, resume_path(folder)
+    )
     if agent is None:
         agent = cls(config, env=kin_panda.ENV_ID)
     else:
@@ -434,17 +437,21 @@ def train_run(job: RunJob) -> dict[str, Any]:
                        resumed_from)  # fmt: skip
 
 
-def _resume(cls: type[Agent], folder: Path, done: list[int]) -> tuple[Agent | None, int | None]:
-    """The agent to continue from, and its step: the later of the last checkpoint and the
-    resume point (a resume point that cannot be read is ignored: checkpoints are kept apart)."""
+def _resume(
+    load: Callable[[Path], Any], last: tuple[int, Path] | None, resume: Path
+) -> tuple[Any, int | None]:
+    """The agent (ours or SB3's model) to continue from, and its step: the later of the last
+    checkpoint ``last`` (its step and file; None when there is none) and the resume point
+    ``resume``, read with ``load``. A resume point that cannot be read is ignored with a message:
+    checkpoints are kept apart, so the run goes on from the last of them."""
     agent, step = None, None
-    if done:
-        step = max(done)
-        agent = cls.load(checkpoint_path(folder, step), env=kin_panda.ENV_ID)
-    if resume_path(folder).is_file():
+    if last is not None:
+        step, path = last
+        agent = load(path)
+    if resume.is_file():
         try:
-            latest = cls.load(resume_path(folder), env=kin_panda.ENV_ID)
-        except AgentFileError as error:
+            latest = load(resume)
+        except ValueError as error:  # AgentFileError, or SB3's unreadable model or buffer
             print(f"ignored: {error}", file=sys.stderr)
         else:
             if agent is None or latest.num_timesteps > agent.num_timesteps:
@@ -452,17 +459,15 @@ def _resume(cls: type[Agent], folder: Path, done: list[int]) -> tuple[Agent | No
     return agent, step
 
 
-def record_resume(folder: Path, step: int) -> list[dict[str, Any]]:
+def record_resume(folder: Path, step: int) -> None:
     """Append this resume (from which step, when, with which code) to the run's
-    ``resumes.json`` and return every resume so far: a run resumed twice, perhaps across a
-    change of code, keeps both in its record."""
+    ``resumes.json``: a run resumed twice, perhaps across a change of code, keeps both."""
     path = folder / "resumes.json"
     resumes = json.loads(path.read_text()) if path.is_file() else []
     commit = versions().get("git")
     resumes.append({"from": step, "at": datetime.now(UTC).isoformat(timespec="seconds"),
                     "git": commit})  # fmt: skip
     write_json(path, resumes)
-    return resumes
 
 
 def _finish_run(
@@ -522,7 +527,12 @@ def _train_sb3_run(job: RunJob, config: Any) -> dict[str, Any]:
     for stale in (folder / "eval").glob("step_*.json"):  # evaluated, then its model lost
         if int(stale.stem.removeprefix("step_")) not in done:
             stale.unlink()
-    model, resumed_from = _resume_sb3(job, config, folder, done, include_buffer)
+    last = (max(done), sb3_checkpoint_path(folder, max(done))) if done else None
+    model, resumed_from = _resume(
+        lambda path: sb3.load_sb3(job.algo, config, path, include_buffer),
+        last,
+        sb3_resume_path(folder),
+    )
     if model is None:
         model = sb3.make_sb3(job.algo, config)
     else:
@@ -568,27 +578,6 @@ def _train_sb3_run(job: RunJob, config: Any) -> dict[str, Any]:
     elapsed = time.perf_counter() - start
     return _finish_run(job, status, error, model.num_timesteps, evals, elapsed, start_steps,
                        resumed_from)  # fmt: skip
-
-
-def _resume_sb3(
-    job: RunJob, config: Any, folder: Path, done: list[int], include_buffer: bool
-) -> tuple[Any, int | None]:
-    """:func:`_resume` for SB3's models: the later of the last checkpoint and the resume point."""
-    from algos import sb3
-
-    model, step = None, None
-    if done:
-        step = max(done)
-        model = sb3.load_sb3(job.algo, config, sb3_checkpoint_path(folder, step), include_buffer)
-    if sb3_resume_path(folder).is_file():
-        try:
-            latest = sb3.load_sb3(job.algo, config, sb3_resume_path(folder), include_buffer)
-        except ValueError as error:
-            print(f"ignored: {error}", file=sys.stderr)
-        else:
-            if model is None or latest.num_timesteps > model.num_timesteps:
-                model, step = latest, latest.num_timesteps
-    return model, step
 
 
 def _evaluation(folder: Path, c: int, job: RunJob, agent: Agent | None = None) -> dict[str, Any]:
