@@ -274,6 +274,34 @@ def differs(ours: Aggregate, paper: float) -> bool:
     return not 100 * ours.ci_low <= paper <= 100 * ours.ci_high
 
 
+def study_horizon(row: Row) -> int | None:
+    """The env steps after which the study that chose the ``tuned`` config scored its trials."""
+    path = row.root.parent / "tuned.json"
+    if not path.is_file():
+        return None
+    timesteps = json.loads(path.read_text()).get("settings", {}).get("timesteps")
+    return int(timesteps) if timesteps is not None else None
+
+
+def fall_past_study_horizon(row: Row, checkpoint: int) -> str | None:
+    """Why a tuned row falls after its study's horizon, when it does: the study scored each
+    trial after ``timesteps`` steps, and this checkpoint, past them, is below an earlier one
+    by more than the seeds' spread (the earlier interval's low end above this one's high)."""
+    horizon, now = study_horizon(row), row.success(checkpoint)
+    if horizon is None or horizon >= checkpoint or now is None:
+        return None
+    earlier = [(c, row.success(c)) for c in row.checkpoints if c < checkpoint]
+    earlier = [(c, a) for c, a in earlier if a is not None and a.ci_low > now.ci_high]
+    if not earlier:
+        return None
+    c, peak = max(earlier, key=lambda item: item[1].mean)
+    return (
+        f"the study scored each trial after {horizon:,} env steps, so it never saw this "
+        f"config past them, and the config learns early and then falls ({100 * peak.mean:.2f} "
+        f"at {steps_label(c)}, {100 * now.mean:.2f} at {steps_label(checkpoint)})"
+    )
+
+
 def reasons(row: Row, checkpoint: int, paper: float, peer: Row | None = None) -> list[str]:
     """Why a cell differs from the paper, from what the runs show (the likely causes).
 
@@ -307,6 +335,9 @@ def reasons(row: Row, checkpoint: int, paper: float, peer: Row | None = None) ->
             "our tuned config comes from our own study on the kinematic env (its budget and "
             "trials are below), not from the paper's"
         )
+        fall = fall_past_study_horizon(row, checkpoint)
+        if fall:
+            found.append(fall)
     if 100 * ours.mean > paper:
         found.append(
             "above the paper: the kinematic env moves the joints exactly by each action (no "

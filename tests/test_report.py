@@ -194,3 +194,21 @@ def test_rows_not_yet_in_the_report_are_listed_with_their_progress(tmp_path):
     # PPO's sb3 preset is paper-default: not a gap once paper-default is in.
     ppo = report.missing_rows(tmp_path, "ppo", [_row("ppo", "paper-default", [0.9, 0.91])])
     assert not any("`sb3`" in line or "sb3-library-sb3" in line for line in ppo)
+
+
+def test_a_tuned_row_that_falls_past_its_studys_horizon_says_so(tmp_path):
+    (tmp_path / "tuned.json").write_text(json.dumps({"settings": {"timesteps": 10_000}}))
+    checkpoints = [20_000, 50_000, 100_000]
+    values = {20_000: [0.22, 0.25, 0.20], 50_000: [0.07, 0.08, 0.09], 100_000: [0.2, 0.23, 0.21]}
+    success = {str(c): aggregate(v).to_dict() for c, v in values.items()}
+    summary = {"checkpoints": checkpoints,
+               "variants": {"tuned": {"seeds": [0, 1, 2], "success": success}}}  # fmt: skip
+    row = Row("sac", "tuned", tmp_path / "tuned", {"request": {}}, summary, [])
+    _, notes = success_table([row], ceiling=None)
+    fall = [n for n in notes if "never saw this config" in n]
+    assert len(fall) == 1 and fall[0].startswith("- tuned 50K (8.00 vs 85.12): ")
+    assert "after 10,000 env steps" in fall[0] and "(22.33 at 20K, 8.00 at 50K)" in fall[0]
+    # 100K overlaps 20K's interval: no fall claimed there; nor without the study's record.
+    (tmp_path / "tuned.json").unlink()
+    _, notes = success_table([row], ceiling=None)
+    assert not any("never saw" in n for n in notes)
