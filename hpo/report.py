@@ -633,7 +633,7 @@ def render(out: Path, algos: Sequence[str], history: list[dict]) -> str:
 
 
 def resumed_steps(result: dict[str, Any], experiment: dict[str, Any]) -> str:
-    """ "20,000 and 30,000 steps (git abc123)": where a run was resumed, each time, with the
+    """ "20,000 steps and 30,000 steps (git abc123)": where a run was resumed, each time, with the
     commit that went on when it was not the one that created the experiment. Runs finished
     before ``resumes.json`` existed record only their last resume."""
     created = (experiment.get("versions", {}).get("git") or "")[:12]
@@ -642,8 +642,8 @@ def resumed_steps(result: dict[str, Any], experiment: dict[str, Any]) -> str:
     for resume in resumes:
         commit = (resume.get("git") or "")[:12]
         changed = f" (git {commit})" if commit and commit != created else ""
-        parts.append(f"{resume['from']:,}{changed}")
-    return (" and ".join(parts) if len(parts) < 3 else ", ".join(parts)) + " steps"
+        parts.append(f"{resume['from']:,} steps{changed}")
+    return " and ".join(parts) if len(parts) < 3 else ", ".join(parts)
 
 
 def provenance(history: list[dict], rows: Sequence[Row]) -> list[str]:

@@ -166,7 +166,7 @@ def test_provenance_names_the_runs_that_were_resumed():
     row.results[1]["resumes"] = [{"from": 20_000, "git": "a" * 40},
                                  {"from": 30_000, "git": "b" * 40}]  # fmt: skip
     (line,) = [line for line in report.provenance([], [row]) if line.startswith("- `sac/sb3`")]
-    assert line.endswith(f"seed 0 from 20,000 and 30,000 (git {'b' * 12}) steps")
+    assert line.endswith(f"seed 0 from 20,000 steps and 30,000 steps (git {'b' * 12})")
     clean = _row("sac", "paper-default", [0.01, 0.02])
     clean.results.append({"seed": 0, "resumed_from": None, "wall_s": 5.0})
     assert not any("interrupted" in line for line in report.provenance([], [clean]))
