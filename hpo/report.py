@@ -405,6 +405,10 @@ def steps_table(rows: Sequence[Row]) -> list[str]:
     return lines
 
 
+NOT_LEARNED = 0.10
+"""Success at the last checkpoint below which a row has not learned the task."""
+
+
 def convergence_table(algo: str, rows: Sequence[Row]) -> list[str]:
     """Steps to 95% of the maximum reward, and how much sooner than the paper's default."""
     by_config = {row.config: row for row in rows}
@@ -421,6 +425,19 @@ def convergence_table(algo: str, rows: Sequence[Row]) -> list[str]:
         text = "-" if math.isnan(sooner) else f"{100 * sooner:.1f}%"
         paper = f"{100 * PAPER_SOONER[algo]:.2f}%" if PAPER_ROW[row.config] == "tpe" else "-"
         lines.append(f"| {row.config} | {as_aggregate(data).format(1, 0)} | {text} | {paper} |")
+    last = base.success(base.checkpoints[-1]) if base else None
+    if base and last is not None and last.mean < NOT_LEARNED:
+        paper = paper_value(algo, BASELINE, base.checkpoints[-1])
+        at = steps_label(base.checkpoints[-1])
+        learned = f" (it reached {paper:.2f}% at {at})" if paper is not None else ""
+        lines += [
+            "",
+            f"`{BASELINE}` ends at {100 * last.mean:.2f}% success here: it has not learned the "
+            f"task, so its 95% point ({base_mean:,.0f} steps) marks an early plateau of a "
+            f'reward curve that stays low, and "sooner than {BASELINE}" compares against a run '
+            f"that converged to no solution. The paper's default learned{learned}, so its figure "
+            "and these measure different things.",
+        ]
     return lines
 
 

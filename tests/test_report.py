@@ -212,3 +212,21 @@ def test_a_tuned_row_that_falls_past_its_studys_horizon_says_so(tmp_path):
     (tmp_path / "tuned.json").unlink()
     _, notes = success_table([row], ceiling=None)
     assert not any("never saw" in n for n in notes)
+
+
+def test_convergence_against_a_baseline_that_never_learned_is_flagged():
+    def row(config, success, steps):
+        summary = {"checkpoints": [100_000], "variants": {config: {
+            "seeds": [0, 1, 2], "success": {"100000": aggregate(success).to_dict()},
+            "convergence_steps": aggregate(steps).to_dict()}}}  # fmt: skip
+        return Row("sac", config, Path("."), {"request": {}}, summary, [])
+
+    tuned = row("tuned", [0.86, 0.87, 0.88], [13_000, 13_000, 14_000])
+    lines = report.convergence_table("sac", [row("paper-default", [0.003] * 3, [8_000] * 3), tuned])
+    assert "| tuned | 13333 [13000, 14000] | -66.7% | 80.39% |" in lines
+    assert "`paper-default` ends at 0.30% success here" in lines[-1]
+    assert "(it reached 86.59% at 100K)" in lines[-1]
+    learned = row("paper-default", [0.85, 0.86, 0.87], [40_000] * 3)
+    assert not any(
+        "has not learned" in x for x in report.convergence_table("sac", [learned, tuned])
+    )
