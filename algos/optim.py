@@ -38,18 +38,23 @@ class FlatParameters:
         total = sum(p.numel() for p in params)
         flat = torch.empty(total, dtype=dtype, device=device)
         grad = torch.zeros(total, dtype=dtype, device=device)
-        offset = 0
-        with torch.no_grad():
-            for p in params:
-                n = p.numel()
-                flat[offset : offset + n].copy_(p.reshape(-1))
-                p.data = flat[offset : offset + n].view_as(p)
-                p.grad = grad[offset : offset + n].view_as(p)
-                offset += n
         self.params = params
+        with torch.no_grad():
+            for p, view, grad_view in zip(params, self.views(flat), self.views(grad), strict=True):
+                view.copy_(p)
+                p.data, p.grad = view, grad_view
         self.param = nn.Parameter(flat)
         self.param.grad = grad
         self.grad = grad
+
+    def views(self, buffer: torch.Tensor) -> list[torch.Tensor]:
+        """``buffer``, laid out as :attr:`param` (the parameters, their gradients, an optimiser's
+        moments), as one view per parameter, shaped like it."""
+        views, offset = [], 0
+        for p in self.params:
+            views.append(buffer[offset : offset + p.numel()].view_as(p))
+            offset += p.numel()
+        return views
 
     def zero_grad(self) -> None:
         self.grad.zero_()

@@ -189,12 +189,11 @@ def copy_sac_into_sb3(agent: Any, model: Any) -> None:
             optimiser = ours_optimisers.get(group)
             moments = {}
             if optimiser is not None:  # our moments, as views shaped like each parameter
-                offset = 0
-                for p in optimiser.flat.params:
-                    window = slice(offset, offset + p.numel())
-                    moments[id(p)] = (optimiser.exp_avg[window].view_as(p),
-                                      optimiser.exp_avg_sq[window].view_as(p))  # fmt: skip
-                    offset += p.numel()
+                flat = optimiser.flat
+                means, squares = flat.views(optimiser.exp_avg), flat.views(optimiser.exp_avg_sq)
+                moments = {
+                    id(p): (m, v) for p, m, v in zip(flat.params, means, squares, strict=True)
+                }
             for ours, theirs, layout in pairs:
                 theirs.copy_(layout(ours.detach()).reshape(theirs.shape))
                 if optimiser is None:

@@ -384,9 +384,11 @@ def train_run(job: RunJob) -> dict[str, Any]:
         return _train_sb3_run(job, config)
 
     done = [c for c in job.checkpoints if checkpoint_path(folder, c).is_file()]
-    last = (max(done), checkpoint_path(folder, max(done))) if done else None
     agent, resumed_from = _resume(
-        lambda path: cls.load(path, env=kin_panda.ENV_ID), last, resume_path(folder)
+        lambda path: cls.load(path, env=kin_panda.ENV_ID),
+        done,
+        lambda c: checkpoint_path(folder, c),
+        resume_path(folder),
     )
     if agent is None:
         agent = cls(config, env=kin_panda.ENV_ID)
@@ -438,16 +440,19 @@ def train_run(job: RunJob) -> dict[str, Any]:
 
 
 def _resume(
-    load: Callable[[Path], Any], last: tuple[int, Path] | None, resume: Path
+    load: Callable[[Path], Any],
+    done: Sequence[int],
+    checkpoint: Callable[[int], Path],
+    resume: Path,
 ) -> tuple[Any, int | None]:
     """The agent (ours or SB3's model) to continue from, and its step: the later of the last
-    checkpoint ``last`` (its step and file; None when there is none) and the resume point
+    checkpoint saved (``done``, each step's file given by ``checkpoint``) and the resume point
     ``resume``, read with ``load``. A resume point that cannot be read is ignored with a message:
     checkpoints are kept apart, so the run goes on from the last of them."""
     agent, step = None, None
-    if last is not None:
-        step, path = last
-        agent = load(path)
+    if done:
+        step = max(done)
+        agent = load(checkpoint(step))
     if resume.is_file():
         try:
             latest = load(resume)
@@ -527,10 +532,10 @@ def _train_sb3_run(job: RunJob, config: Any) -> dict[str, Any]:
     for stale in (folder / "eval").glob("step_*.json"):  # evaluated, then its model lost
         if int(stale.stem.removeprefix("step_")) not in done:
             stale.unlink()
-    last = (max(done), sb3_checkpoint_path(folder, max(done))) if done else None
     model, resumed_from = _resume(
         lambda path: sb3.load_sb3(job.algo, config, path, include_buffer),
-        last,
+        done,
+        lambda c: sb3_checkpoint_path(folder, c),
         sb3_resume_path(folder),
     )
     if model is None:
