@@ -82,8 +82,9 @@ def denormals_as_zero(enabled: bool = True) -> Iterator[None]:
     ``lr * 1e-38 / eps``, far below a float32 weight's resolution.
 
     The mode is per thread (PyTorch sets the CPU flag of the calling thread): with more than one
-    torch thread the intra-op worker threads keep their own, so ``algos.train``'s one thread
-    per process gets the whole effect. On a CPU without the modes this does nothing.
+    torch thread the intra-op worker threads keep their own (the fused Adam step, for one,
+    splits its buffers across them), so ``algos.train``'s one thread per process gets the whole
+    effect. On a CPU without the modes this does nothing.
     """
     before = flushing_denormals()
     changed = enabled != before and torch.set_flush_denormal(enabled)

@@ -33,12 +33,14 @@ from typing import Any
 
 import gymnasium as gym
 import torch
+from torch import nn
 
 import kin_panda
 from algos.agent import denormals_as_zero
 from algos.buffers import ReplayBuffer
 from algos.evaluate import N_TARGETS, evaluate, evaluation_targets
 from algos.networks import StackedMLP
+from algos.optim import Adam, FlatParameters
 from algos.ppo import PPO, ppo_config
 from algos.sac import SAC, SACConfig, TwinCritics, sac_config
 from algos.sb3 import copy_sac_into_sb3, sb3_ppo, sb3_sac
@@ -148,7 +150,8 @@ SB3_SAME_STATE_ROW = "SB3's gradient step from the same state, its own arithmeti
 def sac_step_costs(repeats: int, steps: int = 50) -> list[tuple[str, float]]:
     """(row, median ms): one full SAC gradient step at SB3's defaults against the matrix
     products and the bare forward and backward passes it contains, those passes under bf16
-    autocast (this CPU may have AMX), and the twin critics as one stacked module against two."""
+    autocast (this CPU may have AMX), the twin critics as one stacked module against two, and
+    our Adam step over the critics against ``torch.optim.Adam`` as SB3 builds it."""
     agent = SAC(sac_config("sb3", seed=0), env=kin_panda.ENV_ID)
     agent.learn(agent.config.learning_starts + 200)
     batch = agent.buffer.sample(agent.config.batch_size, agent.generator)
@@ -187,6 +190,29 @@ def sac_step_costs(repeats: int, steps: int = 50) -> list[tuple[str, float]]:
         with torch.autocast("cpu", dtype=torch.bfloat16):
             passes()
 
+    def adam_steps() -> tuple[float, float]:
+        """Median ms of an Adam step over the twin critics' parameters: ours (one flat buffer,
+        the fused kernel) and ``torch.optim.Adam`` over SB3's layout (two separate critics, one
+        tensor at a time, its CPU default), on the same gradients, interleaved."""
+        tensors = [p for critic in critic_pair for p in critic.parameters()]
+        theirs_params = [nn.Parameter(p.detach().clone()) for p in tensors]
+        flat = FlatParameters([nn.Parameter(p.detach().clone()) for p in tensors])
+        generator = torch.Generator().manual_seed(0)
+        for p in theirs_params:
+            p.grad = torch.randn(p.shape, generator=generator) * 1e-3
+        flat.grad.copy_(torch.cat([p.grad.reshape(-1) for p in theirs_params]))
+        lr = agent.config.learning_rate
+        optimisers = {"ours": Adam(flat, lr=lr), "theirs": torch.optim.Adam(theirs_params, lr=lr)}
+        times: dict[str, list[float]] = {name: [] for name in optimisers}
+        for _ in range(repeats):
+            for name, optimiser in optimisers.items():
+                start = time.perf_counter()
+                for _ in range(steps):
+                    optimiser.step()
+                times[name].append((time.perf_counter() - start) / steps * 1e3)
+        return statistics.median(times["ours"]), statistics.median(times["theirs"])
+
+    ours_adam, theirs_adam = adam_steps()
     return [
         ("one gradient step (temperature, critics, actor, targets)", median_ms(full)),
         (MATMUL_ROW, matmul_ms(full, steps)),
@@ -194,7 +220,12 @@ def sac_step_costs(repeats: int, steps: int = 50) -> list[tuple[str, float]]:
         ("the same passes under bf16 autocast", median_ms(bf16_passes)),
         ("twin critics forward + backward, one stacked module", median_ms(stacked)),
         ("twin critics forward + backward, two modules", median_ms(separate)),
+        (ADAM_ROW, ours_adam),
+        ("torch.optim.Adam over the same parameters as SB3 lays them out", theirs_adam),
     ]  # fmt: skip
+
+
+ADAM_ROW = "Adam step over the twin critics: ours (fused, one flat buffer)"
 
 
 MATMUL_OPS = frozenset({"aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm"})

@@ -3,18 +3,18 @@
 Small networks on CPU pay per tensor op, not per number: stepping ten parameter tensors costs
 ten times the Python and dispatch overhead of stepping one. ``FlatParameters`` moves a module's
 parameters into one contiguous buffer (each stays a view, so modules and ``state_dict`` work as
-before) and ``Adam`` updates that buffer in seven in-place ops, the same arithmetic as
-``torch.optim.Adam`` (tested against it).
+before) and ``Adam`` updates that buffer with PyTorch's fused Adam kernel, one pass over memory
+(tested against ``torch.optim.Adam``).
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from typing import Any
 
 import torch
 from torch import nn
+from torch.optim.adam import adam as functional_adam
 
 
 class FlatParameters:
@@ -70,10 +70,15 @@ class FlatParameters:
 class Adam:
     """Adam (Kingma and Ba, 2015) on a :class:`FlatParameters` buffer.
 
-    The update of ``torch.optim.Adam`` without weight decay or amsgrad (the single-tensor
-    implementation, op for op): ``m <- b1 m + (1 - b1) g``, ``v <- b2 v + (1 - b2) g^2``,
-    ``p <- p - lr / (1 - b1^t) * m / (sqrt(v) / sqrt(1 - b2^t) + eps)``. SB3 builds its PPO
-    optimiser with ``eps=1e-5`` and its SAC optimisers with PyTorch's default ``1e-8``.
+    The update of ``torch.optim.Adam`` without weight decay or amsgrad: ``m <- b1 m + (1 - b1)
+    g``, ``v <- b2 v + (1 - b2) g^2``, ``p <- p - lr / (1 - b1^t) * m / (sqrt(v) / sqrt(1 -
+    b2^t) + eps)``, computed by PyTorch's fused kernel (``torch.optim.adam.adam(fused=True)``,
+    what ``torch.optim.Adam(fused=True)`` calls). The kernel reads and writes each of the four
+    buffers once per step; the same arithmetic as seven separate in-place ops made seven passes,
+    and on the 143,000 parameters of SAC's twin 256-256 critics, whose buffers outgrow the L2
+    cache, the step went from about 0.6 ms to 0.15 (``python -m algos.bench --algo sac``, the
+    "Adam step" rows). SB3 builds its PPO optimiser with ``eps=1e-5`` and its SAC optimisers
+    with PyTorch's default ``1e-8``.
     """
 
     def __init__(
@@ -86,21 +91,19 @@ class Adam:
         self.flat, self.lr, self.betas, self.eps = flat, lr, betas, eps
         self.exp_avg = torch.zeros_like(flat.param)
         self.exp_avg_sq = torch.zeros_like(flat.param)
-        self._denom = torch.empty_like(flat.param)  # scratch: no allocation per step
+        # The kernel's step count: a float32 tensor it increments, as torch.optim.Adam's state.
+        self._step = torch.zeros((), dtype=torch.float32, device=flat.param.device)
         self.steps = 0
 
     @torch.no_grad()
     def step(self) -> None:
         beta1, beta2 = self.betas
-        grad = self.flat.grad
         self.steps += 1
-        self.exp_avg.lerp_(grad, 1 - beta1)
-        self.exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
-        bias_correction1 = 1 - beta1**self.steps
-        bias_correction2_sqrt = math.sqrt(1 - beta2**self.steps)
-        denom = torch.sqrt(self.exp_avg_sq, out=self._denom)
-        denom.div_(bias_correction2_sqrt).add_(self.eps)
-        self.flat.param.addcdiv_(self.exp_avg, denom, value=-self.lr / bias_correction1)
+        functional_adam(
+            [self.flat.param], [self.flat.grad], [self.exp_avg], [self.exp_avg_sq], [],
+            [self._step], fused=True, amsgrad=False, beta1=beta1, beta2=beta2, lr=self.lr,
+            weight_decay=0.0, eps=self.eps, maximize=False,
+        )  # fmt: skip
 
     def state_dict(self) -> dict[str, Any]:
         return {
@@ -121,6 +124,7 @@ class Adam:
         self.exp_avg.copy_(state["exp_avg"])
         self.exp_avg_sq.copy_(state["exp_avg_sq"])
         self.steps = int(state["steps"])
+        self._step.fill_(self.steps)
         self.lr, self.eps = float(state["lr"]), float(state["eps"])
         self.betas = (float(state["betas"][0]), float(state["betas"][1]))
 

@@ -47,6 +47,8 @@ def test_quick_bench_prints_every_table(capsys: pytest.CaptureFixture[str]) -> N
     matmul = float(step["its matrix products alone (time in mm/bmm kernels, torch.profiler)"])
     assert 0 < matmul < whole  # the kernels are part of the step, never all of it
     assert float(step["the same passes under bf16 autocast"]) > 0
+    assert float(step[bench.ADAM_ROW]) > 0
+    assert float(step["torch.optim.Adam over the same parameters as SB3 lays them out"]) > 0
     bound = re.search(r"at most ([0-9.]+)x over SB3 at fp32", out)
     assert bound is not None and float(bound.group(1)) > 0
 

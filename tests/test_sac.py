@@ -292,9 +292,19 @@ def subnormal_count(*tensors: torch.Tensor) -> int:
     return sum(int(((t != 0) & (t.abs() < tiny)).sum()) for t in tensors)
 
 
-def test_learn_treats_subnormals_as_zero_and_restores_the_mode():
+@pytest.fixture
+def one_torch_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_learn_treats_subnormals_as_zero_and_restores_the_mode(one_torch_thread):
     """Adam's first moments of dead ReLU units sink into the subnormal floats (slow on x86):
-    ``learn`` flushes them unless ``flush_denormals`` is off, and leaves the caller's mode."""
+    ``learn`` flushes them unless ``flush_denormals`` is off, and leaves the caller's mode.
+    The mode is the calling thread's (``denormals_as_zero``) and the fused Adam kernel splits
+    its work over the intra-op threads, so this runs on one thread, as ``algos.train`` does."""
     config = SACConfig(**SMALL, gradient_steps=4, learning_rate=3e-3)
     counts, modes = {}, {}
     for flush in (False, True):
