@@ -12,8 +12,10 @@ import torch.nn.functional as F
 from torch import nn
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU}
-FUNCTIONAL_ACTIVATIONS = {"tanh": torch.tanh, "relu": torch.relu, "elu": F.elu}
-"""The same activations as functions: a module call costs about 4 us here, more than the op."""
+INPLACE_ACTIVATIONS = {"tanh": torch.tanh_, "relu": torch.relu_, "elu": F.elu_}
+"""The same activations as in-place functions: a module call costs about 4 us here, more than
+the op, and writing over the layer's output (which its backward does not need; the
+activation's backward reads its own result) saves an allocation and a pass over memory."""
 
 
 def mlp(in_dim: int, hidden: Sequence[int], activation: str) -> tuple[nn.Sequential, int]:
@@ -63,7 +65,7 @@ class StackedMLP(nn.Module):
         self.biases = nn.ParameterList(
             nn.Parameter(torch.empty(n, 1, fan_out)) for fan_out in sizes[1:]
         )
-        self.activation = FUNCTIONAL_ACTIVATIONS[activation]
+        self.activation = INPLACE_ACTIVATIONS[activation]
         self.n, self.out_width = n, sizes[-1]
         # (weight, bias, activate) per layer, read once: ParameterList indexing is slow. The
         # Parameter objects stay the same through load_state_dict (it copies in place).
