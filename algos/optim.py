@@ -74,11 +74,11 @@ class Adam:
     g``, ``v <- b2 v + (1 - b2) g^2``, ``p <- p - lr / (1 - b1^t) * m / (sqrt(v) / sqrt(1 -
     b2^t) + eps)``, computed by PyTorch's fused kernel (``torch.optim.adam.adam(fused=True)``,
     what ``torch.optim.Adam(fused=True)`` calls). The kernel reads and writes each of the four
-    buffers once per step; the same arithmetic as seven separate in-place ops made seven passes,
-    and on the 143,000 parameters of SAC's twin 256-256 critics, whose buffers outgrow the L2
-    cache, the step went from about 0.6 ms to 0.15 (``python -m algos.bench --algo sac``, the
-    "Adam step" rows). SB3 builds its PPO optimiser with ``eps=1e-5`` and its SAC optimisers
-    with PyTorch's default ``1e-8``.
+    buffers once per step, where the same arithmetic as seven in-place ops made seven passes:
+    over the 142,850 parameters of SAC's twin 256-256 critics, whose buffers outgrow the L2
+    cache, our step takes a quarter of ``torch.optim.Adam``'s over SB3's per-tensor layout
+    (0.14 against 0.61 ms, ``python -m algos.bench --algo sac``, BENCHMARKS.md). SB3 builds its
+    PPO optimiser with ``eps=1e-5`` and its SAC optimisers with PyTorch's default ``1e-8``.
     """
 
     def __init__(
