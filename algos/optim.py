@@ -91,14 +91,17 @@ class Adam:
         self.flat, self.lr, self.betas, self.eps = flat, lr, betas, eps
         self.exp_avg = torch.zeros_like(flat.param)
         self.exp_avg_sq = torch.zeros_like(flat.param)
-        # The kernel's step count: a float32 tensor it increments, as torch.optim.Adam's state.
+        # The step count: a float32 tensor the kernel increments, as torch.optim.Adam's state.
         self._step = torch.zeros((), dtype=torch.float32, device=flat.param.device)
-        self.steps = 0
+
+    @property
+    def steps(self) -> int:
+        """Steps taken (``t`` of the bias corrections)."""
+        return int(self._step.item())
 
     @torch.no_grad()
     def step(self) -> None:
         beta1, beta2 = self.betas
-        self.steps += 1
         functional_adam(
             [self.flat.param], [self.flat.grad], [self.exp_avg], [self.exp_avg_sq], [],
             [self._step], fused=True, amsgrad=False, beta1=beta1, beta2=beta2, lr=self.lr,
@@ -123,8 +126,7 @@ class Adam:
             )
         self.exp_avg.copy_(state["exp_avg"])
         self.exp_avg_sq.copy_(state["exp_avg_sq"])
-        self.steps = int(state["steps"])
-        self._step.fill_(self.steps)
+        self._step.fill_(int(state["steps"]))
         self.lr, self.eps = float(state["lr"]), float(state["eps"])
         self.betas = (float(state["betas"][0]), float(state["betas"][1]))
 
