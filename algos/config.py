@@ -139,6 +139,11 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
         raise
 
 
+def write_json(path: str | os.PathLike[str], data: Any) -> None:
+    """``data`` as indented JSON (NaN allowed) with :func:`atomic_write_bytes`."""
+    atomic_write_bytes(path, (json.dumps(data, indent=2, allow_nan=True) + "\n").encode())
+
+
 def atomic_write_png(figure: Any, path: str | os.PathLike[str], dpi: float | None = None) -> Path:
     """Save a matplotlib figure as PNG with :func:`atomic_write_bytes`: processes finishing
     together never see each other's half-written file."""

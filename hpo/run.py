@@ -35,7 +35,9 @@ import optuna
 import torch
 from tqdm import tqdm
 
-from algos.train import machine, parse_int_list, stop_on_sigterm, versions
+from algos.parsing import parse_int_list
+from algos.processes import stop_on_sigterm
+from algos.provenance import machine, versions
 from hpo.outputs import dashboard_hint, write_outputs
 from hpo.study import (
     METRICS,

@@ -6,17 +6,10 @@ from pathlib import Path
 import pytest
 
 from algos.stats import aggregate
-from hpo import report
-from hpo.report import (
-    PAPER_TABLE5,
-    Row,
-    differs,
-    main,
-    paper_value,
-    parse_tuned,
-    same_config,
-    success_table,
-)
+from hpo import report, report_render
+from hpo.report import main, parse_tuned
+from hpo.report_render import success_table
+from hpo.report_rows import PAPER_TABLE5, Row, differs, paper_value, same_config
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -159,17 +152,19 @@ def test_provenance_names_the_runs_that_were_resumed():
     row = _row("sac", "sb3", [0.88, 0.89])
     row.results.extend([{"seed": 1, "resumed_from": None, "wall_s": 10.0},
                         {"seed": 0, "resumed_from": 30_000, "wall_s": 20.0}])  # fmt: skip
-    lines = report.provenance([], [row])
+    lines = report_render.provenance([], [row])
     (line,) = [line for line in lines if line.startswith("- `sac/sb3`")]
     assert line.endswith("not bit-identical to an uninterrupted run: seed 0 from 30,000 steps")
     row.experiment = {"versions": {"git": "a" * 40}}
     row.results[1]["resumes"] = [{"from": 20_000, "git": "a" * 40},
                                  {"from": 30_000, "git": "b" * 40}]  # fmt: skip
-    (line,) = [line for line in report.provenance([], [row]) if line.startswith("- `sac/sb3`")]
+    (line,) = [
+        line for line in report_render.provenance([], [row]) if line.startswith("- `sac/sb3`")
+    ]
     assert line.endswith(f"seed 0 from 20,000 steps and 30,000 steps (git {'b' * 12})")
     clean = _row("sac", "paper-default", [0.01, 0.02])
     clean.results.append({"seed": 0, "resumed_from": None, "wall_s": 5.0})
-    assert not any("interrupted" in line for line in report.provenance([], [clean]))
+    assert not any("interrupted" in line for line in report_render.provenance([], [clean]))
 
 
 def test_rows_not_yet_in_the_report_are_listed_with_their_progress(tmp_path):
@@ -182,7 +177,7 @@ def test_rows_not_yet_in_the_report_are_listed_with_their_progress(tmp_path):
         (root / "paper-best" / "seed_0" / "eval" / f"step_{step}.json").write_text("{}")
     (root / "paper-best" / "seed_1").mkdir()
     present = [_row("sac", "paper-default", [0.01, 0.02])]
-    lines = report.missing_rows(tmp_path, "sac", present)
+    lines = report_render.missing_rows(tmp_path, "sac", present)
     assert lines == [
         "- `sb3`: not started",
         "- `paper-best`: under way (seed 0 evaluated up to 50K; seed 1 started; seed 2 not "
@@ -192,7 +187,7 @@ def test_rows_not_yet_in_the_report_are_listed_with_their_progress(tmp_path):
         "- `sb3-library-sb3`: not started",
     ]
     # PPO's sb3 preset is paper-default: not a gap once paper-default is in.
-    ppo = report.missing_rows(tmp_path, "ppo", [_row("ppo", "paper-default", [0.9, 0.91])])
+    ppo = report_render.missing_rows(tmp_path, "ppo", [_row("ppo", "paper-default", [0.9, 0.91])])
     assert not any("`sb3`" in line or "sb3-library-sb3" in line for line in ppo)
 
 
@@ -222,11 +217,13 @@ def test_convergence_against_a_baseline_that_never_learned_is_flagged():
         return Row("sac", config, Path("."), {"request": {}}, summary, [])
 
     tuned = row("tuned", [0.86, 0.87, 0.88], [13_000, 13_000, 14_000])
-    lines = report.convergence_table("sac", [row("paper-default", [0.003] * 3, [8_000] * 3), tuned])
+    lines = report_render.convergence_table(
+        "sac", [row("paper-default", [0.003] * 3, [8_000] * 3), tuned]
+    )
     assert "| tuned | 13333 [13000, 14000] | -66.7% | 80.39% |" in lines
     assert "`paper-default` ends at 0.30% success here" in lines[-1]
     assert "(it reached 86.59% at 100K)" in lines[-1]
     learned = row("paper-default", [0.85, 0.86, 0.87], [40_000] * 3)
     assert not any(
-        "has not learned" in x for x in report.convergence_table("sac", [learned, tuned])
+        "has not learned" in x for x in report_render.convergence_table("sac", [learned, tuned])
     )

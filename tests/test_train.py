@@ -13,16 +13,11 @@ import pytest
 
 from algos.agent import NonFiniteError
 from algos.evaluate import evaluate
+from algos.experiment import build_jobs, make_variants
+from algos.parsing import parse_int_list, parse_set
 from algos.ppo import PPO
-from algos.train import (
-    build_jobs,
-    main,
-    make_variants,
-    parse_int_list,
-    parse_set,
-    read_metrics,
-    train_run,
-)
+from algos.runs import read_metrics, train_run
+from algos.train import main
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = {"preset": "sb3", "n_steps": 256, "batch_size": 64, "n_epochs": 2}
@@ -186,7 +181,7 @@ def test_a_diverging_run_is_recorded_and_the_experiment_goes_on(tmp_path, monkey
             super().learn(256, callback=callback)
             raise NonFiniteError("policy loss", self.num_updates)
 
-    monkeypatch.setattr("algos.train.agent_class", lambda algo: Diverging)
+    monkeypatch.setattr("algos.runs.agent_class", lambda algo: Diverging)
     variants = make_variants(["sb3"], [("n_steps", [256]), ("batch_size", [64])])
     (job,) = build_jobs("ppo", variants, [0], 1024, [256, 1024], 100, 0, tmp_path)
     result = train_run(job)
@@ -290,7 +285,7 @@ def test_a_resumed_sac_run_learns_on_with_its_replay_buffer(tmp_path, monkeypatc
                                        ("net_arch", [[16]])])  # fmt: skip
     (job,) = build_jobs("sac", variants, [0], 3000, [1000, 3000], 100, 0, tmp_path,
                         tensorboard=False, save_every=1000)  # fmt: skip
-    monkeypatch.setattr("algos.train.agent_class", lambda algo: Killed)
+    monkeypatch.setattr("algos.runs.agent_class", lambda algo: Killed)
     with pytest.raises(KeyboardInterrupt):
         train_run(job)
     checkpoints = Path(job.folder) / "checkpoints"
@@ -375,7 +370,7 @@ def test_an_interrupted_sb3_run_resumes_from_its_resume_point(algo, tmp_path, mo
 
 def job_config(job):
     from algos.config import config_from_dict
-    from algos.train import agent_class
+    from algos.registry import agent_class
 
     return config_from_dict(agent_class(job.algo).config_class, job.config)
 

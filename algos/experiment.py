@@ -1,0 +1,334 @@
+"""An experiment: configs crossed with ``--set`` overrides, trained on seeds, and its request.
+
+:func:`prepare` turns an ``algos.train`` command line into a validated :class:`Experiment`
+(nothing written); :meth:`Experiment.open` creates or checks ``experiment.json`` (a rerun must
+ask for the same thing); :meth:`Experiment.run` trains what is not complete and summarises.
+The report (``hpo.report``) builds its rows through :func:`prepare` too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import itertools
+import json
+import re
+import shlex
+import sys
+from collections.abc import Sequence
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from algos.config import config_to_dict, write_json
+from algos.evaluate import EVAL_SEED, N_TARGETS, evaluation_targets
+from algos.parsing import parse_int_list, parse_set
+from algos.provenance import machine, versions
+from algos.registry import ALGOS, agent_class, resolve_config
+from algos.runs import DEFAULT_SAVE_EVERY, LIBRARIES, RunJob, run_jobs
+from algos.summary import summarise
+
+EXPERIMENT_FORMAT = "kin-panda-experiment"
+
+
+@dataclasses.dataclass(frozen=True)
+class Variant:
+    """One config of an experiment: a source (preset or file) with field overrides."""
+
+    label: str
+    source: str
+    overrides: tuple[tuple[str, Any], ...] = ()
+
+    @property
+    def folder_name(self) -> str:
+        return re.sub(r"[^A-Za-z0-9._=,+-]+", "_", self.label)
+
+
+def config_label(source: str) -> str:
+    """A preset's name, or a file's stem (``runs/x/best_config.json`` -> ``best_config``)."""
+    return Path(source).stem if Path(source).suffix else source
+
+
+def make_variants(sources: Sequence[str], sets: Sequence[tuple[str, list[Any]]]) -> list[Variant]:
+    """Every source crossed with every combination of the ``--set`` values."""
+    labels = [config_label(s) for s in sources]
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"two configs share a name: {labels}; give the files distinct names")
+    fields = [field for field, _ in sets]
+    if len(set(fields)) != len(fields):
+        raise ValueError(f"--set names a field twice: {fields}")
+    variants = []
+    for source, label in zip(sources, labels, strict=True):
+        for values in itertools.product(*(v for _, v in sets)):
+            overrides = tuple(zip(fields, values, strict=True))
+            parts = [f"{f}={json.dumps(v) if not isinstance(v, str) else v}" for f, v in overrides]
+            name = ",".join(([label] if len(sources) > 1 or not parts else []) + parts)
+            variants.append(Variant(name.replace(" ", ""), source, overrides))
+    return variants
+
+
+def build_jobs(
+    algo: str,
+    variants: Sequence[Variant],
+    seeds: Sequence[int],
+    timesteps: int,
+    checkpoints: Sequence[int],
+    n_targets: int,
+    eval_seed: int,
+    root: Path,
+    tensorboard: bool = True,
+    progress_bar: bool = False,
+    torch_threads: int = 1,
+    library: str = "ours",
+    save_every: int = DEFAULT_SAVE_EVERY,
+) -> list[RunJob]:
+    """Resolve and validate every run's config; raises ``ValueError`` before anything trains."""
+    agent_class(algo)
+    if library not in LIBRARIES:
+        raise ValueError(f"--library={library!r}: choose from {list(LIBRARIES)}")
+    if library == "sb3":
+        from algos.sb3 import require_sb3
+
+        require_sb3()
+    if timesteps < 1:
+        raise ValueError(f"--timesteps={timesteps}: must be >= 1")
+    if not checkpoints or min(checkpoints) < 1 or max(checkpoints) > timesteps:
+        raise ValueError(f"--checkpoints {list(checkpoints)}: each must be in 1..{timesteps}")
+    if not seeds or min(seeds) < 0:
+        raise ValueError(f"--seeds {list(seeds)}: need one or more seeds >= 0")
+    if n_targets < 1:
+        raise ValueError(f"--eval-targets={n_targets}: must be >= 1")
+    if save_every < 0:
+        raise ValueError(f"--save-every={save_every}: must be >= 0 (0: checkpoints only)")
+    jobs = []
+    for variant in variants:
+        overrides = dict(variant.overrides)
+        if "seed" in overrides:
+            raise ValueError("--set seed=...: give seeds with --seeds")
+        for seed in seeds:
+            try:
+                config = resolve_config(algo, variant.source, {**overrides, "seed": seed})
+            except ValueError as error:
+                raise ValueError(f"config {variant.label!r}: {error}") from None
+            jobs.append(
+                RunJob(
+                    algo=algo,
+                    label=variant.label,
+                    seed=seed,
+                    config=config_to_dict(config),
+                    timesteps=timesteps,
+                    checkpoints=tuple(sorted(set(checkpoints))),
+                    n_targets=n_targets,
+                    eval_seed=eval_seed,
+                    folder=str(root / variant.folder_name / f"seed_{seed}"),
+                    tensorboard=tensorboard,
+                    progress_bar=progress_bar,
+                    torch_threads=torch_threads,
+                    library=library,
+                    save_every=save_every,
+                )
+            )
+    return jobs
+
+
+def request_record(
+    algo: str,
+    variants: Sequence[Variant],
+    jobs: Sequence[RunJob],
+    seeds: Sequence[int],
+    timesteps: int,
+    checkpoints: Sequence[int],
+    n_targets: int,
+    eval_seed: int,
+    library: str = "ours",
+) -> dict[str, Any]:
+    """What an experiment is: the part of experiment.json a rerun must match to resume.
+
+    ``library`` is recorded only when it is not "ours", so experiments of our agents written
+    before the option existed still resume.
+    """
+    configs = {}
+    for job in jobs:
+        configs.setdefault(job.label, {k: v for k, v in job.config.items() if k != "seed"})
+    return json.loads(
+        json.dumps(
+            {
+                "algo": algo,
+                **({"library": library} if library != "ours" else {}),
+                "variants": [
+                    {"label": v.label, "source": v.source, "overrides": dict(v.overrides)}
+                    for v in variants
+                ],
+                "configs": configs,
+                "seeds": list(seeds),
+                "timesteps": timesteps,
+                "checkpoints": sorted(set(checkpoints)),
+                "evaluation": {"n_targets": n_targets, "seed": eval_seed, "max_steps": 5},
+            }
+        )
+    )
+
+
+def open_experiment(root: Path, request: dict[str, Any], argv: Sequence[str]) -> bool:
+    """Create ``root/experiment.json``, or check that it holds the same request.
+
+    Returns True when resuming. A different request raises ``ValueError`` naming what differs.
+    """
+    path = root / "experiment.json"
+    if path.is_file():
+        try:
+            existing = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as error:
+            raise ValueError(f"{path} cannot be read ({error}); move the folder away") from None
+        if existing.get("format") != EXPERIMENT_FORMAT:
+            raise ValueError(f"{path} is not a kin-panda experiment; choose another --name")
+        old = existing.get("request", {})
+        if old != request:
+            differ = sorted(k for k in set(old) | set(request) if old.get(k) != request.get(k))
+            raise ValueError(
+                f"{root} holds a different experiment ({', '.join(differ)} differ): refusing to "
+                "mix runs. Rerun its own command to resume it, or pick another --name/--out."
+            )
+        return True
+    if root.exists() and any(root.iterdir()):
+        raise ValueError(f"{root} exists and is not an experiment folder; choose another --name")
+    write_json(
+        path,
+        {
+            "format": EXPERIMENT_FORMAT,
+            "request": request,
+            "command": shlex.join([sys.executable, "-m", "algos.train", *argv]),
+            "versions": versions(),
+            "machine": machine(),
+            "created": datetime.now(UTC).isoformat(timespec="seconds"),
+        },
+    )
+    return False
+
+
+def default_name(algo: str, variants: Sequence[Variant], sets: Sequence[tuple[str, Any]]) -> str:
+    sources = list(dict.fromkeys(config_label(v.source) for v in variants))
+    name = f"{algo}-{'+'.join(sources)}"
+    if sets:
+        name += "-set-" + "+".join(field for field, _ in sets)
+    return re.sub(r"[^A-Za-z0-9._=+-]+", "_", name)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m algos.train",
+        description="Train configs on seeds, checkpoint, evaluate on the paper's test, compare.",
+    )
+    parser.add_argument("--algo", required=True, choices=sorted(ALGOS))
+    parser.add_argument("--config", nargs="+", default=["sb3"],
+                        help="presets or config files (JSON/YAML), one variant each")  # fmt: skip
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=V1[,V2...]",
+                        help="override a field; several values make an ablation")  # fmt: skip
+    parser.add_argument("--timesteps", type=str, default="100000", help="env steps per run")
+    parser.add_argument("--checkpoints", type=str, default=None,
+                        help="steps to checkpoint and evaluate (default: --timesteps)")  # fmt: skip
+    parser.add_argument("--seeds", type=str, default="0", help="for example 0-4 or 0,3,7")
+    parser.add_argument("--jobs", type=int, default=1, help="runs trained in parallel processes")
+    parser.add_argument("--eval-targets", type=int, default=N_TARGETS)
+    parser.add_argument("--eval-seed", type=int, default=EVAL_SEED)
+    parser.add_argument("--ceiling", action="store_true",
+                        help="also the oracle's ceiling for the test's targets (slow)")  # fmt: skip
+    parser.add_argument("--out", type=Path, default=Path("runs"), help="parent folder")
+    parser.add_argument("--name", type=str, default=None, help="experiment folder name")
+    parser.add_argument("--no-tensorboard", action="store_true")
+    parser.add_argument("--torch-threads", type=int, default=1, help="torch threads per run")
+    parser.add_argument("--save-every", type=int, default=DEFAULT_SAVE_EVERY,
+                        help="env steps between resume points, 0 for none (default: "
+                             f"{DEFAULT_SAVE_EVERY:,})")  # fmt: skip
+    parser.add_argument("--library", choices=LIBRARIES, default="ours",
+                        help="whose agent trains: ours, or SB3's with the same config")  # fmt: skip
+    return parser
+
+
+@dataclasses.dataclass(frozen=True)
+class Experiment:
+    """A parsed and validated ``algos.train`` request: nothing is written until :meth:`open`."""
+
+    argv: tuple[str, ...]
+    root: Path
+    jobs: tuple[RunJob, ...]
+    request: dict[str, Any]
+    workers: int
+    ceiling: bool
+
+    def open(self) -> bool:
+        """Create or check experiment.json (``ValueError`` on another request); True: resuming."""
+        return open_experiment(self.root, self.request, self.argv)
+
+    def run(self) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+        """Train what is not complete, then summarise: (results, summary). Ctrl-C propagates."""
+        results = run_jobs(self.jobs, self.workers)
+        summary = summarise(self.jobs, results, self.root)
+        if self.ceiling:
+            job = self.jobs[0]
+            summary["ceiling"] = oracle_ceiling(self.root / "ceiling.json", job.n_targets,
+                                                job.eval_seed)  # fmt: skip
+            write_json(self.root / "summary.json", summary)
+            with (self.root / "report.md").open("a") as handle:
+                handle.write(
+                    f"\nOracle ceiling for these targets: {100 * summary['ceiling']:.2f}% "
+                    "(no policy can do better in 5 steps).\n"
+                )
+        return results, summary
+
+    def complete_runs(self) -> int:
+        return sum((Path(j.folder) / "result.json").is_file() for j in self.jobs)
+
+
+def oracle_ceiling(path: Path, n_targets: int, eval_seed: int) -> float:
+    """The oracle's 5-step ceiling on the test's targets, cached in ``path`` (slow to compute)."""
+    key = {"n_targets": n_targets, "eval_seed": eval_seed, "max_steps": 5}
+    if path.is_file():
+        cached = json.loads(path.read_text())
+        if all(cached.get(k) == v for k, v in key.items()):
+            return float(cached["ceiling"])
+    from kin_panda.oracle import success_ceiling
+
+    goals = evaluation_targets(n_targets, eval_seed)
+    ceiling = success_ceiling(goals=goals, max_steps=5)
+    write_json(path, {**key, "ceiling": ceiling})
+    return ceiling
+
+
+def prepare(argv: Sequence[str]) -> Experiment:
+    """Parse and validate an ``algos.train`` command line; ``ValueError`` names what is wrong
+    (argparse's own errors exit with status 2, as on the command line)."""
+    args = build_parser().parse_args(list(argv))
+    timesteps = parse_int_list(args.timesteps, "--timesteps")
+    if len(timesteps) != 1:
+        raise ValueError(f"--timesteps {args.timesteps!r}: one number")
+    checkpoints = parse_int_list(args.checkpoints or args.timesteps, "checkpoint")
+    seeds = parse_int_list(args.seeds, "seed")
+    sets = [parse_set(text) for text in args.set]
+    if args.jobs < 1:
+        raise ValueError(f"--jobs={args.jobs}: must be >= 1")
+    variants = make_variants(args.config, sets)
+    name = args.name or default_name(args.algo, variants, sets)
+    if args.library != "ours" and not args.name:
+        name += f"-{args.library}-library"
+    root = args.out / name
+    jobs = build_jobs(
+        args.algo,
+        variants,
+        seeds,
+        timesteps[0],
+        checkpoints,
+        args.eval_targets,
+        args.eval_seed,
+        root,
+        tensorboard=not args.no_tensorboard,
+        progress_bar=args.jobs == 1,
+        torch_threads=args.torch_threads,
+        library=args.library,
+        save_every=args.save_every,
+    )
+    request = request_record(
+        args.algo, variants, jobs, seeds, timesteps[0], checkpoints, args.eval_targets,
+        args.eval_seed, args.library,
+    )  # fmt: skip
+    return Experiment(tuple(argv), root, tuple(jobs), request, args.jobs, args.ceiling)

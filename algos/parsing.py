@@ -1,0 +1,84 @@
+"""Values from the command line: integer lists (``0-4``, ``20k``), field overrides (``--set``).
+
+Shared by the training command (``algos.train``), the tuner (``hpo.run``) and the report.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import yaml
+
+
+def parse_int_list(text: str, what: str = "value") -> list[int]:
+    """``"0-4"``, ``"0,2,5"``, ``"0-2,7"`` -> sorted unique ints; ``K`` means thousand."""
+
+    def number(part: str) -> int:
+        part = part.strip()
+        scale = 1000 if part[-1:] in ("k", "K") else 1
+        try:
+            value = float(part[:-1] if scale > 1 else part) * scale
+        except ValueError:
+            raise ValueError(f"{what} {part!r} is not an integer") from None
+        if value != int(value):
+            raise ValueError(f"{what} {part!r} is not an integer")
+        return int(value)
+
+    values: set[int] = set()
+    for part in text.split(","):
+        if not part.strip():
+            raise ValueError(f"empty {what} in {text!r}")
+        low, dash, high = part.strip().partition("-")
+        if dash and low:
+            a, b = number(low), number(high)
+            if b < a:
+                raise ValueError(f"{what} range {part!r} runs backwards")
+            values.update(range(a, b + 1))
+        else:
+            values.add(number(part))
+    return sorted(values)
+
+
+def parse_value(text: str) -> Any:
+    """One override value from the command line: bool, None, int, float, a list, or a string."""
+    text = text.strip()
+    lowered = text.lower()
+    if lowered in ("true", "false"):
+        return lowered == "true"
+    if lowered in ("none", "null"):
+        return None
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    if text[:1] in "[(":
+        try:
+            return yaml.safe_load("[" + text[1:-1] + "]")
+        except yaml.YAMLError:
+            raise ValueError(f"cannot read {text!r} as a list") from None
+    return text
+
+
+def split_top_level(text: str) -> list[str]:
+    """Split on commas outside brackets: ``"[64,64],[256,256]"`` -> two items."""
+    parts, depth, current = [], 0, []
+    for char in text:
+        depth += char in "[("
+        depth -= char in "])"
+        if char == "," and depth == 0:
+            parts.append("".join(current))
+            current = []
+        else:
+            current.append(char)
+    parts.append("".join(current))
+    return parts
+
+
+def parse_set(text: str) -> tuple[str, list[Any]]:
+    """``"clip_range=0.1,0.2"`` -> ``("clip_range", [0.1, 0.2])``."""
+    field, equals, values = text.partition("=")
+    field = field.strip()
+    if not equals or not field or not values.strip():
+        raise ValueError(f"--set {text!r}: expected field=value[,value...]")
+    return field, [parse_value(v) for v in split_top_level(values)]

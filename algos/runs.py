@@ -1,0 +1,362 @@
+"""One training run: a job, its metrics log, checkpoints, evaluations and resume.
+
+A run is one (config, seed) pair trained into its own folder (``algos.train``'s docstring shows
+the layout). :func:`train_run` trains ours, or Stable-Baselines3's agent on the same config, and
+resumes an interrupted run from the later of its last checkpoint and its resume point.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+import kin_panda
+from algos.agent import Agent, NonFiniteError
+from algos.config import config_from_dict, save_config, write_json
+from algos.evaluate import evaluate
+from algos.processes import map_in_processes
+from algos.provenance import record_resume
+from algos.registry import agent_class
+from algos.stats import steps_to_converge
+
+LIBRARIES = ("ours", "sb3")
+"""Whose agent trains: ours (algos/) or Stable-Baselines3's with the same config."""
+CURVE_METRIC = "ep_rew_mean"
+"""The training curve: SB3's rollout/ep_rew_mean (mean return of the last 100 episodes)."""
+
+
+DEFAULT_SAVE_EVERY = 10_000
+"""Env steps between a run's resume points: a kill loses at most this much training (a SAC
+run of the paper's best config trains about 20 env steps/s here, so 10,000 steps is ~8 min)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RunJob:
+    """One (variant, seed) training run: everything a worker process needs."""
+
+    algo: str
+    label: str
+    seed: int
+    config: dict[str, Any]
+    timesteps: int
+    checkpoints: tuple[int, ...]
+    n_targets: int
+    eval_seed: int
+    folder: str
+    tensorboard: bool
+    progress_bar: bool
+    torch_threads: int
+    library: str = "ours"
+    """"ours" (algos/) or "sb3" (Stable-Baselines3's agent with the same config)."""
+    save_every: int = DEFAULT_SAVE_EVERY
+    """Env steps between resume points (``checkpoints/resume.pt``); 0: checkpoints only."""
+
+
+class MetricsLog:
+    """metrics.csv, one row per callback, flushed as written; TensorBoard beside it if asked."""
+
+    def __init__(self, folder: Path, keep_until: int | None, tensorboard: bool) -> None:
+        self.path = folder / "metrics.csv"
+        rows = read_metrics(self.path) if keep_until is not None else []
+        rows = [r for r in rows if r["timesteps"] <= (keep_until or 0)]
+        self.fields: list[str] | None = list(rows[0]) if rows else None
+        self.handle = self.path.open("w", newline="")
+        self.writer: csv.DictWriter | None = None
+        for row in rows:  # rows past the checkpoint resumed from are dropped
+            self.write(row, to_tensorboard=False)
+        self.tb = None
+        if tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError:  # tensorboard is optional
+                pass
+            else:
+                self.tb = SummaryWriter(str(folder / "tensorboard"), purge_step=keep_until)
+
+    def write(self, row: dict[str, float], to_tensorboard: bool = True) -> None:
+        if self.writer is None:
+            self.fields = self.fields or list(row)
+            self.writer = csv.DictWriter(self.handle, self.fields, extrasaction="ignore")
+            self.writer.writeheader()
+        self.writer.writerow(row)
+        self.handle.flush()
+        if to_tensorboard and self.tb is not None:
+            step = int(row["timesteps"])
+            for key, value in row.items():
+                if key != "timesteps":
+                    self.tb.add_scalar(f"train/{key}", value, step)
+
+    def scalar(self, tag: str, value: float, step: int) -> None:
+        if self.tb is not None:
+            self.tb.add_scalar(tag, value, step)
+
+    def close(self) -> None:
+        self.handle.close()
+        if self.tb is not None:
+            self.tb.close()
+
+
+def read_metrics(path: Path) -> list[dict[str, float]]:
+    """The rows of a metrics.csv as floats; a row cut short by a kill is dropped."""
+    if not path.is_file():
+        return []
+    rows = []
+    with path.open(newline="") as handle:
+        for raw in csv.DictReader(handle):
+            if None in raw or None in raw.values():  # too many or too few fields
+                continue
+            try:
+                rows.append({k: float(v) for k, v in raw.items()})
+            except ValueError:
+                continue
+    return rows
+
+
+def checkpoint_path(folder: Path, checkpoint: int) -> Path:
+    return folder / "checkpoints" / f"step_{checkpoint}.pt"
+
+
+def resume_path(folder: Path) -> Path:
+    """The run's latest resume point between checkpoints (overwritten; removed when done)."""
+    return folder / "checkpoints" / "resume.pt"
+
+
+def train_run(job: RunJob) -> dict[str, Any]:
+    """Train, checkpoint and evaluate one run (resuming it if it was interrupted).
+
+    Returns the run's result (what ``result.json`` holds). A diverging run (NaN) ends with
+    ``status="diverged"`` and the checkpoints it reached; the experiment carries on.
+    """
+    torch.set_num_threads(job.torch_threads)
+    folder = Path(job.folder)
+    result_path = folder / "result.json"
+    if result_path.is_file():
+        return json.loads(result_path.read_text())
+    cls = agent_class(job.algo)
+    config = config_from_dict(cls.config_class, job.config)
+    folder.mkdir(parents=True, exist_ok=True)
+    save_config(config, folder / "config.json", algo=job.algo, label=job.label, seed=job.seed)
+    if job.library == "sb3":
+        return _train_sb3_run(job, config)
+
+    done = [c for c in job.checkpoints if checkpoint_path(folder, c).is_file()]
+    agent, resumed_from = _resume(
+        lambda path: cls.load(path, env=kin_panda.ENV_ID),
+        done,
+        lambda c: checkpoint_path(folder, c),
+        resume_path(folder),
+    )
+    if agent is None:
+        agent = cls(config, env=kin_panda.ENV_ID)
+    else:
+        record_resume(folder, int(resumed_from))
+    evals = {c: _evaluation(folder, c, job) for c in done}
+    pending = [c for c in job.checkpoints if c not in done]
+    log = MetricsLog(folder, agent.num_timesteps if resumed_from else None, job.tensorboard)
+    start, start_steps = time.perf_counter(), agent.num_timesteps
+    status, error = "complete", None
+
+    next_save = agent.num_timesteps + job.save_every
+
+    def checkpoint(agent: Agent, c: int) -> None:
+        nonlocal next_save
+        agent.save(checkpoint_path(folder, c), **agent.resume_options)
+        next_save = agent.num_timesteps + job.save_every  # a checkpoint is a resume point too
+        evals[c] = _evaluation(folder, c, job, agent)
+        log.scalar("eval/success_rate", evals[c]["success_rate"], agent.num_timesteps)
+
+    def callback(agent: Agent, metrics: dict[str, float]) -> bool:
+        nonlocal next_save
+        log.write({"timesteps": float(agent.num_timesteps), **metrics})
+        while pending and agent.num_timesteps >= pending[0]:
+            checkpoint(agent, pending.pop(0))
+        if job.save_every and agent.num_timesteps >= next_save and pending:
+            agent.save(resume_path(folder), **agent.resume_options)
+            next_save = agent.num_timesteps + job.save_every
+        return True
+
+    try:
+        if job.timesteps > agent.num_timesteps:
+            agent.learn(
+                job.timesteps - agent.num_timesteps,
+                callback=callback,
+                progress_bar=job.progress_bar,
+            )
+        while pending:  # a budget reached without a callback at or past the checkpoint
+            checkpoint(agent, pending.pop(0))
+    except NonFiniteError as diverged:
+        status, error = "diverged", str(diverged)
+    finally:
+        log.close()
+    if not pending:  # every checkpoint written: the resume point has served
+        resume_path(folder).unlink(missing_ok=True)
+    elapsed = time.perf_counter() - start
+    return _finish_run(job, status, error, agent.num_timesteps, evals, elapsed, start_steps,
+                       resumed_from)  # fmt: skip
+
+
+def _resume(
+    load: Callable[[Path], Any],
+    done: Sequence[int],
+    checkpoint: Callable[[int], Path],
+    resume: Path,
+) -> tuple[Any, int | None]:
+    """The agent (ours or SB3's model) to continue from, and its step: the later of the last
+    checkpoint saved (``done``, each step's file given by ``checkpoint``) and the resume point
+    ``resume``, read with ``load``. A resume point that cannot be read is ignored with a message:
+    checkpoints are kept apart, so the run goes on from the last of them."""
+    agent, step = None, None
+    if done:
+        step = max(done)
+        agent = load(checkpoint(step))
+    if resume.is_file():
+        try:
+            latest = load(resume)
+        except ValueError as error:  # AgentFileError, or SB3's unreadable model or buffer
+            print(f"ignored: {error}", file=sys.stderr)
+        else:
+            if agent is None or latest.num_timesteps > agent.num_timesteps:
+                agent, step = latest, latest.num_timesteps
+    return agent, step
+
+
+def _finish_run(
+    job: RunJob,
+    status: str,
+    error: str | None,
+    timesteps: int,
+    evals: dict[int, dict[str, Any]],
+    elapsed: float,
+    start_steps: int,
+    resumed_from: int | None,
+) -> dict[str, Any]:
+    """Write and return ``result.json``: the run's evaluations, convergence and speed."""
+    folder = Path(job.folder)
+    resumes = folder / "resumes.json"
+    rows = read_metrics(folder / "metrics.csv")
+    curve = [(r["timesteps"], r[CURVE_METRIC]) for r in rows if CURVE_METRIC in r]
+    convergence = (
+        steps_to_converge([t for t, _ in curve], [v for _, v in curve]) if curve else math.nan
+    )
+    result = {
+        "algo": job.algo,
+        "library": job.library,
+        "label": job.label,
+        "seed": job.seed,
+        "status": status,
+        "error": error,
+        "timesteps": timesteps,
+        "evaluations": [evals[c] for c in sorted(evals)],
+        "convergence_steps": convergence,
+        "wall_s": elapsed,
+        "env_steps_per_s": (timesteps - start_steps) / max(elapsed, 1e-9),
+        "resumed_from": resumed_from,
+        "resumes": json.loads(resumes.read_text()) if resumes.is_file() else [],
+    }
+    write_json(folder / "result.json", result)
+    return result
+
+
+def sb3_checkpoint_path(folder: Path, checkpoint: int) -> Path:
+    return folder / "checkpoints" / f"step_{checkpoint}.zip"
+
+
+def sb3_resume_path(folder: Path) -> Path:
+    """An SB3 run's latest resume point (with its buffer beside it, for SAC)."""
+    return folder / "checkpoints" / "resume.zip"
+
+
+def _train_sb3_run(job: RunJob, config: Any) -> dict[str, Any]:
+    """:func:`train_run` for Stable-Baselines3's agent: same folder, metrics, evaluations,
+    checkpoints and resume points (SAC's with its replay buffer, ``algos.sb3.save_sb3``)."""
+    from algos import sb3
+
+    folder = Path(job.folder)
+    include_buffer = job.algo == "sac"
+    done = [c for c in job.checkpoints if sb3_checkpoint_path(folder, c).is_file()]
+    for stale in (folder / "eval").glob("step_*.json"):  # evaluated, then its model lost
+        if int(stale.stem.removeprefix("step_")) not in done:
+            stale.unlink()
+    model, resumed_from = _resume(
+        lambda path: sb3.load_sb3(job.algo, config, path, include_buffer),
+        done,
+        lambda c: sb3_checkpoint_path(folder, c),
+        sb3_resume_path(folder),
+    )
+    if model is None:
+        model = sb3.make_sb3(job.algo, config)
+    else:
+        record_resume(folder, int(resumed_from))
+    evals = {c: _evaluation(folder, c, job) for c in done}
+    log = MetricsLog(folder, model.num_timesteps if resumed_from else None, job.tensorboard)
+    start_steps = model.num_timesteps
+    next_save = model.num_timesteps + job.save_every
+
+    def on_checkpoint(model: Any, c: int) -> None:
+        nonlocal next_save
+        sb3.save_sb3(model, sb3_checkpoint_path(folder, c), include_buffer)
+        next_save = model.num_timesteps + job.save_every  # a checkpoint is a resume point too
+        evals[c] = _evaluation(folder, c, job, model)
+        log.scalar("eval/success_rate", evals[c]["success_rate"], model.num_timesteps)
+
+    def on_point(model: Any) -> None:
+        nonlocal next_save
+        pending = any(c not in evals for c in job.checkpoints)
+        if job.save_every and model.num_timesteps >= next_save and pending:
+            sb3.save_sb3(model, sb3_resume_path(folder), include_buffer)
+            next_save = model.num_timesteps + job.save_every
+
+    def on_metrics(model: Any, row: dict[str, float]) -> None:
+        log.write({"timesteps": float(model.num_timesteps), **row})
+
+    pending = [c for c in job.checkpoints if c not in done]
+    start = time.perf_counter()
+    status, error = "complete", None
+    try:
+        if pending:
+            sb3.learn_sb3(model, job.timesteps - model.num_timesteps, pending, on_checkpoint,
+                          on_metrics, on_point)  # fmt: skip
+    except ValueError as diverged:  # torch.distributions rejects NaN parameters
+        if "invalid values" not in str(diverged):
+            raise
+        status, error = "diverged", str(diverged).splitlines()[0]
+    finally:
+        log.close()
+    if all(c in evals for c in job.checkpoints):  # the resume point has served
+        for path in (sb3_resume_path(folder), sb3.buffer_path(sb3_resume_path(folder))):
+            path.unlink(missing_ok=True)
+    elapsed = time.perf_counter() - start
+    return _finish_run(job, status, error, model.num_timesteps, evals, elapsed, start_steps,
+                       resumed_from)  # fmt: skip
+
+
+def _evaluation(folder: Path, c: int, job: RunJob, agent: Agent | None = None) -> dict[str, Any]:
+    """The paper's test of checkpoint ``c``: read from eval/, or run and written there."""
+    path = folder / "eval" / f"step_{c}.json"
+    if agent is None and path.is_file():
+        return json.loads(path.read_text())
+    if agent is None and job.library == "sb3":  # a checkpoint saved just before a kill
+        from algos import sb3
+
+        config = config_from_dict(agent_class(job.algo).config_class, job.config)
+        agent = sb3.load_sb3(job.algo, config, sb3_checkpoint_path(folder, c))
+    elif agent is None:
+        agent = agent_class(job.algo).load(checkpoint_path(folder, c))
+    result = evaluate(agent, n_targets=job.n_targets, seed=job.eval_seed)
+    record = {"checkpoint": c, "timesteps": agent.num_timesteps, **result.to_dict()}
+    write_json(path, record)
+    return record
+
+
+def run_jobs(jobs: Sequence[RunJob], workers: int) -> list[dict[str, Any]]:
+    """Run every job, ``workers`` processes at a time, with a progress bar over runs."""
+    return map_in_processes(train_run, jobs, workers, unit="run", desc="runs")

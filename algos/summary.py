@@ -1,0 +1,174 @@
+"""An experiment's outputs: aggregates over seeds, table.csv, report.md and the curves.
+
+Drawn from the runs' ``result.json`` and ``metrics.csv`` (:mod:`algos.runs`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import kin_panda
+from algos.config import atomic_write_bytes, atomic_write_png, write_json
+from algos.runs import CURVE_METRIC, RunJob, read_metrics
+from algos.stats import (
+    CONVERGENCE_FRACTION,
+    SMOOTHING,
+    aggregate,
+    mean_band,
+    relative_reduction,
+)
+
+
+def load_curves(job: RunJob) -> tuple[np.ndarray, np.ndarray]:
+    rows = [r for r in read_metrics(Path(job.folder) / "metrics.csv") if CURVE_METRIC in r]
+    steps = np.array([r["timesteps"] for r in rows])
+    values = np.array([r[CURVE_METRIC] for r in rows])
+    keep = np.isfinite(values)
+    return steps[keep], values[keep]
+
+
+def summarise(
+    jobs: Sequence[RunJob], results: Sequence[dict[str, Any]], root: Path
+) -> dict[str, Any]:
+    """Aggregate over seeds per variant; write summary.json, table.csv, report.md, curves.png."""
+    labels = list(dict.fromkeys(job.label for job in jobs))
+    by_label = {label: [r for r in results if r["label"] == label] for label in labels}
+    checkpoints = jobs[0].checkpoints
+    summary: dict[str, Any] = {"checkpoints": list(checkpoints), "variants": {}}
+    for label in labels:
+        runs = sorted(by_label[label], key=lambda r: r["seed"])
+        evals = [e for r in runs for e in r["evaluations"]]
+        success = {
+            c: aggregate([e["success_rate"] for e in evals if e["checkpoint"] == c])
+            for c in checkpoints
+        }
+        steps_needed = [
+            e["mean_steps_on_success"] for e in evals if e["checkpoint"] == checkpoints[-1]
+        ]
+        summary["variants"][label] = {
+            "seeds": [r["seed"] for r in runs],
+            "diverged": [r["seed"] for r in runs if r["status"] != "complete"],
+            "success": {str(c): a.to_dict() for c, a in success.items()},
+            "mean_steps_on_success": aggregate(steps_needed).to_dict(),
+            "convergence_steps": aggregate([r["convergence_steps"] for r in runs]).to_dict(),
+            "env_steps_per_s": aggregate([r["env_steps_per_s"] for r in runs]).to_dict(),
+        }
+    baseline = summary["variants"][labels[0]]["convergence_steps"]["mean"]
+    for label in labels[1:]:
+        other = summary["variants"][label]["convergence_steps"]["mean"]
+        summary["variants"][label]["convergence_sooner_than_first"] = relative_reduction(
+            baseline, other
+        )
+    write_json(root / "summary.json", summary)
+    _write_table(summary, root / "table.csv")
+    figure = plot_curves(jobs, root / "curves.png")
+    (root / "report.md").write_text(report_markdown(summary, jobs, figure))
+    return summary
+
+
+def _write_table(summary: dict[str, Any], path: Path) -> None:
+    lines = ["variant,checkpoint,n,mean,ci_low,ci_high,iqm,values"]
+    for label, data in summary["variants"].items():
+        for c, a in data["success"].items():
+            values = " ".join(f"{v:.6f}" for v in a["values"])
+            lines.append(
+                f'"{label}",{c},{a["n"]},{a["mean"]:.6f},{a["ci_low"]:.6f},'
+                f"{a['ci_high']:.6f},{a['iqm']:.6f},{values}"
+            )
+    atomic_write_bytes(path, ("\n".join(lines) + "\n").encode())
+
+
+def report_markdown(summary: dict[str, Any], jobs: Sequence[RunJob], figure: Path | None) -> str:
+    job = jobs[0]
+    seeds = sorted({j.seed for j in jobs})
+    checkpoints = summary["checkpoints"]
+    head = " | ".join(steps_label(c) for c in checkpoints)
+    lines = [
+        f"# {agent_name(job)}: success on the 5-step test",
+        "",
+        f"{job.n_targets:,} targets (seed {job.eval_seed}), deterministic policy; seeds {seeds}; "
+        "each cell the mean over seeds with a 95% percentile bootstrap interval, in %.",
+        "",
+        f"| variant | {head} | steps on success | steps to 95% of max reward | IQM at "
+        f"{steps_label(checkpoints[-1])} |",
+        "|---" * (len(checkpoints) + 4) + "|",
+    ]
+    for label, data in summary["variants"].items():
+        cells = [_fmt(data["success"][str(c)], 100) for c in checkpoints]
+        sooner = data.get("convergence_sooner_than_first")
+        convergence = _fmt(data["convergence_steps"], 1, 0)
+        if sooner is not None and math.isfinite(sooner):
+            word = "sooner" if sooner >= 0 else "later"
+            convergence += f" ({100 * abs(sooner):.1f}% {word})"
+        iqm = data["success"][str(checkpoints[-1])]["iqm"]
+        lines.append(
+            f"| {label} | {' | '.join(cells)} | {_fmt(data['mean_steps_on_success'], 1)} | "
+            f"{convergence} | {'-' if math.isnan(iqm) else f'{100 * iqm:.2f}'} |"
+        )
+        if data["diverged"]:
+            lines.append(f"|  | diverged on seeds {data['diverged']} | | | |")
+    lines += [
+        "",
+        f"Convergence: the first step at which the training curve ({CURVE_METRIC}), smoothed as "
+        f"TensorBoard does (debiased EMA, weight {SMOOTHING}), is {CONVERGENCE_FRACTION:.0%} of "
+        "the way from its first value to its maximum; '% sooner' is against the first variant.",
+    ]
+    if figure is not None:
+        lines += ["", f"![training curves]({figure.name})"]
+    return "\n".join(lines) + "\n"
+
+
+def agent_name(job: RunJob) -> str:
+    """``PPO``, or ``PPO (Stable-Baselines3)`` for an SB3 run."""
+    return job.algo.upper() + (" (Stable-Baselines3)" if job.library == "sb3" else "")
+
+
+def steps_label(steps: int) -> str:
+    """``20000`` -> ``20K``; other counts written out (``2,048``)."""
+    return f"{steps // 1000}K" if steps % 1000 == 0 else f"{steps:,}"
+
+
+def _fmt(data: dict[str, Any], scale: float, digits: int = 2) -> str:
+    from algos.stats import Aggregate
+
+    return Aggregate(**{**data, "values": tuple(data["values"])}).format(scale, digits)
+
+
+def plot_curves(jobs: Sequence[RunJob], path: Path) -> Path | None:
+    """Mean training curve over seeds with its 95% bootstrap band, one line per variant."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with plt.style.context("default"):  # optuna's plots switch the global style to ggplot
+        fig, ax = plt.subplots(figsize=(7, 4.2), dpi=120)
+    drawn = False
+    for label in dict.fromkeys(job.label for job in jobs):
+        curves = [load_curves(j) for j in jobs if j.label == label]
+        curves = [c for c in curves if c[0].size > 0]
+        if not curves:
+            continue
+        grid = min((c[0] for c in curves), key=lambda s: s[-1])  # the shortest run's steps
+        ys = np.stack([np.interp(grid, s, v) for s, v in curves])
+        mean, low, high = mean_band(ys)
+        (line,) = ax.plot(grid, mean, label=f"{label} ({len(curves)} seeds)")
+        ax.fill_between(grid, low, high, color=line.get_color(), alpha=0.25, linewidth=0)
+        drawn = True
+    if not drawn:
+        plt.close(fig)
+        return None
+    ax.set_xlabel("env steps")
+    ax.set_ylabel(f"mean episode reward ({CURVE_METRIC})")
+    ax.set_title(f"{agent_name(jobs[0])} on {kin_panda.ENV_ID}: mean and 95% bootstrap band")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    atomic_write_png(fig, path)
+    plt.close(fig)
+    return path

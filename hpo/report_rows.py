@@ -1,0 +1,229 @@
+"""The report's rows read back from their experiments, and what they show against the paper.
+
+The reading and deciding half of ``hpo.report``: which rows exist (:data:`CONFIGS`), the
+paper's table 5, each row's aggregates (:class:`Row`, :func:`load_rows`), and the verdicts a
+cell draws from them (:func:`differs`, :func:`reasons`). :mod:`hpo.report_render` writes them
+out as Markdown.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from algos.config import config_to_dict
+from algos.experiment import Variant
+from algos.registry import resolve_config
+from algos.runs import RunJob
+from algos.stats import Aggregate
+from algos.summary import steps_label
+
+CONFIGS = ("sb3", "paper-default", "paper-best", "tuned", "sb3-library", "sb3-library-sb3")
+"""The report's rows, in order: two defaults, the paper's pick, ours, SB3's agent on each of
+the two defaults."""
+BASELINE = "paper-default"
+"""The default the paper tuned against: convergence is measured against it."""
+LIBRARY_ROWS = {"sb3-library": "paper-default", "sb3-library-sb3": "sb3"}
+"""Rows of Stable-Baselines3's own agent -> the config it runs, which is also the row of ours it
+stands beside: the paper's default (which the paper ran through SB3) and SB3's own defaults
+(for SAC they differ: the paper's table 4 fixes the temperature at 0.2, SB3 learns it)."""
+PAPER_TABLE5 = {
+    ("ppo", "default"): (8.72, 49.65, 87.29),
+    ("ppo", "tpe"): (71.69, 83.93, 89.41),
+    ("sac", "default"): (3.22, 74.64, 86.59),
+    ("sac", "tpe"): (79.69, 85.12, 89.75),
+}
+"""The paper's table 5 (success %, 5-step test, 100,000 targets) at 20K, 50K, 100K steps: one
+run each, on PyBullet (PROTOCOL.md)."""
+PAPER_CHECKPOINTS = (20_000, 50_000, 100_000)
+PAPER_SOONER = {"ppo": 0.7632, "sac": 0.8039}
+"""The paper: the tuned config reached 95% of its maximum reward this much sooner than default."""
+PAPER_ROW = {
+    "sb3": "default",
+    "paper-default": "default",
+    "paper-best": "tpe",
+    "tuned": "tpe",
+    "sb3-library": "default",
+    "sb3-library-sb3": "default",
+}
+STUDY_PLOTS = ("parallel_coordinate.png", "param_importances.png", "optimization_history.png")
+
+
+def duplicate(algo: str, config: str) -> bool:
+    """Rows that would repeat another where ``sb3`` and ``paper-default`` are one config (PPO):
+    ``sb3`` repeats ``paper-default`` and ``sb3-library-sb3`` repeats ``sb3-library``."""
+    return config in ("sb3", "sb3-library-sb3") and same_config(algo, "sb3", BASELINE)
+
+
+def same_config(algo: str, first: str, second: str) -> bool:
+    """Whether two presets resolve to the same config (PPO's sb3 and paper-default do)."""
+    return config_to_dict(resolve_config(algo, first)) == config_to_dict(
+        resolve_config(algo, second)
+    )
+
+
+@dataclass
+class Row:
+    """One config of one algorithm as the report shows it."""
+
+    algo: str
+    config: str
+    root: Path
+    experiment: dict[str, Any]
+    summary: dict[str, Any]
+    results: list[dict[str, Any]]
+
+    @property
+    def variant(self) -> dict[str, Any]:
+        return next(iter(self.summary["variants"].values()))
+
+    @property
+    def checkpoints(self) -> list[int]:
+        return [int(c) for c in self.summary["checkpoints"]]
+
+    @property
+    def seeds(self) -> list[int]:
+        return list(self.variant["seeds"])
+
+    def success(self, c: int) -> Aggregate | None:
+        data = self.variant["success"].get(str(c))
+        return None if data is None else as_aggregate(data)
+
+    def jobs(self) -> list[RunJob]:
+        """Enough of each run to draw its curve (:func:`algos.summary.plot_curves`)."""
+        request = self.experiment["request"]
+        label = request["variants"][0]["label"]
+        name = "SB3 " + label if self.config in LIBRARY_ROWS else self.config
+        return [
+            RunJob(
+                algo=self.algo,
+                label=name,
+                seed=seed,
+                config={},
+                timesteps=request["timesteps"],
+                checkpoints=tuple(request["checkpoints"]),
+                n_targets=request["evaluation"]["n_targets"],
+                eval_seed=request["evaluation"]["seed"],
+                folder=str(self.root / Variant(label, label).folder_name / f"seed_{seed}"),
+                tensorboard=False,
+                progress_bar=False,
+                torch_threads=1,
+                library=request.get("library", "ours"),
+            )
+            for seed in self.seeds
+        ]
+
+
+def as_aggregate(data: dict[str, Any]) -> Aggregate:
+    return Aggregate(**{**data, "values": tuple(data["values"])})
+
+
+def load_rows(out: Path, algo: str) -> list[Row]:
+    """The report's rows of ``algo`` found under ``out/algo``, in :data:`CONFIGS` order."""
+    rows = []
+    for config in CONFIGS:
+        root = out / algo / config
+        if not (root / "summary.json").is_file():
+            continue
+        experiment = json.loads((root / "experiment.json").read_text())
+        summary = json.loads((root / "summary.json").read_text())
+        results = [json.loads(p.read_text()) for p in sorted(root.glob("*/seed_*/result.json"))]
+        rows.append(Row(algo, config, root, experiment, summary, results))
+    return rows
+
+
+def paper_value(algo: str, config: str, checkpoint: int) -> float | None:
+    if checkpoint not in PAPER_CHECKPOINTS:
+        return None
+    return PAPER_TABLE5[(algo, PAPER_ROW[config])][PAPER_CHECKPOINTS.index(checkpoint)]
+
+
+def differs(ours: Aggregate, paper: float) -> bool:
+    """The paper's single run falls outside our 95% interval over seeds."""
+    if ours.n < 2:  # one seed: no interval; a point of success either way is the same
+        return abs(100 * ours.mean - paper) > 1.0
+    return not 100 * ours.ci_low <= paper <= 100 * ours.ci_high
+
+
+def study_horizon(row: Row) -> int | None:
+    """The env steps after which the study that chose the ``tuned`` config scored its trials."""
+    path = row.root.parent / "tuned.json"
+    if not path.is_file():
+        return None
+    timesteps = json.loads(path.read_text()).get("settings", {}).get("timesteps")
+    return int(timesteps) if timesteps is not None else None
+
+
+def fall_past_study_horizon(row: Row, checkpoint: int) -> str | None:
+    """Why a tuned row falls after its study's horizon, when it does: the study scored each
+    trial after ``timesteps`` steps, and this checkpoint, past them, is below an earlier one
+    by more than the seeds' spread (the earlier interval's low end above this one's high)."""
+    horizon, now = study_horizon(row), row.success(checkpoint)
+    if horizon is None or horizon >= checkpoint or now is None:
+        return None
+    earlier = [(c, row.success(c)) for c in row.checkpoints if c < checkpoint]
+    earlier = [(c, a) for c, a in earlier if a is not None and a.ci_low > now.ci_high]
+    if not earlier:
+        return None
+    c, peak = max(earlier, key=lambda item: item[1].mean)
+    return (
+        f"the study scored each trial after {horizon:,} env steps, so it never saw this "
+        f"config past them, and the config learns early and then falls ({100 * peak.mean:.2f} "
+        f"at {steps_label(c)}, {100 * now.mean:.2f} at {steps_label(checkpoint)})"
+    )
+
+
+def reasons(row: Row, checkpoint: int, paper: float, peer: Row | None = None) -> list[str]:
+    """Why a cell differs from the paper, from what the runs show (the likely causes).
+
+    ``peer`` is the same config run by the other library (ours for sb3-library and back).
+    """
+    ours = row.success(checkpoint)
+    assert ours is not None
+    values = [100 * v for v in ours.values]
+    config = LIBRARY_ROWS.get(row.config, row.config)  # the config SB3's rows ran
+    found = []
+    other = peer.success(checkpoint) if peer is not None else None
+    if other is not None and max(100 * ours.mean, 100 * other.mean) < paper - 10:
+        found.append(
+            "both libraries' agents fall short alike on this config, so the cause is the "
+            "config on this env, not our implementation"
+            + (
+                " (a fixed temperature of 0.2, table 4's default column, outweighs rewards of "
+                "minus a distance of about 0.1-0.3 m a step; SB3's own default learns the "
+                "temperature instead: the `sb3` preset)"
+                if row.algo == "sac" and config == "paper-default"
+                else ""
+            )
+        )
+    if values and min(values) <= paper <= max(values):
+        found.append(
+            "the paper's value lies within the range of our seeds: one run, as the paper's "
+            "is, can land there"
+        )
+    elif row.config == "tuned":
+        found.append(
+            "our tuned config comes from our own study on the kinematic env (its budget and "
+            "trials are below), not from the paper's"
+        )
+        fall = fall_past_study_horizon(row, checkpoint)
+        if fall:
+            found.append(fall)
+    if 100 * ours.mean > paper:
+        found.append(
+            "above the paper: the kinematic env moves the joints exactly by each action (no "
+            "dynamics, controller lag or contacts as in PyBullet), an easier problem per step"
+        )
+    else:
+        found.append(
+            "below the paper: the learning problem differs from the paper's PyBullet one "
+            "(kinematic steps, our start state and goal sampling), and the paper's number is "
+            "one run with no spread"
+        )
+    return found
+
+
+NOT_LEARNED = 0.10
+"""Success at the last checkpoint below which a row has not learned the task."""
