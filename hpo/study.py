@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 import optuna
-from optuna.storages import JournalStorage, RDBStorage
-from optuna.storages.journal import JournalFileBackend, JournalFileOpenLock
+from optuna.storages import RDBStorage
+from optuna.storages.journal import JournalFileOpenLock
 from optuna.trial import TrialState
 
 import kin_panda
@@ -32,6 +32,7 @@ from algos.agent import NonFiniteError
 from algos.config import check_space, config_from_dict, config_to_dict
 from algos.evaluate import evaluate
 from algos.registry import algorithm, resolve_config
+from hpo.journal import open_journal
 
 PRUNERS = ("median", "none", "halving")
 METRICS = ("success", "reward")
@@ -191,9 +192,7 @@ def open_storage(
     if storage is None or (storage.endswith(".log") and "://" not in storage):
         path = folder / "journal.log" if storage is None else Path(storage)
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            backend = JournalFileBackend(str(path), lock_obj=JournalFileOpenLock(str(path)))
-            return JournalStorage(backend), str(path)
+            return open_journal(path), str(path)
         except OSError as error:
             raise StudyError(f"journal file {path} cannot be opened: {error}") from None
     if "://" not in storage:

@@ -3,6 +3,7 @@
 import json
 import socket
 import subprocess
+import sys
 
 import numpy as np
 import optuna
@@ -15,6 +16,7 @@ from algos.ppo import PRESETS as PPO_PRESETS
 from algos.ppo import PPOConfig, fit_sampled
 from algos.registry import algorithm, resolve_config
 from algos.train import main as train_main
+from hpo.journal import complete_length
 from hpo.run import main
 from hpo.study import (
     StudyError,
@@ -146,6 +148,38 @@ def test_a_tiny_study_end_to_end_and_its_outputs(tmp_path, capsys):
                           "--timesteps", "256", "--eval-targets", "100", "--out",
                           str(tmp_path / "runs"), "--no-tensorboard"])  # fmt: skip
     assert trained == 0 and (tmp_path / "runs" / "ppo-best_config" / "report.md").is_file()
+
+
+def test_a_journal_is_read_up_to_its_last_complete_record():
+    records = b'{"op": 1}\n{"op": 2}\n'
+    assert complete_length(records) == len(records)
+    assert complete_length(records + b'{"op": 3, "tr') == len(records)  # cut mid-write
+    assert complete_length(records + b'{"op": 3, "tr\n') == len(records)  # invalid, then \n
+    assert complete_length(records + b"\x00\x00\x00") == len(records)  # a full disk's zeros
+    assert complete_length(b'{"op": 1') == 0 and complete_length(b"") == 0
+
+
+def test_a_torn_journal_is_repaired_and_the_rerun_completes_the_study(tmp_path, capsys):
+    # The study's first sitting in a process of its own, which is gone by the rerun, as after
+    # a crash (this process's own trials would look alive to the rerun).
+    command = [sys.executable, "-m", "hpo.run", "--out", str(tmp_path), *TINY, "--n-trials", "3"]
+    subprocess.run([*command, "--workers", "1"], check=True, capture_output=True)
+    journal = tmp_path / "kin-panda-ppo" / "journal.log"
+    whole = journal.read_bytes()
+    journal.write_bytes(whole[:-25])  # the last record cut short, as a crash mid-write leaves it
+    capsys.readouterr()
+    assert run(tmp_path, "--n-trials", "3", "--workers", "1") == 0
+    err = capsys.readouterr().err
+    assert "last record was incomplete" in err and "torn file kept as journal.log.torn-" in err
+    (torn,) = journal.parent.glob("journal.log.torn-*")
+    assert torn.read_bytes() == whole[:-25]  # the torn file, as it was
+    trials = load(tmp_path).get_trials()
+    counted = [t for t in trials if t.state in (TrialState.COMPLETE, TrialState.PRUNED)]
+    assert len(counted) == 3  # exactly the study's trial count
+    assert all(t.state != TrialState.RUNNING for t in trials)
+    assert run(tmp_path, "--n-trials", "3", "--workers", "1") == 0  # readable from then on
+    assert "incomplete" not in capsys.readouterr().err
+    assert len(list(journal.parent.glob("journal.log.torn-*"))) == 1
 
 
 def test_rerun_resumes_to_the_new_total_and_same_seed_same_study(tmp_path):
