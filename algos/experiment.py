@@ -190,7 +190,8 @@ def open_experiment(root: Path, request: dict[str, Any], argv: Sequence[str]) ->
                 "mix runs. Rerun its own command to resume it, or pick another --name/--out."
             )
         return True
-    if root.exists() and any(root.iterdir()):
+    # (a dot file is another copy of this command writing experiment.json at this moment)
+    if root.exists() and any(not p.name.startswith(".") for p in root.iterdir()):
         raise ValueError(f"{root} exists and is not an experiment folder; choose another --name")
     write_json(
         path,

@@ -1,14 +1,21 @@
-"""Process control: SIGTERM as Ctrl-C, and a pool of worker processes that Ctrl-C stops.
+"""Process control: SIGTERM as Ctrl-C, a pool of worker processes that Ctrl-C stops, and a
+folder that one process at a time owns.
 
 Used by the training command, the report and the tuner (``hpo.run``).
 """
 
 from __future__ import annotations
 
+import fcntl
+import json
 import multiprocessing
+import os
 import signal
+import socket
 import threading
 from collections.abc import Callable, Sequence
+from datetime import UTC, datetime
+from pathlib import Path
 from typing import Any
 
 from tqdm import tqdm
@@ -53,3 +60,69 @@ def map_in_processes(
                 pool.terminate()
                 raise
     return results
+
+
+class FolderBusy(RuntimeError):
+    """Another live process owns the folder (the message names it)."""
+
+
+class FolderLock:
+    """Ownership of a folder by one process at a time: an exclusive ``flock`` on
+    ``folder/owner.lock``, which records its owner (host, pid, since when) for the message
+    another process gets.
+
+    The kernel drops the lock when its process ends, however it ends (SIGKILL included), so a
+    dead owner's folder is taken over at once, with no stale lock to clear. ``flock`` holds
+    between processes on one machine (as ``hpo.run``'s trial slots do); it is not meant for
+    network file systems.
+    """
+
+    NAME = "owner.lock"
+
+    def __init__(self, folder: Path) -> None:
+        self.path = Path(folder) / self.NAME
+        self.fd: int | None = None
+
+    def acquire(self) -> None:
+        """Take the folder, or raise :class:`FolderBusy` naming its owner."""
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            owner = os.pread(fd, 4096, 0).decode(errors="replace").strip() or "another process"
+            os.close(fd)
+            raise FolderBusy(f"{self.path.parent} is owned by {owner}") from None
+        record = {"host": socket.gethostname(), "pid": os.getpid(),
+                  "since": datetime.now(UTC).isoformat(timespec="seconds")}  # fmt: skip
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps(record).encode(), 0)
+        self.fd = fd
+
+    def release(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)  # closing the descriptor drops the lock
+            self.fd = None
+
+    def __enter__(self) -> FolderLock:
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
+
+    @classmethod
+    def is_held(cls, folder: Path) -> bool:
+        """Whether a live process owns ``folder`` now (False for no lock file)."""
+        path = Path(folder) / cls.NAME
+        try:
+            fd = os.open(path, os.O_RDWR)
+        except FileNotFoundError:
+            return False
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        finally:
+            os.close(fd)  # also drops the lock if this call took it
+        return False

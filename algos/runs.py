@@ -23,7 +23,7 @@ import kin_panda
 from algos.agent import Agent, NonFiniteError
 from algos.config import config_from_dict, save_config, write_json
 from algos.evaluate import evaluate
-from algos.processes import map_in_processes
+from algos.processes import FolderBusy, FolderLock, map_in_processes
 from algos.provenance import record_resume
 from algos.registry import agent_class
 from algos.stats import steps_to_converge
@@ -134,13 +134,32 @@ def train_run(job: RunJob) -> dict[str, Any]:
     """Train, checkpoint and evaluate one run (resuming it if it was interrupted).
 
     Returns the run's result (what ``result.json`` holds). A diverging run (NaN) ends with
-    ``status="diverged"`` and the checkpoints it reached; the experiment carries on.
+    ``status="diverged"`` and the checkpoints it reached; the experiment carries on. The run's
+    folder is owned by this process while it trains (:class:`algos.processes.FolderLock`): a
+    run another live process is training raises :class:`algos.processes.FolderBusy`.
     """
-    torch.set_num_threads(job.torch_threads)
     folder = Path(job.folder)
     result_path = folder / "result.json"
     if result_path.is_file():
         return json.loads(result_path.read_text())
+    with FolderLock(folder):
+        if result_path.is_file():  # finished by its owner while this process waited
+            return json.loads(result_path.read_text())
+        return _train_owned_run(job)
+
+
+def try_train_run(job: RunJob) -> tuple[str, dict[str, Any] | None]:
+    """(the run's folder, :func:`train_run`'s result), or None for a run that another live
+    process is training: the worker pool's task."""
+    try:
+        return job.folder, train_run(job)
+    except FolderBusy:
+        return job.folder, None
+
+
+def _train_owned_run(job: RunJob) -> dict[str, Any]:
+    torch.set_num_threads(job.torch_threads)
+    folder = Path(job.folder)
     cls = agent_class(job.algo)
     config = config_from_dict(cls.config_class, job.config)
     folder.mkdir(parents=True, exist_ok=True)
@@ -242,11 +261,7 @@ def _finish_run(
     """Write and return ``result.json``: the run's evaluations, convergence and speed."""
     folder = Path(job.folder)
     resumes = folder / "resumes.json"
-    rows = read_metrics(folder / "metrics.csv")
-    curve = [(r["timesteps"], r[CURVE_METRIC]) for r in rows if CURVE_METRIC in r]
-    convergence = (
-        steps_to_converge([t for t, _ in curve], [v for _, v in curve]) if curve else math.nan
-    )
+    convergence = run_convergence(folder)
     result = {
         "algo": job.algo,
         "library": job.library,
@@ -264,6 +279,16 @@ def _finish_run(
     }
     write_json(folder / "result.json", result)
     return result
+
+
+def run_convergence(folder: Path) -> float:
+    """Steps until the run's training curve (``metrics.csv``) converges
+    (:func:`algos.stats.steps_to_converge`); nan without a curve."""
+    rows = read_metrics(folder / "metrics.csv")
+    curve = [(r["timesteps"], r[CURVE_METRIC]) for r in rows if CURVE_METRIC in r]
+    if not curve:
+        return math.nan
+    return steps_to_converge([t for t, _ in curve], [v for _, v in curve])
 
 
 def sb3_checkpoint_path(folder: Path, checkpoint: int) -> Path:
@@ -357,6 +382,29 @@ def _evaluation(folder: Path, c: int, job: RunJob, agent: Agent | None = None) -
     return record
 
 
-def run_jobs(jobs: Sequence[RunJob], workers: int) -> list[dict[str, Any]]:
-    """Run every job, ``workers`` processes at a time, with a progress bar over runs."""
-    return map_in_processes(train_run, jobs, workers, unit="run", desc="runs")
+def run_jobs(jobs: Sequence[RunJob], workers: int, poll_s: float = 2.0) -> list[dict[str, Any]]:
+    """Run every job, ``workers`` processes at a time, with a progress bar over runs.
+
+    Runs another process is training (a second copy of the same command) are left to it and
+    waited for: taken up here only if their owner dies first, so every run is trained by one
+    process at a time and the two commands share the runs between them.
+    """
+    results: dict[str, dict[str, Any]] = {}
+    todo = list(jobs)
+    while todo:
+        outcomes = dict(map_in_processes(try_train_run, todo, workers, unit="run", desc="runs"))
+        results.update({folder: r for folder, r in outcomes.items() if r is not None})
+        busy = [job for job in todo if outcomes[job.folder] is None]
+        if busy:
+            print(f"{len(busy)} run(s) are being trained by another process; waiting for them",
+                  file=sys.stderr, flush=True)  # fmt: skip
+        todo = []
+        while busy and not todo:
+            time.sleep(poll_s)
+            for job in busy:
+                if (Path(job.folder) / "result.json").is_file():
+                    results[job.folder] = json.loads((Path(job.folder) / "result.json").read_text())
+                elif not FolderLock.is_held(Path(job.folder)):  # its owner died: ours now
+                    todo.append(job)
+            busy = [j for j in busy if j.folder not in results and j not in todo]
+    return [results[job.folder] for job in jobs]

@@ -16,6 +16,7 @@ from algos.evaluate import evaluate
 from algos.experiment import build_jobs, make_variants
 from algos.parsing import parse_int_list, parse_set
 from algos.ppo import PPO
+from algos.processes import FolderBusy, FolderLock
 from algos.runs import read_metrics, train_run
 from algos.train import main
 
@@ -213,6 +214,52 @@ def test_ctrl_c_keeps_checkpoints_and_the_rerun_finishes(tiny_config, tmp_path, 
     assert rerun.returncode == 0, rerun.stderr
     result = json.loads((tmp_path / "exp" / "tiny" / "seed_0" / "result.json").read_text())
     assert result["resumed_from"] == 512 and result["status"] == "complete"
+
+
+def test_two_copies_of_one_command_share_the_runs_and_each_run_trains_once(tiny_config, tmp_path):
+    # Issue 21: two copies started 0.3 s apart both trained both runs into the same files.
+    command = [sys.executable, "-m", "algos.train", "--algo", "ppo", "--config", tiny_config,
+               "--timesteps", "8192", "--checkpoints", "4096,8192", "--seeds", "0-2",
+               "--eval-targets", "200", "--out", str(tmp_path), "--name", "exp",
+               "--no-tensorboard"]  # fmt: skip
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    first = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
+                             text=True)  # fmt: skip
+    time.sleep(0.3)
+    second = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env,
+                              text=True)  # fmt: skip
+    for process in (first, second):
+        _, err = process.communicate(timeout=600)
+        assert process.returncode == 0, err
+    owners = set()
+    for seed in range(3):
+        run = tmp_path / "exp" / "tiny" / f"seed_{seed}"
+        steps = [r["timesteps"] for r in read_metrics(run / "metrics.csv")]
+        assert steps == sorted(set(steps)) and steps[-1] == 8192  # one writer, start to end
+        assert not (run / "resumes.json").exists()  # nobody took over a half-trained run
+        assert json.loads((run / "result.json").read_text())["status"] == "complete"
+        owners.add(json.loads((run / "owner.lock").read_text())["pid"])
+    assert owners <= {first.pid, second.pid}
+    assert (tmp_path / "exp" / "summary.json").is_file()
+
+
+def test_a_run_owned_by_a_live_process_is_refused_and_a_dead_owners_is_taken(tmp_path):
+    folder = tmp_path / "run"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from algos.processes import FolderLock; "
+         "lock = FolderLock(sys.argv[1]); lock.acquire(); print('held', flush=True); "
+         "time.sleep(60)", str(folder)],
+        stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )  # fmt: skip
+    assert holder.stdout.readline().strip() == "held"
+    assert FolderLock.is_held(folder)
+    with pytest.raises(FolderBusy, match=f'"pid": {holder.pid}'):
+        FolderLock(folder).acquire()
+    holder.kill()  # SIGKILL: no chance to clean up; the kernel drops the lock
+    holder.wait()
+    assert not FolderLock.is_held(folder)
+    with FolderLock(folder):
+        assert json.loads((folder / "owner.lock").read_text())["pid"] == os.getpid()
 
 
 def _has_tensorboard():
