@@ -137,11 +137,20 @@ def final_observations(infos: dict[str, Any], mask: np.ndarray) -> np.ndarray:
 
 
 class EpisodeStats:
-    """Running returns and lengths per sub-env; windows of the last ``window`` episodes."""
+    """Running returns and lengths per sub-env; windows of the last ``window`` episodes.
+
+    The window's means stand only once every sub-env has finished an episode. Before that they
+    are nan: the episodes that have ended are the quick ones, successes, so their mean is a
+    survivor's average (64 sub-envs after one 32-step rollout: 10 episodes, all successes, a
+    mean return of -1.37 against -10.15 one rollout later). SB3's ``ep_rew_mean`` reports from
+    the first episode on; with one env and 2,048-step rollouts, the paper's setting, the two
+    agree from the first rollout.
+    """
 
     def __init__(self, n_envs: int, window: int = 100) -> None:
         self.returns = np.zeros(n_envs)
         self.lengths = np.zeros(n_envs, dtype=np.int64)
+        self.finished = np.zeros(n_envs, dtype=bool)  # has each sub-env ended an episode yet
         self.recent_returns: collections.deque[float] = collections.deque(maxlen=window)
         self.recent_lengths: collections.deque[int] = collections.deque(maxlen=window)
         self.recent_success: collections.deque[bool] = collections.deque(maxlen=window)
@@ -178,14 +187,40 @@ class EpisodeStats:
             self.returns[i], self.lengths[i] = 0.0, 0
             before[i], began[i] = cumulative[t, i], t
             self.episodes += 1
+        self.finished |= done.any(axis=0)
         self.returns += cumulative[-1] - before
         self.lengths += T - 1 - began
 
+    def state_dict(self) -> dict[str, Any]:
+        """The running episodes and the window, for an exact resume."""
+        return {
+            "returns": self.returns.tolist(),
+            "lengths": self.lengths.tolist(),
+            "finished": self.finished.tolist(),
+            "recent_returns": list(self.recent_returns),
+            "recent_lengths": list(self.recent_lengths),
+            "recent_success": list(self.recent_success),
+            "episodes": self.episodes,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if len(state["returns"]) != self.returns.shape[0]:
+            raise ValueError(f"episode statistics of {len(state['returns'])} sub-envs")
+        self.returns = np.array(state["returns"], dtype=float)
+        self.lengths = np.array(state["lengths"], dtype=np.int64)
+        self.finished = np.array(state["finished"], dtype=bool)
+        for name in ("recent_returns", "recent_lengths", "recent_success"):
+            window = getattr(self, name)
+            window.clear()
+            window.extend(state[name])
+        self.episodes = int(state["episodes"])
+
     def summary(self) -> dict[str, float]:
-        """SB3's rollout/ep_rew_mean, ep_len_mean and success_rate over the window."""
+        """SB3's rollout/ep_rew_mean, ep_len_mean and success_rate over the window (nan until
+        every sub-env has finished an episode)."""
 
         def mean(values: collections.deque) -> float:
-            return float(np.mean(values)) if values else float("nan")
+            return float(np.mean(values)) if values and self.finished.all() else float("nan")
 
         return {
             "episodes": float(self.episodes),
@@ -200,12 +235,20 @@ class Agent:
 
     algo: ClassVar[str]
     config_class: ClassVar[type]
-    resume_options: ClassVar[dict[str, Any]] = {}
-    """The :meth:`save` options of a checkpoint that training continues from (SAC: its replay
-    buffer, without which a resumed run would learn from an empty buffer)."""
+    resume_options: ClassVar[dict[str, Any]] = {"include_run_state": True}
+    """The :meth:`save` options of a checkpoint that training continues from: the run's state
+    (the env mid-episode, the last observation, the episode statistics; SAC adds its replay
+    buffer and its NumPy generator), so the continued run is the uninterrupted one, bit for
+    bit."""
     flush_denormals: bool = True
     """``learn`` runs under :func:`denormals_as_zero`; set ``agent.flush_denormals = False`` to
     train with subnormal arithmetic, as PyTorch (and SB3) do by default."""
+
+    stats: EpisodeStats
+    """The training episodes' running statistics (each algorithm makes its own)."""
+    run_state_restored: bool = False
+    """Whether :meth:`load` restored the run's state (the env mid-episode, every generator), so
+    training goes on exactly as the saved run would have."""
 
     def __init__(self, config: Any, env: str | gym.Env | VectorEnv | None) -> None:
         self.config = config
@@ -273,8 +316,11 @@ class Agent:
     def save(self, path: str | os.PathLike[str], **options: Any) -> None:
         """Config, weights, optimiser state and counters in one file, written atomically.
 
-        ``options`` go to the algorithm (SAC: ``include_buffer=True`` adds the replay buffer).
+        ``include_run_state=True`` adds what else training's future depends on
+        (:meth:`_run_state`); the other ``options`` go to the algorithm (SAC:
+        ``include_buffer=True`` adds the replay buffer).
         """
+        run_state = self._run_state() if options.pop("include_run_state", False) else None
         payload = {
             "format": FILE_FORMAT,
             "version": FILE_VERSION,
@@ -285,6 +331,7 @@ class Agent:
             "seed": self.seed,
             "generator": self.generator.get_state(),
             "state": self._state(**options),
+            "run_state": run_state,
         }
         buffer = io.BytesIO()
         torch.save(payload, buffer)
@@ -321,7 +368,48 @@ class Agent:
             agent._load_state(payload["state"])
         except (KeyError, RuntimeError) as error:
             raise AgentFileError(f"{path}: weights do not fit the config ({error})") from None
+        if payload.get("run_state") is not None and agent.env is not None:
+            try:
+                agent.run_state_restored = agent._load_run_state(payload["run_state"])
+            except (KeyError, ValueError) as error:
+                raise AgentFileError(f"{path}: its run state does not fit ({error})") from None
         return agent
+
+    # --- the run's state, for an exact resume --------------------------------------------------
+    def _run_state(self) -> dict[str, Any] | None:
+        """What training's future depends on besides weights, optimisers, counters and the
+        torch generator: the env's state mid-episode (each sub-env's joints, goal, step count
+        and goal stream), the last observation and the episode statistics, plus the
+        algorithm's own (:meth:`_extra_run_state`). None before the first step, or for an env
+        that cannot report its state (an env other than ``KinPandaReach-v0``'s batched one: a
+        run in it resumes with its episodes restarted)."""
+        env = None if self.env is None else self.env.unwrapped
+        if self._obs is None or not hasattr(env, "get_state"):
+            return None
+        return {
+            "env": _as_tensors(env.get_state()),
+            "obs": torch.from_numpy(self._obs.copy()),
+            "stats": self.stats.state_dict(),
+            **self._extra_run_state(),
+        }
+
+    def _load_run_state(self, state: dict[str, Any]) -> bool:
+        """Restore :meth:`_run_state`'s record; False where the env cannot take it."""
+        assert self.env is not None
+        env = self.env.unwrapped
+        if not hasattr(env, "set_state"):
+            return False  # saved from the batched env, loaded into another: episodes restart
+        env.set_state(_as_arrays(state["env"]))
+        self._obs = state["obs"].numpy().copy()
+        self.stats.load_state_dict(state["stats"])
+        self._load_extra_run_state(state)
+        return True
+
+    def _extra_run_state(self) -> dict[str, Any]:
+        return {}
+
+    def _load_extra_run_state(self, state: dict[str, Any]) -> None:
+        pass
 
     # --- metrics ------------------------------------------------------------------------------
     def _timing(self, steps_this_update: int, update_start: float) -> dict[str, float]:
@@ -330,3 +418,26 @@ class Agent:
             "steps_per_s": steps_this_update / max(now - update_start, 1e-9),
             "wall_s": now - self._start_time,
         }
+
+
+def _as_tensors(data: Any) -> Any:
+    """NumPy arrays in nested dicts and lists as tensors (``torch.load(weights_only=True)``
+    reads tensors, not arrays)."""
+    if isinstance(data, np.ndarray):
+        return torch.from_numpy(data.copy())
+    if isinstance(data, dict):
+        return {k: _as_tensors(v) for k, v in data.items()}
+    if isinstance(data, list):
+        return [_as_tensors(v) for v in data]
+    return data
+
+
+def _as_arrays(data: Any) -> Any:
+    """:func:`_as_tensors` undone."""
+    if isinstance(data, torch.Tensor):
+        return data.numpy().copy()
+    if isinstance(data, dict):
+        return {k: _as_arrays(v) for k, v in data.items()}
+    if isinstance(data, list):
+        return [_as_arrays(v) for v in data]
+    return data

@@ -52,12 +52,13 @@ def machine() -> str:
     return f"{platform.node()}: {platform.machine()}, {os.cpu_count()} cores, {platform.system()}"
 
 
-def record_resume(folder: Path, step: int) -> None:
-    """Append this resume (from which step, when, with which code) to the run's
-    ``resumes.json``: a run resumed twice, perhaps across a change of code, keeps both."""
+def record_resume(folder: Path, step: int, exact: bool) -> None:
+    """Append this resume (from which step, when, with which code, and whether it continues
+    the run exactly: from a checkpoint that holds the env's state and every generator) to the
+    run's ``resumes.json``: a run resumed twice, perhaps across a change of code, keeps both."""
     path = folder / "resumes.json"
     resumes = json.loads(path.read_text()) if path.is_file() else []
     commit = versions().get("git")
     resumes.append({"from": step, "at": datetime.now(UTC).isoformat(timespec="seconds"),
-                    "git": commit})  # fmt: skip
+                    "git": commit, "exact": exact})  # fmt: skip
     write_json(path, resumes)

@@ -177,7 +177,7 @@ def _train_owned_run(job: RunJob) -> dict[str, Any]:
     if agent is None:
         agent = cls(config, env=kin_panda.ENV_ID)
     else:
-        record_resume(folder, int(resumed_from))
+        record_resume(folder, int(resumed_from), exact=agent.run_state_restored)
     evals = {c: _evaluation(folder, c, job) for c in done}
     pending = [c for c in job.checkpoints if c not in done]
     log = MetricsLog(folder, agent.num_timesteps if resumed_from else None, job.tensorboard)
@@ -320,7 +320,7 @@ def _train_sb3_run(job: RunJob, config: Any) -> dict[str, Any]:
     if model is None:
         model = sb3.make_sb3(job.algo, config)
     else:
-        record_resume(folder, int(resumed_from))
+        record_resume(folder, int(resumed_from), exact=False)  # SB3 does not save its env
     evals = {c: _evaluation(folder, c, job) for c in done}
     log = MetricsLog(folder, model.num_timesteps if resumed_from else None, job.tensorboard)
     start_steps = model.num_timesteps

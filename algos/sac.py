@@ -275,7 +275,7 @@ class SAC(Agent):
 
     algo = "sac"
     config_class = SACConfig
-    resume_options: ClassVar[dict[str, Any]] = {"include_buffer": True}
+    resume_options: ClassVar[dict[str, Any]] = {"include_buffer": True, "include_run_state": True}
 
     def __init__(
         self, config: SACConfig | None = None, env: str | gym.Env | VectorEnv | None = None
@@ -502,6 +502,14 @@ class SAC(Agent):
         if include_buffer:
             state["buffer"] = self.buffer.state_dict()
         return state
+
+    def _extra_run_state(self) -> dict[str, Any]:
+        # The NumPy generator of warm-up actions and rollout noise, and the collection window.
+        return {"rng": self._rng.bit_generator.state, "window_steps": self._window_steps}
+
+    def _load_extra_run_state(self, state: dict[str, Any]) -> None:
+        self._rng.bit_generator.state = state["rng"]
+        self._window_steps = int(state["window_steps"])
 
     def _load_state(self, state: dict[str, Any]) -> None:
         self.actor.load_state_dict(state["actor"])

@@ -1,10 +1,14 @@
-"""Statistics over seeds: mean with a bootstrap confidence interval, the interquartile mean,
+"""Statistics over seeds: mean with a confidence interval, the interquartile mean,
 TensorBoard's curve smoothing and the paper's convergence measure.
 
-The paper reports single runs. Here every figure over seeds is a mean with a 95% percentile
-bootstrap interval (``scipy.stats.bootstrap``, as rliable's interval estimates, without its
-stratification over tasks: there is one task) and, with four or more seeds, the interquartile
-mean (``scipy.stats.trim_mean(x, 0.25)``, rliable's IQM).
+The paper reports single runs. Here every figure over seeds is a mean with a 95% Student t
+interval, and a difference of two means (ours against SB3's agent) a Welch t interval. We run 3
+to 10 seeds, and at those counts a percentile bootstrap of the mean covers far less than it
+claims: it cannot reach past the seeds' own minimum and maximum, and on normal data its 95%
+interval holds the true mean about 76% of the time with 3 values, 84% with 5 and 90% with 10,
+where the t interval holds it 95% of the time at every n (``tests/test_stats.py`` measures
+both). With four or more seeds there is also the interquartile mean
+(``scipy.stats.trim_mean(x, 0.25)``, rliable's IQM).
 """
 
 from __future__ import annotations
@@ -22,6 +26,16 @@ SMOOTHING = 0.6
 CONVERGENCE_FRACTION = 0.95
 IQM_MIN_SEEDS = 4
 """Fewer seeds than this leave no interquartile range worth the name: no IQM."""
+INTERVAL = "Student t interval"
+"""How every interval of a mean over seeds is made, as the reports name it."""
+DIFFERENCE_INTERVAL = "Welch t interval"
+"""How the interval of a difference of two means is made (unequal variances)."""
+SUCCESS_BOUNDS = (0.0, 1.0)
+"""A success rate's possible range, to which its interval is clipped."""
+STEPS_BOUNDS = (1.0, 5.0)
+"""The range of the steps a success needs on the paper's 5-step test."""
+NONNEGATIVE = (0.0, float("inf"))
+"""The range of counts and rates (steps to converge, env steps per second)."""
 
 
 @dataclass(frozen=True)
@@ -32,7 +46,7 @@ class Aggregate:
     mean: float
     ci_low: float
     ci_high: float
-    """95% percentile bootstrap interval of the mean (equal to the mean for one value)."""
+    """95% Student t interval of the mean (:data:`INTERVAL`); the mean itself for one value."""
     iqm: float
     """Interquartile mean; nan with fewer than ``IQM_MIN_SEEDS`` values."""
     std: float
@@ -51,15 +65,22 @@ class Aggregate:
         return f"{mean:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
 
 
+def t_half_width(std: np.ndarray | float, n: int | float, confidence: float) -> Any:
+    """Half the width of the t interval of a mean: ``t_{(1+c)/2, n-1} * std / sqrt(n)``."""
+    return scipy.stats.t.ppf((1.0 + confidence) / 2.0, n - 1) * std / np.sqrt(n)
+
+
 def aggregate(
     values: Sequence[float],
     confidence: float = 0.95,
-    n_resamples: int = 10_000,
-    seed: int = 0,
+    bounds: tuple[float, float] | None = None,
 ) -> Aggregate:
-    """Mean, bootstrap CI, IQM and spread of ``values`` (nan values are dropped).
+    """Mean, Student t interval, IQM and spread of ``values`` (nan values are dropped).
 
-    The interval is reproducible: it draws its resamples from ``seed``.
+    ``mean +- t_{(1+c)/2, n-1} * s / sqrt(n)``, with ``s`` the sample standard deviation
+    (``scipy.stats.ttest_1samp(x, 0).confidence_interval(c)`` gives the same). ``bounds``
+    clips the interval to the values' possible range (``(0, 1)`` for a success rate): the true
+    mean lies inside it, so clipping never loses coverage.
     """
     if not 0.0 < confidence < 1.0:
         raise ValueError(f"confidence={confidence!r}: must be in (0, 1)")
@@ -69,21 +90,14 @@ def aggregate(
         nan = float("nan")
         return Aggregate(0, nan, nan, nan, nan, nan, ())
     mean = float(x.mean())
-    low = high = mean
-    if x.size > 1 and np.ptp(x) > 0:
-        with warnings.catch_warnings():  # scipy warns about few distinct values; we know
-            warnings.simplefilter("ignore")
-            result = scipy.stats.bootstrap(
-                (x,),
-                np.mean,
-                confidence_level=confidence,
-                n_resamples=n_resamples,
-                method="percentile",
-                rng=np.random.default_rng(seed),
-            )
-        low, high = float(result.confidence_interval.low), float(result.confidence_interval.high)
-    iqm = float(scipy.stats.trim_mean(x, 0.25)) if x.size >= IQM_MIN_SEEDS else float("nan")
     std = float(x.std(ddof=1)) if x.size > 1 else 0.0
+    low = high = mean
+    if x.size > 1:
+        half = float(t_half_width(std, x.size, confidence))
+        low, high = mean - half, mean + half
+        if bounds is not None:
+            low, high = max(low, bounds[0]), min(high, bounds[1])
+    iqm = float(scipy.stats.trim_mean(x, 0.25)) if x.size >= IQM_MIN_SEEDS else float("nan")
     return Aggregate(int(x.size), mean, low, high, iqm, std, tuple(float(v) for v in x))
 
 
@@ -105,34 +119,30 @@ def smooth(values: Sequence[float], weight: float = SMOOTHING) -> np.ndarray:
 
 
 def mean_difference(
-    first: Sequence[float],
-    second: Sequence[float],
-    confidence: float = 0.95,
-    n_resamples: int = 10_000,
-    seed: int = 0,
+    first: Sequence[float], second: Sequence[float], confidence: float = 0.95
 ) -> tuple[float, float, float]:
-    """``mean(first) - mean(second)`` and its percentile bootstrap interval, the two samples
-    resampled independently (runs of two configs or libraries, not paired by seed)."""
+    """``mean(first) - mean(second)`` and its Welch t interval (runs of two configs or
+    libraries: independent samples, not paired by seed, variances not assumed equal).
+
+    ``delta +- t_{(1+c)/2, df} * se`` with ``se = sqrt(s1^2/n1 + s2^2/n2)`` and Welch-
+    Satterthwaite's ``df`` (``scipy.stats.ttest_ind(..., equal_var=False)`` gives the same).
+    With fewer than two values on a side there is no interval: its ends are nan.
+    """
     x = np.asarray(first, dtype=float)
     y = np.asarray(second, dtype=float)
     x, y = x[np.isfinite(x)], y[np.isfinite(y)]
+    nan = float("nan")
     if x.size == 0 or y.size == 0:
-        nan = float("nan")
         return nan, nan, nan
     delta = float(x.mean() - y.mean())
-    if x.size < 2 or y.size < 2 or (np.ptp(x) == 0 and np.ptp(y) == 0):
+    if x.size < 2 or y.size < 2:
+        return delta, nan, nan
+    vx, vy = x.var(ddof=1) / x.size, y.var(ddof=1) / y.size
+    if vx + vy == 0:  # both samples constant: the difference is known exactly
         return delta, delta, delta
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        result = scipy.stats.bootstrap(
-            (x, y),
-            lambda a, b, axis: a.mean(axis=axis) - b.mean(axis=axis),
-            confidence_level=confidence,
-            n_resamples=n_resamples,
-            method="percentile",
-            rng=np.random.default_rng(seed),
-        )
-    return delta, float(result.confidence_interval.low), float(result.confidence_interval.high)
+    df = (vx + vy) ** 2 / (vx**2 / (x.size - 1) + vy**2 / (y.size - 1))
+    half = float(scipy.stats.t.ppf((1.0 + confidence) / 2.0, df) * np.sqrt(vx + vy))
+    return delta, delta - half, delta + half
 
 
 def steps_to_converge(
@@ -145,9 +155,13 @@ def steps_to_converge(
     ``fraction`` of its maximum.
 
     Episode rewards here are negative (minus the distance), so "95% of the maximum" is read as
-    95% of the way from where the smoothed curve starts to its maximum:
-    ``threshold = s_0 + fraction * (max(s) - s_0)``. For a curve that starts at 0 this is the
-    literal 95% of the maximum. A curve that never rises converges at its first step.
+    95% of the way from the curve's low point to its maximum:
+    ``threshold = s_low + fraction * (max(s) - s_low)``, with ``s_low`` the lowest smoothed
+    value before the maximum, and the first crossing is sought from there on. For a curve that
+    starts at 0 and rises, this is the literal 95% of the maximum. Measuring from the low point
+    and not from the first value keeps a first point that stands high by chance (a few quick,
+    successful episodes) from putting the threshold near the maximum and the crossing at the
+    start. A curve that never rises converges at its first step.
     """
     if not 0.0 < fraction <= 1.0:
         raise ValueError(f"fraction={fraction!r}: must be in (0, 1]")
@@ -159,8 +173,10 @@ def steps_to_converge(
     if not keep.any():
         return float("nan")
     t, s = t[keep], smooth(y[keep], weight)
-    threshold = s[0] + fraction * (s.max() - s[0])
-    return float(t[np.argmax(s >= threshold)])
+    peak = int(np.argmax(s))
+    low = int(np.argmin(s[: peak + 1]))
+    threshold = s[low] + fraction * (s[peak] - s[low])
+    return float(t[low + int(np.argmax(s[low:] >= threshold))])
 
 
 def relative_reduction(baseline: float, other: float) -> float:
@@ -170,9 +186,9 @@ def relative_reduction(baseline: float, other: float) -> float:
 
 
 def mean_band(
-    curves: np.ndarray, confidence: float = 0.95, n_resamples: int = 2_000, seed: int = 0
+    curves: np.ndarray, confidence: float = 0.95
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mean over seeds of (n_seeds, n_points) curves and its pointwise percentile bootstrap band.
+    """Mean over seeds of (n_seeds, n_points) curves and its pointwise Student t band.
 
     One seed gives a band of zero width.
     """
@@ -182,17 +198,45 @@ def mean_band(
     mean = y.mean(axis=0)
     if y.shape[0] == 1:
         return mean, mean.copy(), mean.copy()
-    with warnings.catch_warnings():
+    half = t_half_width(y.std(axis=0, ddof=1), y.shape[0], confidence)
+    return mean, mean - half, mean + half
+
+
+def percentile_bootstrap(
+    first: Sequence[float],
+    second: Sequence[float] | None = None,
+    confidence: float = 0.95,
+    n_resamples: int = 10_000,
+    seed: int = 0,
+) -> tuple[float, float]:
+    """The 95% percentile bootstrap interval of a mean (or, given ``second``, of a difference of
+    two means, resampled independently) that every figure here used until 2026-12-15
+    (``scipy.stats.bootstrap``, resamples drawn from ``seed``). It never reaches past the
+    values' own range, so at 3-5 seeds it covers the mean far less often than it claims
+    (``tests/test_stats.py``). Kept only so the report can say which of its verdicts the change
+    to t intervals moved. Fewer than two values on a side: nan."""
+    samples = [np.asarray(first, dtype=float)]
+    if second is not None:
+        samples.append(np.asarray(second, dtype=float))
+    samples = [x[np.isfinite(x)] for x in samples]
+    if any(x.size < 2 for x in samples):
+        return float("nan"), float("nan")
+    if all(np.ptp(x) == 0 for x in samples):
+        value = float(samples[0].mean() - (samples[1].mean() if second is not None else 0.0))
+        return value, value
+
+    def statistic(*xs: np.ndarray, axis: int = -1) -> np.ndarray:
+        mean = xs[0].mean(axis=axis)
+        return mean - xs[1].mean(axis=axis) if len(xs) > 1 else mean
+
+    with warnings.catch_warnings():  # scipy warns about few distinct values; we know
         warnings.simplefilter("ignore")
         result = scipy.stats.bootstrap(
-            (y,),
-            np.mean,
-            axis=0,
-            vectorized=True,
+            tuple(samples),
+            statistic,
             confidence_level=confidence,
             n_resamples=n_resamples,
             method="percentile",
             rng=np.random.default_rng(seed),
         )
-    low, high = result.confidence_interval.low, result.confidence_interval.high
-    return mean, np.where(np.isfinite(low), low, mean), np.where(np.isfinite(high), high, mean)
+    return float(result.confidence_interval.low), float(result.confidence_interval.high)

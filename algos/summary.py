@@ -14,10 +14,14 @@ import numpy as np
 
 import kin_panda
 from algos.config import atomic_write_bytes, atomic_write_png, write_json
-from algos.runs import CURVE_METRIC, RunJob, read_metrics
+from algos.runs import CURVE_METRIC, RunJob, read_metrics, run_convergence
 from algos.stats import (
     CONVERGENCE_FRACTION,
+    INTERVAL,
+    NONNEGATIVE,
     SMOOTHING,
+    STEPS_BOUNDS,
+    SUCCESS_BOUNDS,
     aggregate,
     mean_band,
     relative_reduction,
@@ -38,13 +42,16 @@ def summarise(
     """Aggregate over seeds per variant; write summary.json, table.csv, report.md, curves.png."""
     labels = list(dict.fromkeys(job.label for job in jobs))
     by_label = {label: [r for r in results if r["label"] == label] for label in labels}
+    folders = {(job.label, job.seed): Path(job.folder) for job in jobs}
     checkpoints = jobs[0].checkpoints
     summary: dict[str, Any] = {"checkpoints": list(checkpoints), "variants": {}}
     for label in labels:
         runs = sorted(by_label[label], key=lambda r: r["seed"])
         evals = [e for r in runs for e in r["evaluations"]]
         success = {
-            c: aggregate([e["success_rate"] for e in evals if e["checkpoint"] == c])
+            c: aggregate(
+                [e["success_rate"] for e in evals if e["checkpoint"] == c], bounds=SUCCESS_BOUNDS
+            )
             for c in checkpoints
         }
         steps_needed = [
@@ -54,9 +61,14 @@ def summarise(
             "seeds": [r["seed"] for r in runs],
             "diverged": [r["seed"] for r in runs if r["status"] != "complete"],
             "success": {str(c): a.to_dict() for c, a in success.items()},
-            "mean_steps_on_success": aggregate(steps_needed).to_dict(),
-            "convergence_steps": aggregate([r["convergence_steps"] for r in runs]).to_dict(),
-            "env_steps_per_s": aggregate([r["env_steps_per_s"] for r in runs]).to_dict(),
+            "mean_steps_on_success": aggregate(steps_needed, bounds=STEPS_BOUNDS).to_dict(),
+            # From each run's curve with today's measure, not result.json's value at its end.
+            "convergence_steps": aggregate(
+                [run_convergence(folders[label, r["seed"]]) for r in runs], bounds=NONNEGATIVE
+            ).to_dict(),
+            "env_steps_per_s": aggregate(
+                [r["env_steps_per_s"] for r in runs], bounds=NONNEGATIVE
+            ).to_dict(),
         }
     baseline = summary["variants"][labels[0]]["convergence_steps"]["mean"]
     for label in labels[1:]:
@@ -67,7 +79,7 @@ def summarise(
     write_json(root / "summary.json", summary)
     _write_table(summary, root / "table.csv")
     figure = plot_curves(jobs, root / "curves.png")
-    (root / "report.md").write_text(report_markdown(summary, jobs, figure))
+    atomic_write_bytes(root / "report.md", report_markdown(summary, jobs, figure).encode())
     return summary
 
 
@@ -92,7 +104,7 @@ def report_markdown(summary: dict[str, Any], jobs: Sequence[RunJob], figure: Pat
         f"# {agent_name(job)}: success on the 5-step test",
         "",
         f"{job.n_targets:,} targets (seed {job.eval_seed}), deterministic policy; seeds {seeds}; "
-        "each cell the mean over seeds with a 95% percentile bootstrap interval, in %.",
+        f"each cell the mean over seeds with a 95% {INTERVAL}, in %.",
         "",
         f"| variant | {head} | steps on success | steps to 95% of max reward | IQM at "
         f"{steps_label(checkpoints[-1])} |",
@@ -116,7 +128,8 @@ def report_markdown(summary: dict[str, Any], jobs: Sequence[RunJob], figure: Pat
         "",
         f"Convergence: the first step at which the training curve ({CURVE_METRIC}), smoothed as "
         f"TensorBoard does (debiased EMA, weight {SMOOTHING}), is {CONVERGENCE_FRACTION:.0%} of "
-        "the way from its first value to its maximum; '% sooner' is against the first variant.",
+        "the way from its lowest point before the maximum to the maximum; '% sooner' is against "
+        "the first variant.",
     ]
     if figure is not None:
         lines += ["", f"![training curves]({figure.name})"]
@@ -140,7 +153,7 @@ def _fmt(data: dict[str, Any], scale: float, digits: int = 2) -> str:
 
 
 def plot_curves(jobs: Sequence[RunJob], path: Path) -> Path | None:
-    """Mean training curve over seeds with its 95% bootstrap band, one line per variant."""
+    """Mean training curve over seeds with its pointwise 95% t band, one line per variant."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -165,7 +178,7 @@ def plot_curves(jobs: Sequence[RunJob], path: Path) -> Path | None:
         return None
     ax.set_xlabel("env steps")
     ax.set_ylabel(f"mean episode reward ({CURVE_METRIC})")
-    ax.set_title(f"{agent_name(jobs[0])} on {kin_panda.ENV_ID}: mean and 95% bootstrap band")
+    ax.set_title(f"{agent_name(jobs[0])} on {kin_panda.ENV_ID}: mean and 95% t band")
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()

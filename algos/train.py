@@ -27,9 +27,12 @@ replay buffer, ``step_<c>.buffer.npz`` beside each file).
 
 Every config is resolved and validated before anything trains. Rerunning the same command
 resumes: complete runs are kept, an interrupted run continues from its last checkpoint or resume
-point (``--save-every``), whichever is later: weights, optimiser, SAC's replay buffer, counters
-and random generator; its episodes restart, so a resumed run is not bit-identical to an
-uninterrupted one. A different request under the same name is refused.
+point (``--save-every``), whichever is later. Both hold everything the run's future depends on:
+weights, optimisers, SAC's replay buffer, counters, every generator, the env's state mid-episode
+and the episode statistics, so a resumed run is bit-identical to an uninterrupted one on the same
+machine (``resumes.json`` marks such a resume ``exact``; SB3 runs restart their episodes, as SB3
+does not save its env). Two copies of one command share the runs: a run folder is owned by one
+process at a time (``owner.lock``). A different request under the same name is refused.
 
 This module is the command only; the runner is in parts, each readable top to bottom:
 :mod:`algos.experiment` (the request, its validation and ``experiment.json``),

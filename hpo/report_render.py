@@ -15,7 +15,15 @@ import numpy as np
 from algos.experiment import Variant, oracle_ceiling
 from algos.registry import algorithm, resolve_config
 from algos.runs import CURVE_METRIC
-from algos.stats import aggregate, mean_difference, relative_reduction
+from algos.stats import (
+    DIFFERENCE_INTERVAL,
+    INTERVAL,
+    NONNEGATIVE,
+    STEPS_BOUNDS,
+    aggregate,
+    mean_difference,
+    relative_reduction,
+)
 from algos.summary import plot_curves, steps_label
 from hpo.outputs import IMPORTANCE
 from hpo.report_rows import (
@@ -31,6 +39,7 @@ from hpo.report_rows import (
     differs,
     duplicate,
     load_rows,
+    method_changes,
     paper_value,
     reasons,
 )
@@ -80,7 +89,7 @@ def steps_table(rows: Sequence[Row]) -> list[str]:
         c = row.checkpoints[-1]
         evals = [e for r in row.results for e in r["evaluations"] if e["checkpoint"] == c]
         histogram = np.sum([e["steps_histogram"] for e in evals], axis=0) if evals else None
-        mean = as_aggregate(row.variant["mean_steps_on_success"]).format(1)
+        mean = as_aggregate(row.variant["mean_steps_on_success"], STEPS_BOUNDS).format(1)
         if histogram is None or histogram.sum() == 0:
             shares = ["-"] * 5
         else:
@@ -104,7 +113,9 @@ def convergence_table(algo: str, rows: Sequence[Row]) -> list[str]:
         sooner = relative_reduction(base_mean, data["mean"]) if row is not base else math.nan
         text = "-" if math.isnan(sooner) else f"{100 * sooner:.1f}%"
         paper = f"{100 * PAPER_SOONER[algo]:.2f}%" if PAPER_ROW[row.config] == "tpe" else "-"
-        lines.append(f"| {row.config} | {as_aggregate(data).format(1, 0)} | {text} | {paper} |")
+        lines.append(
+            f"| {row.config} | {as_aggregate(data, NONNEGATIVE).format(1, 0)} | {text} | {paper} |"
+        )
     last = base.success(base.checkpoints[-1]) if base else None
     if base and last is not None and last.mean < NOT_LEARNED:
         paper = paper_value(algo, BASELINE, base.checkpoints[-1])
@@ -133,9 +144,9 @@ def library_table(rows: Sequence[Row]) -> list[str]:
         lines += [
             *([""] if lines else []),
             f"Ours against SB3's agent, both on `{config}` (same seeds, same targets): "
-            "success %, and ours minus SB3's with a 95% bootstrap interval (the seeds "
-            "resampled independently; an interval that excludes 0 is a difference the seeds "
-            "support).",
+            f"success %, and ours minus SB3's with a 95% {DIFFERENCE_INTERVAL} (independent "
+            "samples, unequal variances; an interval that excludes 0 is a difference the "
+            "seeds support).",
             "",
             "| checkpoint | ours | SB3 | ours - SB3 [95% CI] |",
             "|---|---|---|---|",
@@ -145,9 +156,14 @@ def library_table(rows: Sequence[Row]) -> list[str]:
             if a is None or b is None:
                 continue
             delta, low, high = mean_difference(a.values, b.values)
+            interval = (
+                f"[{100 * low:+.2f}, {100 * high:+.2f}]"
+                if math.isfinite(low)
+                else "(no interval: one seed)"
+            )
             lines.append(
                 f"| {steps_label(c)} | {a.format(100)} | {b.format(100)} | "
-                f"{100 * delta:+.2f} [{100 * low:+.2f}, {100 * high:+.2f}] |"
+                f"{100 * delta:+.2f} {interval} |"
             )
     return lines
 
@@ -162,7 +178,7 @@ def speed_table(rows: Sequence[Row]) -> list[str]:
     for row in rows:
         library = row.experiment["request"].get("library", "ours")
         walls = [r["wall_s"] for r in row.results]
-        rate = aggregate([r["env_steps_per_s"] for r in row.results])
+        rate = aggregate([r["env_steps_per_s"] for r in row.results], bounds=NONNEGATIVE)
         rates[row.config] = rate.mean
         lines.append(
             f"| {row.config} | {library} | {len(walls)} | {np.median(walls):,.0f} | "
@@ -267,7 +283,7 @@ def render(out: Path, algos: Sequence[str], history: list[dict]) -> str:
         "",
         "Success rate (%) on the paper's test: deterministic policy, 5 steps per target, "
         "targets drawn uniformly in the goal box. Each cell: our mean over seeds with a 95% "
-        "percentile bootstrap interval, and the paper's single run beside it; † marks a cell "
+        f"{INTERVAL} (clipped to 0-100), and the paper's single run beside it; † marks a cell "
         "where the paper's number is outside our interval (reasons under the table). `sb3`: "
         "SB3's defaults; `paper-default` / `paper-best`: the paper's tables 3-4; `tuned`: our "
         "study's best; `sb3-library` and `sb3-library-sb3`: Stable-Baselines3's own agent "
@@ -300,6 +316,16 @@ def render(out: Path, algos: Sequence[str], history: list[dict]) -> str:
         lines += table
         if notes:
             lines += ["", "Where we differ from the paper (†), and the likely reasons:", "", *notes]
+        moved = method_changes(rows)
+        if moved:
+            lines += [
+                "",
+                f"Until 2026-12-15 this report's intervals were percentile bootstraps, which at "
+                f"3-5 seeds cover the mean 76-84% of the time, not 95%; the {INTERVAL}s and "
+                f"{DIFFERENCE_INTERVAL}s that replaced them moved these verdicts:",
+                "",
+                *[f"- {change}." for change in moved],
+            ]
         absent = missing_rows(out, algo, rows)
         if absent:
             lines += ["", "Not in this report yet (rerun the row's command to go on):", "", *absent]
@@ -312,8 +338,8 @@ def render(out: Path, algos: Sequence[str], history: list[dict]) -> str:
             "### Convergence",
             "",
             f"First step at which the training curve ({CURVE_METRIC}), smoothed as TensorBoard "
-            "does (debiased EMA, weight 0.6), is 95% of the way from its first value to its "
-            "maximum; per seed, then aggregated.",
+            "does (debiased EMA, weight 0.6), is 95% of the way from its lowest point before "
+            "the maximum to the maximum; per seed from its `metrics.csv`, then aggregated.",
             "",
             *convergence_table(algo, rows),
         ]
@@ -361,17 +387,21 @@ def provenance(history: list[dict], rows: Sequence[Row]) -> list[str]:
     lines += ["", "Each row's experiment, and the command that created it:", ""]
     for row in sorted(rows, key=lambda r: (r.algo, r.config)):
         record = row.experiment
-        resumed = [
-            f"seed {r['seed']} from {resumed_steps(r, record)}"
-            for r in sorted(row.results, key=lambda r: r["seed"])
-            if r.get("resumed_from")
-        ]
-        note = (
-            f"; interrupted and resumed, so not bit-identical to an uninterrupted run: "
-            f"{', '.join(resumed)}"
-            if resumed
-            else ""
-        )
+        resumed = [r for r in sorted(row.results, key=lambda r: r["seed"]) if r.get("resumed_from")]
+        inexact = [r for r in resumed if not all(x.get("exact") for x in r.get("resumes") or [{}])]
+        exact = [r for r in resumed if r not in inexact]
+        note = ""
+        if inexact:
+            note += (
+                "; interrupted and resumed, so not bit-identical to an uninterrupted run: "
+                + ", ".join(f"seed {r['seed']} from {resumed_steps(r, record)}" for r in inexact)
+            )
+        if exact:
+            note += (
+                "; interrupted and resumed exactly (env state and generators restored: "
+                "bit-identical to an uninterrupted run on this machine): "
+                + ", ".join(f"seed {r['seed']} from {resumed_steps(r, record)}" for r in exact)
+            )
         lines.append(
             f"- `{row.algo}/{row.config}` ({record.get('created', '?')}, git "
             f"{record.get('versions', {}).get('git', '?')[:12]}): `{record.get('command', '?')}`"

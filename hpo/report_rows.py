@@ -9,6 +9,8 @@ out as Markdown.
 from __future__ import annotations
 
 import json
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -17,7 +19,13 @@ from algos.config import config_to_dict
 from algos.experiment import Variant
 from algos.registry import resolve_config
 from algos.runs import RunJob
-from algos.stats import Aggregate
+from algos.stats import (
+    SUCCESS_BOUNDS,
+    Aggregate,
+    aggregate,
+    mean_difference,
+    percentile_bootstrap,
+)
 from algos.summary import steps_label
 
 CONFIGS = ("sb3", "paper-default", "paper-best", "tuned", "sb3-library", "sb3-library-sb3")
@@ -89,7 +97,7 @@ class Row:
 
     def success(self, c: int) -> Aggregate | None:
         data = self.variant["success"].get(str(c))
-        return None if data is None else as_aggregate(data)
+        return None if data is None else as_aggregate(data, SUCCESS_BOUNDS)
 
     def jobs(self) -> list[RunJob]:
         """Enough of each run to draw its curve (:func:`algos.summary.plot_curves`)."""
@@ -116,8 +124,10 @@ class Row:
         ]
 
 
-def as_aggregate(data: dict[str, Any]) -> Aggregate:
-    return Aggregate(**{**data, "values": tuple(data["values"])})
+def as_aggregate(data: dict[str, Any], bounds: tuple[float, float] | None = None) -> Aggregate:
+    """An aggregate recomputed from a stored one's values, so every interval in the report is
+    made by today's :func:`algos.stats.aggregate`, whatever method the experiment stored."""
+    return aggregate(data["values"], bounds=bounds)
 
 
 def load_rows(out: Path, algo: str) -> list[Row]:
@@ -227,3 +237,47 @@ def reasons(row: Row, checkpoint: int, paper: float, peer: Row | None = None) ->
 
 NOT_LEARNED = 0.10
 """Success at the last checkpoint below which a row has not learned the task."""
+
+
+def method_changes(rows: Sequence[Row]) -> list[str]:
+    """The verdicts the change from percentile bootstrap to t intervals (2026-12-15) moved: a
+    cell whose † (the paper outside our interval) and a comparison with SB3's agent whose
+    "the seeds support a difference" (an interval excluding 0) would read otherwise under the
+    old method, each with both intervals."""
+    changes = []
+    by_config = {row.config: row for row in rows}
+    for row in rows:
+        for c in row.checkpoints:
+            ours, paper = row.success(c), paper_value(row.algo, row.config, c)
+            if ours is None or paper is None or ours.n < 2:
+                continue
+            low, high = percentile_bootstrap(ours.values)
+            if (not 100 * low <= paper <= 100 * high) != differs(ours, paper):
+                now = "outside" if differs(ours, paper) else "inside"
+                changes.append(
+                    f"{row.algo.upper()} {row.config} {steps_label(c)}: the paper's {paper:.2f} "
+                    f"is {now} the t interval [{100 * ours.ci_low:.2f}, {100 * ours.ci_high:.2f}]"
+                    f", not the bootstrap's [{100 * low:.2f}, {100 * high:.2f}] "
+                    f"({'now †' if now == 'outside' else 'no longer †'})"
+                )
+    for library_row, config in LIBRARY_ROWS.items():
+        mine, theirs = by_config.get(config), by_config.get(library_row)
+        if mine is None or theirs is None:
+            continue
+        for c in mine.checkpoints:
+            a, b = mine.success(c), theirs.success(c)
+            if a is None or b is None:
+                continue
+            _, low, high = mean_difference(a.values, b.values)
+            old_low, old_high = percentile_bootstrap(a.values, b.values)
+            if math.isnan(low) or math.isnan(old_low):
+                continue
+            if (old_low > 0 or old_high < 0) != (low > 0 or high < 0):
+                supported = low > 0 or high < 0
+                changes.append(
+                    f"{mine.algo.upper()} ours - SB3's on `{config}` at {steps_label(c)}: Welch "
+                    f"[{100 * low:+.2f}, {100 * high:+.2f}], bootstrap [{100 * old_low:+.2f}, "
+                    f"{100 * old_high:+.2f}]: the seeds "
+                    f"{'now support' if supported else 'no longer support'} a difference"
+                )
+    return changes

@@ -181,6 +181,46 @@ class KinPandaReachVectorEnv(VectorEnv):
         """(N, 3) current goals, world frame, metres."""
         return self._goal.copy()
 
+    # --- state, for exact resume -----------------------------------------------------------------
+    def get_state(self) -> dict[str, Any]:
+        """Everything the env's future depends on, as copies: each sub-env's joints, goal, tool
+        position, step count and pending reset, its goal stream (seed, generator state and the
+        goals drawn ahead). :meth:`set_state` on an env of the same size continues it exactly,
+        so a training run resumed from a checkpoint goes on mid-episode as if never stopped."""
+        return {
+            "num_envs": self.num_envs,
+            "q": self._q.copy(),
+            "goal": self._goal.copy(),
+            "ee": self._ee.copy(),
+            "elapsed": self._elapsed.copy(),
+            "needs_reset": self._needs_reset.copy(),
+            "goal_block": self._goal_block.copy(),
+            "goal_cursor": self._goal_cursor.copy(),
+            "seeds": list(self._seeds),
+            "rngs": [None if r is None else r.bit_generator.state for r in self._rngs],
+        }
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Continue from :meth:`get_state`'s record (``ValueError`` for another env size)."""
+        if state.get("num_envs") != self.num_envs:
+            raise ValueError(f"a state of {state.get('num_envs')} sub-envs, not {self.num_envs}")
+        self._q = np.array(state["q"], dtype=float)
+        self._goal = np.array(state["goal"], dtype=float)
+        self._ee = np.array(state["ee"], dtype=float)
+        self._elapsed = np.array(state["elapsed"], dtype=np.int64)
+        self._needs_reset = np.array(state["needs_reset"], dtype=bool)
+        self._goal_block = np.array(state["goal_block"], dtype=float)
+        self._goal_cursor = np.array(state["goal_cursor"], dtype=np.int64)
+        self._seeds = list(state["seeds"])
+        self._rngs = []
+        for seed, rng_state in zip(self._seeds, state["rngs"], strict=True):
+            if rng_state is None:
+                self._rngs.append(None)
+                continue
+            rng = seeding.np_random(seed)[0]
+            rng.bit_generator.state = rng_state
+            self._rngs.append(rng)
+
     # --- internals -------------------------------------------------------------------------------
     def _reset_envs(
         self, indices: np.ndarray, goal: np.ndarray | None = None, q: np.ndarray | None = None

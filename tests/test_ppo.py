@@ -29,6 +29,7 @@ from algos.ppo import (
     ppo_config,
     ppo_loss,
 )
+from algos.registry import resolve_config
 from kin_panda.vector import KinPandaReachVectorEnv
 
 SMALL = {"n_steps": 128, "batch_size": 32, "n_epochs": 2, "seed": 0}
@@ -238,6 +239,38 @@ def test_episode_stats_over_a_rollout_match_step_by_step():
         assert list(stats.recent_success) == [e[2] for e in episodes]
         np.testing.assert_allclose(stats.returns, returns)
         np.testing.assert_array_equal(stats.lengths, lengths)
+
+
+def test_episode_means_wait_until_every_sub_env_has_finished_an_episode():
+    # Two sub-envs: the first ends a quick success at t=2, the second runs on. Until the second
+    # ends an episode the window holds only the survivor: no mean is reported.
+    stats = EpisodeStats(2)
+    rewards, none = -np.ones((3, 2)), np.zeros((3, 2), dtype=bool)
+    quick = none.copy()
+    quick[2, 0] = True
+    stats.update_rollout(rewards, quick, none, quick)
+    early = stats.summary()
+    assert early["episodes"] == 1.0
+    assert all(np.isnan(early[k]) for k in ("ep_rew_mean", "ep_len_mean", "success_rate"))
+    limit = none.copy()
+    limit[1, 1] = True  # the second sub-env's time limit, 5 steps in (the first's took 3)
+    stats.update_rollout(rewards, none, limit, none)
+    assert stats.summary() == {"episodes": 2.0, "ep_rew_mean": -4.0, "ep_len_mean": 4.0,
+                               "success_rate": 0.5}  # fmt: skip
+
+
+def test_a_batched_runs_first_curve_point_is_not_a_survivors_average():
+    # batched-64 (64 sub-envs x 32 steps, 50-step limit): after the first rollout only quick
+    # episodes have ended (issue 21: 10 episodes, all successes, ep_rew_mean -1.37); after the
+    # second every sub-env has met its time limit or the goal.
+    config = resolve_config("ppo", "batched-64", {"seed": 0})
+    seen = []
+    PPO(config, env="KinPandaReach-v0").learn(3 * 2048, callback=lambda a, m: seen.append(m))
+    first, second = seen[0], seen[1]
+    assert 0 < first["episodes"] < 64 and np.isnan(first["ep_rew_mean"])
+    assert np.isnan(first["success_rate"])
+    assert second["episodes"] >= 64 and np.isfinite(second["ep_rew_mean"])
+    assert second["success_rate"] < 1.0
 
 
 # --- training --------------------------------------------------------------------------------

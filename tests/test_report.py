@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 from algos.stats import aggregate
-from hpo import report, report_render
+from hpo import report, report_render, report_rows
 from hpo.report import main, parse_tuned
 from hpo.report_render import success_table
 from hpo.report_rows import PAPER_TABLE5, Row, differs, paper_value, same_config
@@ -93,7 +93,8 @@ def test_quick_report_end_to_end_and_resume(tmp_path, capsys):
     assert main(["--quick", "--out", str(out)]) == 0
     text = (out / "report.md").read_text()
     needles = ("## PPO", "## SAC", "oracle ceiling", "### Convergence", "### The study",
-               "### Hyperparameters", "sb3-library", "Ours against SB3", "Versions:")  # fmt: skip
+               "### Hyperparameters", "sb3-library", "Ours against SB3", "Versions:",
+               "95% Student t interval", "95% Welch t interval")  # fmt: skip
     for needle in needles:
         assert needle in text, needle
     assert "| sb3 |" in text.split("## SAC")[1]  # SAC's sb3 preset is its own row
@@ -148,6 +149,18 @@ def test_a_config_both_libraries_fail_on_is_blamed_on_the_config():
     assert "fixed temperature of 0.2" not in both[0]
 
 
+def test_the_report_lists_the_verdicts_the_t_interval_moved():
+    # Five seeds around 90.08: the old percentile bootstrap [89.54, 90.56] left out the paper's
+    # 89.41 (a †); the t interval [89.26, 90.90] holds it.
+    row = _row("ppo", "tuned", [0.891, 0.899, 0.902, 0.903, 0.909])
+    (line,) = report_rows.method_changes([row])
+    assert line == (
+        "PPO tuned 100K: the paper's 89.41 is inside the t interval [89.26, 90.90], not the "
+        "bootstrap's [89.54, 90.56] (no longer †)"
+    )
+    assert report_rows.method_changes([_row("ppo", "tuned", [0.80, 0.81, 0.82])]) == []
+
+
 def test_provenance_names_the_runs_that_were_resumed():
     row = _row("sac", "sb3", [0.88, 0.89])
     row.results.extend([{"seed": 1, "resumed_from": None, "wall_s": 10.0},
@@ -162,6 +175,13 @@ def test_provenance_names_the_runs_that_were_resumed():
         line for line in report_render.provenance([], [row]) if line.startswith("- `sac/sb3`")
     ]
     assert line.endswith(f"seed 0 from 20,000 steps and 30,000 steps (git {'b' * 12})")
+    row.results[1]["resumes"] = [{"from": 20_000, "git": "a" * 40, "exact": True}]
+    (line,) = [
+        line for line in report_render.provenance([], [row]) if line.startswith("- `sac/sb3`")
+    ]
+    assert "not bit-identical" not in line  # a resume that restored the env and generators
+    assert line.endswith("bit-identical to an uninterrupted run on this machine): seed 0 from "
+                         "20,000 steps")  # fmt: skip
     clean = _row("sac", "paper-default", [0.01, 0.02])
     clean.results.append({"seed": 0, "resumed_from": None, "wall_s": 5.0})
     assert not any("interrupted" in line for line in report_render.provenance([], [clean]))
@@ -220,7 +240,7 @@ def test_convergence_against_a_baseline_that_never_learned_is_flagged():
     lines = report_render.convergence_table(
         "sac", [row("paper-default", [0.003] * 3, [8_000] * 3), tuned]
     )
-    assert "| tuned | 13333 [13000, 14000] | -66.7% | 80.39% |" in lines
+    assert "| tuned | 13333 [11899, 14768] | -66.7% | 80.39% |" in lines  # t interval
     assert "`paper-default` ends at 0.30% success here" in lines[-1]
     assert "(it reached 86.59% at 100K)" in lines[-1]
     learned = row("paper-default", [0.85, 0.86, 0.87], [40_000] * 3)

@@ -1,0 +1,161 @@
+"""Exact resume: a run stopped at a checkpoint or resume point and continued gives, bit for bit,
+the metrics, weights and evaluations of the run that was never stopped (same machine)."""
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from algos.ppo import PPO
+from algos.registry import resolve_config
+from algos.runs import read_metrics
+from algos.sac import SAC
+from kin_panda.vector import KinPandaReachVectorEnv
+
+ROOT = Path(__file__).resolve().parents[1]
+TIMING = {"steps_per_s", "wall_s", "gradient_steps_per_s"}  # what a machine's speed changes
+SMALL_SAC = {
+    "learning_starts": 64,
+    "batch_size": 32,
+    "net_arch": [32, 32],
+    "buffer_size": 5_000,
+    "seed": 3,
+}
+CASES = {
+    # 8 sub-envs x 64 steps a rollout, 50-step time limit: every checkpoint falls mid-episode.
+    "ppo batched": ("ppo", "sb3", {"n_steps": 64, "n_envs": 8, "batch_size": 64, "seed": 3}),
+    "ppo gsde": ("ppo", "sb3", {"n_steps": 64, "n_envs": 8, "batch_size": 64, "seed": 3,
+                                "use_sde": True, "sde_sample_freq": 16}),
+    "sac": ("sac", "sb3", SMALL_SAC),
+    "sac gsde, 2 gradient steps": ("sac", "paper-best", {**SMALL_SAC, "gradient_steps": 2}),
+    "sac 4 envs": ("sac", "sb3", {**SMALL_SAC, "n_envs": 4}),
+}  # fmt: skip
+CLASSES = {"ppo": PPO, "sac": SAC}
+
+
+def learn_rows(agent, steps):
+    rows = []
+    options = {"log_interval": 128} if isinstance(agent, SAC) else {}  # callback points
+    agent.learn(steps, callback=lambda a, m: rows.append({k: m[k] for k in m if k not in TIMING}),
+                **options)  # fmt: skip
+    return rows
+
+
+def weights(agent):
+    modules = [agent.policy] if isinstance(agent, PPO) else [agent.actor, agent.critic]
+    return torch.cat([p.detach().flatten() for m in modules for p in m.parameters()])
+
+
+def same(a, b):
+    def equal(x, y):
+        return x == y or (math.isnan(x) and math.isnan(y))
+
+    return len(a) == len(b) and all(
+        x.keys() == y.keys() and all(equal(x[k], y[k]) for k in x)
+        for x, y in zip(a, b, strict=True)
+    )
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_a_resumed_agent_continues_the_uninterrupted_run_bit_for_bit(case, tmp_path):
+    algo, preset, overrides = CASES[case]
+    cls, config = CLASSES[algo], resolve_config(algo, preset, overrides)
+    first, second = (1024, 1024) if algo == "ppo" else (384, 256)  # at callback points
+    whole = cls(config, env="KinPandaReach-v0")
+    uninterrupted = learn_rows(whole, first + second)
+
+    stopped = cls(config, env="KinPandaReach-v0")
+    before = learn_rows(stopped, first)
+    assert (stopped.env.unwrapped.get_state()["elapsed"] % 50 != 0).any()  # mid-episode
+    stopped.save(tmp_path / "resume.pt", **stopped.resume_options)
+    resumed = cls.load(tmp_path / "resume.pt", env="KinPandaReach-v0")
+    assert resumed.run_state_restored
+    after = learn_rows(resumed, second)
+    assert same(before + after, uninterrupted)
+    assert torch.equal(weights(resumed), weights(whole))
+
+    # Without the run's state (as checkpoints were before), the episodes restart and the run
+    # takes another path: the test above can fail.
+    stopped.save(tmp_path / "weights_only.pt", **{**stopped.resume_options,
+                                                  "include_run_state": False})  # fmt: skip
+    restarted = cls.load(tmp_path / "weights_only.pt", env="KinPandaReach-v0")
+    assert not restarted.run_state_restored
+    assert not same(before + learn_rows(restarted, second), uninterrupted)
+
+
+def test_the_batched_env_state_round_trips_mid_episode():
+    env = KinPandaReachVectorEnv(num_envs=5)
+    env.reset(seed=7)
+    rng = np.random.default_rng(0)
+    for _ in range(70):  # past a time limit: some goal streams have moved on
+        env.step(rng.uniform(-1, 1, (5, 7)).astype(np.float32))
+    copy = KinPandaReachVectorEnv(num_envs=5)
+    copy.set_state(env.get_state())
+    for _ in range(120):
+        action = rng.uniform(-1, 1, (5, 7)).astype(np.float32)
+        for x, y in zip(env.step(action)[:4], copy.step(action)[:4], strict=True):
+            np.testing.assert_array_equal(x, y)
+    with pytest.raises(ValueError, match="a state of 5 sub-envs, not 3"):
+        KinPandaReachVectorEnv(num_envs=3).set_state(env.get_state())
+
+
+@pytest.fixture
+def batched_config(tmp_path):
+    path = tmp_path / "batched.yaml"
+    path.write_text("preset: sb3\nn_envs: 4\nn_steps: 128\nbatch_size: 128\nn_epochs: 2\n")
+    return str(path)
+
+
+def train_command(config, out, name):
+    return [sys.executable, "-m", "algos.train", "--algo", "ppo", "--config", config,
+            "--timesteps", "12288", "--checkpoints", "6144,12288", "--save-every", "1024",
+            "--eval-targets", "500", "--out", str(out), "--name", name,
+            "--no-tensorboard"]  # fmt: skip
+
+
+def test_a_run_killed_between_resume_points_resumes_bit_identical(batched_config, tmp_path):
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    reference = subprocess.run(train_command(batched_config, tmp_path, "whole"), env=env,
+                               capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert reference.returncode == 0, reference.stderr
+
+    command = train_command(batched_config, tmp_path, "killed")
+    process = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)  # fmt: skip
+    run = tmp_path / "killed" / "batched" / "seed_0"
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and process.poll() is None:  # past the second resume point
+        rows = read_metrics(run / "metrics.csv")
+        if (run / "checkpoints" / "resume.pt").is_file() and rows and rows[-1]["timesteps"] > 2560:
+            break
+        time.sleep(0.02)
+    process.send_signal(signal.SIGKILL)  # no handler runs: what a power cut or OOM kill does
+    process.wait()
+    assert not (run / "result.json").exists(), "the run finished before it could be killed"
+    rerun = subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
+    assert rerun.returncode == 0, rerun.stderr
+
+    whole = tmp_path / "whole" / "batched" / "seed_0"
+    (resume,) = json.loads((run / "resumes.json").read_text())
+    assert resume["exact"] and resume["from"] % 512 == 0  # from a rollout boundary
+    strip = [
+        {k: v for k, v in r.items() if k not in TIMING} for r in read_metrics(run / "metrics.csv")
+    ]
+    reference_rows = [{k: v for k, v in r.items() if k not in TIMING}
+                      for r in read_metrics(whole / "metrics.csv")]  # fmt: skip
+    assert strip == reference_rows
+    for c in (6144, 12288):
+        assert (run / "eval" / f"step_{c}.json").read_text() == (
+            whole / "eval" / f"step_{c}.json"
+        ).read_text()
+        a = PPO.load(run / "checkpoints" / f"step_{c}.pt")
+        b = PPO.load(whole / "checkpoints" / f"step_{c}.pt")
+        assert torch.equal(weights(a), weights(b))
