@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+import numbers
 import os
 import tempfile
 import types
@@ -45,6 +46,56 @@ def config_from_preset(
     return config_from_dict(cls, {**presets[preset], **overrides})
 
 
+def check_field_types(config: Any) -> None:
+    """Raise ``ValueError("field=value: must be ...")`` for the first field of a config
+    dataclass whose value is not of its annotated type.
+
+    Every config's ``__post_init__`` calls it first, so a value of the wrong kind from any
+    source (a file, ``--set``, a keyword) is refused by name before a comparison can fail on
+    it: the string ``"false"`` is not a bool (it would be true), ``"abc"`` not a number, ``64``
+    not a tuple of widths. A bool is not accepted where a number is due.
+    """
+    hints = typing.get_type_hints(type(config))
+    for field in dataclasses.fields(config):
+        value = getattr(config, field.name)
+        annotation = hints[field.name]
+        if not _holds(annotation, value):
+            raise ValueError(f"{field.name}={value!r}: must be {_describe(annotation)}")
+
+
+def _holds(annotation: Any, value: Any) -> bool:
+    origin = typing.get_origin(annotation)
+    if origin in (typing.Union, types.UnionType):
+        return any(_holds(option, value) for option in typing.get_args(annotation))
+    if annotation is type(None):
+        return value is None
+    if annotation is bool:
+        return isinstance(value, bool)
+    if isinstance(value, bool):
+        return False
+    if annotation is int:
+        return isinstance(value, numbers.Integral)
+    if annotation is float:
+        return isinstance(value, numbers.Real)
+    if annotation is str:
+        return isinstance(value, str)
+    if origin is tuple:
+        (item, *_) = typing.get_args(annotation)
+        return isinstance(value, tuple) and all(_holds(item, v) for v in value)
+    return True
+
+
+def _describe(annotation: Any) -> str:
+    origin = typing.get_origin(annotation)
+    if origin in (typing.Union, types.UnionType):
+        options = [a for a in typing.get_args(annotation) if a is not type(None)]
+        return " or ".join(_describe(a) for a in options) + " or null"
+    if origin is tuple:
+        return "a list of integers such as [64, 64]"
+    names = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
+    return names.get(annotation, str(annotation))
+
+
 def config_to_dict(config: Any) -> dict[str, Any]:
     """The config as plain JSON-able data (tuples become lists)."""
     return json.loads(json.dumps(dataclasses.asdict(config)))
@@ -69,6 +120,11 @@ def _coerce(annotation: Any, value: Any) -> Any:
         return tuple(value)
     if annotation is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
+    if annotation is float and isinstance(value, str):  # YAML 1.1 reads 3e-4 as a string
+        try:
+            return float(value)
+        except ValueError:
+            return value
     return value
 
 

@@ -38,7 +38,7 @@ from algos.agent import (
     denormals_as_zero,
     final_observations,
 )
-from algos.config import Param, config_from_preset, require, require_int
+from algos.config import Param, check_field_types, config_from_preset, require, require_int
 from algos.distributions import (
     StateDependentNoise,
     diag_gaussian_entropy,
@@ -108,6 +108,7 @@ class PPOConfig:
     """Torch device."""
 
     def __post_init__(self) -> None:
+        check_field_types(self)
         require(self.learning_rate > 0 and math.isfinite(self.learning_rate),
                 "learning_rate", self.learning_rate, "a finite number > 0")  # fmt: skip
         for name in ("n_steps", "batch_size", "n_epochs", "n_envs"):

@@ -40,7 +40,7 @@ from algos.agent import (
     final_observations,
 )
 from algos.buffers import ReplayBuffer
-from algos.config import Param, config_from_preset, require, require_int
+from algos.config import Param, check_field_types, config_from_preset, require, require_int
 from algos.distributions import StateDependentNoise, squashed_gaussian_log_prob
 from algos.networks import ACTIVATIONS, StackedMLP, numpy_layers, numpy_mlp
 from algos.optim import Adam, FlatParameters, polyak_update
@@ -109,6 +109,13 @@ class SACConfig:
     """Torch device."""
 
     def __post_init__(self) -> None:
+        if isinstance(self.ent_coef, str) and self.ent_coef.startswith("auto"):
+            raise ValueError(
+                f"ent_coef={self.ent_coef!r}: SB3's 'auto' (a learned temperature) is "
+                "learn_ent_coef=true here, with ent_coef its start (SB3's 'auto': 1.0, "
+                "'auto_0.1': 0.1)"
+            )
+        check_field_types(self)
         require(self.learning_rate > 0 and math.isfinite(self.learning_rate),
                 "learning_rate", self.learning_rate, "a finite number > 0")  # fmt: skip
         for name in ("buffer_size", "batch_size", "train_freq", "target_update_interval",

@@ -38,10 +38,12 @@ from tqdm import tqdm
 from algos.parsing import parse_int_list
 from algos.processes import stop_on_sigterm
 from algos.provenance import machine, versions
+from algos.registry import resolve_config
 from hpo.outputs import dashboard_hint, write_outputs
 from hpo.study import (
     METRICS,
     PRUNERS,
+    STORAGE_ENV,
     HeartbeatOptions,
     StudyError,
     StudySettings,
@@ -50,6 +52,7 @@ from hpo.study import (
     make_sampler,
     open_storage,
     open_study,
+    redact_argv,
     run_worker,
 )
 
@@ -78,8 +81,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--multivariate", action="store_true", help="TPE's multivariate mode")
     p.add_argument("--constant-liar", action="store_true", help="TPE's constant liar")
     p.add_argument("--workers", type=int, default=2, help="processes on this machine")
-    p.add_argument("--storage", default=None,
-                   help="RDB URL or journal .log path (default: the folder's journal)")  # fmt: skip
+    p.add_argument("--storage", default=os.environ.get(STORAGE_ENV),
+                   help=f"RDB URL or journal .log path (default: ${STORAGE_ENV} if set, else the "
+                        "study folder's journal); put a URL with a password in "
+                        f"${STORAGE_ENV}, not here: arguments are visible in ps")  # fmt: skip
     p.add_argument("--study-name", default=None, help="default: kin-panda-<algo>")
     beat = HeartbeatOptions()
     p.add_argument("--heartbeat-interval", type=int, default=beat.interval,
@@ -143,13 +148,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             constant_liar=args.constant_liar,
             pruner=args.pruner,
         )
+        resolve_config(settings.algo, settings.base)  # a bad --base is refused before any file
         name = args.study_name or f"kin-panda-{args.algo}"
         folder = args.out / name
         heartbeat = HeartbeatOptions(args.heartbeat_interval, args.grace_period, args.retry_stale)
         args.heartbeat = heartbeat
         storage, storage_url = open_storage(args.storage, folder, heartbeat)
         record = {
-            "command": shlex.join([sys.executable, "-m", "hpo.run", *argv]),
+            "command": shlex.join([sys.executable, "-m", "hpo.run", *redact_argv(argv)]),
             "versions": versions(),
             "machine": machine(),
             "created": datetime.now(UTC).isoformat(timespec="seconds"),
@@ -175,7 +181,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"written to {folder}/:")
     for what, where in written.items():
         print(f"  {what}: {where}")
-    print(f"open the study: {dashboard_hint(storage_url)}")
+    hint = dashboard_hint(storage_url)
+    if args.storage is not None and storage_url != args.storage:  # a password was masked
+        from_env = os.environ.get(STORAGE_ENV) == args.storage
+        hint = dashboard_hint(f'"${STORAGE_ENV}"') if from_env else f"{hint} (with your password)"
+    print(f"open the study: {hint}")
     if written["best_config"] is not None:
         print(
             f"train the best config: python -m algos.train --algo {args.algo} --config "

@@ -17,7 +17,7 @@ import socket
 import threading
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -179,15 +179,55 @@ class HeartbeatOptions:
             )
 
 
+STORAGE_ENV = "KIN_PANDA_STORAGE"
+"""The environment variable ``hpo.run`` reads the storage URL from when ``--storage`` is not
+given: a URL with a password stays out of the process's arguments, which every user of the
+machine can read (``ps``), and out of shell history."""
+
+
+def printable_url(storage: str) -> str:
+    """``storage`` safe to print or record: a database URL's password masked as ``***``
+    (SQLAlchemy's ``make_url(...).render_as_string(hide_password=True)``); a journal path as
+    it is."""
+    if "://" not in storage:
+        return storage
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import ArgumentError
+
+    try:
+        return make_url(storage).render_as_string(hide_password=True)
+    except (ArgumentError, ValueError):
+        return "<an unreadable storage URL>"
+
+
+def redact_argv(argv: Sequence[str]) -> list[str]:
+    """A command line with the password of any ``--storage`` URL masked (:func:`printable_url`),
+    for the study's stored ``command`` and everything that copies it."""
+    out, masking = [], False
+    for arg in argv:
+        if masking:
+            out.append(printable_url(arg))
+            masking = False
+        elif arg == "--storage":
+            out.append(arg)
+            masking = True
+        elif arg.startswith("--storage="):
+            out.append("--storage=" + printable_url(arg.removeprefix("--storage=")))
+        else:
+            out.append(arg)
+    return out
+
+
 def open_storage(
     storage: str | None, folder: Path, heartbeat: HeartbeatOptions | None = None
 ) -> tuple[optuna.storages.BaseStorage, str]:
-    """The storage object and a printable URL.
+    """The storage object and a printable URL (its password masked: :func:`printable_url`).
 
     ``None``: the embedded default, Optuna's journal file ``folder/journal.log`` (no server;
     safe for several processes on one machine). Otherwise an RDB URL (``sqlite:///...``,
-    ``postgresql://...``) or a path ending in ``.log`` (a journal file). A storage that cannot
-    be opened raises :class:`StudyError` naming it.
+    ``postgresql://...``) or a path ending in ``.log`` (a journal file). A SQLite file's folder
+    is created. A storage that cannot be opened raises :class:`StudyError` naming it, with its
+    password masked.
     """
     if storage is None or (storage.endswith(".log") and "://" not in storage):
         path = folder / "journal.log" if storage is None else Path(storage)
@@ -200,6 +240,9 @@ def open_storage(
             f"storage {storage!r} is neither a URL (sqlite:///..., postgresql://...) "
             "nor a journal file path ending in .log"
         )
+    shown = printable_url(storage)
+    if storage.startswith("sqlite:///") and storage != "sqlite:///:memory:":
+        Path(storage.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
     try:
         with warnings.catch_warnings():  # heartbeats are "experimental" in Optuna's terms
             warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
@@ -216,12 +259,13 @@ def open_storage(
                 grace_period=beat.grace,
                 heartbeat_stale_trial_callback=retry,
             )
-            return rdb, storage
+            return rdb, shown
     except ImportError as error:
-        raise StudyError(f"storage {storage!r} needs a database driver: {error}") from None
+        raise StudyError(f"storage {shown!r} needs a database driver: {error}") from None
     except Exception as error:  # sqlalchemy raises many kinds for a bad or unreachable URL
         reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error)
-        raise StudyError(f"storage {storage!r} cannot be opened: {reason}") from None
+        reason = reason.replace(storage, shown)
+        raise StudyError(f"storage {shown!r} cannot be opened: {reason}") from None
 
 
 def open_study(

@@ -143,7 +143,7 @@ def validate_reset_options(
         raise ValueError(f"unknown reset option(s) {sorted(unknown)}; known: goal, q, reset_mask")
     goal = options.get("goal")
     if goal is not None:
-        goal = np.broadcast_to(np.asarray(goal, dtype=np.float64), (*batch_shape, 3)).copy()
+        goal = _as_batch(goal, "goal", (*batch_shape, 3), "metres")
         if not np.isfinite(goal).all():
             raise ValueError(f"options['goal'] must be finite, got {goal}")
         if (goal < GOAL_LOW_M - 1e-9).any() or (goal > GOAL_HIGH_M + 1e-9).any():
@@ -153,7 +153,7 @@ def validate_reset_options(
             )
     q = options.get("q")
     if q is not None:
-        q = np.broadcast_to(np.asarray(q, dtype=np.float64), (*batch_shape, 7)).copy()
+        q = _as_batch(q, "q", (*batch_shape, 7), "radians")
         if not np.isfinite(q).all():
             raise ValueError(f"options['q'] must be finite, got {q}")
         if (q < robot.lower - 1e-9).any() or (q > robot.upper + 1e-9).any():
@@ -162,6 +162,22 @@ def validate_reset_options(
                 f"{robot.lower.tolist()}..{robot.upper.tolist()} rad"
             )
     return goal, q
+
+
+def _as_batch(value: Any, name: str, shape: tuple[int, ...], unit: str) -> np.ndarray:
+    """``options[name]`` as a float64 array of ``shape`` (one row broadcast to every sub-env),
+    or a ``ValueError`` that names the option and the shapes it accepts."""
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"options[{name!r}] must be numbers in {unit}, got {value!r}") from None
+    try:
+        return np.broadcast_to(array, shape).copy()
+    except ValueError:
+        accepted = f"({shape[-1]},)" + (f" or {shape}" if len(shape) > 1 else "")
+        raise ValueError(
+            f"options[{name!r}] has shape {array.shape}; expected {accepted} ({unit})"
+        ) from None
 
 
 def validate_env_args(

@@ -4,6 +4,7 @@ import json
 import socket
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import optuna
@@ -27,6 +28,8 @@ from hpo.study import (
     counted_trials,
     open_storage,
     open_study,
+    printable_url,
+    redact_argv,
     run_worker,
     trial_config,
 )
@@ -148,6 +151,32 @@ def test_a_tiny_study_end_to_end_and_its_outputs(tmp_path, capsys):
                           "--timesteps", "256", "--eval-targets", "100", "--out",
                           str(tmp_path / "runs"), "--no-tensorboard"])  # fmt: skip
     assert trained == 0 and (tmp_path / "runs" / "ppo-best_config" / "report.md").is_file()
+
+
+def test_storage_urls_are_shown_and_recorded_without_their_password():
+    url = "postgresql://kin:s3cret@db.example:5432/studies"
+    assert printable_url(url) == "postgresql://kin:***@db.example:5432/studies"
+    assert printable_url("postgresql://kin@db/studies") == "postgresql://kin@db/studies"
+    assert printable_url("runs/hpo/x/journal.log") == "runs/hpo/x/journal.log"
+    assert redact_argv(["--algo", "sac", "--storage", url, "--n-trials", "3"]) == [
+        "--algo", "sac", "--storage", "postgresql://kin:***@db.example:5432/studies",
+        "--n-trials", "3"]  # fmt: skip
+    assert redact_argv([f"--storage={url}"]) == [
+        "--storage=postgresql://kin:***@db.example:5432/studies"
+    ]
+    with pytest.raises(StudyError) as error:  # no driver or no server: masked in the message
+        open_storage("postgresql+nodriver://kin:s3cret@127.0.0.1:1/x", Path("."))
+    assert "s3cret" not in str(error.value) and "***" in str(error.value)
+
+
+def test_a_sqlite_storage_gets_its_folder_and_a_refused_base_writes_nothing(tmp_path, capsys):
+    db = tmp_path / "not" / "yet" / "studies.db"
+    _, shown = open_storage(f"sqlite:///{db}", tmp_path)
+    assert db.parent.is_dir() and shown == f"sqlite:///{db}"
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--out", str(tmp_path / "runs"), "--base", "nope", *TINY, "--n-trials", "1"])
+    assert exit_info.value.code == 2 and "unknown preset 'nope'" in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()  # no journal file left behind
 
 
 def test_a_journal_is_read_up_to_its_last_complete_record():

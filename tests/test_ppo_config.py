@@ -12,6 +12,7 @@ from torch import nn
 import kin_panda  # noqa: F401
 from algos.config import load_config, save_config
 from algos.ppo import PRESETS, PPOConfig, ppo_config
+from algos.sac import sac_config
 
 SB3_ONLY = {"policy", "env", "self", "rollout_buffer_class", "rollout_buffer_kwargs"}
 SB3_ONLY |= {"stats_window_size", "tensorboard_log", "policy_kwargs", "verbose", "seed"}
@@ -164,3 +165,38 @@ def test_values_at_the_bounds_are_accepted(field, value):
         overrides["batch_size"] = 1
         overrides["normalize_advantage"] = False  # a minibatch of one cannot be normalised
     assert getattr(PPOConfig(**overrides), field) == value
+
+
+@pytest.mark.parametrize(
+    ("make", "field", "value", "rule"),
+    [
+        (ppo_config, "normalize_advantage", "false", "true or false"),  # "false" would be true
+        (ppo_config, "use_sde", "no", "true or false"),
+        (ppo_config, "ortho_init", 1, "true or false"),
+        (ppo_config, "clip_range", "abc", "a number"),
+        (ppo_config, "n_steps", True, "an integer"),
+        (ppo_config, "n_epochs", 2.5, "an integer"),
+        (ppo_config, "net_arch", 64, "a list of integers such as [64, 64]"),
+        (ppo_config, "target_kl", "x", "a number or null"),
+        (ppo_config, "activation", 3, "a string"),
+        (sac_config, "use_sde", "yes", "true or false"),
+        (sac_config, "learn_ent_coef", "false", "true or false"),
+        (sac_config, "tau", [0.1], "a number"),
+    ],
+)
+def test_a_value_of_the_wrong_type_is_refused_by_name(make, field, value, rule):
+    with pytest.raises(ValueError) as error:
+        make("sb3", **{field: value})
+    assert str(error.value) == f"{field}={value!r}: must be {rule}"
+
+
+def test_sb3s_auto_temperature_points_to_learn_ent_coef():
+    for spelling in ("auto", "auto_0.1"):
+        with pytest.raises(ValueError, match=r"'auto' \(a learned temperature\) is learn_ent_coef"):
+            sac_config("sb3", ent_coef=spelling)
+
+
+def test_a_yaml_number_written_without_a_dot_is_read_as_a_number(tmp_path):
+    path = tmp_path / "lr.yaml"
+    path.write_text("preset: sb3\nlearning_rate: 3e-4\n")  # YAML 1.1 loads 3e-4 as a string
+    assert load_config(PPOConfig, path, PRESETS).learning_rate == 3e-4

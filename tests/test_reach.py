@@ -162,6 +162,9 @@ def test_bad_constructor_arguments_are_named(kwargs, name):
         ({"goal": [np.nan, 0, 0.1]}, "finite"),
         ({"q": [0, 0, 0, 0, 0, 0, 0]}, "outside the joint limits"),  # joint 4 must be < -0.07
         ({"target": [0, 0, 0]}, "unknown reset option"),
+        ({"goal": [0.1, 0.1]}, r"options\['goal'\] has shape \(2,\); expected \(3,\) \(metres\)"),
+        ({"goal": "abc"}, r"options\['goal'\] must be numbers in metres"),
+        ({"q": [0.0] * 6}, r"options\['q'\] has shape \(6,\); expected \(7,\) \(radians\)"),
     ],
 )
 def test_bad_reset_options_are_named(options, message):

@@ -78,6 +78,55 @@ def test_workers_on_postgres_reach_the_total(postgres_url, tmp_path):
     assert f"optuna-dashboard {postgres_url}" in done.stdout
 
 
+def test_a_password_is_never_printed_recorded_or_passed_on_the_command_line(postgres_url, tmp_path):
+    """A study on a password-protected role: the URL is given through $KIN_PANDA_STORAGE (as
+    the scale-out recipe does) and, once, with --storage; the password is in no console line,
+    no output file and no stored attribute (the server here trusts loopback, so the password
+    is carried through every layer without being checked)."""
+    import sqlalchemy
+    from sqlalchemy.engine import make_url
+
+    password, role = f"pw-{uuid.uuid4().hex}", f"kp_{uuid.uuid4().hex[:8]}"
+    admin = sqlalchemy.create_engine(postgres_url, isolation_level="AUTOCOMMIT")
+    with admin.connect() as connection:
+        connection.execute(sqlalchemy.text(f"CREATE ROLE {role} LOGIN PASSWORD '{password}'"))
+        for grant in (
+            "SCHEMA public",
+            "ALL TABLES IN SCHEMA public",
+            "ALL SEQUENCES IN SCHEMA public",
+        ):  # Optuna's tables may exist already
+            connection.execute(sqlalchemy.text(f"GRANT ALL ON {grant} TO {role}"))
+    admin.dispose()
+    url = make_url(postgres_url).set(username=role, password=password)
+    secret_url = url.render_as_string(hide_password=False)
+    assert password in secret_url
+    name = f"pw-{uuid.uuid4().hex[:8]}"
+    from_env = subprocess.run(
+        command(tmp_path, "--study-name", name, "--n-trials", "2", "--workers", "2"),
+        capture_output=True, text=True, env={**env(), "KIN_PANDA_STORAGE": secret_url},
+        timeout=600,
+    )  # fmt: skip
+    assert from_env.returncode == 0, from_env.stderr[-2000:]
+    assert "***" in from_env.stdout and 'optuna-dashboard "$KIN_PANDA_STORAGE"' in from_env.stdout
+    on_command_line = subprocess.run(
+        command(tmp_path, "--storage", secret_url, "--study-name", name, "--n-trials", "3",
+                "--workers", "1"),
+        capture_output=True, text=True, env=env(), timeout=600,
+    )  # fmt: skip
+    assert on_command_line.returncode == 0, on_command_line.stderr[-2000:]
+    for done in (from_env, on_command_line):
+        assert password not in done.stdout and password not in done.stderr
+    for path in (tmp_path / name).rglob("*"):
+        if path.is_file():
+            assert password.encode() not in path.read_bytes(), path
+    study = load(secret_url, tmp_path / name, name)
+    assert len(study.trials) == 3
+    stored = json.dumps(
+        [study.user_attrs, [(t.user_attrs, t.system_attrs) for t in study.trials]], default=str
+    )
+    assert password not in stored
+
+
 def test_workers_started_at_once_create_the_study_once(postgres_url, tmp_path):
     name = f"pg-{uuid.uuid4().hex[:8]}"
     argv = command(tmp_path, "--storage", postgres_url, "--study-name", name, "--n-trials", "4",

@@ -92,6 +92,9 @@ def test_cli_bad_input_is_one_clear_line(tmp_path, capsys):
         (["--nope"], "unrecognized arguments: --nope"),
         (["--jobs", "0"], "--jobs=0: must be >= 1"),
         (["--save-every", "-1"], "--save-every=-1: must be >= 0"),
+        (["--set", "normalize_advantage=yes"], "normalize_advantage='yes': must be true or false"),
+        (["--set", "clip_range=abc"], "clip_range='abc': must be a number"),
+        (["--set", "net_arch=64,64"], "net_arch=64: must be a list of integers such as [64, 64]"),
     ]:
         with pytest.raises(SystemExit) as exit_info:
             main(["--algo", "ppo", "--out", str(tmp_path / "runs"), *args])
