@@ -22,7 +22,6 @@ test, bootstrap intervals).
 
 from __future__ import annotations
 
-import argparse
 import platform
 import statistics
 import tempfile
@@ -41,6 +40,7 @@ from algos.buffers import ReplayBuffer
 from algos.evaluate import N_TARGETS, evaluate, evaluation_targets
 from algos.networks import StackedMLP
 from algos.optim import Adam, FlatParameters
+from algos.parsing import command_parser
 from algos.ppo import PPO, ppo_config
 from algos.sac import SAC, SACConfig, TwinCritics, sac_config
 from algos.sb3 import copy_sac_into_sb3, sb3_ppo, sb3_sac
@@ -327,13 +327,14 @@ def print_rates(rows: list[tuple[str, float]]) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = command_parser("python -m algos.bench", __doc__)
     parser.add_argument("--quick", action="store_true", help="fewer steps (a smoke run)")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per figure")
     parser.add_argument("--steps", type=int, default=3 * 2048, help="env steps per timed run")
     parser.add_argument("--torch-threads", type=int, default=1, help="torch.set_num_threads")
     parser.add_argument("--no-sb3", action="store_true", help="skip the SB3 rows")
-    parser.add_argument("--naive-targets", type=int, default=2_000, help="for --algo eval")
+    parser.add_argument("--naive-targets", type=int, default=2_000,
+                        help="--algo eval: targets the naive loop is timed on")  # fmt: skip
     parser.add_argument("--algo", choices=["ppo", "sac", "eval", "all"], default="all",
                         help="which speed tables")  # fmt: skip
     parser.add_argument("--sac-steps", type=int, default=500, help="SAC env steps per run")

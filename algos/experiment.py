@@ -22,7 +22,7 @@ from typing import Any
 
 from algos.config import config_to_dict, write_json
 from algos.evaluate import EVAL_SEED, N_TARGETS, evaluation_targets
-from algos.parsing import parse_int_list, parse_set
+from algos.parsing import command_parser, parse_int_list, parse_set
 from algos.provenance import machine, versions
 from algos.registry import ALGOS, agent_class, resolve_config
 from algos.runs import DEFAULT_SAVE_EVERY, LIBRARIES, RunJob, run_jobs
@@ -216,31 +216,35 @@ def default_name(algo: str, variants: Sequence[Variant], sets: Sequence[tuple[st
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="python -m algos.train",
-        description="Train configs on seeds, checkpoint, evaluate on the paper's test, compare.",
+    parser = command_parser(
+        "python -m algos.train",
+        "Train configs on seeds, checkpoint, evaluate on the paper's test, compare.",
     )
-    parser.add_argument("--algo", required=True, choices=sorted(ALGOS))
+    parser.add_argument("--algo", required=True, choices=sorted(ALGOS), help="the algorithm")
     parser.add_argument("--config", nargs="+", default=["sb3"],
                         help="presets or config files (JSON/YAML), one variant each")  # fmt: skip
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=V1[,V2...]",
                         help="override a field; several values make an ablation")  # fmt: skip
-    parser.add_argument("--timesteps", type=str, default="100000", help="env steps per run")
+    parser.add_argument("--timesteps", type=str, default="100000",
+                        help="env steps per run (20k, 2e4 and 20000 are the same)")  # fmt: skip
     parser.add_argument("--checkpoints", type=str, default=None,
                         help="steps to checkpoint and evaluate (default: --timesteps)")  # fmt: skip
     parser.add_argument("--seeds", type=str, default="0", help="for example 0-4 or 0,3,7")
     parser.add_argument("--jobs", type=int, default=1, help="runs trained in parallel processes")
-    parser.add_argument("--eval-targets", type=int, default=N_TARGETS)
-    parser.add_argument("--eval-seed", type=int, default=EVAL_SEED)
+    parser.add_argument("--eval-targets", type=int, default=N_TARGETS,
+                        help="targets of the paper's 5-step test at each checkpoint")  # fmt: skip
+    parser.add_argument("--eval-seed", type=int, default=EVAL_SEED,
+                        help="seed the test's targets are drawn from")  # fmt: skip
     parser.add_argument("--ceiling", action="store_true",
                         help="also the oracle's ceiling for the test's targets (slow)")  # fmt: skip
     parser.add_argument("--out", type=Path, default=Path("runs"), help="parent folder")
-    parser.add_argument("--name", type=str, default=None, help="experiment folder name")
-    parser.add_argument("--no-tensorboard", action="store_true")
+    parser.add_argument("--name", type=str, default=None,
+                        help="experiment folder (default: from the algo and configs)")  # fmt: skip
+    parser.add_argument("--no-tensorboard", action="store_true",
+                        help="no TensorBoard logs beside metrics.csv")  # fmt: skip
     parser.add_argument("--torch-threads", type=int, default=1, help="torch threads per run")
     parser.add_argument("--save-every", type=int, default=DEFAULT_SAVE_EVERY,
-                        help="env steps between resume points, 0 for none (default: "
-                             f"{DEFAULT_SAVE_EVERY:,})")  # fmt: skip
+                        help="env steps between resume points, 0 for none")  # fmt: skip
     parser.add_argument("--library", choices=LIBRARIES, default="ours",
                         help="whose agent trains: ours, or SB3's with the same config")  # fmt: skip
     return parser

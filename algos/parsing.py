@@ -5,6 +5,7 @@ Shared by the training command (``algos.train``), the tuner (``hpo.run``) and th
 
 from __future__ import annotations
 
+import argparse
 from typing import Any
 
 import yaml
@@ -82,3 +83,13 @@ def parse_set(text: str) -> tuple[str, list[Any]]:
     if not equals or not field or not values.strip():
         raise ValueError(f"--set {text!r}: expected field=value[,value...]")
     return field, [parse_value(v) for v in split_top_level(values)]
+
+
+def command_parser(prog: str, doc: str | None) -> argparse.ArgumentParser:
+    """The argument parser of one of the project's commands: named as it is run
+    (``python -m hpo.run``), described by the first paragraph of its module docstring (reST's
+    double backquotes dropped), and every option's default shown in ``--help``."""
+    description = (doc or "").split("\n\n")[0].replace("``", "")
+    return argparse.ArgumentParser(
+        prog=prog, description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )

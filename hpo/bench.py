@@ -13,7 +13,6 @@ updates of one of 64.)
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import io
 import itertools
@@ -30,6 +29,7 @@ import optuna
 import torch
 from optuna.trial import TrialState
 
+from algos.parsing import command_parser
 from hpo.run import main as hpo_main
 from hpo.study import StudySettings, baseline_params, open_storage, open_study
 
@@ -122,17 +122,19 @@ def load_table(storages: dict[str, str | None], workers: list[int], trials: int)
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--algo", choices=["ppo", "sac"], default="ppo")
+    parser = command_parser("python -m hpo.bench", __doc__)
+    parser.add_argument("--algo", choices=["ppo", "sac"], default="ppo", help="whose trials")
     parser.add_argument("--timesteps", type=int, default=100_000, help="env steps per trial")
     parser.add_argument("--trials", type=int, default=6, help="trials per study")
-    parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
-    parser.add_argument("--eval-targets", type=int, default=10_000)
+    parser.add_argument("--workers", type=int, nargs="+", default=[1, 2],
+                        help="worker counts, one row each")  # fmt: skip
+    parser.add_argument("--eval-targets", type=int, default=10_000,
+                        help="targets of each trial's evaluation")  # fmt: skip
     parser.add_argument("--load", action="store_true",
                         help="instead: short trials on the journal and PostgreSQL")  # fmt: skip
     parser.add_argument("--postgres", default=os.environ.get("KIN_PANDA_POSTGRES_URL"),
                         help="for --load (default: $KIN_PANDA_POSTGRES_URL)")  # fmt: skip
-    parser.add_argument("--load-trials", type=int, default=40)
+    parser.add_argument("--load-trials", type=int, default=40, help="--load: trials per study")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     optuna.logging.set_verbosity(optuna.logging.WARNING)

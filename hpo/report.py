@@ -6,8 +6,8 @@
 
 For each algorithm it trains the configs ``sb3`` and ``paper-default`` (the defaults),
 ``paper-best`` (the paper's TPE pick), ``tuned`` (the best config of one of our studies: a study
-folder or ``best_config.json`` given with ``--tuned``, else ``runs/hpo/kin-panda-<algo>``, else a
-study run here with ``--run-study``) and ``sb3-library`` (Stable-Baselines3's own agent on the
+folder or ``best_config.json`` given with ``--tuned``, or a study run here with ``--run-study``;
+never a study it was not told of) and ``sb3-library`` (Stable-Baselines3's own agent on the
 paper's default config, and ``sb3-library-sb3`` on SB3's own defaults, when stable-baselines3
 is installed) on the same seeds, each an
 ``algos.train`` experiment with checkpoints evaluated on the paper's 5-step test. Then it writes
@@ -35,7 +35,7 @@ from pathlib import Path
 from algos.config import atomic_write_bytes, write_json
 from algos.evaluate import EVAL_SEED, N_TARGETS
 from algos.experiment import Experiment, prepare
-from algos.parsing import parse_int_list
+from algos.parsing import command_parser, parse_int_list
 from algos.processes import stop_on_sigterm
 from algos.provenance import machine, versions
 from algos.registry import ALGOS, algorithm, presets
@@ -72,6 +72,17 @@ def find_best_config(path: Path) -> Path | None:
     """A study folder's ``best_config.json``, or the file itself; None if there is none."""
     candidate = path / "best_config.json" if path.is_dir() else path
     return candidate if candidate.is_file() else None
+
+
+def describe_study(folder: Path) -> str:
+    """`` (runs/hpo/x holds a study: 150 trials of 20,000 steps)``, or "" where none is."""
+    best = find_best_config(folder)
+    if best is None:
+        return ""
+    settings = json.loads(best.read_text()).get("settings", {})
+    trials = folder / "trials.csv"
+    count = len(trials.read_text().splitlines()) - 1 if trials.is_file() else "?"
+    return f" ({folder} holds a study: {count} trials of {settings.get('timesteps', 0):,} steps)"
 
 
 def run_study(
@@ -137,30 +148,41 @@ def train_argv(algo: str, config: str, source: str, args: argparse.Namespace) ->
 
 # --- the command --------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m hpo.report", description=__doc__.split("\n\n")[0])
-    p.add_argument("--algo", nargs="+", choices=sorted(ALGOS), default=["ppo", "sac"])
-    p.add_argument("--configs", nargs="+", choices=CONFIGS, default=list(CONFIGS))
-    p.add_argument("--seeds", default="0-4")
-    p.add_argument("--timesteps", default="100000")
-    p.add_argument("--checkpoints", default="20000,50000,100000")
-    p.add_argument("--eval-targets", type=int, default=N_TARGETS)
-    p.add_argument("--eval-seed", type=int, default=EVAL_SEED)
+    p = command_parser("python -m hpo.report", __doc__)
+    p.add_argument("--algo", nargs="+", choices=sorted(ALGOS), default=["ppo", "sac"],
+                   help="the algorithms' sections")  # fmt: skip
+    p.add_argument("--configs", nargs="+", choices=CONFIGS, default=list(CONFIGS),
+                   help="rows: sb3 (SB3's defaults), paper-default and paper-best (the paper's "
+                        "tables 3-4), tuned (a study's best, --tuned), sb3-library and "
+                        "sb3-library-sb3 (SB3's own agent on paper-default and on sb3); for PPO "
+                        "sb3 is paper-default's config and is not repeated")  # fmt: skip
+    p.add_argument("--seeds", default="0-4", help="training seeds of every row (0-4, 0,3,7)")
+    p.add_argument("--timesteps", default="100000", help="env steps per run")
+    p.add_argument("--checkpoints", default="20000,50000,100000",
+                   help="steps to checkpoint and evaluate at")  # fmt: skip
+    p.add_argument("--eval-targets", type=int, default=N_TARGETS,
+                   help="targets of the paper's 5-step test")  # fmt: skip
+    p.add_argument("--eval-seed", type=int, default=EVAL_SEED,
+                   help="seed the test's targets are drawn from")  # fmt: skip
     p.add_argument(
         "--tuned",
         action="append",
         default=[],
         metavar="ALGO=PATH",
-        help="study folder or best_config.json (default: runs/hpo/kin-panda-ALGO)",
+        help="the tuned row's study: its folder or best_config.json (repeat per algorithm; "
+        "without it and --run-study the tuned row is left out)",
     )
     p.add_argument(
         "--run-study",
         action="store_true",
         help="run a study (hpo.run) for an algorithm with no tuned config",
     )
-    p.add_argument("--study-trials", type=int, default=30)
-    p.add_argument("--study-timesteps", default="20000")
+    p.add_argument("--study-trials", type=int, default=30, help="with --run-study: its trials")
+    p.add_argument("--study-timesteps", default="20000",
+                   help="with --run-study: env steps per trial")  # fmt: skip
     p.add_argument("--jobs", type=int, default=2, help="training processes")
-    p.add_argument("--out", type=Path, default=Path("runs/report"))
+    p.add_argument("--out", type=Path, default=Path("runs/report"),
+                   help="the report's folder: report.md and one experiment per row")  # fmt: skip
     p.add_argument("--render-only", action="store_true", help="write the report, train nothing")
     p.add_argument(
         "--quick",
@@ -233,15 +255,17 @@ def plan(args: argparse.Namespace, tuned_paths: dict[str, Path]) -> list[tuple[s
         folder = args.out / algo
         for config in args.configs:
             source = config
-            if config == "tuned":
-                best = find_best_config(tuned_paths.get(algo, Path(f"runs/hpo/kin-panda-{algo}")))
+            if config == "tuned":  # only a study the command names: never one found lying about
+                given = tuned_paths.get(algo)
+                best = find_best_config(given) if given is not None else None
                 if best is None and args.run_study:
                     best = run_study(algo, folder, args.study_trials, args.study_timesteps,
                                      args.jobs, args.eval_targets)  # fmt: skip
                 if best is None:
                     print(
-                        f"{algo}: no tuned config (give --tuned {algo}=STUDY_FOLDER or "
-                        "--run-study); its row is left out",
+                        f"{algo}: no tuned config: give --tuned {algo}=STUDY_FOLDER"
+                        f"{describe_study(Path(f'runs/hpo/kin-panda-{algo}'))} or --run-study; "
+                        "its row is left out",
                         file=sys.stderr,
                     )
                     continue

@@ -314,6 +314,12 @@ def render(out: Path, algos: Sequence[str], history: list[dict]) -> str:
         )
         table, notes = success_table(rows, ceiling)
         lines += table
+        if duplicate(algo, "sb3"):
+            lines += [
+                "",
+                f"For {algo.upper()} SB3's defaults are the paper's default column, so `sb3` is "
+                "the `paper-default` row and `sb3-library-sb3` the `sb3-library` row.",
+            ]
         if notes:
             lines += ["", "Where we differ from the paper (†), and the likely reasons:", "", *notes]
         moved = method_changes(rows)

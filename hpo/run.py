@@ -35,7 +35,7 @@ import optuna
 import torch
 from tqdm import tqdm
 
-from algos.parsing import parse_int_list
+from algos.parsing import command_parser, parse_int_list
 from algos.processes import stop_on_sigterm
 from algos.provenance import machine, versions
 from algos.registry import resolve_config
@@ -61,31 +61,37 @@ DEFAULT_TRIALS = 150
 
 def build_parser() -> argparse.ArgumentParser:
     d = StudySettings()
-    p = argparse.ArgumentParser(prog="python -m hpo.run", description=__doc__.split("\n\n")[0])
-    p.add_argument("--algo", choices=["ppo", "sac"], default=d.algo)
+    p = command_parser("python -m hpo.run", __doc__)
+    p.add_argument("--algo", choices=["ppo", "sac"], default=d.algo, help="what to tune")
     p.add_argument("--n-trials", type=int, default=DEFAULT_TRIALS,
                    help="total trials of the study, over all workers and reruns")  # fmt: skip
-    p.add_argument("--timesteps", type=str, default=str(d.timesteps), help="env steps per trial")
+    p.add_argument("--timesteps", type=str, default=str(d.timesteps),
+                   help="env steps per trial (20k, 2e4 and 20000 are the same)")  # fmt: skip
     p.add_argument("--base", default=d.base,
                    help="preset or config file the sampled fields go on top of")  # fmt: skip
     p.add_argument("--n-startup-trials", type=int, default=d.n_startup_trials,
                    help="random warm-up trials before TPE")  # fmt: skip
-    p.add_argument("--pruner", choices=PRUNERS, default=d.pruner)
+    p.add_argument("--pruner", choices=PRUNERS, default=d.pruner,
+                   help="stops a trial early on its intermediate evaluations")  # fmt: skip
     p.add_argument("--n-evaluations", type=int, default=d.n_evaluations,
                    help="evaluations per trial (the last is the score)")  # fmt: skip
-    p.add_argument("--metric", choices=METRICS, default=d.metric)
-    p.add_argument("--eval-targets", type=int, default=d.eval_targets)
+    p.add_argument("--metric", choices=METRICS, default=d.metric,
+                   help="the score: 5-step success rate, or mean reward on the test")  # fmt: skip
+    p.add_argument("--eval-targets", type=int, default=d.eval_targets,
+                   help="targets of each evaluation (one fixed set for every trial)")  # fmt: skip
     p.add_argument("--seeds", type=str, default=",".join(map(str, d.seeds)),
                    help="training seeds of every trial; the score is their mean")  # fmt: skip
-    p.add_argument("--sampler-seed", type=int, default=d.sampler_seed)
+    p.add_argument("--sampler-seed", type=int, default=d.sampler_seed,
+                   help="seed of TPE (worker k uses seed + k)")  # fmt: skip
     p.add_argument("--multivariate", action="store_true", help="TPE's multivariate mode")
     p.add_argument("--constant-liar", action="store_true", help="TPE's constant liar")
     p.add_argument("--workers", type=int, default=2, help="processes on this machine")
-    p.add_argument("--storage", default=os.environ.get(STORAGE_ENV),
+    p.add_argument("--storage", default=None,  # not the variable's value: --help would show it
                    help=f"RDB URL or journal .log path (default: ${STORAGE_ENV} if set, else the "
                         "study folder's journal); put a URL with a password in "
                         f"${STORAGE_ENV}, not here: arguments are visible in ps")  # fmt: skip
-    p.add_argument("--study-name", default=None, help="default: kin-panda-<algo>")
+    p.add_argument("--study-name", default=None,
+                   help="the study, its folder under --out (default: kin-panda-ALGO)")  # fmt: skip
     beat = HeartbeatOptions()
     p.add_argument("--heartbeat-interval", type=int, default=beat.interval,
                    help="database storages: seconds between a worker's heartbeats")  # fmt: skip
@@ -124,6 +130,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.storage is None:
+        args.storage = os.environ.get(STORAGE_ENV) or None
     torch.set_num_threads(1)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     try:

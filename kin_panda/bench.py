@@ -112,11 +112,16 @@ def panda_gym_env() -> gym.Env | None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(  # kin_panda imports nothing of algos: its own parser
+        prog="python -m kin_panda.bench",
+        description=(__doc__ or "").split("\n\n")[0].replace("``", ""),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     parser.add_argument("--quick", action="store_true", help="fewer steps (a smoke run)")
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per figure")
     parser.add_argument("--torch-threads", type=int, default=1, help="torch.set_num_threads")
-    parser.add_argument("--oracle-targets", type=int, default=10_000)
+    parser.add_argument("--oracle-targets", type=int, default=10_000,
+                        help="targets of the timed success_ceiling")  # fmt: skip
     args = parser.parse_args(argv)
     torch.set_num_threads(args.torch_threads)
     scale = 0.1 if args.quick else 1.0

@@ -161,6 +161,22 @@ def test_the_report_lists_the_verdicts_the_t_interval_moved():
     assert report_rows.method_changes([_row("ppo", "tuned", [0.80, 0.81, 0.82])]) == []
 
 
+def test_the_tuned_row_comes_only_from_a_study_the_command_names(tmp_path, monkeypatch, capsys):
+    # A small study lying in the default folder is named, with its size, and not adopted.
+    monkeypatch.chdir(tmp_path)
+    study = tmp_path / "runs" / "hpo" / "kin-panda-ppo"
+    study.mkdir(parents=True)
+    (study / "best_config.json").write_text(json.dumps({"config": {}, "settings": {
+        "timesteps": 2000}}))  # fmt: skip
+    (study / "trials.csv").write_text("number,value\n0,0.1\n1,0.2\n2,0.1\n3,0.3\n")
+    out = tmp_path / "report"
+    assert main(["--algo", "ppo", "--configs", "tuned", "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "ppo: no tuned config: give --tuned ppo=STUDY_FOLDER" in err
+    assert "holds a study: 4 trials of 2,000 steps) or --run-study; its row is left out" in err
+    assert not (out / "ppo" / "tuned.json").exists()
+
+
 def test_provenance_names_the_runs_that_were_resumed():
     row = _row("sac", "sb3", [0.88, 0.89])
     row.results.extend([{"seed": 1, "resumed_from": None, "wall_s": 10.0},
