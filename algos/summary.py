@@ -154,13 +154,14 @@ def _fmt(data: dict[str, Any], scale: float, digits: int = 2) -> str:
 
 def plot_curves(jobs: Sequence[RunJob], path: Path) -> Path | None:
     """Mean training curve over seeds with its pointwise 95% t band, one line per variant."""
-    import matplotlib
+    import matplotlib.style
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    with plt.style.context("default"):  # optuna's plots switch the global style to ggplot
-        fig, ax = plt.subplots(figsize=(7, 4.2), dpi=120)
+    # The object API, not pyplot: no backend is chosen or switched (a notebook keeps its inline
+    # figures) and no figure is left open. optuna's plots switch the global style to ggplot.
+    with matplotlib.style.context("default"):
+        fig = Figure(figsize=(7, 4.2), dpi=120)
+        ax = fig.subplots()
     drawn = False
     for label in dict.fromkeys(job.label for job in jobs):
         curves = [load_curves(j) for j in jobs if j.label == label]
@@ -174,7 +175,6 @@ def plot_curves(jobs: Sequence[RunJob], path: Path) -> Path | None:
         ax.fill_between(grid, low, high, color=line.get_color(), alpha=0.25, linewidth=0)
         drawn = True
     if not drawn:
-        plt.close(fig)
         return None
     ax.set_xlabel("env steps")
     ax.set_ylabel(f"mean episode reward ({CURVE_METRIC})")
@@ -183,5 +183,4 @@ def plot_curves(jobs: Sequence[RunJob], path: Path) -> Path | None:
     ax.legend()
     fig.tight_layout()
     atomic_write_png(fig, path)
-    plt.close(fig)
     return path

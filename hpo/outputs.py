@@ -82,10 +82,7 @@ def write_plots(study: optuna.Study, folder: Path) -> dict[str, Path | str]:
     """optimization_history.png, parallel_coordinate.png and param_importances.png (matplotlib
     back end of ``optuna.visualization``); a plot that cannot be drawn yet (too few complete
     trials) is named with the reason instead."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # optuna draws with pyplot; headless, it picks Agg itself
     from optuna.visualization import matplotlib as ovm
 
     evaluator = IMPORTANCE(target_quantile=0.1, region_quantile=1.0, evaluate_on_local=True)

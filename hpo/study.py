@@ -242,7 +242,11 @@ def open_storage(
         )
     shown = printable_url(storage)
     if storage.startswith("sqlite:///") and storage != "sqlite:///:memory:":
-        Path(storage.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
+        folder_of_db = Path(storage.removeprefix("sqlite:///")).parent
+        try:
+            folder_of_db.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise StudyError(f"storage {shown!r} cannot be opened: {error}") from None
     try:
         with warnings.catch_warnings():  # heartbeats are "experimental" in Optuna's terms
             warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)

@@ -1,18 +1,18 @@
 """A picture of the arm: link origins from Pinocchio joined by lines, the goal, the goal box.
 
 Kept apart from the dynamics (Gymnasium's envs mix them; we do not): the env hands this module
-positions, and it hands back an RGB array. matplotlib is imported only here.
+positions, and it hands back an RGB array. matplotlib is imported only here, through its
+object API and the Agg canvas: no pyplot, so importing this leaves the caller's backend alone (a
+notebook's inline figures went blank once a module had switched the backend to Agg).
 """
 
 from __future__ import annotations
 
 import itertools
 
-import matplotlib
-
-matplotlib.use("Agg")  # no screen on the machines this runs on
-import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
 from kin_panda.reach import GOAL_HIGH_M, GOAL_LOW_M
 
@@ -22,7 +22,8 @@ class ArmRenderer:
 
     def __init__(self, size_px: int = 400, elevation_deg: float = 20.0, azimuth_deg: float = -60.0):
         dpi = 100
-        self.figure = plt.figure(figsize=(size_px / dpi, size_px / dpi), dpi=dpi)
+        self.figure = Figure(figsize=(size_px / dpi, size_px / dpi), dpi=dpi)
+        FigureCanvasAgg(self.figure)  # renders off screen, whatever backend pyplot uses
         self.axes = self.figure.add_subplot(projection="3d")
         self.axes.view_init(elev=elevation_deg, azim=azimuth_deg)
         self.axes.set_xlim(-0.8, 0.4)
@@ -47,7 +48,7 @@ class ArmRenderer:
         return np.asarray(self.figure.canvas.buffer_rgba())[..., :3].copy()
 
     def close(self) -> None:
-        plt.close(self.figure)
+        self.figure.clear()  # no pyplot figure manager holds it: clearing frees the artists
 
 
 def _box_edges(low: np.ndarray, high: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -289,10 +289,11 @@ def test_a_dead_workers_trial_is_failed_and_its_slot_run_again(tmp_path):
 def test_bad_input_is_refused_before_any_trial(tmp_path, capsys):
     run(tmp_path, "--n-trials", "1", "--workers", "1")
     journal = (tmp_path / "kin-panda-ppo" / "journal.log").read_bytes()
+    (tmp_path / "a_file").write_text("not a folder")
     for args, message in [
         (["--algo", "sac", "--study-name", "kin-panda-ppo"], "tunes ppo, not sac"),
         (["--timesteps", "2048"], "timesteps differ"),
-        (["--storage", "sqlite:////no/such/folder/x.db"], "cannot be opened"),
+        (["--storage", f"sqlite:///{tmp_path}/a_file/x.db"], "cannot be opened"),
         (["--storage", "nonsense"], "neither a URL"),
         (["--base", "no-such-preset"], "unknown preset 'no-such-preset'"),
         (["--n-trials", "0"], "--n-trials=0"),

@@ -231,19 +231,21 @@ def test_a_silent_worker_on_another_machine_is_failed_by_the_heartbeat(postgres_
     [
         ("postgresql://postgres@127.0.0.1:1/none", "cannot be opened"),
         ("mysql://u@127.0.0.1/x", "needs a database driver"),
-        ("sqlite:////no/such/folder/x.db", "cannot be opened"),
+        ("sqlite:///{tmp}/a_file/x.db", "cannot be opened"),  # its folder cannot be made
         ("notaurl", "neither a URL"),
     ],
 )
 def test_a_storage_that_cannot_be_opened_is_one_clear_error(url, message, tmp_path, capsys):
     from hpo.run import main
 
+    out = tmp_path / "out"
+    (tmp_path / "a_file").write_text("not a folder")
     with pytest.raises(SystemExit) as exit_info:
-        main(["--storage", url, "--out", str(tmp_path), *TINY])
+        main(["--storage", url.format(tmp=tmp_path), "--out", str(out), *TINY])
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
-    assert not any(tmp_path.iterdir())
+    assert not out.exists()
     json.dumps(err)  # one plain message
 
 
