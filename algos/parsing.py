@@ -6,7 +6,7 @@ Shared by the training command (``algos.train``), the tuner (``hpo.run``) and th
 from __future__ import annotations
 
 import argparse
-from typing import Any
+from typing import Any, NoReturn
 
 import yaml
 
@@ -85,11 +85,19 @@ def parse_set(text: str) -> tuple[str, list[Any]]:
     return field, [parse_value(v) for v in split_top_level(values)]
 
 
+class CommandParser(argparse.ArgumentParser):
+    """argparse's parser whose errors are one line on stderr and exit status 2: the message
+    that names the problem and a pointer to ``--help``, not the usage block before it."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def command_parser(prog: str, doc: str | None) -> argparse.ArgumentParser:
     """The argument parser of one of the project's commands: named as it is run
     (``python -m hpo.run``), described by the first paragraph of its module docstring (reST's
-    double backquotes dropped), and every option's default shown in ``--help``."""
+    double backquotes dropped), every option's default shown in ``--help``, errors one line."""
     description = (doc or "").split("\n\n")[0].replace("``", "")
-    return argparse.ArgumentParser(
+    return CommandParser(
         prog=prog, description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter
     )

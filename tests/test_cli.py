@@ -47,3 +47,21 @@ def test_the_training_budget_accepts_thousands_and_exponents():
     from algos.parsing import parse_int_list
 
     assert parse_int_list("20k") == parse_int_list("2e4") == parse_int_list("20000") == [20_000]
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [["--algo", "ppo", "--set", "clip_range=abc"], ["--algo", "ppo", "--nope"],
+     ["--algo", "ppo", "--seeds", "a"]],
+)  # fmt: skip
+def test_a_command_line_error_is_one_line_and_exit_2(argv, tmp_path, capsys):
+    from algos.train import main as train
+    from hpo.run import main as tune
+
+    for main in (train, tune):
+        with pytest.raises(SystemExit) as exit_info:
+            main([*argv, "--out", str(tmp_path / "runs")])
+        assert exit_info.value.code == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and ": error: " in err and "--help)" in err, err
+    assert not (tmp_path / "runs").exists()
