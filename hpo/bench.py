@@ -31,7 +31,8 @@ from optuna.trial import TrialState
 
 from algos.parsing import command_parser
 from hpo.run import main as hpo_main
-from hpo.study import StudySettings, baseline_params, open_storage, open_study
+from hpo.storage import open_storage
+from hpo.study import StudySettings, baseline_params, open_study
 
 
 def run_study(

@@ -40,19 +40,15 @@ from algos.processes import stop_on_sigterm
 from algos.provenance import machine, versions
 from algos.registry import resolve_config
 from hpo.outputs import dashboard_hint, write_outputs
+from hpo.storage import STORAGE_ENV, HeartbeatOptions, StudyError, open_storage, redact_argv
 from hpo.study import (
     METRICS,
     PRUNERS,
-    STORAGE_ENV,
-    HeartbeatOptions,
-    StudyError,
     StudySettings,
     ensure_baseline,
     make_pruner,
     make_sampler,
-    open_storage,
     open_study,
-    redact_argv,
     run_worker,
 )
 

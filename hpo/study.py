@@ -1,4 +1,4 @@
-"""The study: storage, sampler, pruner, the objective and the worker loop.
+"""The study: sampler, pruner, the objective and the worker loop (its storage: hpo.storage).
 
 A study tunes one algorithm's config: the fields of its search space
 (``algos.ppo.SEARCH_SPACE`` / ``algos.sac.SEARCH_SPACE``, the paper's tables 3 and 4) are sampled
@@ -17,13 +17,12 @@ import socket
 import threading
 import time
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import optuna
-from optuna.storages import RDBStorage
 from optuna.storages.journal import JournalFileOpenLock
 from optuna.trial import TrialState
 
@@ -32,14 +31,10 @@ from algos.agent import NonFiniteError
 from algos.config import check_space, config_from_dict, config_to_dict
 from algos.evaluate import evaluate
 from algos.registry import algorithm, resolve_config
-from hpo.journal import open_journal
+from hpo.storage import StudyError
 
 PRUNERS = ("median", "none", "halving")
 METRICS = ("success", "reward")
-
-
-class StudyError(ValueError):
-    """A study that cannot be opened or does not match the request: nothing was changed."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -157,121 +152,6 @@ def pruner_record(settings: StudySettings) -> dict[str, Any]:
 
 
 # --- storage ----------------------------------------------------------------------------------
-@dataclasses.dataclass(frozen=True)
-class HeartbeatOptions:
-    """How a database storage finds workers that died on another machine (Optuna's heartbeat).
-
-    Every ``interval`` s a running trial's worker records a heartbeat; a trial with none for
-    ``grace`` s is failed by the next worker that asks for a trial, and with ``retry`` > 0 its
-    parameters are enqueued again (up to ``retry`` times). The journal file has no heartbeat:
-    on one machine, a trial whose worker process is gone is failed at once instead.
-    """
-
-    interval: int = 60
-    grace: int = 120
-    retry: int = 0
-
-    def __post_init__(self) -> None:
-        if self.interval < 1 or self.grace <= self.interval or self.retry < 0:
-            raise ValueError(
-                f"heartbeat interval={self.interval}, grace={self.grace}, retry={self.retry}: "
-                "need interval >= 1, grace > interval, retry >= 0"
-            )
-
-
-STORAGE_ENV = "KIN_PANDA_STORAGE"
-"""The environment variable ``hpo.run`` reads the storage URL from when ``--storage`` is not
-given: a URL with a password stays out of the process's arguments, which every user of the
-machine can read (``ps``), and out of shell history."""
-
-
-def printable_url(storage: str) -> str:
-    """``storage`` safe to print or record: a database URL's password masked as ``***``
-    (SQLAlchemy's ``make_url(...).render_as_string(hide_password=True)``); a journal path as
-    it is."""
-    if "://" not in storage:
-        return storage
-    from sqlalchemy.engine import make_url
-    from sqlalchemy.exc import ArgumentError
-
-    try:
-        return make_url(storage).render_as_string(hide_password=True)
-    except (ArgumentError, ValueError):
-        return "<an unreadable storage URL>"
-
-
-def redact_argv(argv: Sequence[str]) -> list[str]:
-    """A command line with the password of any ``--storage`` URL masked (:func:`printable_url`),
-    for the study's stored ``command`` and everything that copies it."""
-    out, masking = [], False
-    for arg in argv:
-        if masking:
-            out.append(printable_url(arg))
-            masking = False
-        elif arg == "--storage":
-            out.append(arg)
-            masking = True
-        elif arg.startswith("--storage="):
-            out.append("--storage=" + printable_url(arg.removeprefix("--storage=")))
-        else:
-            out.append(arg)
-    return out
-
-
-def open_storage(
-    storage: str | None, folder: Path, heartbeat: HeartbeatOptions | None = None
-) -> tuple[optuna.storages.BaseStorage, str]:
-    """The storage object and a printable URL (its password masked: :func:`printable_url`).
-
-    ``None``: the embedded default, Optuna's journal file ``folder/journal.log`` (no server;
-    safe for several processes on one machine). Otherwise an RDB URL (``sqlite:///...``,
-    ``postgresql://...``) or a path ending in ``.log`` (a journal file). A SQLite file's folder
-    is created. A storage that cannot be opened raises :class:`StudyError` naming it, with its
-    password masked.
-    """
-    if storage is None or (storage.endswith(".log") and "://" not in storage):
-        path = folder / "journal.log" if storage is None else Path(storage)
-        try:
-            return open_journal(path), str(path)
-        except OSError as error:
-            raise StudyError(f"journal file {path} cannot be opened: {error}") from None
-    if "://" not in storage:
-        raise StudyError(
-            f"storage {storage!r} is neither a URL (sqlite:///..., postgresql://...) "
-            "nor a journal file path ending in .log"
-        )
-    shown = printable_url(storage)
-    if storage.startswith("sqlite:///") and storage != "sqlite:///:memory:":
-        folder_of_db = Path(storage.removeprefix("sqlite:///")).parent
-        try:
-            folder_of_db.mkdir(parents=True, exist_ok=True)
-        except OSError as error:
-            raise StudyError(f"storage {shown!r} cannot be opened: {error}") from None
-    try:
-        with warnings.catch_warnings():  # heartbeats are "experimental" in Optuna's terms
-            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-            beat = heartbeat or HeartbeatOptions()
-            retry = (
-                optuna.storages.RetryHeartbeatStaleTrialCallback(max_retry=beat.retry)
-                if beat.retry > 0
-                else None
-            )
-            rdb = RDBStorage(
-                storage,
-                engine_kwargs={"pool_pre_ping": True},
-                heartbeat_interval=beat.interval,
-                grace_period=beat.grace,
-                heartbeat_stale_trial_callback=retry,
-            )
-            return rdb, shown
-    except ImportError as error:
-        raise StudyError(f"storage {shown!r} needs a database driver: {error}") from None
-    except Exception as error:  # sqlalchemy raises many kinds for a bad or unreachable URL
-        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error)
-        reason = reason.replace(storage, shown)
-        raise StudyError(f"storage {shown!r} cannot be opened: {reason}") from None
-
-
 def open_study(
     storage: optuna.storages.BaseStorage, name: str, settings: StudySettings, record: dict
 ) -> optuna.Study:

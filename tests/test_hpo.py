@@ -17,19 +17,21 @@ from algos.ppo import PRESETS as PPO_PRESETS
 from algos.ppo import PPOConfig, fit_sampled
 from algos.registry import algorithm, resolve_config
 from algos.train import main as train_main
-from hpo.journal import complete_length
 from hpo.run import main
-from hpo.study import (
+from hpo.storage import (
     StudyError,
+    complete_length,
+    open_storage,
+    printable_url,
+    redact_argv,
+)
+from hpo.study import (
     StudySettings,
     TooManyFailures,
     TrialSlots,
     baseline_params,
     counted_trials,
-    open_storage,
     open_study,
-    printable_url,
-    redact_argv,
     run_worker,
     trial_config,
 )

@@ -19,7 +19,8 @@ import optuna
 import pytest
 from optuna.trial import TrialState
 
-from hpo.study import HeartbeatOptions, StudySettings, TrialSlots, open_storage, open_study
+from hpo.storage import HeartbeatOptions, open_storage
+from hpo.study import StudySettings, TrialSlots, open_study
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--timesteps", "2048", "--n-evaluations", "2", "--eval-targets", "200",
