@@ -1,4 +1,5 @@
-"""The docs site builds strictly, with the four notebooks executed and their figures shown."""
+"""The docs site builds strictly, with the four notebooks executed (tiny budgets: this is the test
+that runs them end to end) and their figures shown."""
 
 import importlib.util
 import os
