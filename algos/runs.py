@@ -17,6 +17,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 import kin_panda
@@ -261,7 +262,7 @@ def _finish_run(
     """Write and return ``result.json``: the run's evaluations, convergence and speed."""
     folder = Path(job.folder)
     resumes = folder / "resumes.json"
-    convergence = run_convergence(folder)
+    convergence = curve_convergence(read_curve(folder))
     result = {
         "algo": job.algo,
         "library": job.library,
@@ -281,14 +282,20 @@ def _finish_run(
     return result
 
 
-def run_convergence(folder: Path) -> float:
-    """Steps until the run's training curve (``metrics.csv``) converges
-    (:func:`algos.stats.steps_to_converge`); nan without a curve."""
-    rows = read_metrics(folder / "metrics.csv")
-    curve = [(r["timesteps"], r[CURVE_METRIC]) for r in rows if CURVE_METRIC in r]
-    if not curve:
-        return math.nan
-    return steps_to_converge([t for t, _ in curve], [v for _, v in curve])
+def read_curve(folder: Path) -> tuple[np.ndarray, np.ndarray]:
+    """The run's training curve from ``metrics.csv``: (steps, values) where the value stands."""
+    rows = [r for r in read_metrics(folder / "metrics.csv") if CURVE_METRIC in r]
+    steps = np.array([r["timesteps"] for r in rows])
+    values = np.array([r[CURVE_METRIC] for r in rows])
+    keep = np.isfinite(values)
+    return steps[keep], values[keep]
+
+
+def curve_convergence(curve: tuple[np.ndarray, np.ndarray]) -> float:
+    """Steps until a :func:`read_curve` curve converges (:func:`algos.stats.steps_to_converge`);
+    nan for an empty one."""
+    steps, values = curve
+    return steps_to_converge(steps, values) if steps.size else math.nan
 
 
 def sb3_checkpoint_path(folder: Path, checkpoint: int) -> Path:

@@ -14,7 +14,7 @@ import numpy as np
 
 import kin_panda
 from algos.config import atomic_write_bytes, atomic_write_png, write_json
-from algos.runs import CURVE_METRIC, RunJob, read_metrics, run_convergence
+from algos.runs import CURVE_METRIC, RunJob, curve_convergence, read_curve
 from algos.stats import (
     CONVERGENCE_FRACTION,
     INTERVAL,
@@ -28,21 +28,14 @@ from algos.stats import (
 )
 
 
-def load_curves(job: RunJob) -> tuple[np.ndarray, np.ndarray]:
-    rows = [r for r in read_metrics(Path(job.folder) / "metrics.csv") if CURVE_METRIC in r]
-    steps = np.array([r["timesteps"] for r in rows])
-    values = np.array([r[CURVE_METRIC] for r in rows])
-    keep = np.isfinite(values)
-    return steps[keep], values[keep]
-
-
 def summarise(
     jobs: Sequence[RunJob], results: Sequence[dict[str, Any]], root: Path
 ) -> dict[str, Any]:
     """Aggregate over seeds per variant; write summary.json, table.csv, report.md, curves.png."""
     labels = list(dict.fromkeys(job.label for job in jobs))
     by_label = {label: [r for r in results if r["label"] == label] for label in labels}
-    folders = {(job.label, job.seed): Path(job.folder) for job in jobs}
+    curves = {job.folder: read_curve(Path(job.folder)) for job in jobs}  # read once, used twice
+    folders = {(job.label, job.seed): job.folder for job in jobs}
     checkpoints = jobs[0].checkpoints
     summary: dict[str, Any] = {"checkpoints": list(checkpoints), "variants": {}}
     for label in labels:
@@ -64,7 +57,8 @@ def summarise(
             "mean_steps_on_success": aggregate(steps_needed, bounds=STEPS_BOUNDS).to_dict(),
             # From each run's curve with today's measure, not result.json's value at its end.
             "convergence_steps": aggregate(
-                [run_convergence(folders[label, r["seed"]]) for r in runs], bounds=NONNEGATIVE
+                [curve_convergence(curves[folders[label, r["seed"]]]) for r in runs],
+                bounds=NONNEGATIVE,
             ).to_dict(),
             "env_steps_per_s": aggregate(
                 [r["env_steps_per_s"] for r in runs], bounds=NONNEGATIVE
@@ -78,7 +72,7 @@ def summarise(
         )
     write_json(root / "summary.json", summary)
     _write_table(summary, root / "table.csv")
-    figure = plot_curves(jobs, root / "curves.png")
+    figure = plot_curves(jobs, root / "curves.png", curves)
     atomic_write_bytes(root / "report.md", report_markdown(summary, jobs, figure).encode())
     return summary
 
@@ -152,8 +146,13 @@ def _fmt(data: dict[str, Any], scale: float, digits: int = 2) -> str:
     return Aggregate(**{**data, "values": tuple(data["values"])}).format(scale, digits)
 
 
-def plot_curves(jobs: Sequence[RunJob], path: Path) -> Path | None:
-    """Mean training curve over seeds with its pointwise 95% t band, one line per variant."""
+def plot_curves(
+    jobs: Sequence[RunJob],
+    path: Path,
+    curves: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
+) -> Path | None:
+    """Mean training curve over seeds with its pointwise 95% t band, one line per variant;
+    ``curves`` (by run folder) are the runs' curves already read, else each is read here."""
     import matplotlib.style
     from matplotlib.figure import Figure
 
@@ -162,16 +161,17 @@ def plot_curves(jobs: Sequence[RunJob], path: Path) -> Path | None:
     with matplotlib.style.context("default"):
         fig = Figure(figsize=(7, 4.2), dpi=120)
         ax = fig.subplots()
-    drawn = False
+    drawn, read = False, curves or {}
     for label in dict.fromkeys(job.label for job in jobs):
-        curves = [load_curves(j) for j in jobs if j.label == label]
-        curves = [c for c in curves if c[0].size > 0]
-        if not curves:
+        runs = [read[j.folder] if j.folder in read else read_curve(Path(j.folder))
+                for j in jobs if j.label == label]  # fmt: skip
+        runs = [c for c in runs if c[0].size > 0]
+        if not runs:
             continue
-        grid = min((c[0] for c in curves), key=lambda s: s[-1])  # the shortest run's steps
-        ys = np.stack([np.interp(grid, s, v) for s, v in curves])
+        grid = min((c[0] for c in runs), key=lambda s: s[-1])  # the shortest run's steps
+        ys = np.stack([np.interp(grid, s, v) for s, v in runs])
         mean, low, high = mean_band(ys)
-        (line,) = ax.plot(grid, mean, label=f"{label} ({len(curves)} seeds)")
+        (line,) = ax.plot(grid, mean, label=f"{label} ({len(runs)} seeds)")
         ax.fill_between(grid, low, high, color=line.get_color(), alpha=0.25, linewidth=0)
         drawn = True
     if not drawn:
