@@ -42,6 +42,7 @@ from algos.registry import resolve_config
 from hpo.outputs import dashboard_hint, write_outputs
 from hpo.storage import STORAGE_ENV, HeartbeatOptions, StudyError, open_storage, redact_argv
 from hpo.study import (
+    DEFAULT_TRIALS,
     METRICS,
     PRUNERS,
     StudySettings,
@@ -51,32 +52,65 @@ from hpo.study import (
     open_study,
     run_worker,
 )
+from hpo.validate import plan as validate_plan
+from hpo.validate import run_validation
 
-DEFAULT_TRIALS = 150
+
+def by_algo(field: str, show=str) -> str:
+    """``(default: PPO x, SAC y)`` for a setting whose default depends on ``--algo``."""
+    values = {}
+    for algo in ("ppo", "sac"):
+        if field == "n_trials":
+            values[algo] = DEFAULT_TRIALS[algo]
+        else:
+            values[algo] = getattr(StudySettings.for_algo(algo), field)
+    return "(default: " + ", ".join(f"{a.upper()} {show(v)}" for a, v in values.items()) + ")"
+
+
+def _seeds(seeds: tuple[int, ...]) -> str:
+    return ",".join(map(str, seeds))
+
+
+def _sources(sources: tuple[str, ...]) -> str:
+    return " ".join(sources) or "none"
 
 
 def build_parser() -> argparse.ArgumentParser:
     d = StudySettings()
     p = command_parser("python -m hpo.run", __doc__)
+    per_algo = argparse.SUPPRESS  # resolved after parsing, from --algo (StudySettings.for_algo)
     p.add_argument("--algo", choices=["ppo", "sac"], default=d.algo, help="what to tune")
-    p.add_argument("--n-trials", type=int, default=DEFAULT_TRIALS,
-                   help="total trials of the study, over all workers and reruns")  # fmt: skip
+    p.add_argument("--n-trials", type=int, default=per_algo,
+                   help="total trials of the study, over all workers and reruns "
+                        + by_algo("n_trials"))  # fmt: skip
     p.add_argument("--timesteps", type=str, default=str(d.timesteps),
                    help="env steps per trial (20k, 2e4 and 20000 are the same)")  # fmt: skip
     p.add_argument("--base", default=d.base,
                    help="preset or config file the sampled fields go on top of")  # fmt: skip
-    p.add_argument("--n-startup-trials", type=int, default=d.n_startup_trials,
-                   help="random warm-up trials before TPE")  # fmt: skip
-    p.add_argument("--pruner", choices=PRUNERS, default=d.pruner,
-                   help="stops a trial early on its intermediate evaluations")  # fmt: skip
+    p.add_argument("--enqueue", nargs="*", default=per_algo, metavar="CONFIG",
+                   help="presets or config files run as known trials after the baseline "
+                        + by_algo("enqueue", _sources))  # fmt: skip
+    p.add_argument(
+        "--n-startup-trials",
+        type=int,
+        default=per_algo,
+        help="random warm-up trials before TPE " + by_algo("n_startup_trials"),
+    )
+    p.add_argument("--pruner", choices=PRUNERS, default=per_algo,
+                   help="stops a trial early on its intermediate evaluations "
+                        + by_algo("pruner"))  # fmt: skip
     p.add_argument("--n-evaluations", type=int, default=d.n_evaluations,
-                   help="evaluations per trial (the last is the score)")  # fmt: skip
+                   help="evaluations per trial, evenly spaced")  # fmt: skip
+    p.add_argument("--score-last", type=int, default=per_algo,
+                   help="the score is the mean of the last N evaluations "
+                        + by_algo("score_last"))  # fmt: skip
     p.add_argument("--metric", choices=METRICS, default=d.metric,
                    help="the score: 5-step success rate, or mean reward on the test")  # fmt: skip
     p.add_argument("--eval-targets", type=int, default=d.eval_targets,
                    help="targets of each evaluation (one fixed set for every trial)")  # fmt: skip
-    p.add_argument("--seeds", type=str, default=",".join(map(str, d.seeds)),
-                   help="training seeds of every trial; the score is their mean")  # fmt: skip
+    p.add_argument("--seeds", type=str, default=per_algo,
+                   help="training seeds of every trial; the score is their mean "
+                        + by_algo("seeds", _seeds))  # fmt: skip
     p.add_argument("--sampler-seed", type=int, default=d.sampler_seed,
                    help="seed of TPE (worker k uses seed + k)")  # fmt: skip
     p.add_argument("--multivariate", action="store_true", help="TPE's multivariate mode")
@@ -96,6 +130,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--retry-stale", type=int, default=beat.retry,
                    help="database storages: re-run a stale trial's parameters N times")  # fmt: skip
     p.add_argument("--out", type=Path, default=Path("runs/hpo"), help="parent of study folders")
+    p.add_argument("--validate", type=int, nargs="?", const=3, default=0, metavar="K",
+                   help="then train the K (3) best trials again to 100K steps on unseen seeds "
+                        "(python -m hpo.validate); 0: no validation")  # fmt: skip
     return p
 
 
@@ -134,24 +171,32 @@ def main(argv: Sequence[str] | None = None) -> int:
         timesteps = parse_int_list(args.timesteps, "--timesteps")
         if len(timesteps) != 1:
             raise ValueError(f"--timesteps {args.timesteps!r}: one number")
-        if args.n_trials < 1:
-            raise ValueError(f"--n-trials={args.n_trials}: must be >= 1")
-        if args.workers < 1:
-            raise ValueError(f"--workers={args.workers}: must be >= 1")
-        settings = StudySettings(
-            algo=args.algo,
+        given = {
+            "seeds": tuple(parse_int_list(args.seeds, "seed")) if "seeds" in args else None,
+            "pruner": getattr(args, "pruner", None),
+            "n_startup_trials": getattr(args, "n_startup_trials", None),
+            "score_last": getattr(args, "score_last", None),
+            "enqueue": tuple(args.enqueue) if "enqueue" in args else None,
+        }
+        settings = StudySettings.for_algo(
+            args.algo,
             base=args.base,
             timesteps=timesteps[0],
             n_evaluations=args.n_evaluations,
             eval_targets=args.eval_targets,
-            seeds=tuple(parse_int_list(args.seeds, "seed")),
             metric=args.metric,
-            n_startup_trials=args.n_startup_trials,
             sampler_seed=args.sampler_seed,
             multivariate=args.multivariate,
             constant_liar=args.constant_liar,
-            pruner=args.pruner,
+            **{k: v for k, v in given.items() if v is not None},
         )
+        args.n_trials = getattr(args, "n_trials", DEFAULT_TRIALS[args.algo])
+        if args.n_trials < 1:
+            raise ValueError(f"--n-trials={args.n_trials}: must be >= 1")
+        if args.workers < 1:
+            raise ValueError(f"--workers={args.workers}: must be >= 1")
+        if args.validate < 0:
+            raise ValueError(f"--validate={args.validate}: must be >= 0")
         resolve_config(settings.algo, settings.base)  # a bad --base is refused before any file
         name = args.study_name or f"kin-panda-{args.algo}"
         folder = args.out / name
@@ -199,6 +244,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("interrupted: finished trials are kept; rerun the same command to resume",
               file=sys.stderr)  # fmt: skip
         return 130
+    if args.validate:
+        try:
+            experiment, trials = validate_plan(study, folder, top_k=args.validate)
+        except ValueError as error:
+            print(f"no validation: {error}", file=sys.stderr)
+            return 1
+        return run_validation(study, folder, experiment, trials)
     return 0
 
 

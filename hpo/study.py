@@ -60,6 +60,11 @@ class StudySettings:
     multivariate: bool = False
     constant_liar: bool = False
     pruner: str = "median"
+    score_last: int = 1
+    """The score is the mean of the last this many evaluations (over every seed): above 1, a
+    config must have held its level, not reached it at the last step only."""
+    enqueue: tuple[str, ...] = ()
+    """Presets or config files run as known trials after the baseline (a warm start)."""
 
     def __post_init__(self) -> None:
         algorithm(self.algo)  # unknown algorithm: a clear error
@@ -71,6 +76,7 @@ class StudySettings:
             (self.metric in METRICS, "metric", f"one of {METRICS}"),
             (self.n_startup_trials >= 0, "n_startup_trials", ">= 0"),
             (self.pruner in PRUNERS, "pruner", f"one of {PRUNERS}"),
+            (1 <= self.score_last <= self.n_evaluations, "score_last", "in 1..n_evaluations"),
         ]
         for ok, name, rule in checks:
             if not ok:
@@ -84,6 +90,40 @@ class StudySettings:
 
     def to_dict(self) -> dict[str, Any]:
         return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    @classmethod
+    def for_algo(cls, algo: str, **fields: Any) -> StudySettings:
+        """The study ``python -m hpo.run --algo ALGO`` runs: :data:`ALGO_DEFAULTS` on top of the
+        dataclass defaults, then ``fields``."""
+        return cls(**{"algo": algo, **ALGO_DEFAULTS.get(algo, {}), **fields})
+
+
+ALGO_DEFAULTS: dict[str, dict[str, Any]] = {
+    # SAC trials cost up to 20 gradient steps per env step (a 20K-step trial can take an hour
+    # on this project's 2-core machine), so the SAC study scores one training seed, prunes with
+    # successive halving (most trials stop at the first rung, 5K steps), scores the mean of the
+    # 15K and 20K evaluations, and starts from the paper's published pick (BENCHMARKS.md,
+    # Tuning: the choices and the data behind them).
+    "sac": {
+        "seeds": (0,),
+        "pruner": "halving",
+        "score_last": 2,
+        "n_startup_trials": 8,
+        "enqueue": ("paper-best",),
+    },
+}
+"""Per-algorithm study defaults that differ from the dataclass's (PPO's are the dataclass's)."""
+
+DEFAULT_TRIALS = {"ppo": 150, "sac": 40}
+"""``--n-trials`` of the default study per algorithm."""
+
+
+def settings_match(old: dict[str, Any], new: StudySettings) -> list[str]:
+    """The settings that differ between a stored study's and ``new``; a setting the stored
+    study predates counts as its dataclass default (so older studies still resume)."""
+    defaults = StudySettings(algo=new.algo).to_dict()
+    fresh = new.to_dict()
+    return sorted(k for k in fresh if old.get(k, defaults[k]) != fresh[k])
 
 
 def make_sampler(settings: StudySettings, worker: int = 0) -> optuna.samplers.TPESampler:
@@ -164,6 +204,8 @@ def open_study(
     cls = algo.agent_class.config_class
     base = resolve_config(settings.algo, settings.base)
     check_space(cls, algo.search_space, base, algo.fit_sampled)
+    for source in settings.enqueue:  # a bad file or a point outside the space: refused now
+        known_params(settings, source)
     existing = {s.study_name: s for s in optuna.get_all_study_summaries(storage)}
     if name in existing:
         attrs = _settled_attrs(storage, name, existing[name].user_attrs)
@@ -175,9 +217,8 @@ def open_study(
                 f"study {name!r} tunes {old.get('algo')}, not {settings.algo}: pick another "
                 "--study-name"
             )
-        if old != settings.to_dict():
-            new = settings.to_dict()
-            differ = sorted(k for k in new if old.get(k) != new.get(k))
+        differ = settings_match(old, settings)
+        if differ:
             raise StudyError(
                 f"study {name!r} was made with other settings ({', '.join(differ)} differ: "
                 f"{', '.join(f'{k}={old.get(k)!r}' for k in differ)}); rerun with those or "
@@ -234,8 +275,19 @@ def trial_config(settings: StudySettings, trial: optuna.Trial | optuna.trial.Fix
     return config_from_dict(algo.agent_class.config_class, fitted, base)
 
 
+def scored_steps(settings: StudySettings, config: Any) -> list[int]:
+    """The evaluation steps a trial of ``config`` is evaluated at: every step in the score's
+    window (the last ``score_last``), and before it only those past ``learning_starts`` (SAC):
+    a policy that has not had a gradient step yet scores its random init, and the old SAC study
+    pruned four such trials at 2,500 steps on that (``results/hpo-sac``, trials 10, 12, 13, 15)."""
+    steps = settings.evaluation_steps
+    window = steps[-settings.score_last :]
+    starts = getattr(config, "learning_starts", 0)
+    return [s for s in steps[: -settings.score_last] if s > starts] + window
+
+
 def objective(trial: optuna.Trial, settings: StudySettings) -> float:
-    """Train the trial's config on every seed, evaluate at each evaluation step, report."""
+    """Train the trial's config on every seed, evaluate at each scored step, report, score."""
     config = trial_config(settings, trial)
     trial.set_user_attr("config", config_to_dict(config))
     cls = algorithm(settings.algo).agent_class
@@ -243,8 +295,10 @@ def objective(trial: optuna.Trial, settings: StudySettings) -> float:
         cls(dataclasses.replace(config, seed=seed), env=kin_panda.ENV_ID) for seed in settings.seeds
     ]
     last_metrics: list[dict[str, float]] = [{} for _ in agents]
-    value = math.nan
-    for step in settings.evaluation_steps:
+    steps = scored_steps(settings, config)
+    window = set(settings.evaluation_steps[-settings.score_last :])
+    in_window: list[float] = []
+    for step in steps:
         for i, agent in enumerate(agents):
             if step > agent.num_timesteps:
 
@@ -263,9 +317,11 @@ def objective(trial: optuna.Trial, settings: StudySettings) -> float:
         if not math.isfinite(value):
             raise NonFiniteError(f"score ({settings.metric})", step)
         trial.report(value, step)
-        if step != settings.evaluation_steps[-1] and trial.should_prune():
+        if step in window:
+            in_window.append(value)
+        if step != steps[-1] and trial.should_prune():
             raise optuna.TrialPruned(f"pruned at {step} env steps with {value:.4f}")
-    return value
+    return float(np.mean(in_window))
 
 
 # --- workers ----------------------------------------------------------------------------------
@@ -329,12 +385,32 @@ def _alive(pid: int) -> bool:
 
 
 def ensure_baseline(study: optuna.Study, settings: StudySettings) -> None:
-    """Enqueue the base config as a trial unless one holds a slot or is waiting (a baseline that
-    failed, say interrupted, is enqueued again)."""
+    """Enqueue the base config as a trial, then each ``settings.enqueue`` config, unless one
+    holds a slot or is waiting (one that failed, say interrupted, is enqueued again)."""
+    held = set()
     for t in study.get_trials(deepcopy=False, states=(*COUNTED, TrialState.WAITING)):
         if t.user_attrs.get("baseline"):
-            return
-    study.enqueue_trial(baseline_params(settings), user_attrs={"baseline": True})
+            held.add("baseline")
+        if "known" in t.user_attrs:
+            held.add(t.user_attrs["known"])
+    if "baseline" not in held:
+        study.enqueue_trial(baseline_params(settings), user_attrs={"baseline": True})
+    for source in settings.enqueue:
+        if source not in held:
+            study.enqueue_trial(known_params(settings, source), user_attrs={"known": source})
+
+
+def known_params(settings: StudySettings, source: str) -> dict[str, Any]:
+    """The searched fields of a preset or config file, checked to lie in the search space."""
+    config = resolve_config(settings.algo, source)
+    params = {}
+    for p in algorithm(settings.algo).search_space:
+        value = getattr(config, p.name)
+        if not (value in p.choices if p.choices else p.low <= value <= p.high):
+            raise StudyError(f"enqueued config {source!r}: {p.name}={value!r} is outside the "
+                             "search space")  # fmt: skip
+        params[p.name] = value
+    return params
 
 
 class TooManyFailures(RuntimeError):

@@ -1,5 +1,6 @@
 """The tuner: search spaces, the study's bookkeeping, the command end to end, workers, faults."""
 
+import dataclasses
 import json
 import socket
 import subprocess
@@ -12,7 +13,7 @@ import pytest
 from optuna.trial import FixedTrial, TrialState
 
 from algos.agent import NonFiniteError
-from algos.config import Param, check_space, config_from_dict, load_config
+from algos.config import Param, check_space, config_from_dict, config_to_dict, load_config
 from algos.ppo import PRESETS as PPO_PRESETS
 from algos.ppo import PPOConfig, fit_sampled
 from algos.registry import algorithm, resolve_config
@@ -31,8 +32,13 @@ from hpo.study import (
     TrialSlots,
     baseline_params,
     counted_trials,
+    ensure_baseline,
+    known_params,
+    objective,
     open_study,
     run_worker,
+    scored_steps,
+    settings_match,
     trial_config,
 )
 
@@ -314,3 +320,55 @@ def test_open_study_refuses_a_foreign_study(tmp_path):
     optuna.create_study(storage=storage, study_name="other")
     with pytest.raises(StudyError, match=r"not made by hpo\.run"):
         open_study(storage, "other", StudySettings(), {})
+
+
+def test_the_sac_study_defaults_and_older_studies_still_resume():
+    sac = StudySettings.for_algo("sac")
+    assert (sac.seeds, sac.pruner, sac.score_last, sac.enqueue) == ((0,), "halving", 2,
+                                                                    ("paper-best",))  # fmt: skip
+    assert StudySettings.for_algo("ppo") == StudySettings()  # PPO's default study is unchanged
+    stored = StudySettings().to_dict()
+    for newer in ("score_last", "enqueue"):  # a study made before these settings existed
+        del stored[newer]
+    assert settings_match(stored, StudySettings()) == []
+    assert settings_match(stored, StudySettings(score_last=2)) == ["score_last"]
+    with pytest.raises(ValueError, match="score_last=5"):
+        StudySettings(score_last=5)
+
+
+def test_a_trial_is_not_evaluated_before_it_has_learned_and_scores_its_last_evaluations():
+    settings = StudySettings.for_algo("sac", timesteps=20_000)  # evaluations at 5K ... 20K
+    late = resolve_config("sac", "paper-best")  # learning_starts 7,126
+    assert scored_steps(settings, late) == [10_000, 15_000, 20_000]
+    assert scored_steps(settings, resolve_config("sac", "sb3")) == [5_000, 10_000, 15_000, 20_000]
+    # the score window is evaluated whatever learning_starts is
+    assert scored_steps(settings, dataclasses.replace(late, learning_starts=19_000)) == [
+        15_000, 20_000]  # fmt: skip
+    ppo = StudySettings(timesteps=2048, n_evaluations=4, eval_targets=200, seeds=(0,),
+                        score_last=2, pruner="none")  # fmt: skip
+    study = optuna.create_study(direction="maximize")
+    study.enqueue_trial(baseline_params(ppo))
+    trial = study.ask()
+    value = objective(trial, ppo)
+    steps = study.trials[0].intermediate_values
+    assert sorted(steps) == [512, 1024, 1536, 2048]
+    assert value == pytest.approx((steps[1536] + steps[2048]) / 2)
+
+
+def test_known_configs_are_enqueued_once_and_a_config_outside_the_space_is_refused(tmp_path):
+    settings = StudySettings.for_algo("sac", timesteps=300, n_evaluations=2, eval_targets=100)
+    storage, _ = open_storage(None, tmp_path)
+    study = open_study(storage, "s", settings, {})
+    ensure_baseline(study, settings)
+    ensure_baseline(study, settings)  # a rerun enqueues nothing more
+    waiting = study.get_trials(states=(TrialState.WAITING,))
+    assert [t.user_attrs.get("known") for t in waiting] == [None, "paper-best"]
+    fixed = waiting[1].system_attrs["fixed_params"]  # what the trial will run
+    assert fixed == known_params(settings, "paper-best")
+    assert fixed["learning_starts"] == 7_126
+    outside = tmp_path / "outside.json"
+    paper_best = config_to_dict(resolve_config("sac", "paper-best"))
+    outside.write_text(json.dumps({"config": {**paper_best, "gradient_steps": 64}}))
+    with pytest.raises(StudyError, match="gradient_steps=64 is outside the search space"):
+        open_study(storage, "t", dataclasses.replace(settings, enqueue=(str(outside),)), {})
+    assert "t" not in {s.study_name for s in optuna.get_all_study_summaries(storage)}
