@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import math
 import warnings
 from pathlib import Path
@@ -15,6 +16,7 @@ from optuna.trial import TrialState
 
 from algos.config import atomic_write_bytes, atomic_write_png, config_from_dict, save_config
 from algos.registry import algorithm
+from hpo.validate import validation_table
 
 IMPORTANCE = optuna.importance.PedAnovaImportanceEvaluator
 """PED-ANOVA, Optuna 5's default importance evaluator (the paper's Optuna used fANOVA, which
@@ -60,7 +62,8 @@ def write_trials_csv(study: optuna.Study, algo: str, path: Path) -> Path:
     names = [p.name for p in algorithm(algo).search_space]
     out = io.StringIO()
     writer = csv.writer(out)
-    writer.writerow(["number", "state", "score", "wall_s", *names, "baseline", "reason"])
+    writer.writerow(["number", "state", "score", "wall_s", *names, "baseline", "known",
+                     "reason"])  # fmt: skip
     for t in study.get_trials(deepcopy=False):
         reason = t.user_attrs.get("fail_reason") or t.user_attrs.get("pruned_reason") or ""
         writer.writerow(
@@ -71,6 +74,7 @@ def write_trials_csv(study: optuna.Study, algo: str, path: Path) -> Path:
                 f"{t.user_attrs.get('wall_s', math.nan):.1f}",
                 *(t.params.get(n, "") for n in names),
                 bool(t.user_attrs.get("baseline")),
+                t.user_attrs.get("known", ""),
                 reason,
             ]
         )
@@ -153,14 +157,35 @@ def dashboard_hint(storage_url: str) -> str:
 
 
 def write_outputs(study: optuna.Study, algo: str, folder: Path) -> dict[str, Any]:
-    """Every output file; returns what was written (paths, or why a plot was not drawn)."""
+    """Every output file; returns what was written (paths, or why a plot was not drawn).
+
+    ``study_best_config.json`` is the study's best trial. ``best_config.json`` is the same until
+    ``hpo.validate`` has checked the best trials at the horizon; from then on it is the
+    validated pick, and summary.md keeps the validation's table (``validation.json``).
+    """
     folder.mkdir(parents=True, exist_ok=True)
+    validation = folder / "validation.json"
+    study_best = write_best_config(study, algo, folder / "study_best_config.json")
+    best = folder / "best_config.json"
+    if not validation.is_file() and study_best is not None:
+        atomic_write_bytes(best, study_best.read_bytes())
     written: dict[str, Any] = {
-        "best_config": write_best_config(study, algo, folder / "best_config.json"),
+        "best_config": best if best.is_file() else None,
+        "study_best_config": study_best,
         "trials": write_trials_csv(study, algo, folder / "trials.csv"),
     }
     written.update(write_plots(study, folder))
     table = summary_table(study, algo)
+    if validation.is_file():
+        record = json.loads(validation.read_text())
+        table += "\n\n" + validation_table(record)
+        current = best_trial(study)
+        if current is not None and record["study_best"] != current.number:
+            table += (
+                "\n\nThe study has a new best trial since this validation: move validation/ "
+                "away and run hpo.validate again."
+            )
+        written["validation"] = validation
     atomic_write_bytes(folder / "summary.md", (table + "\n").encode())
     written["summary"] = folder / "summary.md"
     return written

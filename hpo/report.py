@@ -126,6 +126,47 @@ def adopt_study(best: Path, folder: Path) -> Path:
     return tuned
 
 
+def validated_runs(given: Path | None, args: argparse.Namespace) -> list[Path] | None:
+    """The validated pick's run folders, when ``given`` is a study folder whose ``hpo.validate``
+    trained them, every one to its end, on the report's budget, checkpoints and test.
+
+    Those runs are the tuned row (:func:`adopt_runs` copies them where the row's experiment
+    finds them complete): the pick trained on seeds the study never used, which is what the row
+    should show, and a SAC config's three 100K runs are hours on 2 cores."""
+    if given is None or not (given / "validation.json").is_file():
+        return None
+    record = json.loads((given / "validation.json").read_text())
+    request = json.loads((given / "validation" / "experiment.json").read_text())["request"]
+    same = (
+        request["timesteps"] == parse_int_list(args.timesteps, "--timesteps")[0]
+        and request["checkpoints"] == sorted(parse_int_list(args.checkpoints, "checkpoint"))
+        and request["evaluation"]["n_targets"] == args.eval_targets
+        and request["evaluation"]["seed"] == args.eval_seed
+    )
+    runs = [given / "validation" / f"trial_{record['chosen']}" / f"seed_{s}" for s in
+            record["seeds"]]  # fmt: skip
+    if not same or not all((run / "result.json").is_file() for run in runs):
+        return None
+    return runs
+
+
+def adopt_runs(runs: Sequence[Path], experiment: Experiment) -> None:
+    """Copy finished runs (without their checkpoints' weights) into ``experiment``'s folders of
+    the same seeds, once its experiment.json is written."""
+    jobs = {Path(job.folder).name: job for job in experiment.jobs}
+    for run in runs:
+        job = jobs[run.name]
+        target = Path(job.folder)
+        if (target / "result.json").is_file():
+            continue
+        if target.exists():
+            shutil.rmtree(target)
+        skip = shutil.ignore_patterns("*.pt", "owner.lock", "result.json")  # result.json: last
+        shutil.copytree(run, target, ignore=skip)
+        result = json.loads((run / "result.json").read_text())
+        write_json(target / "result.json", {**result, "label": job.label, "adopted_from": str(run)})
+
+
 def train_argv(algo: str, config: str, source: str, args: argparse.Namespace) -> list[str]:
     """The ``algos.train`` command line of one row of the report."""
     options = {
@@ -206,13 +247,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         parse_int_list(args.seeds, "seed")
         tuned_paths = parse_tuned(args.tuned)
         experiments = [] if args.render_only else plan(args, tuned_paths)
-        for _, experiment in experiments:
+        for _, experiment, _ in experiments:
             experiment.open()
     except ValueError as error:
         parser.error(str(error))
     stop_on_sigterm()
     try:
-        for label, experiment in experiments:
+        for _, experiment, runs in experiments:
+            adopt_runs(runs, experiment)
+        for label, experiment, _ in experiments:
             print(
                 f"{label}: {experiment.complete_runs()} of {len(experiment.jobs)} runs "
                 f"complete in {experiment.root}",
@@ -246,8 +289,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
-def plan(args: argparse.Namespace, tuned_paths: dict[str, Path]) -> list[tuple[str, Experiment]]:
-    """Every experiment the command asks for, validated; studies are run here when asked."""
+def plan(
+    args: argparse.Namespace, tuned_paths: dict[str, Path]
+) -> list[tuple[str, Experiment, list[Path]]]:
+    """Every experiment the command asks for, validated, with the finished runs it adopts (a
+    validated tuned row's: :func:`validated_runs`); studies are run here when asked."""
     from algos.sb3 import sb3_available
 
     experiments = []
@@ -270,6 +316,15 @@ def plan(args: argparse.Namespace, tuned_paths: dict[str, Path]) -> list[tuple[s
                     )
                     continue
                 source = str(adopt_study(best, folder))
+                runs = validated_runs(given, args)
+                if runs is not None:
+                    shown = ", ".join(map(str, runs))
+                    print(f"{algo}: the tuned row is the validation's runs ({shown})")
+                    seeds = ",".join(run.name.removeprefix("seed_") for run in runs)
+                    row_args = argparse.Namespace(**{**vars(args), "seeds": seeds})
+                    experiment = prepare(train_argv(algo, config, source, row_args))
+                    experiments.append((f"{algo} {config}", experiment, runs))
+                    continue
             elif config in LIBRARY_ROWS:
                 if not sb3_available():
                     print(
@@ -287,7 +342,7 @@ def plan(args: argparse.Namespace, tuned_paths: dict[str, Path]) -> list[tuple[s
                 print(f"{algo}: the sb3 preset is {BASELINE}'s config; its row is left out")
                 continue
             experiments.append(
-                (f"{algo} {config}", prepare(train_argv(algo, config, source, args)))
+                (f"{algo} {config}", prepare(train_argv(algo, config, source, args)), [])
             )
     return experiments
 

@@ -10,18 +10,19 @@ import kin_panda.bench
 from algos.experiment import build_parser as train_parser
 from hpo.report import build_parser as report_parser
 from hpo.run import build_parser as run_parser
+from hpo.validate import build_parser as validate_parser
 
 
 @pytest.mark.parametrize(
     ("parser", "prog"),
     [(train_parser, "python -m algos.train"), (run_parser, "python -m hpo.run"),
-     (report_parser, "python -m hpo.report")],
+     (report_parser, "python -m hpo.report"), (validate_parser, "python -m hpo.validate")],
 )  # fmt: skip
 def test_every_option_is_explained_with_its_default(parser, prog):
     p = parser()
     assert p.prog == prog and p.formatter_class is argparse.ArgumentDefaultsHelpFormatter
     assert "``" not in (p.description or "")  # reST markup does not reach the terminal
-    unexplained = [a.option_strings for a in p._actions if not a.help]
+    unexplained = [a.option_strings or a.dest for a in p._actions if not a.help]
     assert unexplained == []
     text = " ".join(p.format_help().split())  # as one line: help wraps long defaults
     for action in p._actions:

@@ -1,0 +1,367 @@
+"""Check a study's best trials at the horizon: ``python -m hpo.validate``.
+
+    python -m hpo.validate runs/hpo/kin-panda-sac       # its 3 best trials, seeds 100-102, 100K
+    python -m hpo.run --algo ppo --validate             # the same, right after the study
+
+A study scores each trial at its budget (20,000 env steps by default) on its training seeds.
+Neither the paper nor rl-zoo3 looks past that, and a pick can fall later: the old 10K-step SAC
+study's best scored 21% and fell to 4% by 100K. So the ``--top-k`` best complete trials
+(distinct configs) are trained again from scratch on seeds no study trains on (``--seeds``,
+100-102), to ``--timesteps`` with checkpoints at 20K / 50K / 100K, each evaluated on the paper's
+test (100,000 targets). Their configs go to ``<study>/validation_configs/``, and the runs are an
+``algos.train`` experiment in ``<study>/validation/``, with its layout, its resume (rerun the
+same command) and its report.
+
+The pick (:func:`choose`): the config whose worst checkpoint has the highest 95% lower bound on
+its mean success, ties broken by the study's score. A config that is good at the budget and
+falls later has a low worst checkpoint, and one that is good on average but unsteady over seeds
+has a low bound. ``best_config.json`` becomes that config; the study's own best stays in
+``study_best_config.json``, and ``summary.md`` shows the study's scores beside the validated
+ones (``validation.json`` holds the same as data).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import optuna
+from optuna.trial import TrialState
+
+from algos.config import atomic_write_bytes, config_from_dict, save_config, write_json
+from algos.evaluate import N_TARGETS
+from algos.experiment import Experiment, prepare
+from algos.parsing import command_parser, parse_int_list
+from algos.processes import stop_on_sigterm
+from algos.registry import algorithm
+from hpo.storage import STORAGE_ENV, StudyError, open_storage
+
+DEFAULT_SEEDS = (100, 101, 102)
+"""Validation seeds: no study's default seeds (0, 1) and no report row's (0-4)."""
+DEFAULT_CHECKPOINTS = (20_000, 50_000, 100_000)
+RULE = (
+    "the highest 95% lower bound at its worst checkpoint (mean success over the validation "
+    "seeds), ties broken by the study's score"
+)
+
+
+def top_trials(study: optuna.Study, k: int) -> list[optuna.trial.FrozenTrial]:
+    """The ``k`` best complete trials by score, one per distinct config (an enqueued config
+    that equals a sampled one counts once)."""
+    complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+    ranked = sorted(complete, key=lambda t: (-t.value, t.number))
+    chosen, seen = [], set()
+    for trial in ranked:
+        key = json.dumps(trial.user_attrs["config"], sort_keys=True)
+        if key not in seen:
+            seen.add(key)
+            chosen.append(trial)
+        if len(chosen) == k:
+            break
+    return chosen
+
+
+def label(trial: optuna.trial.FrozenTrial) -> str:
+    return f"trial_{trial.number}"
+
+
+def worst_lower_bound(success: dict[str, dict[str, float]]) -> float:
+    """The lowest 95% lower bound over checkpoints (the mean where one seed gives no bound)."""
+    bounds = []
+    for cell in success.values():
+        low = cell.get("ci_low", math.nan)
+        bounds.append(cell["mean"] if cell.get("n", 0) < 2 or not math.isfinite(low) else low)
+    return min(bounds)
+
+
+def falls(success: dict[str, dict[str, float]]) -> bool:
+    """A later checkpoint's mean below the first checkpoint's 95% lower bound."""
+    cells = [success[c] for c in sorted(success, key=int)]
+    first = cells[0]
+    floor = first["ci_low"] if math.isfinite(first.get("ci_low", math.nan)) else first["mean"]
+    return any(cell["mean"] < floor for cell in cells[1:])
+
+
+def choose(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """The validated pick among ``rows`` (each with ``score`` and ``success``): :data:`RULE`."""
+    return max(rows, key=lambda r: (worst_lower_bound(r["success"]), r["score"]))
+
+
+def train_argv(
+    algo: str,
+    configs: Sequence[Path],
+    seeds: Sequence[int],
+    timesteps: int,
+    checkpoints: Sequence[int],
+    eval_targets: int,
+    folder: Path,
+    jobs: int,
+) -> list[str]:
+    """The ``algos.train`` command line of the validation runs."""
+    return [
+        "--algo", algo, "--config", *map(str, configs),
+        "--seeds", ",".join(map(str, seeds)), "--timesteps", str(timesteps),
+        "--checkpoints", ",".join(map(str, checkpoints)), "--eval-targets", str(eval_targets),
+        "--out", str(folder), "--name", "validation", "--jobs", str(jobs), "--no-tensorboard",
+    ]  # fmt: skip
+
+
+def plan(
+    study: optuna.Study,
+    folder: Path,
+    top_k: int = 3,
+    seeds: Sequence[int] = DEFAULT_SEEDS,
+    timesteps: int = 100_000,
+    checkpoints: Sequence[int] = DEFAULT_CHECKPOINTS,
+    eval_targets: int = N_TARGETS,
+    jobs: int = 2,
+) -> tuple[Experiment, list[optuna.trial.FrozenTrial]]:
+    """The validation experiment of ``study`` (in ``folder/validation``), its config files
+    written; ``ValueError`` names what is wrong before anything is written."""
+    settings = study.user_attrs.get("settings")
+    if settings is None:
+        raise ValueError(f"study {study.study_name!r} was not made by hpo.run")
+    algo = settings["algo"]
+    if top_k < 1:
+        raise ValueError(f"--top-k={top_k}: must be >= 1")
+    used = set(settings["seeds"]) & set(seeds)
+    if used:
+        raise ValueError(f"--seeds {sorted(used)}: the study trains on them; validate on others")
+    trials = top_trials(study, top_k)
+    if not trials:
+        raise ValueError(f"study {study.study_name!r} has no complete trial to validate")
+    root = folder / "validation"
+    wanted = [label(t) for t in trials]
+    existing = root / "experiment.json"
+    if existing.is_file():
+        held = [v["label"] for v in json.loads(existing.read_text())["request"]["variants"]]
+        if held != wanted:
+            raise ValueError(
+                f"{root} validated {', '.join(held)}; the study's top {top_k} is now "
+                f"{', '.join(wanted)}: move {root} away to validate again"
+            )
+    cls = algorithm(algo).agent_class.config_class
+    configs = []
+    for trial in trials:
+        config = config_from_dict(cls, trial.user_attrs["config"])  # before any file
+        configs.append((trial, config))
+    paths = []
+    for trial, config in configs:
+        path = folder / "validation_configs" / f"{label(trial)}.json"
+        if not path.is_file():
+            save_config(config, path, algo=algo, study=study.study_name, trial=trial.number,
+                        score=trial.value)  # fmt: skip
+        paths.append(path)
+    argv = train_argv(algo, paths, seeds, timesteps, checkpoints, eval_targets, folder, jobs)
+    return prepare(argv), trials
+
+
+def validate(
+    study: optuna.Study, folder: Path, experiment: Experiment, trials: Sequence[Any]
+) -> dict[str, Any]:
+    """Train what is not complete, choose, and write best_config.json, validation.json and the
+    validation section of summary.md; returns validation.json's content."""
+    experiment.open()
+    _, summary = experiment.run()
+    settings = study.user_attrs["settings"]
+    rows = []
+    for trial in trials:
+        variant = summary["variants"][label(trial)]
+        rows.append(
+            {
+                "trial": trial.number,
+                "label": label(trial),
+                "score": trial.value,
+                "known": trial.user_attrs.get("known")
+                or ("baseline" if trial.user_attrs.get("baseline") else None),
+                "success": variant["success"],
+                "diverged": variant["diverged"],
+            }
+        )
+    pick = choose(rows)
+    request = experiment.request
+    record = {
+        "study": study.study_name,
+        "rule": RULE,
+        "seeds": request["seeds"],
+        "timesteps": request["timesteps"],
+        "checkpoints": request["checkpoints"],
+        "eval_targets": request["evaluation"]["n_targets"],
+        "study_budget": settings["timesteps"],
+        "chosen": pick["trial"],
+        "study_best": rows[0]["trial"],
+        "rows": [
+            {
+                **r,
+                "worst_lower_bound": worst_lower_bound(r["success"]),
+                "falls": falls(r["success"]),
+            }
+            for r in rows
+        ],
+    }
+    write_json(folder / "validation.json", record)
+    algo = settings["algo"]
+    cls = algorithm(algo).agent_class.config_class
+    own = trials[0]  # the study's best (top_trials ranks by score)
+    save_config(config_from_dict(cls, own.user_attrs["config"]), folder / "study_best_config.json",
+                algo=algo, study=study.study_name, trial=own.number, score=own.value,
+                settings=settings)  # fmt: skip
+    chosen = next(t for t in trials if t.number == pick["trial"])
+    save_config(
+        config_from_dict(cls, chosen.user_attrs["config"]),
+        folder / "best_config.json",
+        algo=algo,
+        study=study.study_name,
+        trial=chosen.number,
+        score=chosen.value,
+        settings=settings,
+        validation={
+            "rule": RULE,
+            "seeds": request["seeds"],
+            "success": pick["success"],
+        },
+    )
+    summary_path = folder / "summary.md"
+    text = summary_path.read_text() if summary_path.is_file() else ""
+    text = text.split(VALIDATION_HEADING)[0].rstrip("\n")
+    atomic_write_bytes(summary_path, (text + "\n\n" + validation_table(record) + "\n").encode())
+    return record
+
+
+VALIDATION_HEADING = "## Validation at the horizon"
+
+
+def validation_table(record: dict[str, Any]) -> str:
+    """Markdown: each validated trial's study score beside its success at every checkpoint."""
+    checkpoints = record["checkpoints"]
+    seeds = record["seeds"]
+    head = " | ".join(f"{c // 1000}K" if c % 1000 == 0 else str(c) for c in checkpoints)
+    lines = [
+        VALIDATION_HEADING,
+        "",
+        f"The {len(record['rows'])} best trials, trained again on seeds "
+        f"{', '.join(map(str, seeds))} (the study never trained on them) to "
+        f"{record['timesteps']:,} env steps, each checkpoint on the paper's test "
+        f"({record['eval_targets']:,} targets): success (%), mean with its 95% Student t "
+        f"interval over the seeds. The study's score is at {record['study_budget']:,} steps "
+        "on its own seeds and targets.",
+        "",
+        f"| trial | study score (%) | {head} | worst lower bound | falls later |",
+        "|---|---|" + "---|" * len(checkpoints) + "---|---|",
+    ]
+    for row in record["rows"]:
+        cells = []
+        for c in checkpoints:
+            cell = row["success"][str(c)]
+            cells.append(
+                f"{100 * cell['mean']:.2f} [{100 * cell['ci_low']:.2f}, "
+                f"{100 * cell['ci_high']:.2f}]"
+            )
+        name = str(row["trial"]) + (f" ({row['known']})" if row["known"] else "")
+        if row["trial"] == record["chosen"]:
+            name = f"**{name}: best_config.json**"
+        if row["trial"] == record["study_best"]:
+            name += " (the study's best)"
+        lines.append(
+            f"| {name} | {100 * row['score']:.2f} | {' | '.join(cells)} | "
+            f"{100 * row['worst_lower_bound']:.2f} | {'yes' if row['falls'] else 'no'} |"
+        )
+    lines += ["", f"best_config.json is the pick by {record['rule']}; the study's own best is "
+              "study_best_config.json."]  # fmt: skip
+    return "\n".join(lines)
+
+
+def load_study_folder(folder: Path, storage: str | None, name: str | None) -> optuna.Study:
+    """The study of ``folder`` (its journal by default), or ``name`` in ``storage``."""
+    if storage is None and not (folder / "journal.log").is_file():
+        raise ValueError(f"{folder} holds no journal.log: give --storage (or ${STORAGE_ENV})")
+    backend, _ = open_storage(storage, folder)
+    study_name = name or folder.name
+    try:
+        return optuna.load_study(study_name=study_name, storage=backend)
+    except KeyError:
+        raise ValueError(f"no study {study_name!r} in {folder}: give --study-name") from None
+
+
+def build_parser():
+    p = command_parser("python -m hpo.validate", __doc__)
+    p.add_argument("folder", type=Path, help="the study's folder (hpo.run's --out/--study-name)")
+    p.add_argument("--top-k", type=int, default=3, help="best trials to train again")
+    p.add_argument("--seeds", default=",".join(map(str, DEFAULT_SEEDS)),
+                   help="validation seeds, none of the study's")  # fmt: skip
+    p.add_argument("--timesteps", default="100000", help="env steps of each run")
+    p.add_argument("--checkpoints", default=",".join(map(str, DEFAULT_CHECKPOINTS)),
+                   help="steps evaluated on the paper's test")  # fmt: skip
+    p.add_argument("--eval-targets", type=int, default=N_TARGETS, help="targets of each test")
+    p.add_argument("--jobs", type=int, default=2, help="runs trained in parallel processes")
+    p.add_argument(
+        "--storage",
+        default=None,
+        help=f"the study's storage if not the folder's journal (or ${STORAGE_ENV})",
+    )
+    p.add_argument("--study-name", default=None, help="default: the folder's name")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    import os
+
+    import torch
+
+    parser = build_parser()
+    args = parser.parse_args(None if argv is None else list(argv))
+    torch.set_num_threads(1)
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    storage = args.storage or os.environ.get(STORAGE_ENV) or None
+    try:
+        timesteps = parse_int_list(args.timesteps, "--timesteps")
+        if len(timesteps) != 1:
+            raise ValueError(f"--timesteps {args.timesteps!r}: one number")
+        study = load_study_folder(args.folder, storage, args.study_name)
+        experiment, trials = plan(
+            study,
+            args.folder,
+            top_k=args.top_k,
+            seeds=parse_int_list(args.seeds, "seed"),
+            timesteps=timesteps[0],
+            checkpoints=parse_int_list(args.checkpoints, "checkpoint"),
+            eval_targets=args.eval_targets,
+            jobs=args.jobs,
+        )
+    except (ValueError, StudyError) as error:
+        parser.error(str(error))
+    return run_validation(study, args.folder, experiment, trials)
+
+
+def run_validation(
+    study: optuna.Study, folder: Path, experiment: Experiment, trials: Sequence[Any]
+) -> int:
+    """Validate with progress lines; the exit status (130 when interrupted: rerun resumes)."""
+    stop_on_sigterm()
+    print(
+        f"validating trials {', '.join(str(t.number) for t in trials)} of {study.study_name!r}: "
+        f"{experiment.complete_runs()} of {len(experiment.jobs)} runs complete, in "
+        f"{experiment.root}",
+        flush=True,
+    )
+    try:
+        record = validate(study, folder, experiment, trials)
+    except KeyboardInterrupt:
+        print(
+            f"\ninterrupted: {experiment.complete_runs()} of {len(experiment.jobs)} runs "
+            "complete; rerun the same command to resume",
+            file=sys.stderr,
+        )
+        return 130
+    print(validation_table(record))
+    print(f"\nbest_config.json: trial {record['chosen']} (validated); "
+          f"study_best_config.json: trial {record['study_best']}")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

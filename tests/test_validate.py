@@ -1,0 +1,197 @@
+"""Validation of a study's best trials at the horizon: the pick, the outputs, resume, kills."""
+
+import functools
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import optuna
+import pytest
+
+from algos.config import load_config
+from algos.ppo import PRESETS as PPO_PRESETS
+from algos.ppo import PPOConfig
+from hpo import validate as validation
+from hpo.run import main as run_main
+from hpo.storage import open_storage
+from hpo.validate import choose, falls, main, top_trials, worst_lower_bound
+
+TINY_STUDY = ["--timesteps", "1024", "--n-evaluations", "2", "--eval-targets", "200",
+              "--n-startup-trials", "2", "--seeds", "0", "--workers", "1"]  # fmt: skip
+TINY_VALIDATION = ["--top-k", "2", "--seeds", "5,6", "--timesteps", "1024",
+                   "--checkpoints", "512,1024", "--eval-targets", "200", "--jobs", "1"]  # fmt: skip
+
+
+def cell(mean, low, high, n=3):
+    return {"n": n, "mean": mean, "ci_low": low, "ci_high": high}
+
+
+def test_the_pick_is_the_best_worst_checkpoint_not_the_best_study_score():
+    peaks_then_falls = {"trial": 3, "score": 0.91, "success": {
+        "20000": cell(0.90, 0.88, 0.92), "50000": cell(0.60, 0.40, 0.80),
+        "100000": cell(0.40, 0.20, 0.60)}}  # fmt: skip
+    steady = {"trial": 7, "score": 0.86, "success": {
+        "20000": cell(0.85, 0.83, 0.87), "50000": cell(0.86, 0.84, 0.88),
+        "100000": cell(0.87, 0.86, 0.88)}}  # fmt: skip
+    unsteady = {"trial": 9, "score": 0.88, "success": {
+        "20000": cell(0.88, 0.50, 1.00), "50000": cell(0.89, 0.60, 1.00),
+        "100000": cell(0.90, 0.70, 1.00)}}  # fmt: skip
+    assert choose([peaks_then_falls, steady, unsteady])["trial"] == 7
+    assert falls(peaks_then_falls["success"]) and not falls(steady["success"])
+    assert worst_lower_bound(steady["success"]) == 0.83
+    # one seed: no interval, the means decide; a tie goes to the study's score
+    one = {"20000": cell(0.5, 0.5, 0.5, n=1)}
+    assert worst_lower_bound(one) == 0.5
+    tied = [{"trial": 1, "score": 0.2, "success": one}, {"trial": 2, "score": 0.3, "success": one}]
+    assert choose(tied)["trial"] == 2
+
+
+def load(folder):
+    storage, _ = open_storage(None, folder)
+    return optuna.load_study(study_name=folder.name, storage=storage)
+
+
+@pytest.fixture(scope="module")
+def tiny_study(tmp_path_factory):
+    out = tmp_path_factory.mktemp("hpo")
+    assert run_main(["--out", str(out), *TINY_STUDY, "--n-trials", "4"]) == 0
+    return out / "kin-panda-ppo"
+
+
+def test_validation_end_to_end_outputs_and_resume(tiny_study, tmp_path, capsys):
+    folder = tmp_path / "kin-panda-ppo"
+    subprocess.run(["cp", "-r", str(tiny_study), str(folder)], check=True)
+    study = load(folder)
+    assert main([str(folder), *TINY_VALIDATION]) == 0
+    out = capsys.readouterr().out
+    record = json.loads((folder / "validation.json").read_text())
+    validated = [t.number for t in top_trials(study, 2)]
+    assert [r["trial"] for r in record["rows"]] == validated
+    assert record["study_best"] == study.best_trial.number and record["seeds"] == [5, 6]
+    chosen = next(r for r in record["rows"] if r["trial"] == record["chosen"])
+    assert chosen == choose(record["rows"])
+    # best_config.json is the validated pick and loads in algos.train; the study's own best kept
+    best = json.loads((folder / "best_config.json").read_text())
+    assert best["trial"] == record["chosen"] and best["validation"]["seeds"] == [5, 6]
+    loaded = load_config(PPOConfig, folder / "best_config.json", PPO_PRESETS)
+    assert loaded.n_steps == study.trials[record["chosen"]].params["n_steps"]
+    own = json.loads((folder / "study_best_config.json").read_text())
+    assert own["trial"] == study.best_trial.number
+    summary = (folder / "summary.md").read_text()
+    assert "## Validation at the horizon" in summary and "| trial | study score (%) |" in summary
+    assert "## Validation at the horizon" in out
+    runs = sorted(folder.glob("validation/trial_*/seed_*/result.json"))
+    assert len(runs) == 4  # 2 trials x 2 seeds
+    for result in runs:
+        evaluations = json.loads(result.read_text())["evaluations"]
+        assert [e["checkpoint"] for e in evaluations] == [512, 1024]
+    stamps = [r.stat().st_mtime_ns for r in runs]
+    # a rerun trains nothing and writes the same pick
+    assert main([str(folder), *TINY_VALIDATION]) == 0
+    assert "4 of 4 runs complete" in capsys.readouterr().out
+    assert [r.stat().st_mtime_ns for r in runs] == stamps
+    assert json.loads((folder / "validation.json").read_text()) == record
+    # the study's outputs, rewritten by a rerun of hpo.run, keep the validated pick and table
+    assert run_main(["--out", str(tmp_path), *TINY_STUDY, "--n-trials", "4"]) == 0
+    assert json.loads((folder / "best_config.json").read_text())["trial"] == record["chosen"]
+    assert "## Validation at the horizon" in (folder / "summary.md").read_text()
+
+
+def test_bad_validation_requests_are_refused_before_anything_is_written(tiny_study, capsys):
+    before = sorted(p.name for p in tiny_study.iterdir())
+    for args, message in [
+        (["--seeds", "0,5"], "--seeds [0]: the study trains on them"),
+        (["--top-k", "0"], "--top-k=0"),
+        (["--timesteps", "1e3,2e3"], "one number"),
+    ]:
+        with pytest.raises(SystemExit) as exit_info:
+            main([str(tiny_study), *args])
+        assert exit_info.value.code == 2 and message in capsys.readouterr().err, args
+    with pytest.raises(SystemExit):
+        main([str(tiny_study.parent / "nowhere")])
+    assert "holds no journal.log" in capsys.readouterr().err
+    assert sorted(p.name for p in tiny_study.iterdir()) == before
+
+
+def test_a_validation_of_another_top_k_is_refused(tiny_study, tmp_path, capsys):
+    folder = tmp_path / "kin-panda-ppo"
+    subprocess.run(["cp", "-r", str(tiny_study), str(folder)], check=True)
+    small = ["--seeds", "5", "--timesteps", "512", "--checkpoints", "512", "--eval-targets",
+             "100", "--jobs", "1"]  # fmt: skip
+    assert main([str(folder), "--top-k", "1", *small]) == 0
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(folder), "--top-k", "2", *small])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and "validated trial_" in err and "validate again" in err
+
+
+def test_hpo_run_validates_after_the_study(tmp_path, monkeypatch, capsys):
+    tiny = functools.partial(validation.plan, seeds=(7,), timesteps=512, checkpoints=(512,),
+                             eval_targets=100, jobs=1)  # fmt: skip
+    monkeypatch.setattr("hpo.run.validate_plan", tiny)
+    assert (
+        run_main(["--out", str(tmp_path), *TINY_STUDY, "--n-trials", "3", "--validate", "2"]) == 0
+    )
+    record = json.loads((tmp_path / "kin-panda-ppo" / "validation.json").read_text())
+    assert len(record["rows"]) == 2 and record["seeds"] == [7]
+    assert "validating trials" in capsys.readouterr().out
+
+
+def test_a_validation_killed_mid_run_resumes_to_exactly_its_runs(tiny_study, tmp_path):
+    folder = tmp_path / "kin-panda-ppo"
+    subprocess.run(["cp", "-r", str(tiny_study), str(folder)], check=True)
+    args = [str(folder), "--top-k", "2", "--seeds", "5,6", "--timesteps", "8192",
+            "--checkpoints", "4096,8192", "--eval-targets", "200", "--jobs", "1"]  # fmt: skip
+    command = [sys.executable, "-m", "hpo.validate", *args]
+    victim = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 300
+    while not list(folder.glob("validation/*/seed_*/eval/step_4096.json")):
+        assert victim.poll() is None, "the validation ended before it could be killed"
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    victim.send_signal(signal.SIGKILL)  # mid-run: no handler runs
+    victim.wait()
+    assert not (folder / "validation.json").exists()
+    assert subprocess.run(command, capture_output=True).returncode == 0
+    runs = sorted(folder.glob("validation/trial_*/seed_*/result.json"))
+    assert len(runs) == 4
+    resumed = [json.loads(p.read_text()) for p in folder.glob("validation/*/seed_*/resumes.json")]
+    assert resumed, "the killed run was resumed, not restarted"
+    record = json.loads((folder / "validation.json").read_text())
+    assert len(record["rows"]) == 2
+
+
+def test_the_sac_pipeline_study_validation_report_row(tmp_path, capsys):
+    """What CI runs of issue 17's pipeline, on tiny budgets: the default SAC study's design
+    (successive halving, the paper's pick enqueued, the mean of the last two evaluations), its
+    validation on unseen seeds, and the report's tuned row made of the validated runs."""
+    from hpo.report import main as report_main
+
+    budget = ["--timesteps", "1500", "--eval-targets", "200"]
+    assert run_main(["--algo", "sac", "--out", str(tmp_path), *budget, "--n-trials", "2",
+                     "--workers", "1"]) == 0  # fmt: skip
+    folder = tmp_path / "kin-panda-sac"
+    study = load(folder)
+    assert study.user_attrs["pruner"]["class"] == "SuccessiveHalvingPruner"
+    assert [t.user_attrs.get("known") for t in study.trials] == [None, "paper-best"]
+    paper_best = study.trials[1]  # learning_starts 7,126: only the score window is evaluated
+    assert sorted(paper_best.intermediate_values) == [1125, 1500]
+    assert paper_best.value == pytest.approx(np.mean(list(paper_best.intermediate_values.values())))
+    assert main([str(folder), "--top-k", "2", "--seeds", "5", *budget, "--checkpoints", "1500",
+                 "--jobs", "1"]) == 0  # fmt: skip
+    record = json.loads((folder / "validation.json").read_text())
+    chosen = next(r for r in record["rows"] if r["trial"] == record["chosen"])
+    capsys.readouterr()
+    report = tmp_path / "report"
+    assert report_main(["--algo", "sac", "--configs", "tuned", "--tuned", f"sac={folder}",
+                        "--seeds", "0-1", *budget, "--checkpoints", "1500", "--jobs", "1",
+                        "--out", str(report)]) == 0  # fmt: skip
+    assert "the tuned row is the validation's runs" in capsys.readouterr().out
+    summary = json.loads((report / "sac" / "tuned" / "summary.json").read_text())
+    row = summary["variants"]["tuned"]
+    assert row["seeds"] == [5]  # the validation's seeds, not the report's 0-1: nothing retrained
+    assert row["success"]["1500"]["values"] == chosen["success"]["1500"]["values"]
+    assert "| tuned | 1 |" in (report / "report.md").read_text()
