@@ -276,11 +276,15 @@ def validation_table(record: dict[str, Any]) -> str:
 
 
 def load_study_folder(folder: Path, storage: str | None, name: str | None) -> optuna.Study:
-    """The study of ``folder`` (its journal by default), or ``name`` in ``storage``."""
+    """The study of ``folder`` (its journal by default; a study folder copied elsewhere, such as
+    ``results/hpo-default-ppo``, keeps its one study), or ``name`` in ``storage``."""
     if storage is None and not (folder / "journal.log").is_file():
         raise ValueError(f"{folder} holds no journal.log: give --storage (or ${STORAGE_ENV})")
     backend, _ = open_storage(storage, folder)
     study_name = name or folder.name
+    if name is None and storage is None:  # a copied folder: its journal holds one study
+        names = [s.study_name for s in optuna.get_all_study_summaries(backend)]
+        study_name = names[0] if len(names) == 1 else study_name
     try:
         return optuna.load_study(study_name=study_name, storage=backend)
     except KeyError:
@@ -303,7 +307,8 @@ def build_parser():
         default=None,
         help=f"the study's storage if not the folder's journal (or ${STORAGE_ENV})",
     )
-    p.add_argument("--study-name", default=None, help="default: the folder's name")
+    p.add_argument("--study-name", default=None,
+                   help="default: the journal's only study, else the folder's name")  # fmt: skip
     return p
 
 

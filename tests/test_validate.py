@@ -143,12 +143,12 @@ def test_hpo_run_validates_after_the_study(tmp_path, monkeypatch, capsys):
 def test_a_validation_killed_mid_run_resumes_to_exactly_its_runs(tiny_study, tmp_path):
     folder = tmp_path / "kin-panda-ppo"
     subprocess.run(["cp", "-r", str(tiny_study), str(folder)], check=True)
-    args = [str(folder), "--top-k", "2", "--seeds", "5,6", "--timesteps", "8192",
-            "--checkpoints", "4096,8192", "--eval-targets", "200", "--jobs", "1"]  # fmt: skip
+    args = [str(folder), "--top-k", "2", "--seeds", "5,6", "--timesteps", "4096",
+            "--checkpoints", "2048,4096", "--eval-targets", "200", "--jobs", "1"]  # fmt: skip
     command = [sys.executable, "-m", "hpo.validate", *args]
     victim = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 300
-    while not list(folder.glob("validation/*/seed_*/eval/step_4096.json")):
+    while not list(folder.glob("validation/*/seed_*/eval/step_2048.json")):
         assert victim.poll() is None, "the validation ended before it could be killed"
         assert time.monotonic() < deadline
         time.sleep(0.05)
