@@ -228,6 +228,43 @@ def sac_step_costs(repeats: int, steps: int = 50) -> list[tuple[str, float]]:
 ADAM_ROW = "Adam step over the twin critics: ours (fused, one flat buffer)"
 
 
+def cpu_matrix_units() -> str:
+    """Whether this CPU multiplies bf16 in hardware (AVX512-BF16, AMX), from /proc/cpuinfo:
+    without either, torch emulates bf16 products and they are slower than fp32."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return "unknown (no /proc/cpuinfo)"
+    flags = set(next((ln for ln in text.splitlines() if ln.startswith("flags")), "").split())
+    units = {"AVX512-BF16": "avx512_bf16" in flags, "AMX-BF16": "amx_bf16" in flags}
+    return ", ".join(f"{name} {'yes' if has else 'no'}" for name, has in units.items())
+
+
+def product_costs(repeats: int, steps: int = 200) -> list[tuple[str, float]]:
+    """(row, median ms) of one 256x256x256 matrix product, the unit of SAC's step (sixteen of
+    them at SB3's defaults), as the twin critics run it (``baddbmm`` over two members): fp32,
+    and bf16 weights and activations with no autocast, interleaved."""
+    generator = torch.Generator().manual_seed(0)
+    tensors = [torch.randn(shape, generator=generator) for shape in
+               ((2, 1, 256), (2, 256, 256), (2, 256, 256))]  # fmt: skip
+    modes = {"fp32": tensors, "bf16": [t.to(torch.bfloat16) for t in tensors]}
+    times: dict[str, list[float]] = {name: [] for name in modes}
+    for _ in range(repeats):
+        for name, (bias, x, weight) in modes.items():
+            torch.baddbmm(bias, x, weight)
+            start = time.perf_counter()
+            for _ in range(steps):
+                torch.baddbmm(bias, x, weight)
+            times[name].append((time.perf_counter() - start) / steps / 2 * 1e3)
+    return [
+        ("one 256x256x256 product, fp32", statistics.median(times["fp32"])),
+        (
+            "the same product in bf16 (bf16 weights and activations)",
+            statistics.median(times["bf16"]),
+        ),
+    ]
+
+
 MATMUL_OPS = frozenset({"aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm"})
 MATMUL_ROW = "its matrix products alone (time in mm/bmm kernels, torch.profiler)"
 
@@ -378,6 +415,10 @@ def main(argv: list[str] | None = None) -> None:
         if with_sb3:
             same_mode = dict(rates)["ours, sb3 preset, n_envs=1"] / dict(rates)[SB3_FLUSHED_ROW]
             print(f"\nours over SB3 in the same floating-point mode: {same_mode:.2f}x")
+        print(f"\nbf16 matrix units on this CPU: {cpu_matrix_units()}")
+        print("| matrix product | ms |\n|---|---|")
+        for name, ms in product_costs(args.repeats):
+            print(f"| {name} | {ms:.3f} |", flush=True)
         print("\n| SAC gradient step, batch 256, 256-256 | ms |\n|---|---|")
         costs = dict(sac_step_costs(args.repeats))
         for name, ms in costs.items():

@@ -42,6 +42,10 @@ def test_quick_bench_prints_every_table(capsys: pytest.CaptureFixture[str]) -> N
     for rate in [*ppo.values(), *sac.values()]:
         assert float(rate.replace(",", "")) > 0
 
+    assert re.search(r"bf16 matrix units on this CPU: AVX512-BF16 (yes|no), AMX-BF16 (yes|no)", out)
+    products = table(out, "| matrix product")
+    assert all(float(ms) > 0 for ms in products.values()) and len(products) == 2
+
     step = table(out, "| SAC gradient step")
     whole = float(step["one gradient step (temperature, critics, actor, targets)"])
     matmul = float(step["its matrix products alone (time in mm/bmm kernels, torch.profiler)"])
