@@ -237,9 +237,18 @@ def study_section(algo: str, folder: Path) -> list[str]:
         f"random trials, {settings.get('pruner')} pruner). Importance: "
         f"{IMPORTANCE.__name__}.",
     ]
+    validation = record.get("validation")
+    if validation:
+        seeds = ", ".join(map(str, validation["seeds"]))
+        lines[0] += (
+            f" It was picked by `hpo.validate` from the study's best trials, trained again to "
+            f"the horizon on seeds {seeds}, which the study never trained on, by "
+            f"{validation['rule']}; the tuned row is those runs."
+        )
     summary = folder / "study" / "summary.md"
-    if summary.is_file():
-        lines += ["", summary.read_text().strip()]
+    if summary.is_file():  # its headings below this section's
+        text = summary.read_text().strip().replace("\n## ", "\n#### ")
+        lines += ["", text]
     for name in STUDY_PLOTS[:2]:
         if (folder / "study" / name).is_file():
             lines += ["", f"![{name[:-4]}]({algo}/study/{name})"]

@@ -79,11 +79,11 @@ def worst_lower_bound(success: dict[str, dict[str, float]]) -> float:
 
 
 def falls(success: dict[str, dict[str, float]]) -> bool:
-    """A later checkpoint's mean below the first checkpoint's 95% lower bound."""
+    """The seeds support a decline: a later checkpoint's 95% interval lies wholly below the
+    first checkpoint's (its upper bound under the first's lower bound)."""
     cells = [success[c] for c in sorted(success, key=int)]
     first = cells[0]
-    floor = first["ci_low"] if math.isfinite(first.get("ci_low", math.nan)) else first["mean"]
-    return any(cell["mean"] < floor for cell in cells[1:])
+    return any(cell["ci_high"] < first["ci_low"] for cell in cells[1:])
 
 
 def choose(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
@@ -250,7 +250,7 @@ def validation_table(record: dict[str, Any]) -> str:
         f"interval over the seeds. The study's score is at {record['study_budget']:,} steps "
         "on its own seeds and targets.",
         "",
-        f"| trial | study score (%) | {head} | worst lower bound | falls later |",
+        f"| trial | study score (%) | {head} | worst lower bound | falls later (intervals apart) |",
         "|---|---|" + "---|" * len(checkpoints) + "---|---|",
     ]
     for row in record["rows"]:

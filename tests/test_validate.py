@@ -41,6 +41,9 @@ def test_the_pick_is_the_best_worst_checkpoint_not_the_best_study_score():
         "100000": cell(0.90, 0.70, 1.00)}}  # fmt: skip
     assert choose([peaks_then_falls, steady, unsteady])["trial"] == 7
     assert falls(peaks_then_falls["success"]) and not falls(steady["success"])
+    # a dip within the seeds' spread is not a fall (the committed PPO study's trial 140)
+    dip = {"20000": cell(0.9029, 0.8999, 0.9058), "100000": cell(0.8920, 0.8736, 0.9104)}
+    assert not falls(dip)
     assert worst_lower_bound(steady["success"]) == 0.83
     # one seed: no interval, the means decide; a tie goes to the study's score
     one = {"20000": cell(0.5, 0.5, 0.5, n=1)}
