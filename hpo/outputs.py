@@ -149,6 +149,11 @@ def summary_table(study: optuna.Study, algo: str) -> str:
 
     metric = study.user_attrs.get("settings", {}).get("metric", "success")
     lines.append(f"| **score ({metric})** | {score(base)} | {score(best)} |")
+    sittings = study.user_attrs.get("sittings", [])
+    if sittings:
+        total = sum(s["wall_s"] for s in sittings)
+        lines += ["", f"Wall time: {total:,.0f} s ({total / 3600:.2f} h) over {len(sittings)} "
+                  f"sitting(s) of `hpo.run` (each rerun resumes the study)."]  # fmt: skip
     return "\n".join(lines)
 
 

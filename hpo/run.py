@@ -221,8 +221,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"{storage_url}: {already} of {args.n_trials} trials done; {args.workers} worker(s)",
         flush=True,
     )
-    start = time.perf_counter()
+    start, started = time.perf_counter(), datetime.now(UTC).isoformat(timespec="seconds")
     interrupted = _run_workers(study, settings, args, storage, folder, name)
+    record_sitting(study, started, time.perf_counter() - start, interrupted, args.workers)
     written = write_outputs(study, args.algo, folder)
     print()
     print((folder / "summary.md").read_text())
@@ -300,6 +301,17 @@ def _run_workers(
         on_trial(None)  # type: ignore[arg-type]
         bar.close()
     return interrupted
+
+
+def record_sitting(
+    study: optuna.Study, started: str, wall_s: float, interrupted: bool, workers: int
+) -> None:
+    """Append this command's wall time to the study's ``sittings``, so a study spread over
+    several sittings has its whole wall time (a sitting killed outright, SIGKILL, is missing)."""
+    sittings = list(study.user_attrs.get("sittings", []))
+    sittings.append({"started": started, "wall_s": round(wall_s, 1), "workers": workers,
+                     "interrupted": interrupted, "host": platform.node()})  # fmt: skip
+    study.set_user_attr("sittings", sittings)
 
 
 def _finished(study: optuna.Study) -> int:

@@ -223,6 +223,9 @@ def test_rerun_resumes_to_the_new_total_and_same_seed_same_study(tmp_path):
     run(tmp_path / "a", "--n-trials", "3", "--workers", "1")
     first = [(t.params, t.value) for t in load(tmp_path / "a").get_trials()]
     run(tmp_path / "a", "--n-trials", "5", "--workers", "1")
+    sittings = load(tmp_path / "a").user_attrs["sittings"]  # each command's wall time
+    assert len(sittings) == 2 and all(s["wall_s"] > 0 and not s["interrupted"] for s in sittings)
+    assert "over 2 sitting(s)" in (tmp_path / "a" / "kin-panda-ppo" / "summary.md").read_text()
     after = load(tmp_path / "a").get_trials()
     assert len(after) == 5 and [(t.params, t.value) for t in after[:3]] == first
     run(tmp_path / "b", "--n-trials", "3", "--workers", "1")
