@@ -24,12 +24,14 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import optuna
+import torch
 from optuna.trial import TrialState
 
 from algos.config import atomic_write_bytes, config_from_dict, save_config, write_json
@@ -91,6 +93,16 @@ def choose(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
     return max(rows, key=lambda r: (worst_lower_bound(r["success"]), r["score"]))
 
 
+def save_trial_config(
+    study: optuna.Study, trial: optuna.trial.FrozenTrial, path: Path, **metadata: Any
+) -> None:
+    """A trial's full config as the JSON ``algos.train --config`` loads, with its provenance."""
+    algo = study.user_attrs["settings"]["algo"]
+    config = config_from_dict(algorithm(algo).agent_class.config_class, trial.user_attrs["config"])
+    save_config(config, path, algo=algo, study=study.study_name, trial=trial.number,
+                score=trial.value, **metadata)  # fmt: skip
+
+
 def train_argv(
     algo: str,
     configs: Sequence[Path],
@@ -145,17 +157,12 @@ def plan(
                 f"{', '.join(wanted)}: move {root} away to validate again"
             )
     cls = algorithm(algo).agent_class.config_class
-    configs = []
-    for trial in trials:
-        config = config_from_dict(cls, trial.user_attrs["config"])  # before any file
-        configs.append((trial, config))
-    paths = []
-    for trial, config in configs:
-        path = folder / "validation_configs" / f"{label(trial)}.json"
+    for trial in trials:  # every config checked before any file is written
+        config_from_dict(cls, trial.user_attrs["config"])
+    paths = [folder / "validation_configs" / f"{label(t)}.json" for t in trials]
+    for trial, path in zip(trials, paths, strict=True):
         if not path.is_file():
-            save_config(config, path, algo=algo, study=study.study_name, trial=trial.number,
-                        score=trial.value)  # fmt: skip
-        paths.append(path)
+            save_trial_config(study, trial, path)
     argv = train_argv(algo, paths, seeds, timesteps, checkpoints, eval_targets, folder, jobs)
     return prepare(argv), trials
 
@@ -204,27 +211,12 @@ def validate(
         ],
     }
     write_json(folder / "validation.json", record)
-    algo = settings["algo"]
-    cls = algorithm(algo).agent_class.config_class
-    own = trials[0]  # the study's best (top_trials ranks by score)
-    save_config(config_from_dict(cls, own.user_attrs["config"]), folder / "study_best_config.json",
-                algo=algo, study=study.study_name, trial=own.number, score=own.value,
-                settings=settings)  # fmt: skip
+    # trials[0] is the study's best (top_trials ranks by score)
+    save_trial_config(study, trials[0], folder / "study_best_config.json", settings=settings)
     chosen = next(t for t in trials if t.number == pick["trial"])
-    save_config(
-        config_from_dict(cls, chosen.user_attrs["config"]),
-        folder / "best_config.json",
-        algo=algo,
-        study=study.study_name,
-        trial=chosen.number,
-        score=chosen.value,
-        settings=settings,
-        validation={
-            "rule": RULE,
-            "seeds": request["seeds"],
-            "success": pick["success"],
-        },
-    )
+    validation = {"rule": RULE, "seeds": request["seeds"], "success": pick["success"]}
+    save_trial_config(study, chosen, folder / "best_config.json", settings=settings,
+                      validation=validation)  # fmt: skip
     summary_path = folder / "summary.md"
     text = summary_path.read_text() if summary_path.is_file() else ""
     text = text.split(VALIDATION_HEADING)[0].rstrip("\n")
@@ -313,10 +305,6 @@ def build_parser():
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    import os
-
-    import torch
-
     parser = build_parser()
     args = parser.parse_args(None if argv is None else list(argv))
     torch.set_num_threads(1)
