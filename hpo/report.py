@@ -7,9 +7,9 @@
 For each algorithm it trains the configs ``sb3`` and ``paper-default`` (the defaults),
 ``paper-best`` (the paper's TPE pick), ``tuned`` (the best config of one of our studies: a study
 folder or ``best_config.json`` given with ``--tuned``, or a study run here with ``--run-study``;
-never a study it was not told of) and ``sb3-library`` (Stable-Baselines3's own agent on the
-paper's default config, and ``sb3-library-sb3`` on SB3's own defaults, when stable-baselines3
-is installed) on the same seeds, each an
+never a study it was not told of) and ``sb3-agent-paper-default`` (Stable-Baselines3's own
+agent on the paper's default config, and ``sb3-agent-sb3`` on SB3's own defaults, when
+stable-baselines3 is installed) on the same seeds, each an
 ``algos.train`` experiment with checkpoints evaluated on the paper's 5-step test. Then it writes
 ``<out>/report.md`` with its figures beside it. Every experiment resumes, so rerunning the
 command finishes what an interrupted one left; the report is drawn from every experiment under
@@ -40,7 +40,15 @@ from algos.processes import stop_on_sigterm
 from algos.provenance import machine, versions
 from algos.registry import ALGOS, algorithm, presets
 from hpo.report_render import render
-from hpo.report_rows import BASELINE, CONFIGS, LIBRARY_ROWS, STUDY_PLOTS, duplicate
+from hpo.report_rows import (
+    BASELINE,
+    CONFIGS,
+    LIBRARY_ROWS,
+    STUDY_PLOTS,
+    duplicate,
+    migrate_row_folders,
+    row_name,
+)
 
 QUICK = {
     "timesteps": "1000",
@@ -192,10 +200,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = command_parser("python -m hpo.report", __doc__)
     p.add_argument("--algo", nargs="+", choices=sorted(ALGOS), default=["ppo", "sac"],
                    help="the algorithms' sections")  # fmt: skip
-    p.add_argument("--configs", nargs="+", choices=CONFIGS, default=list(CONFIGS),
-                   help="rows: sb3 (SB3's defaults), paper-default and paper-best (the paper's "
-                        "tables 3-4), tuned (a study's best, --tuned), sb3-library and "
-                        "sb3-library-sb3 (SB3's own agent on paper-default and on sb3); for PPO "
+    p.add_argument("--configs", nargs="+", type=row_name, choices=CONFIGS,
+                   default=list(CONFIGS), metavar="ROW",
+                   help="rows, of " + ", ".join(CONFIGS) + ": sb3 (SB3's defaults), "
+                        "paper-default and paper-best (the paper's tables 3-4), tuned (a "
+                        "study's best, --tuned), sb3-agent-paper-default and sb3-agent-sb3 "
+                        "(Stable-Baselines3's own agent on paper-default and on sb3); for PPO "
                         "sb3 is paper-default's config and is not repeated")  # fmt: skip
     p.add_argument("--seeds", default="0-4", help="training seeds of every row (0-4, 0,3,7)")
     p.add_argument("--timesteps", default="100000", help="env steps per run")
@@ -243,6 +253,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 setattr(args, key, value)
         args.run_study = True
     start = time.perf_counter()
+    for algo in sorted(ALGOS):  # rows stored under their old names (before 2026-12-15)
+        for line in migrate_row_folders(args.out, algo):
+            print(line)
     try:
         parse_int_list(args.seeds, "seed")
         tuned_paths = parse_tuned(args.tuned)
@@ -333,7 +346,9 @@ def plan(
                     )
                     continue
                 if duplicate(algo, config):
-                    print(f"{algo}: {config} would repeat sb3-library ({BASELINE} is sb3)")
+                    print(
+                        f"{algo}: {config} would repeat sb3-agent-paper-default ({BASELINE} is sb3)"
+                    )
                     continue
                 source = LIBRARY_ROWS[config]
             elif config not in presets(algo):

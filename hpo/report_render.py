@@ -295,8 +295,8 @@ def render(out: Path, algos: Sequence[str], history: list[dict]) -> str:
         f"{INTERVAL} (clipped to 0-100), and the paper's single run beside it; † marks a cell "
         "where the paper's number is outside our interval (reasons under the table). `sb3`: "
         "SB3's defaults; `paper-default` / `paper-best`: the paper's tables 3-4; `tuned`: our "
-        "study's best; `sb3-library` and `sb3-library-sb3`: Stable-Baselines3's own agent "
-        "on `paper-default` and on `sb3`, trained, checkpointed and evaluated through the "
+        "study's best; `sb3-agent-paper-default` and `sb3-agent-sb3`: Stable-Baselines3's own "
+        "agent on `paper-default` and on `sb3`, trained, checkpointed and evaluated through the "
         "same code as ours.",
         "",
     ]
@@ -327,7 +327,7 @@ def render(out: Path, algos: Sequence[str], history: list[dict]) -> str:
             lines += [
                 "",
                 f"For {algo.upper()} SB3's defaults are the paper's default column, so `sb3` is "
-                "the `paper-default` row and `sb3-library-sb3` the `sb3-library` row.",
+                "the `paper-default` row and `sb3-agent-sb3` the `sb3-agent-paper-default` row.",
             ]
         if notes:
             lines += ["", "Where we differ from the paper (†), and the likely reasons:", "", *notes]

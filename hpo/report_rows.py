@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,12 +29,22 @@ from algos.stats import (
 )
 from algos.summary import steps_label
 
-CONFIGS = ("sb3", "paper-default", "paper-best", "tuned", "sb3-library", "sb3-library-sb3")
+CONFIGS = (
+    "sb3",
+    "paper-default",
+    "paper-best",
+    "tuned",
+    "sb3-agent-paper-default",
+    "sb3-agent-sb3",
+)
 """The report's rows, in order: two defaults, the paper's pick, ours, SB3's agent on each of
-the two defaults."""
+the two defaults (``sb3-agent-<config>``: Stable-Baselines3's agent on ``<config>``)."""
+RENAMED = {"sb3-library": "sb3-agent-paper-default", "sb3-library-sb3": "sb3-agent-sb3"}
+"""Row names before 2026-12-15 -> today's: still accepted by ``--configs``, and a report
+folder that holds a row under its old name has it renamed (:func:`migrate_row_folders`)."""
 BASELINE = "paper-default"
 """The default the paper tuned against: convergence is measured against it."""
-LIBRARY_ROWS = {"sb3-library": "paper-default", "sb3-library-sb3": "sb3"}
+LIBRARY_ROWS = {"sb3-agent-paper-default": "paper-default", "sb3-agent-sb3": "sb3"}
 """Rows of Stable-Baselines3's own agent -> the config it runs, which is also the row of ours it
 stands beside: the paper's default (which the paper ran through SB3) and SB3's own defaults
 (for SAC they differ: the paper's table 4 fixes the temperature at 0.2, SB3 learns it)."""
@@ -53,16 +64,38 @@ PAPER_ROW = {
     "paper-default": "default",
     "paper-best": "tpe",
     "tuned": "tpe",
-    "sb3-library": "default",
-    "sb3-library-sb3": "default",
+    "sb3-agent-paper-default": "default",
+    "sb3-agent-sb3": "default",
 }
 STUDY_PLOTS = ("parallel_coordinate.png", "param_importances.png", "optimization_history.png")
 
 
+def row_name(name: str) -> str:
+    """A row's name as ``--configs`` takes it: today's names, and the old ones of
+    :data:`RENAMED` (said once on stderr)."""
+    if name in RENAMED:
+        print(f"row {name!r} is now called {RENAMED[name]!r}", file=sys.stderr)
+        return RENAMED[name]
+    return name
+
+
+def migrate_row_folders(out: Path, algo: str) -> list[str]:
+    """Rename the rows under ``out/algo`` stored under an old name (:data:`RENAMED`), unless
+    the new name is taken; the lines saying what was renamed. The runs' own files name no row,
+    so a renamed row resumes and renders as it was."""
+    moved = []
+    for old, new in RENAMED.items():
+        before, after = out / algo / old, out / algo / new
+        if before.is_dir() and not after.exists():
+            before.rename(after)
+            moved.append(f"{algo}: row folder {before} renamed to {after.name}")
+    return moved
+
+
 def duplicate(algo: str, config: str) -> bool:
     """Rows that would repeat another where ``sb3`` and ``paper-default`` are one config (PPO):
-    ``sb3`` repeats ``paper-default`` and ``sb3-library-sb3`` repeats ``sb3-library``."""
-    return config in ("sb3", "sb3-library-sb3") and same_config(algo, "sb3", BASELINE)
+    ``sb3`` repeats ``paper-default`` and ``sb3-agent-sb3`` repeats ``sb3-agent-paper-default``."""
+    return config in ("sb3", "sb3-agent-sb3") and same_config(algo, "sb3", BASELINE)
 
 
 def same_config(algo: str, first: str, second: str) -> bool:
@@ -188,7 +221,8 @@ def fall_past_study_horizon(row: Row, checkpoint: int) -> str | None:
 def reasons(row: Row, checkpoint: int, paper: float, peer: Row | None = None) -> list[str]:
     """Why a cell differs from the paper, from what the runs show (the likely causes).
 
-    ``peer`` is the same config run by the other library (ours for sb3-library and back).
+    ``peer`` is the same config run by the other library (ours for ``sb3-agent-paper-default``
+    and back).
     """
     ours = row.success(checkpoint)
     assert ours is not None

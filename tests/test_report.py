@@ -18,7 +18,7 @@ def test_paper_values_come_from_table_5():
     assert paper_value("ppo", "paper-default", 20_000) == 8.72
     assert paper_value("ppo", "tuned", 100_000) == 89.41
     assert paper_value("sac", "paper-best", 20_000) == 79.69
-    assert paper_value("sac", "sb3-library", 50_000) == 74.64
+    assert paper_value("sac", "sb3-agent-paper-default", 50_000) == 74.64
     assert paper_value("sac", "sb3", 5_000) is None  # the paper has no such column
     protocol_md = ROOT.parent / "shared" / "PROTOCOL.md"  # beside the checkout, where present
     protocol = protocol_md.read_text() if protocol_md.is_file() else ""
@@ -65,6 +65,24 @@ def test_duplicate_presets_are_detected():
     assert not same_config("sac", "sb3", "paper-default")
 
 
+def test_rows_under_their_old_names_are_taken_and_renamed(tmp_path, capsys):
+    args = report.build_parser().parse_args(["--configs", "sb3-library", "sb3-library-sb3"])
+    assert args.configs == ["sb3-agent-paper-default", "sb3-agent-sb3"]
+    assert "'sb3-library' is now called 'sb3-agent-paper-default'" in capsys.readouterr().err
+    old = tmp_path / "sac" / "sb3-library" / "paper-default" / "seed_0"
+    old.mkdir(parents=True)
+    (old / "result.json").write_text("{}")
+    taken = tmp_path / "sac" / "sb3-library-sb3"
+    taken.mkdir()
+    (tmp_path / "sac" / "sb3-agent-sb3").mkdir()  # the new name is taken: nothing is moved
+    moved = report_rows.migrate_row_folders(tmp_path, "sac")
+    assert len(moved) == 1 and "renamed to sb3-agent-paper-default" in moved[0]
+    new = tmp_path / "sac" / "sb3-agent-paper-default" / "paper-default" / "seed_0"
+    assert (new / "result.json").read_text() == "{}" and not old.exists() and taken.is_dir()
+    assert report_rows.migrate_row_folders(tmp_path, "sac") == []  # once
+    assert report_rows.migrate_row_folders(tmp_path / "absent", "ppo") == []
+
+
 def test_tuned_must_point_at_a_study(tmp_path):
     with pytest.raises(ValueError, match="expected ALGO=PATH"):
         parse_tuned(["results/hpo-default-ppo"])
@@ -93,7 +111,7 @@ def test_quick_report_end_to_end_and_resume(tmp_path, capsys):
     assert main(["--quick", "--out", str(out)]) == 0
     text = (out / "report.md").read_text()
     needles = ("## PPO", "## SAC", "oracle ceiling", "### Convergence", "### The study",
-               "### Hyperparameters", "sb3-library", "Ours against SB3", "Versions:",
+               "### Hyperparameters", "sb3-agent-paper-default", "Ours against SB3", "Versions:",
                "95% Student t interval", "95% Welch t interval")  # fmt: skip
     for needle in needles:
         assert needle in text, needle
@@ -103,8 +121,8 @@ def test_quick_report_end_to_end_and_resume(tmp_path, capsys):
         assert (out / algo / "curves.png").is_file()
         assert (out / algo / "study" / "parallel_coordinate.png").is_file()
         assert json.loads((out / algo / "tuned.json").read_text())["study"] == "study"
-    assert "| sb3-library-sb3 |" in text.split("## SAC")[1]  # SB3's agent on SB3's defaults
-    assert "| sb3-library-sb3 |" not in text.split("## SAC")[0]  # PPO: it is sb3-library
+    assert "| sb3-agent-sb3 |" in text.split("## SAC")[1]  # SB3's agent on SB3's defaults
+    assert "| sb3-agent-sb3 |" not in text.split("## SAC")[0]  # PPO: it is sb3-agent-paper-default
     assert "both on `sb3`" in text.split("## SAC")[1]  # and the comparison with ours on sb3
     results = sorted(out.glob("*/*/*/seed_*/result.json"))
     assert len(results) == 2 * (4 + 6)  # seeds 0-1: PPO 4 rows, SAC 6
@@ -130,22 +148,26 @@ def test_quick_settings_are_small():
 def test_a_config_both_libraries_fail_on_is_blamed_on_the_config():
     rows = [
         _row("sac", "paper-default", [0.003, 0.003, 0.004]),
-        _row("sac", "sb3-library", [0.005, 0.004, 0.006]),
+        _row("sac", "sb3-agent-paper-default", [0.005, 0.004, 0.006]),
     ]
     _, notes = success_table(rows, ceiling=None)
     both = [n for n in notes if "both libraries" in n]
-    assert len(both) == 1 and "paper-default 100K" in both[0] and "sb3-library 100K" in both[0]
+    assert (
+        len(both) == 1
+        and "paper-default 100K" in both[0]
+        and "sb3-agent-paper-default 100K" in both[0]
+    )
     _, alone = success_table(rows[:1], ceiling=None)  # without SB3's row there is no evidence
     assert not any("both libraries" in n for n in alone)
     assert "fixed temperature of 0.2" in both[0]
 
-    # On SB3's own defaults the peers are sb3 and sb3-library-sb3, and the cause named is not
+    # On SB3's own defaults the peers are sb3 and sb3-agent-sb3, and the cause named is not
     # the paper-default's fixed temperature.
     rows = [_row("sac", "sb3", [0.04, 0.05, 0.06], 50_000),
-            _row("sac", "sb3-library-sb3", [0.05, 0.06, 0.07], 50_000)]  # fmt: skip
+            _row("sac", "sb3-agent-sb3", [0.05, 0.06, 0.07], 50_000)]  # fmt: skip
     _, notes = success_table(rows, ceiling=None)
     both = [n for n in notes if "both libraries" in n]
-    assert len(both) == 1 and "sb3 50K" in both[0] and "sb3-library-sb3 50K" in both[0]
+    assert len(both) == 1 and "sb3 50K" in both[0] and "sb3-agent-sb3 50K" in both[0]
     assert "fixed temperature of 0.2" not in both[0]
 
 
@@ -219,12 +241,12 @@ def test_rows_not_yet_in_the_report_are_listed_with_their_progress(tmp_path):
         "- `paper-best`: under way (seed 0 evaluated up to 50K; seed 1 started; seed 2 not "
         "started): `cmd`",
         "- `tuned`: not started",
-        "- `sb3-library`: not started",
-        "- `sb3-library-sb3`: not started",
+        "- `sb3-agent-paper-default`: not started",
+        "- `sb3-agent-sb3`: not started",
     ]
     # PPO's sb3 preset is paper-default: not a gap once paper-default is in.
     ppo = report_render.missing_rows(tmp_path, "ppo", [_row("ppo", "paper-default", [0.9, 0.91])])
-    assert not any("`sb3`" in line or "sb3-library-sb3" in line for line in ppo)
+    assert not any("`sb3`" in line or "sb3-agent-sb3" in line for line in ppo)
 
 
 def test_a_tuned_row_that_falls_past_its_studys_horizon_says_so(tmp_path):
