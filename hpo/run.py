@@ -144,15 +144,17 @@ def _worker_process(
     settings: StudySettings,
     n_trials: int,
     index: int,
+    stored: int,
 ) -> None:
-    """A spawned worker: its own storage connection, a sampler seeded apart from the others."""
+    """A spawned worker: its own storage connection, a sampler seeded apart from the others
+    (and from earlier sittings': ``stored`` trials were in the study when this one began)."""
     torch.set_num_threads(1)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     backend, _ = open_storage(storage, Path(folder), heartbeat)
     study = optuna.load_study(
         study_name=name,
         storage=backend,
-        sampler=make_sampler(settings, worker=index),
+        sampler=make_sampler(settings, worker=index, stored=stored),
         pruner=make_pruner(settings),
     )
     with contextlib.suppress(KeyboardInterrupt):  # the trial is recorded as interrupted
@@ -214,6 +216,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(str(error))
     folder.mkdir(parents=True, exist_ok=True)
     stop_on_sigterm()
+    stored = len(study.get_trials(deepcopy=False))  # 0 for a new study: see sampler_seed
+    study.sampler = make_sampler(settings, worker=0, stored=stored)
     ensure_baseline(study, settings)
     already = _finished(study)
     print(
@@ -222,7 +226,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         flush=True,
     )
     start, started = time.perf_counter(), datetime.now(UTC).isoformat(timespec="seconds")
-    interrupted = _run_workers(study, settings, args, storage, folder, name)
+    interrupted = _run_workers(study, settings, args, folder, name, stored)
     record_sitting(study, started, time.perf_counter() - start, interrupted, args.workers)
     written = write_outputs(study, args.algo, folder)
     print()
@@ -259,9 +263,9 @@ def _run_workers(
     study: optuna.Study,
     settings: StudySettings,
     args: argparse.Namespace,
-    storage_arg: object,
     folder: Path,
     name: str,
+    stored: int,
 ) -> bool:
     """This process is worker 0 (with the progress bar); ``--workers - 1`` more are spawned.
     Returns True when interrupted."""
@@ -269,7 +273,16 @@ def _run_workers(
     children = [
         context.Process(
             target=_worker_process,
-            args=(args.storage, args.heartbeat, str(folder), name, settings, args.n_trials, index),
+            args=(
+                args.storage,
+                args.heartbeat,
+                str(folder),
+                name,
+                settings,
+                args.n_trials,
+                index,
+                stored,
+            ),
         )
         for index in range(1, args.workers)
     ]

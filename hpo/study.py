@@ -126,17 +126,30 @@ def settings_match(old: dict[str, Any], new: StudySettings) -> list[str]:
     return sorted(k for k in fresh if old.get(k, defaults[k]) != fresh[k])
 
 
-def make_sampler(settings: StudySettings, worker: int = 0) -> optuna.samplers.TPESampler:
+def sampler_seed(settings: StudySettings, worker: int = 0, stored: int = 0) -> int:
+    """The seed of worker ``worker``'s sampler in a sitting that found ``stored`` trials in the
+    study. A new study's workers take ``sampler_seed + worker``, so parallel workers do not draw
+    the same random trials. A resumed sitting's seed also depends on ``stored``: with the new
+    study's seed again, its random startup trials would repeat the first sitting's draws (the
+    SAC study's second sitting re-ran trials 2 and 4's configs, both already pruned)."""
+    if stored == 0:
+        return settings.sampler_seed + worker
+    sequence = np.random.SeedSequence([settings.sampler_seed, worker, stored])
+    return int(sequence.generate_state(1)[0])
+
+
+def make_sampler(
+    settings: StudySettings, worker: int = 0, stored: int = 0
+) -> optuna.samplers.TPESampler:
     """Optuna's TPE with every non-deprecated argument given (Optuna 5 changed several defaults:
     multivariate and constant_liar are on there; here they follow ``settings``, off by default
     as in the Optuna the paper used). The arguments Optuna 4.9 deprecated (consider_prior,
     prior_weight, consider_magic_clip, consider_endpoints, gamma, weights) keep their defaults
-    and are recorded by :func:`sampler_record`. Worker ``k`` seeds its sampler with
-    ``sampler_seed + k``, so parallel workers do not draw the same random trials."""
+    and are recorded by :func:`sampler_record`. Seeded by :func:`sampler_seed`."""
     return optuna.samplers.TPESampler(
         n_startup_trials=settings.n_startup_trials,
         n_ei_candidates=24,
-        seed=settings.sampler_seed + worker,
+        seed=sampler_seed(settings, worker, stored),
         multivariate=settings.multivariate,
         group=False,
         constant_liar=settings.constant_liar,
@@ -148,7 +161,8 @@ def sampler_record(settings: StudySettings) -> dict[str, Any]:
         "class": "TPESampler",
         "n_startup_trials": settings.n_startup_trials,
         "n_ei_candidates": 24,
-        "seed": f"{settings.sampler_seed} + worker index",
+        "seed": f"{settings.sampler_seed} + worker index; in a resumed sitting "
+        f"SeedSequence([{settings.sampler_seed}, worker index, trials stored])",
         "multivariate": settings.multivariate,
         "group": False,
         "constant_liar": settings.constant_liar,

@@ -37,6 +37,7 @@ from hpo.study import (
     objective,
     open_study,
     run_worker,
+    sampler_seed,
     scored_steps,
     settings_match,
     trial_config,
@@ -220,16 +221,27 @@ def test_a_torn_journal_is_repaired_and_the_rerun_completes_the_study(tmp_path, 
 
 
 def test_rerun_resumes_to_the_new_total_and_same_seed_same_study(tmp_path):
-    run(tmp_path / "a", "--n-trials", "3", "--workers", "1")
+    RANDOM = ["--n-startup-trials", "10"]  # every trial drawn by the seeded random sampler
+    run(tmp_path / "a", "--n-trials", "3", "--workers", "1", *RANDOM)
     first = [(t.params, t.value) for t in load(tmp_path / "a").get_trials()]
-    run(tmp_path / "a", "--n-trials", "5", "--workers", "1")
+    run(tmp_path / "a", "--n-trials", "5", "--workers", "1", *RANDOM)
     sittings = load(tmp_path / "a").user_attrs["sittings"]  # each command's wall time
     assert len(sittings) == 2 and all(s["wall_s"] > 0 and not s["interrupted"] for s in sittings)
     assert "over 2 sitting(s)" in (tmp_path / "a" / "kin-panda-ppo" / "summary.md").read_text()
     after = load(tmp_path / "a").get_trials()
     assert len(after) == 5 and [(t.params, t.value) for t in after[:3]] == first
-    run(tmp_path / "b", "--n-trials", "3", "--workers", "1")
+    # the second sitting's sampler is seeded apart from the first's: no config drawn twice
+    assert len({json.dumps(t.params, sort_keys=True) for t in after}) == 5
+    run(tmp_path / "b", "--n-trials", "3", "--workers", "1", *RANDOM)
     assert [(t.params, t.value) for t in load(tmp_path / "b").get_trials()] == first
+
+
+def test_a_resumed_sittings_samplers_are_seeded_apart_from_every_earlier_one():
+    settings = StudySettings(sampler_seed=7)
+    assert [sampler_seed(settings, w) for w in (0, 1)] == [7, 8]  # a new study: as before
+    resumed = {sampler_seed(settings, w, stored) for w in (0, 1) for stored in (6, 8, 40)}
+    assert len(resumed) == 6 and not resumed & {7, 8}
+    assert sampler_seed(settings, 1, 6) == sampler_seed(StudySettings(sampler_seed=7), 1, 6)
 
 
 def test_two_workers_reach_the_total_with_no_trial_lost_or_run_twice(tmp_path):
