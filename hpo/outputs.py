@@ -16,6 +16,7 @@ from optuna.trial import TrialState
 
 from algos.config import atomic_write_bytes, atomic_write_png, config_from_dict, save_config
 from algos.registry import algorithm
+from hpo.study import stopped
 from hpo.validate import validation_table
 
 IMPORTANCE = optuna.importance.PedAnovaImportanceEvaluator
@@ -123,9 +124,19 @@ def summary_table(study: optuna.Study, algo: str) -> str:
     for t in study.get_trials(deepcopy=False):
         if t.state.name in states:
             states[t.state.name] += 1
+    outside = sum(
+        t.state == TrialState.FAIL and stopped(t) for t in study.get_trials(deepcopy=False)
+    )
     lines = [
         f"study {study.study_name!r}: {sum(states.values())} finished trials "
-        f"({', '.join(f'{n.lower()} {c}' for n, c in states.items())})",
+        f"({', '.join(f'{n.lower()} {c}' for n, c in states.items())}"
+        + (
+            f"; {outside} of the failed were stopped by Ctrl-C or the time budget, their slots "
+            "run again"
+            if outside
+            else ""
+        )
+        + ")",
         "",
         "| field | default (baseline trial) | best |",
         "|---|---|---|",
@@ -152,8 +163,14 @@ def summary_table(study: optuna.Study, algo: str) -> str:
     sittings = study.user_attrs.get("sittings", [])
     if sittings:
         total = sum(s["wall_s"] for s in sittings)
-        lines += ["", f"Wall time: {total:,.0f} s ({total / 3600:.2f} h) over {len(sittings)} "
-                  f"sitting(s) of `hpo.run` (each rerun resumes the study)."]  # fmt: skip
+        text = (f"Wall time: {total:,.0f} s ({total / 3600:.2f} h) over {len(sittings)} "
+                "sitting(s) of `hpo.run` (each rerun resumes the study).")  # fmt: skip
+        budget = sittings[-1].get("time_budget_h")
+        if budget is not None:
+            spent = sittings[-1].get("out_of_time")
+            text += f" Time budget {budget:g} h" + (": spent, the study stopped there." if spent
+                                                    else ".")  # fmt: skip
+        lines += ["", text]
     return "\n".join(lines)
 
 

@@ -1,7 +1,8 @@
 """Tune PPO or SAC with Optuna's TPE sampler: ``python -m hpo.run``.
 
     python -m hpo.run                                # the default study: PPO, ~10 min, 2 workers
-    python -m hpo.run --algo sac --n-trials 50 --timesteps 20000 --workers 2
+    python -m hpo.run --algo sac                     # SAC's: 40 trials or 4 h, whichever first
+    python -m hpo.run --algo sac --n-trials 50 --timesteps 20000 --time-budget none
     python -m hpo.run --storage sqlite:///runs/hpo/studies.db --study-name mine
 
 A warm-up of random trials (``--n-startup-trials``), then TPE, over the paper's search space on
@@ -11,7 +12,9 @@ trains for ``--timesteps`` env steps and is scored by the 5-step success rate on
 
 The study lives in its storage (by default Optuna's journal file under ``runs/hpo/<study>/``);
 rerunning the same command resumes it until ``--n-trials`` trials exist, counted over all
-workers. Ctrl-C stops cleanly: finished trials are kept, the interrupted ones run again on the
+workers, or until ``--time-budget`` hours of wall time are spent over all its sittings (SAC's
+default study: 4 h; a trial running at the budget stops and is run again by a rerun with a
+larger one). Ctrl-C stops cleanly: finished trials are kept, the interrupted ones run again on the
 rerun. The folder receives best_config.json (``python -m algos.train --config`` loads it),
 trials.csv, summary.md and the plots.
 """
@@ -20,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import multiprocessing
 import os
 import platform
@@ -42,6 +46,7 @@ from algos.registry import resolve_config
 from hpo.outputs import dashboard_hint, write_outputs
 from hpo.storage import STORAGE_ENV, HeartbeatOptions, StudyError, open_storage, redact_argv
 from hpo.study import (
+    DEFAULT_BUDGET_H,
     DEFAULT_TRIALS,
     METRICS,
     PRUNERS,
@@ -62,9 +67,35 @@ def by_algo(field: str, show=str) -> str:
     for algo in ("ppo", "sac"):
         if field == "n_trials":
             values[algo] = DEFAULT_TRIALS[algo]
+        elif field == "time_budget":
+            values[algo] = DEFAULT_BUDGET_H[algo]
         else:
             values[algo] = getattr(StudySettings.for_algo(algo), field)
     return "(default: " + ", ".join(f"{a.upper()} {show(v)}" for a, v in values.items()) + ")"
+
+
+def _hours(hours: float | None) -> str:
+    return "none" if hours is None else f"{hours:g}h"
+
+
+def parse_hours(text: str) -> float | None:
+    """``--time-budget``: hours (``4``, ``4h``, ``1.5``), minutes (``90m``), or ``none``/``0``
+    for no budget."""
+    value = text.strip().lower()
+    if value in ("none", "0", "0h", "0m"):
+        return None
+    scale = 1.0
+    if value.endswith(("h", "m")):
+        value, scale = value[:-1], 1.0 if value.endswith("h") else 1 / 60
+    try:
+        hours = float(value) * scale
+    except ValueError:
+        hours = math.nan
+    if not (math.isfinite(hours) and hours > 0):
+        raise ValueError(
+            f"--time-budget {text!r}: hours (4, 4h), minutes (90m), or none for no budget"
+        )
+    return hours
 
 
 def _seeds(seeds: tuple[int, ...]) -> str:
@@ -83,6 +114,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-trials", type=int, default=per_algo,
                    help="total trials of the study, over all workers and reruns "
                         + by_algo("n_trials"))  # fmt: skip
+    p.add_argument("--time-budget", default=per_algo, metavar="HOURS",
+                   help="wall time of the whole study, over every sitting (4, 4h, 90m; none): "
+                        "no trial starts past it and a running one stops, failed 'out of time' "
+                        "(a rerun with a larger budget runs its slot again) "
+                        + by_algo("time_budget", _hours))  # fmt: skip
     p.add_argument("--timesteps", type=str, default=str(d.timesteps),
                    help="env steps per trial (20k, 2e4 and 20000 are the same)")  # fmt: skip
     p.add_argument("--base", default=d.base,
@@ -145,6 +181,7 @@ def _worker_process(
     n_trials: int,
     index: int,
     stored: int,
+    deadline: float | None,
 ) -> None:
     """A spawned worker: its own storage connection, a sampler seeded apart from the others
     (and from earlier sittings': ``stored`` trials were in the study when this one began)."""
@@ -158,7 +195,7 @@ def _worker_process(
         pruner=make_pruner(settings),
     )
     with contextlib.suppress(KeyboardInterrupt):  # the trial is recorded as interrupted
-        run_worker(study, settings, n_trials, Path(folder) / "slots.lock")
+        run_worker(study, settings, n_trials, Path(folder) / "slots.lock", deadline=deadline)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -193,6 +230,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             **{k: v for k, v in given.items() if v is not None},
         )
         args.n_trials = getattr(args, "n_trials", DEFAULT_TRIALS[args.algo])
+        budget = getattr(args, "time_budget", None)
+        args.time_budget = DEFAULT_BUDGET_H[args.algo] if budget is None else parse_hours(budget)
         if args.n_trials < 1:
             raise ValueError(f"--n-trials={args.n_trials}: must be >= 1")
         if args.workers < 1:
@@ -220,14 +259,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     study.sampler = make_sampler(settings, worker=0, stored=stored)
     ensure_baseline(study, settings)
     already = _finished(study)
+    spent = sum(s["wall_s"] for s in study.user_attrs.get("sittings", []))
+    budget = "" if args.time_budget is None else (
+        f"; {spent / 3600:.2f} h of its {args.time_budget:g} h budget spent"
+    )  # fmt: skip
     print(
         f"study {name!r} ({args.algo}, {settings.timesteps:,} env steps per trial) in "
-        f"{storage_url}: {already} of {args.n_trials} trials done; {args.workers} worker(s)",
+        f"{storage_url}: {already} of {args.n_trials} trials done{budget}; "
+        f"{args.workers} worker(s)",
         flush=True,
     )
     start, started = time.perf_counter(), datetime.now(UTC).isoformat(timespec="seconds")
-    interrupted = _run_workers(study, settings, args, folder, name, stored)
-    record_sitting(study, started, time.perf_counter() - start, interrupted, args.workers)
+    deadline = None if args.time_budget is None else time.time() + args.time_budget * 3600 - spent
+    interrupted = False
+    if deadline is None or time.time() < deadline:
+        interrupted = _run_workers(study, settings, args, folder, name, stored, deadline)
+        record_sitting(
+            study, started, time.perf_counter() - start, interrupted, args.workers,
+            out_of_time=deadline is not None and time.time() >= deadline,
+            time_budget_h=args.time_budget,
+        )  # fmt: skip
+    out_of_time = deadline is not None and time.time() >= deadline
     written = write_outputs(study, args.algo, folder)
     print()
     print((folder / "summary.md").read_text())
@@ -249,6 +301,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("interrupted: finished trials are kept; rerun the same command to resume",
               file=sys.stderr)  # fmt: skip
         return 130
+    if out_of_time and _finished(study) < args.n_trials:
+        print(
+            f"the study's time budget ({args.time_budget:g} h over every sitting) is spent: "
+            f"{_finished(study)} of {args.n_trials} trials finished; rerun with a larger "
+            "--time-budget to go on",
+            file=sys.stderr,
+        )
     if args.validate:
         try:
             experiment, trials = validate_plan(study, folder, top_k=args.validate)
@@ -266,6 +325,7 @@ def _run_workers(
     folder: Path,
     name: str,
     stored: int,
+    deadline: float | None,
 ) -> bool:
     """This process is worker 0 (with the progress bar); ``--workers - 1`` more are spawned.
     Returns True when interrupted."""
@@ -282,6 +342,7 @@ def _run_workers(
                 args.n_trials,
                 index,
                 stored,
+                deadline,
             ),
         )
         for index in range(1, args.workers)
@@ -299,7 +360,8 @@ def _run_workers(
 
     interrupted = False
     try:
-        run_worker(study, settings, args.n_trials, folder / "slots.lock", on_trial=on_trial)
+        run_worker(study, settings, args.n_trials, folder / "slots.lock", on_trial=on_trial,
+                   deadline=deadline)  # fmt: skip
         while any(child.is_alive() for child in children):
             time.sleep(1.0)
             on_trial(None)  # type: ignore[arg-type]
@@ -317,13 +379,21 @@ def _run_workers(
 
 
 def record_sitting(
-    study: optuna.Study, started: str, wall_s: float, interrupted: bool, workers: int
+    study: optuna.Study,
+    started: str,
+    wall_s: float,
+    interrupted: bool,
+    workers: int,
+    out_of_time: bool = False,
+    time_budget_h: float | None = None,
 ) -> None:
     """Append this command's wall time to the study's ``sittings``, so a study spread over
-    several sittings has its whole wall time (a sitting killed outright, SIGKILL, is missing)."""
+    several sittings has its whole wall time (a sitting killed outright, SIGKILL, is missing),
+    which its time budget is counted against."""
     sittings = list(study.user_attrs.get("sittings", []))
     sittings.append({"started": started, "wall_s": round(wall_s, 1), "workers": workers,
-                     "interrupted": interrupted, "host": platform.node()})  # fmt: skip
+                     "interrupted": interrupted, "out_of_time": out_of_time,
+                     "time_budget_h": time_budget_h, "host": platform.node()})  # fmt: skip
     study.set_user_attr("sittings", sittings)
 
 

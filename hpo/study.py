@@ -9,15 +9,17 @@ paper's 5-step test on a fixed target set. Everything a trial depends on is in
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
 import os
+import signal
 import socket
 import threading
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -116,6 +118,10 @@ ALGO_DEFAULTS: dict[str, dict[str, Any]] = {
 
 DEFAULT_TRIALS = {"ppo": 150, "sac": 40}
 """``--n-trials`` of the default study per algorithm."""
+DEFAULT_BUDGET_H: dict[str, float | None] = {"ppo": None, "sac": 4.0}
+"""``--time-budget`` of the default study per algorithm, in hours of wall time over every
+sitting: a SAC study on this project's 2-core machine stops there whatever its trial count
+(PPO's 150 trials take minutes: no budget)."""
 
 
 def settings_match(old: dict[str, Any], new: StudySettings) -> list[str]:
@@ -431,6 +437,49 @@ class TooManyFailures(RuntimeError):
     """More trials failed than the study allows: something other than a config is wrong."""
 
 
+class OutOfTime(BaseException):
+    """The study's time budget ran out while a trial was running (raised by a timer in the
+    worker's main thread; a BaseException, as KeyboardInterrupt, so no ``except Exception`` on
+    the way out of training swallows it)."""
+
+
+OUT_OF_TIME = (
+    "out of time: the study's time budget ran out (a rerun with a larger budget runs it again)"
+)
+"""The fail reason of a trial stopped by the time budget."""
+
+
+@contextlib.contextmanager
+def deadline_timer(deadline: float | None) -> Iterator[None]:
+    """Raise :class:`OutOfTime` in this thread at ``deadline`` (``time.time()``), if it is the
+    main thread (signals are delivered there only); elsewhere the deadline only stops new
+    trials (:class:`TrialSlots`)."""
+    if deadline is None or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def expire(signum: int, frame: object) -> None:
+        raise OutOfTime()
+
+    previous = signal.signal(signal.SIGALRM, expire)
+    signal.setitimer(signal.ITIMER_REAL, max(deadline - time.time(), 1e-3))
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+
+
+INTERRUPTED = "interrupted (Ctrl-C)"
+"""The fail reason of a trial stopped by Ctrl-C (or SIGTERM)."""
+
+
+def stopped(trial: optuna.trial.FrozenTrial) -> bool:
+    """Whether a failed trial was stopped from outside (Ctrl-C, the time budget) rather than
+    failing by itself: those do not count towards a study's failure limit."""
+    return trial.user_attrs.get("fail_reason") in (INTERRUPTED, OUT_OF_TIME)
+
+
 class TrialSlots:
     """Hands out trials until the study holds ``n_trials`` counted ones, across processes.
 
@@ -441,23 +490,31 @@ class TrialSlots:
     """
 
     def __init__(
-        self, study: optuna.Study, n_trials: int, lock_path: Path, max_failed: int | None = None
+        self,
+        study: optuna.Study,
+        n_trials: int,
+        lock_path: Path,
+        max_failed: int | None = None,
+        deadline: float | None = None,
     ) -> None:
         self.study = study
         self.n_trials = n_trials
         self.max_failed = n_trials if max_failed is None else max_failed
         self.lock = JournalFileOpenLock(str(lock_path))
+        self.deadline = deadline
 
     def next(self) -> optuna.Trial | None:
+        if self.deadline is not None and time.time() >= self.deadline:
+            return None  # the time budget is spent: no trial starts
         while not self.lock.acquire():
             time.sleep(0.01)
         try:
             reap_dead_workers(self.study)
             fail_stale(self.study)
-            states = [t.state for t in self.study.get_trials(deepcopy=False)]  # one read
-            if sum(state in COUNTED for state in states) >= self.n_trials:
+            trials = self.study.get_trials(deepcopy=False)  # one read
+            if sum(t.state in COUNTED for t in trials) >= self.n_trials:
                 return None
-            failed = states.count(TrialState.FAIL)
+            failed = sum(t.state == TrialState.FAIL and not stopped(t) for t in trials)
             if failed >= self.max_failed:
                 raise TooManyFailures(
                     f"{failed} trials failed (the limit is {self.max_failed}); "
@@ -506,29 +563,39 @@ def run_worker(
     lock_path: Path,
     on_trial: Callable[[optuna.trial.FrozenTrial], None] | None = None,
     max_failed: int | None = None,
+    deadline: float | None = None,
 ) -> int:
-    """Run trials until the study holds ``n_trials`` completed, pruned or running ones; returns
-    how many this worker ran.
+    """Run trials until the study holds ``n_trials`` completed, pruned or running ones, or the
+    clock passes ``deadline`` (``time.time()``: the study's time budget); returns how many this
+    worker ran.
 
     A trial that diverges (``NonFiniteError``), or raises any error, ends FAIL with its reason
     in ``user_attrs["fail_reason"]`` and the worker goes on (its slot is run again) until
-    ``max_failed`` trials (default ``n_trials``) have failed. Ctrl-C ends the running trial FAIL
-    (reason "interrupted") and re-raises.
+    ``max_failed`` trials (default ``n_trials``) have failed by themselves. Ctrl-C ends the
+    running trial FAIL (:data:`INTERRUPTED`) and re-raises. At the deadline the running trial
+    ends FAIL (:data:`OUT_OF_TIME`) and no other starts.
     """
-    slots = TrialSlots(study, n_trials, lock_path, max_failed)
+    slots = TrialSlots(study, n_trials, lock_path, max_failed, deadline)
     ran = 0
     while (trial := slots.next()) is not None:
         start = time.perf_counter()
         value, state = None, TrialState.COMPLETE
         heartbeat = Heartbeat(study, trial)
         try:
-            value = objective(trial, settings)
+            with deadline_timer(deadline):
+                value = objective(trial, settings)
+        except OutOfTime:
+            heartbeat.close()
+            trial.set_user_attr("fail_reason", OUT_OF_TIME)
+            trial.set_user_attr("wall_s", time.perf_counter() - start)
+            study.tell(trial, state=TrialState.FAIL)
+            break
         except optuna.TrialPruned as pruned:
             trial.set_user_attr("pruned_reason", str(pruned))
             state = TrialState.PRUNED
         except KeyboardInterrupt:
             heartbeat.close()
-            trial.set_user_attr("fail_reason", "interrupted (Ctrl-C)")
+            trial.set_user_attr("fail_reason", INTERRUPTED)
             study.tell(trial, state=TrialState.FAIL)
             raise
         except Exception as error:  # the study survives a crashed trial, with the reason

@@ -5,6 +5,7 @@ import json
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +19,7 @@ from algos.ppo import PRESETS as PPO_PRESETS
 from algos.ppo import PPOConfig, fit_sampled
 from algos.registry import algorithm, resolve_config
 from algos.train import main as train_main
-from hpo.run import main
+from hpo.run import main, parse_hours
 from hpo.storage import (
     StudyError,
     complete_length,
@@ -27,6 +28,7 @@ from hpo.storage import (
     redact_argv,
 )
 from hpo.study import (
+    OUT_OF_TIME,
     StudySettings,
     TooManyFailures,
     TrialSlots,
@@ -234,6 +236,45 @@ def test_rerun_resumes_to_the_new_total_and_same_seed_same_study(tmp_path):
     assert len({json.dumps(t.params, sort_keys=True) for t in after}) == 5
     run(tmp_path / "b", "--n-trials", "3", "--workers", "1", *RANDOM)
     assert [(t.params, t.value) for t in load(tmp_path / "b").get_trials()] == first
+
+
+def test_time_budgets_are_parsed_with_their_unit_and_bad_ones_named():
+    assert parse_hours("4") == parse_hours("4h") == parse_hours("240m") == 4.0
+    assert parse_hours("none") is None and parse_hours("0") is None
+    for bad in ("-1", "nan", "4d", "", "inf"):
+        with pytest.raises(ValueError, match="--time-budget"):
+            parse_hours(bad)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_the_time_budget_stops_the_study_and_a_larger_one_resumes_it(tmp_path, capsys, workers):
+    # trials far longer than a 3.6-second budget: each worker's trial is stopped at the budget
+    long = ["--timesteps", "20000", "--n-trials", "3", "--workers", str(workers)]
+    start = time.perf_counter()
+    assert run(tmp_path, *long, "--time-budget", "0.001h") == 0
+    assert time.perf_counter() - start < 60  # not the trials' hours: stopped at the budget
+    study = load(tmp_path)
+    stopped = [t for t in study.trials if t.user_attrs.get("fail_reason") == OUT_OF_TIME]
+    assert 1 <= len(stopped) <= workers and all(t.state == TrialState.FAIL for t in stopped)
+    assert len(study.trials) == len(stopped)  # no other trial started
+    (sitting,) = study.user_attrs["sittings"]
+    assert sitting["out_of_time"] and sitting["wall_s"] < 60
+    assert "time budget (0.001 h over every sitting) is spent" in capsys.readouterr().err
+    summary = (tmp_path / "kin-panda-ppo" / "summary.md").read_text()
+    assert "Time budget 0.001 h: spent, the study stopped there." in summary
+    assert f"{len(stopped)} of the failed were stopped by Ctrl-C or the time budget" in summary
+    # spent: a rerun trains nothing and says so
+    assert run(tmp_path, *long, "--time-budget", "0.001h") == 0
+    ran = [t for t in load(tmp_path).trials if t.state != TrialState.WAITING]  # baseline queued
+    assert len(ran) == len(stopped)
+    assert "of its 0.001 h budget spent" in capsys.readouterr().out
+    # no budget: the stopped baseline's slot runs again (a trial the budget stopped does not
+    # count towards the failure limit, here 1)
+    assert (
+        run(tmp_path, *long[:2], "--n-trials", "1", "--workers", "1", "--time-budget", "none") == 0
+    )
+    (counted,) = [t for t in load(tmp_path).trials if t.state != TrialState.FAIL]
+    assert counted.state == TrialState.COMPLETE and counted.user_attrs["baseline"]
 
 
 def test_a_resumed_sittings_samplers_are_seeded_apart_from_every_earlier_one():
