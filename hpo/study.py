@@ -346,8 +346,9 @@ def objective(trial: optuna.Trial, settings: StudySettings) -> float:
 
 # --- workers ----------------------------------------------------------------------------------
 COUNTED = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.RUNNING)
-"""States that hold a slot of the total. A failed trial (diverged, crashed, interrupted, or its
-worker killed) holds none: its slot is run again, with a new sample. An enqueued (WAITING) trial
+"""States that hold a slot of the total (a diverged trial is pruned). A failed trial (crashed,
+interrupted, out of time, or its worker killed) holds none: its slot is run again, with a new
+sample. An enqueued (WAITING) trial
 takes a slot when it starts."""
 
 
@@ -569,9 +570,11 @@ def run_worker(
     clock passes ``deadline`` (``time.time()``: the study's time budget); returns how many this
     worker ran.
 
-    A trial that diverges (``NonFiniteError``), or raises any error, ends FAIL with its reason
-    in ``user_attrs["fail_reason"]`` and the worker goes on (its slot is run again) until
-    ``max_failed`` trials (default ``n_trials``) have failed by themselves. Ctrl-C ends the
+    A trial that diverges (``NonFiniteError``) ends PRUNED, reason "diverged: ..." in
+    ``user_attrs["pruned_reason"]``, so the sampler learns from it. One that raises any other
+    error ends FAIL with its reason in ``user_attrs["fail_reason"]`` and the worker goes on (its
+    slot is run again) until ``max_failed`` trials (default ``n_trials``) have failed by
+    themselves. Ctrl-C ends the
     running trial FAIL (:data:`INTERRUPTED`) and re-raises. At the deadline the running trial
     ends FAIL (:data:`OUT_OF_TIME`) and no other starts.
     """
@@ -592,6 +595,13 @@ def run_worker(
             break
         except optuna.TrialPruned as pruned:
             trial.set_user_attr("pruned_reason", str(pruned))
+            state = TrialState.PRUNED
+        except NonFiniteError as error:
+            # The config's fault, and TPE must learn from it: it ignores failed trials, and the
+            # SAC study's TPE drew 16 diverging configs in a row from the region they came from
+            # (learning rate 0.03-0.09, gamma 0.90). Pruned, as rl-zoo3 prunes a NaN trial: TPE
+            # ranks a pruned trial with no evaluation below every other.
+            trial.set_user_attr("pruned_reason", f"diverged: {error}")
             state = TrialState.PRUNED
         except KeyboardInterrupt:
             heartbeat.close()

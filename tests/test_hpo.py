@@ -297,7 +297,7 @@ def test_two_workers_reach_the_total_with_no_trial_lost_or_run_twice(tmp_path):
     assert len({t.user_attrs["worker"] for t in trials}) == 2  # both workers took trials
 
 
-def test_a_diverging_trial_fails_with_its_reason_and_the_study_completes(tmp_path, monkeypatch):
+def test_a_diverging_trial_is_pruned_with_its_reason_and_the_study_completes(tmp_path, monkeypatch):
     settings = StudySettings(timesteps=512, n_evaluations=1, eval_targets=100)
     storage, _ = open_storage(None, tmp_path)
     study = open_study(storage, "s", settings, {})
@@ -309,15 +309,11 @@ def test_a_diverging_trial_fails_with_its_reason_and_the_study_completes(tmp_pat
         return real(trial, settings)
 
     monkeypatch.setattr("hpo.study.objective", objective)
-    assert run_worker(study, settings, 3, tmp_path / "lock") == 4  # the failed slot ran again
+    assert run_worker(study, settings, 3, tmp_path / "lock") == 3  # it holds its slot
     states = [t.state for t in study.get_trials()]
-    assert states == [
-        TrialState.COMPLETE,
-        TrialState.FAIL,
-        TrialState.COMPLETE,
-        TrialState.COMPLETE,
-    ]
-    assert "non-finite policy loss" in study.trials[1].user_attrs["fail_reason"]
+    assert states == [TrialState.COMPLETE, TrialState.PRUNED, TrialState.COMPLETE]
+    reason = study.trials[1].user_attrs["pruned_reason"]
+    assert reason.startswith("diverged: ") and "non-finite policy loss" in reason
 
 
 def test_a_study_whose_every_trial_fails_stops(tmp_path, monkeypatch):
