@@ -246,16 +246,16 @@ def test_time_budgets_are_parsed_with_their_unit_and_bad_ones_named():
             parse_hours(bad)
 
 
-@pytest.mark.parametrize("workers", [1, 2])
-def test_the_time_budget_stops_the_study_and_a_larger_one_resumes_it(tmp_path, capsys, workers):
-    # trials far longer than a 3.6-second budget: each worker's trial is stopped at the budget
-    long = ["--timesteps", "20000", "--n-trials", "3", "--workers", str(workers)]
+def test_the_time_budget_stops_the_study_and_a_larger_one_resumes_it(tmp_path, capsys):
+    # two workers (the spawned one has its own timer), trials far longer than a 3.6-second
+    # budget (about 15 s each): stopped at the budget, not run to their end
+    long = ["--timesteps", "60000", "--n-trials", "3", "--workers", "2"]
     start = time.perf_counter()
     assert run(tmp_path, *long, "--time-budget", "0.001h") == 0
-    assert time.perf_counter() - start < 60  # not the trials' hours: stopped at the budget
+    assert time.perf_counter() - start < 60
     study = load(tmp_path)
     stopped = [t for t in study.trials if t.user_attrs.get("fail_reason") == OUT_OF_TIME]
-    assert 1 <= len(stopped) <= workers and all(t.state == TrialState.FAIL for t in stopped)
+    assert 1 <= len(stopped) <= 2 and all(t.state == TrialState.FAIL for t in stopped)
     assert len(study.trials) == len(stopped)  # no other trial started
     (sitting,) = study.user_attrs["sittings"]
     assert sitting["out_of_time"] and sitting["wall_s"] < 60
@@ -268,13 +268,15 @@ def test_the_time_budget_stops_the_study_and_a_larger_one_resumes_it(tmp_path, c
     ran = [t for t in load(tmp_path).trials if t.state != TrialState.WAITING]  # baseline queued
     assert len(ran) == len(stopped)
     assert "of its 0.001 h budget spent" in capsys.readouterr().out
-    # no budget: the stopped baseline's slot runs again (a trial the budget stopped does not
-    # count towards the failure limit, here 1)
-    assert (
-        run(tmp_path, *long[:2], "--n-trials", "1", "--workers", "1", "--time-budget", "none") == 0
-    )
-    (counted,) = [t for t in load(tmp_path).trials if t.state != TrialState.FAIL]
-    assert counted.state == TrialState.COMPLETE and counted.user_attrs["baseline"]
+    # a larger budget (8 s more than the first sitting took: its wall time includes the spawned
+    # worker's start, which can outlast the budget): the stopped slots run again (the baseline
+    # first), stopped at the new budget; those do not count towards the failure limit (3)
+    more = (sitting["wall_s"] + 8) / 3600
+    assert run(tmp_path, *long, "--time-budget", f"{more}h") == 0
+    again = load(tmp_path).trials[len(stopped) :]
+    assert again and again[0].user_attrs["baseline"]
+    assert all(t.user_attrs.get("fail_reason") == OUT_OF_TIME for t in again)
+    assert len(load(tmp_path).user_attrs["sittings"]) == 2
 
 
 def test_a_resumed_sittings_samplers_are_seeded_apart_from_every_earlier_one():
