@@ -6,6 +6,7 @@ Shared by the training command (``algos.train``), the tuner (``hpo.run``) and th
 from __future__ import annotations
 
 import argparse
+import textwrap
 from typing import Any, NoReturn
 
 import yaml
@@ -93,11 +94,18 @@ class CommandParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """argparse's formatter with every default shown, whose help lines never break inside a
+    hyphenated name (``sb3-agent-paper-default`` is copied from ``--help`` whole)."""
+
+    def _split_lines(self, text: str, width: int) -> list[str]:
+        text = " ".join(text.split())
+        return textwrap.wrap(text, width, break_on_hyphens=False, break_long_words=False)
+
+
 def command_parser(prog: str, doc: str | None) -> argparse.ArgumentParser:
     """The argument parser of one of the project's commands: named as it is run
     (``python -m hpo.run``), described by the first paragraph of its module docstring (reST's
     double backquotes dropped), every option's default shown in ``--help``, errors one line."""
     description = (doc or "").split("\n\n")[0].replace("``", "")
-    return CommandParser(
-        prog=prog, description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter
-    )
+    return CommandParser(prog=prog, description=description, formatter_class=HelpFormatter)

@@ -20,7 +20,7 @@ from hpo.validate import build_parser as validate_parser
 )  # fmt: skip
 def test_every_option_is_explained_with_its_default(parser, prog):
     p = parser()
-    assert p.prog == prog and p.formatter_class is argparse.ArgumentDefaultsHelpFormatter
+    assert p.prog == prog and issubclass(p.formatter_class, argparse.ArgumentDefaultsHelpFormatter)
     assert "``" not in (p.description or "")  # reST markup does not reach the terminal
     unexplained = [a.option_strings or a.dest for a in p._actions if not a.help]
     assert unexplained == []
