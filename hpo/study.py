@@ -557,6 +557,17 @@ class Heartbeat:
             self.thread.join()
 
 
+def requeue(study: optuna.Study, trial: optuna.Trial) -> None:
+    """Enqueue the config of a trial stopped from outside (Ctrl-C, the time budget), so the
+    next sitting runs it first instead of a new sample: a sampled config is not lost with its
+    trial (the SAC study's best-looking trial was still running when its sittings ended). The
+    baseline and known configs are enqueued again by :func:`ensure_baseline`."""
+    attrs = trial.user_attrs
+    if attrs.get("baseline") or "known" in attrs:
+        return
+    study.enqueue_trial(trial.params, user_attrs={"requeued_from": trial.number})
+
+
 def run_worker(
     study: optuna.Study,
     settings: StudySettings,
@@ -576,7 +587,8 @@ def run_worker(
     slot is run again) until ``max_failed`` trials (default ``n_trials``) have failed by
     themselves. Ctrl-C ends the
     running trial FAIL (:data:`INTERRUPTED`) and re-raises. At the deadline the running trial
-    ends FAIL (:data:`OUT_OF_TIME`) and no other starts.
+    ends FAIL (:data:`OUT_OF_TIME`) and no other starts. Either way its config is enqueued
+    again (:func:`requeue`).
     """
     slots = TrialSlots(study, n_trials, lock_path, max_failed, deadline)
     ran = 0
@@ -592,6 +604,7 @@ def run_worker(
             trial.set_user_attr("fail_reason", OUT_OF_TIME)
             trial.set_user_attr("wall_s", time.perf_counter() - start)
             study.tell(trial, state=TrialState.FAIL)
+            requeue(study, trial)
             break
         except optuna.TrialPruned as pruned:
             trial.set_user_attr("pruned_reason", str(pruned))
@@ -607,6 +620,7 @@ def run_worker(
             heartbeat.close()
             trial.set_user_attr("fail_reason", INTERRUPTED)
             study.tell(trial, state=TrialState.FAIL)
+            requeue(study, trial)
             raise
         except Exception as error:  # the study survives a crashed trial, with the reason
             trial.set_user_attr("fail_reason", f"{type(error).__name__}: {error}")

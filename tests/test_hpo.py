@@ -256,7 +256,12 @@ def test_the_time_budget_stops_the_study_and_a_larger_one_resumes_it(tmp_path, c
     study = load(tmp_path)
     stopped = [t for t in study.trials if t.user_attrs.get("fail_reason") == OUT_OF_TIME]
     assert 1 <= len(stopped) <= 2 and all(t.state == TrialState.FAIL for t in stopped)
-    assert len(study.trials) == len(stopped)  # no other trial started
+    queued = [t for t in study.trials if t.state == TrialState.WAITING]
+    assert len(study.trials) == len(stopped) + len(queued)  # no other trial started
+    # a stopped sampled config is queued again (the baseline is queued by the next sitting)
+    sampled = [t for t in stopped if not t.user_attrs.get("baseline")]
+    assert [t.params for t in queued] == [t.params for t in sampled]
+    assert [t.user_attrs["requeued_from"] for t in queued] == [t.number for t in sampled]
     (sitting,) = study.user_attrs["sittings"]
     assert sitting["out_of_time"] and sitting["wall_s"] < 60
     assert "time budget (0.001 h over every sitting) is spent" in capsys.readouterr().err
@@ -265,16 +270,20 @@ def test_the_time_budget_stops_the_study_and_a_larger_one_resumes_it(tmp_path, c
     assert f"{len(stopped)} of the failed were stopped by Ctrl-C or the time budget" in summary
     # spent: a rerun trains nothing and says so
     assert run(tmp_path, *long, "--time-budget", "0.001h") == 0
-    ran = [t for t in load(tmp_path).trials if t.state != TrialState.WAITING]  # baseline queued
+    trials = load(tmp_path).trials
+    ran = [t for t in trials if t.state != TrialState.WAITING]
     assert len(ran) == len(stopped)
+    queue = [t for t in trials if t.state == TrialState.WAITING]  # with the baseline now
+    assert any(t.user_attrs.get("baseline") for t in queue)
     assert "of its 0.001 h budget spent" in capsys.readouterr().out
     # a larger budget (8 s more than the first sitting took: its wall time includes the spawned
-    # worker's start, which can outlast the budget): the stopped slots run again (the baseline
-    # first), stopped at the new budget; those do not count towards the failure limit (3)
+    # worker's start, which can outlast the budget): the queued configs run first, stopped at
+    # the new budget; those do not count towards the failure limit (3)
     more = (sitting["wall_s"] + 8) / 3600
     assert run(tmp_path, *long, "--time-budget", f"{more}h") == 0
-    again = load(tmp_path).trials[len(stopped) :]
-    assert again and again[0].user_attrs["baseline"]
+    trials = load(tmp_path).trials
+    again = [t for t in trials if t.number >= len(stopped) and t.state != TrialState.WAITING]
+    assert again and again[0].number == queue[0].number  # the queue's head ran first
     assert all(t.user_attrs.get("fail_reason") == OUT_OF_TIME for t in again)
     assert len(load(tmp_path).user_attrs["sittings"]) == 2
 
