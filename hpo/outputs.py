@@ -16,7 +16,7 @@ from optuna.trial import TrialState
 
 from algos.config import atomic_write_bytes, atomic_write_png, config_from_dict, save_config
 from algos.registry import algorithm
-from hpo.study import stopped
+from hpo.study import spent_wall_s, stopped
 from hpo.validate import validation_table
 
 IMPORTANCE = optuna.importance.PedAnovaImportanceEvaluator
@@ -121,12 +121,11 @@ def summary_table(study: optuna.Study, algo: str) -> str:
     """Markdown: each searched field's default (the baseline trial) and best value, the scores."""
     best, base = best_trial(study), baseline_trial(study)
     states = {s.name: 0 for s in (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL)}
+    outside = 0  # failed trials stopped by Ctrl-C or the time budget
     for t in study.get_trials(deepcopy=False):
         if t.state.name in states:
             states[t.state.name] += 1
-    outside = sum(
-        t.state == TrialState.FAIL and stopped(t) for t in study.get_trials(deepcopy=False)
-    )
+        outside += t.state == TrialState.FAIL and stopped(t)
     lines = [
         f"study {study.study_name!r}: {sum(states.values())} finished trials "
         f"({', '.join(f'{n.lower()} {c}' for n, c in states.items())}"
@@ -162,7 +161,7 @@ def summary_table(study: optuna.Study, algo: str) -> str:
     lines.append(f"| **score ({metric})** | {score(base)} | {score(best)} |")
     sittings = study.user_attrs.get("sittings", [])
     if sittings:
-        total = sum(s["wall_s"] for s in sittings)
+        total = spent_wall_s(study)
         text = (f"Wall time: {total:,.0f} s ({total / 3600:.2f} h) over {len(sittings)} "
                 "sitting(s) of `hpo.run` (each rerun resumes the study).")  # fmt: skip
         budget = sittings[-1].get("time_budget_h")

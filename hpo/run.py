@@ -56,6 +56,7 @@ from hpo.study import (
     make_sampler,
     open_study,
     run_worker,
+    spent_wall_s,
 )
 from hpo.validate import plan as validate_plan
 from hpo.validate import run_validation
@@ -259,7 +260,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     study.sampler = make_sampler(settings, worker=0, stored=stored)
     ensure_baseline(study, settings)
     already = _finished(study)
-    spent = sum(s["wall_s"] for s in study.user_attrs.get("sittings", []))
+    spent = spent_wall_s(study)
     budget = "" if args.time_budget is None else (
         f"; {spent / 3600:.2f} h of its {args.time_budget:g} h budget spent"
     )  # fmt: skip
@@ -271,15 +272,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     start, started = time.perf_counter(), datetime.now(UTC).isoformat(timespec="seconds")
     deadline = None if args.time_budget is None else time.time() + args.time_budget * 3600 - spent
-    interrupted = False
+    interrupted, out_of_time = False, True  # a spent budget: no sitting
     if deadline is None or time.time() < deadline:
         interrupted = _run_workers(study, settings, args, folder, name, stored, deadline)
+        out_of_time = deadline is not None and time.time() >= deadline
         record_sitting(
             study, started, time.perf_counter() - start, interrupted, args.workers,
-            out_of_time=deadline is not None and time.time() >= deadline,
-            time_budget_h=args.time_budget,
+            out_of_time=out_of_time, time_budget_h=args.time_budget,
         )  # fmt: skip
-    out_of_time = deadline is not None and time.time() >= deadline
     written = write_outputs(study, args.algo, folder)
     print()
     print((folder / "summary.md").read_text())

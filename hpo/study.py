@@ -347,9 +347,9 @@ def objective(trial: optuna.Trial, settings: StudySettings) -> float:
 # --- workers ----------------------------------------------------------------------------------
 COUNTED = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.RUNNING)
 """States that hold a slot of the total (a diverged trial is pruned). A failed trial (crashed,
-interrupted, out of time, or its worker killed) holds none: its slot is run again, with a new
-sample. An enqueued (WAITING) trial
-takes a slot when it starts."""
+interrupted, out of time, or its worker killed) holds none: its slot is run again, with its own
+config if it was stopped from outside (:func:`requeue`), else a new sample. An enqueued
+(WAITING) trial takes a slot when it starts."""
 
 
 def counted_trials(study: optuna.Study) -> int:
@@ -475,6 +475,11 @@ INTERRUPTED = "interrupted (Ctrl-C)"
 """The fail reason of a trial stopped by Ctrl-C (or SIGTERM)."""
 
 
+def spent_wall_s(study: optuna.Study) -> float:
+    """The study's wall time so far: the sum of its recorded sittings (``hpo.run``)."""
+    return sum(s["wall_s"] for s in study.user_attrs.get("sittings", []))
+
+
 def stopped(trial: optuna.trial.FrozenTrial) -> bool:
     """Whether a failed trial was stopped from outside (Ctrl-C, the time budget) rather than
     failing by itself: those do not count towards a study's failure limit."""
@@ -585,10 +590,9 @@ def run_worker(
     ``user_attrs["pruned_reason"]``, so the sampler learns from it. One that raises any other
     error ends FAIL with its reason in ``user_attrs["fail_reason"]`` and the worker goes on (its
     slot is run again) until ``max_failed`` trials (default ``n_trials``) have failed by
-    themselves. Ctrl-C ends the
-    running trial FAIL (:data:`INTERRUPTED`) and re-raises. At the deadline the running trial
-    ends FAIL (:data:`OUT_OF_TIME`) and no other starts. Either way its config is enqueued
-    again (:func:`requeue`).
+    themselves. Ctrl-C ends the running trial FAIL (:data:`INTERRUPTED`) and re-raises. At the
+    deadline the running trial ends FAIL (:data:`OUT_OF_TIME`) and no other starts. Either way
+    its config is enqueued again (:func:`requeue`).
     """
     slots = TrialSlots(study, n_trials, lock_path, max_failed, deadline)
     ran = 0
@@ -599,12 +603,16 @@ def run_worker(
         try:
             with deadline_timer(deadline):
                 value = objective(trial, settings)
-        except OutOfTime:
+        except (OutOfTime, KeyboardInterrupt) as stop:  # stopped from outside
             heartbeat.close()
-            trial.set_user_attr("fail_reason", OUT_OF_TIME)
+            trial.set_user_attr(
+                "fail_reason", OUT_OF_TIME if isinstance(stop, OutOfTime) else INTERRUPTED
+            )
             trial.set_user_attr("wall_s", time.perf_counter() - start)
             study.tell(trial, state=TrialState.FAIL)
             requeue(study, trial)
+            if isinstance(stop, KeyboardInterrupt):
+                raise
             break
         except optuna.TrialPruned as pruned:
             trial.set_user_attr("pruned_reason", str(pruned))
@@ -616,12 +624,6 @@ def run_worker(
             # ranks a pruned trial with no evaluation below every other.
             trial.set_user_attr("pruned_reason", f"diverged: {error}")
             state = TrialState.PRUNED
-        except KeyboardInterrupt:
-            heartbeat.close()
-            trial.set_user_attr("fail_reason", INTERRUPTED)
-            study.tell(trial, state=TrialState.FAIL)
-            requeue(study, trial)
-            raise
         except Exception as error:  # the study survives a crashed trial, with the reason
             trial.set_user_attr("fail_reason", f"{type(error).__name__}: {error}")
             state = TrialState.FAIL
