@@ -58,18 +58,44 @@ def sac_rate(model, warmup: int, steps: int, sb3_model: bool) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def sac_speed_table(steps: int, repeats: int, with_sb3: bool) -> list[tuple[str, float]]:
-    """(row, median env steps/s after learning_starts) at SB3's defaults, n_envs=1."""
+def stacked_rate(configs: list[SACConfig], warmup: int, steps: int) -> float:
+    """Env steps/s per seed of :class:`algos.stacked.StackedSAC` over ``configs`` (one seed
+    each): every seed warmed up alone, then ``learn(steps)`` of the group timed."""
+    from algos.stacked import StackedSAC
+
+    agents = [SAC(config, env=kin_panda.ENV_ID) for config in configs]
+    for agent in agents:
+        agent.learn(warmup)
+    group = StackedSAC(agents)
+    start = time.perf_counter()
+    group.learn(steps)
+    return steps / (time.perf_counter() - start)
+
+
+def stacked_row(n: int) -> str:
+    return f"ours, {n} seeds stacked (algos.stacked), per seed"
+
+
+def sac_speed_table(
+    steps: int, repeats: int, with_sb3: bool, stack: int = 3
+) -> list[tuple[str, float]]:
+    """(row, median env steps/s after learning_starts) at SB3's defaults, n_envs=1: ours, ours
+    with ``stack`` seeds stacked (per seed), SB3's."""
     config = sac_config("sb3", seed=0)
     warmup = config.learning_starts + 50
-    ours, theirs, theirs_flushed = [], [], []
+    ours, stacked, theirs, theirs_flushed = [], [], [], []
+    seeds = [sac_config("sb3", seed=s) for s in range(stack)]
     for _ in range(repeats):
         ours.append(sac_rate(SAC(config, env=kin_panda.ENV_ID), warmup, steps, False))
+        if stack > 1:
+            stacked.append(stacked_rate(seeds, warmup, steps))
         if with_sb3:
             theirs.append(sac_rate(sb3_sac(config), warmup, steps, True))
             with denormals_as_zero():
                 theirs_flushed.append(sac_rate(sb3_sac(config), warmup, steps, True))
     rows = [("ours, sb3 preset, n_envs=1", statistics.median(ours))]
+    if stack > 1:
+        rows.append((stacked_row(stack), statistics.median(stacked)))
     if with_sb3:
         rows.append(("SB3, the same hyperparameters", statistics.median(theirs)))
         rows.append((SB3_FLUSHED_ROW, statistics.median(theirs_flushed)))
@@ -412,6 +438,9 @@ def main(argv: list[str] | None = None) -> None:
         print(f"{machine}; median of {args.repeats} runs of {args.sac_steps:,} env steps")
         rates = sac_speed_table(args.sac_steps, args.repeats, with_sb3)
         print_rates(rates)
+        alone, each = dict(rates)["ours, sb3 preset, n_envs=1"], dict(rates)[stacked_row(3)]
+        print(f"\n3 seeds stacked train {3 * each:,.0f} env steps/s in all: {3 * each / alone:.2f}x"
+              " one seed alone (the speed-up of training 3 seeds, one process)")  # fmt: skip
         if with_sb3:
             same_mode = dict(rates)["ours, sb3 preset, n_envs=1"] / dict(rates)[SB3_FLUSHED_ROW]
             print(f"\nours over SB3 in the same floating-point mode: {same_mode:.2f}x")

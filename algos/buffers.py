@@ -74,14 +74,14 @@ class ReplayBuffer:
         return self.split(self.rows[index])
 
     def split(self, rows: torch.Tensor) -> Batch:
-        """Views of the columns of ``rows``."""
+        """Views of the columns of ``rows`` (..., width): (..., obs_dim), (..., A), (...), ..."""
         o, a = self.obs_dim, self.action_dim
         return Batch(
-            rows[:, :o],
-            rows[:, o : o + a],
-            rows[:, o + a],
-            rows[:, o + a + 1 : 2 * o + a + 1],
-            rows[:, -1],
+            rows[..., :o],
+            rows[..., o : o + a],
+            rows[..., o + a],
+            rows[..., o + a + 1 : 2 * o + a + 1],
+            rows[..., -1],
         )
 
     def state_dict(self) -> dict[str, torch.Tensor | int]:

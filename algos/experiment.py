@@ -231,6 +231,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="steps to checkpoint and evaluate (default: --timesteps)")  # fmt: skip
     parser.add_argument("--seeds", type=str, default="0", help="for example 0-4 or 0,3,7")
     parser.add_argument("--jobs", type=int, default=1, help="runs trained in parallel processes")
+    parser.add_argument("--stack-seeds", type=int, default=1, metavar="N",
+                        help="SAC: train up to N seeds of a config together in one process "
+                        "(algos.stacked; each run as if alone, up to float rounding)")  # fmt: skip
     parser.add_argument("--eval-targets", type=int, default=N_TARGETS,
                         help="targets of the paper's 5-step test at each checkpoint")  # fmt: skip
     parser.add_argument("--eval-seed", type=int, default=EVAL_SEED,
@@ -260,6 +263,8 @@ class Experiment:
     request: dict[str, Any]
     workers: int
     ceiling: bool
+    stack: int = 1
+    """Seeds of one SAC config trained together per process (``--stack-seeds``)."""
 
     def open(self) -> bool:
         """Create or check experiment.json (``ValueError`` on another request); True: resuming."""
@@ -267,7 +272,7 @@ class Experiment:
 
     def run(self) -> tuple[list[dict[str, Any]], dict[str, Any]]:
         """Train what is not complete, then summarise: (results, summary). Ctrl-C propagates."""
-        results = run_jobs(self.jobs, self.workers)
+        results = run_jobs(self.jobs, self.workers, stack=self.stack)
         summary = summarise(self.jobs, results, self.root)
         if self.ceiling:
             job = self.jobs[0]
@@ -312,6 +317,10 @@ def prepare(argv: Sequence[str]) -> Experiment:
     sets = [parse_set(text) for text in args.set]
     if args.jobs < 1:
         raise ValueError(f"--jobs={args.jobs}: must be >= 1")
+    if args.stack_seeds < 1:
+        raise ValueError(f"--stack-seeds={args.stack_seeds}: must be >= 1")
+    if args.stack_seeds > 1 and (args.algo != "sac" or args.library != "ours"):
+        raise ValueError("--stack-seeds: only our SAC trains stacked (--algo sac --library ours)")
     variants = make_variants(args.config, sets)
     name = args.name or default_name(args.algo, variants, sets)
     if args.library != "ours" and not args.name:
@@ -336,4 +345,5 @@ def prepare(argv: Sequence[str]) -> Experiment:
         args.algo, variants, jobs, seeds, timesteps[0], checkpoints, args.eval_targets,
         args.eval_seed, args.library,
     )  # fmt: skip
-    return Experiment(tuple(argv), root, tuple(jobs), request, args.jobs, args.ceiling)
+    return Experiment(tuple(argv), root, tuple(jobs), request, args.jobs, args.ceiling,
+                      args.stack_seeds)  # fmt: skip

@@ -149,6 +149,104 @@ def train_run(job: RunJob) -> dict[str, Any]:
         return _train_owned_run(job)
 
 
+def train_stacked(jobs: Sequence[RunJob]) -> dict[str, dict[str, Any] | None]:
+    """Train SAC runs of one config (seeds apart) together, as one
+    :class:`algos.stacked.StackedSAC`: each run keeps its own folder, metrics, checkpoints,
+    evaluations and resume points, in a solo run's format (a stacked run resumes alone or
+    stacked). ``result.json`` records the seeds it was stacked with.
+
+    Returns each folder's result, or None for a run another live process is training. Runs
+    already complete are read back; runs resumed at different steps (one trained alone
+    further than the others) cannot share updates and train one after another."""
+    from algos.stacked import StackedSAC
+
+    results: dict[str, dict[str, Any] | None] = {}
+    locks: list[FolderLock] = []
+    try:
+        owned = []
+        for job in jobs:
+            result_path = Path(job.folder) / "result.json"
+            if result_path.is_file():
+                results[job.folder] = json.loads(result_path.read_text())
+                continue
+            lock = FolderLock(Path(job.folder))
+            try:
+                lock.acquire()
+            except FolderBusy:
+                results[job.folder] = None
+                continue
+            locks.append(lock)
+            if result_path.is_file():  # finished by its owner while this process waited
+                results[job.folder] = json.loads(result_path.read_text())
+            else:
+                owned.append(job)
+        if not owned:
+            return results
+        torch.set_num_threads(owned[0].torch_threads)
+        cls = agent_class(owned[0].algo)
+        runs = []
+        for job in owned:
+            config = config_from_dict(cls.config_class, job.config)
+            Path(job.folder).mkdir(parents=True, exist_ok=True)
+            save_config(config, Path(job.folder) / "config.json", algo=job.algo, label=job.label,
+                        seed=job.seed)  # fmt: skip
+            runs.append(OursRun(job, config))
+        steps = {run.agent.num_timesteps for run in runs}
+        if len(steps) > 1:
+            print(f"runs of {owned[0].label!r} resumed at different steps {sorted(steps)}: "
+                  "training them one after another", file=sys.stderr)  # fmt: skip
+            for run in runs:
+                run.log.close()
+            for job in owned:
+                results[job.folder] = _train_owned_run(job)
+            return results
+        seeds = [job.seed for job in owned]
+        extra = {"stacked_with": seeds}
+        by_agent = {id(run.agent): run for run in runs}
+        todo = owned[0].timesteps - runs[0].agent.num_timesteps
+        group = None
+        try:
+            if todo > 0:
+                group = StackedSAC([run.agent for run in runs])  # type: ignore[misc]
+                group.learn(todo, callback=lambda a, m: by_agent[id(a)].callback(a, m),
+                            progress_bar=owned[0].progress_bar)  # fmt: skip
+        except BaseException:
+            for run in runs:
+                run.log.close()
+            raise
+        for k, (job, run) in enumerate(zip(owned, runs, strict=True)):
+            error = None if group is None else group.errors.get(k)
+            if error is not None:
+                results[job.folder] = run.finish("diverged", str(error), extra)
+            else:
+                results[job.folder] = run.finish("complete", None, extra)
+        return results
+    finally:
+        for lock in locks:
+            lock.release()
+
+
+def try_train_stacked(jobs: Sequence[RunJob]) -> list[tuple[str, dict[str, Any] | None]]:
+    """:func:`train_stacked` as the worker pool's task: (folder, result or None) per run."""
+    return list(train_stacked(jobs).items())
+
+
+def stack_jobs(jobs: Sequence[RunJob], stack: int) -> list[tuple[RunJob, ...]]:
+    """The jobs in tasks of at most ``stack`` seeds of one config (our SAC only; others and
+    ``stack`` 1: one job per task), in the jobs' order."""
+    if stack < 1:
+        raise ValueError(f"--stack-seeds={stack}: must be >= 1")
+    groups: dict[Any, list[RunJob]] = {}
+    for job in jobs:
+        if stack > 1 and job.algo == "sac" and job.library == "ours":
+            config = {k: v for k, v in job.config.items() if k != "seed"}
+            key: Any = (job.label, json.dumps(config, sort_keys=True))
+        else:
+            key = job.folder
+        groups.setdefault(key, []).append(job)
+    return [tuple(g[i : i + stack]) for g in groups.values() for i in range(0, len(g), stack)]
+
+
 def try_train_run(job: RunJob) -> tuple[str, dict[str, Any] | None]:
     """(the run's folder, :func:`train_run`'s result), or None for a run that another live
     process is training: the worker pool's task."""
@@ -167,61 +265,82 @@ def _train_owned_run(job: RunJob) -> dict[str, Any]:
     save_config(config, folder / "config.json", algo=job.algo, label=job.label, seed=job.seed)
     if job.library == "sb3":
         return _train_sb3_run(job, config)
-
-    done = [c for c in job.checkpoints if checkpoint_path(folder, c).is_file()]
-    agent, resumed_from = _resume(
-        lambda path: cls.load(path, env=kin_panda.ENV_ID),
-        done,
-        lambda c: checkpoint_path(folder, c),
-        resume_path(folder),
-    )
-    if agent is None:
-        agent = cls(config, env=kin_panda.ENV_ID)
-    else:
-        record_resume(folder, int(resumed_from), exact=agent.run_state_restored)
-    evals = {c: _evaluation(folder, c, job) for c in done}
-    pending = [c for c in job.checkpoints if c not in done]
-    log = MetricsLog(folder, agent.num_timesteps if resumed_from else None, job.tensorboard)
-    start, start_steps = time.perf_counter(), agent.num_timesteps
+    run = OursRun(job, config)
     status, error = "complete", None
-
-    next_save = agent.num_timesteps + job.save_every
-
-    def checkpoint(agent: Agent, c: int) -> None:
-        nonlocal next_save
-        agent.save(checkpoint_path(folder, c), **agent.resume_options)
-        next_save = agent.num_timesteps + job.save_every  # a checkpoint is a resume point too
-        evals[c] = _evaluation(folder, c, job, agent)
-        log.scalar("eval/success_rate", evals[c]["success_rate"], agent.num_timesteps)
-
-    def callback(agent: Agent, metrics: dict[str, float]) -> bool:
-        nonlocal next_save
-        log.write({"timesteps": float(agent.num_timesteps), **metrics})
-        while pending and agent.num_timesteps >= pending[0]:
-            checkpoint(agent, pending.pop(0))
-        if job.save_every and agent.num_timesteps >= next_save and pending:
-            agent.save(resume_path(folder), **agent.resume_options)
-            next_save = agent.num_timesteps + job.save_every
-        return True
-
     try:
-        if job.timesteps > agent.num_timesteps:
-            agent.learn(
-                job.timesteps - agent.num_timesteps,
-                callback=callback,
+        if job.timesteps > run.agent.num_timesteps:
+            run.agent.learn(
+                job.timesteps - run.agent.num_timesteps,
+                callback=run.callback,
                 progress_bar=job.progress_bar,
             )
-        while pending:  # a budget reached without a callback at or past the checkpoint
-            checkpoint(agent, pending.pop(0))
     except NonFiniteError as diverged:
         status, error = "diverged", str(diverged)
-    finally:
-        log.close()
-    if not pending:  # every checkpoint written: the resume point has served
-        resume_path(folder).unlink(missing_ok=True)
-    elapsed = time.perf_counter() - start
-    return _finish_run(job, status, error, agent.num_timesteps, evals, elapsed, start_steps,
-                       resumed_from)  # fmt: skip
+    except BaseException:  # Ctrl-C, a stop: the rows so far are flushed, the run resumes
+        run.log.close()
+        raise
+    return run.finish(status, error)
+
+
+class OursRun:
+    """One run of our agent in its folder: resumed (or made) on construction, then trained by
+    whoever calls ``agent.learn`` with :meth:`callback` (alone, or as a member of a
+    :class:`algos.stacked.StackedSAC`), and closed by :meth:`finish`. The callback writes the
+    metrics rows, the checkpoints with their evaluations, and the resume points."""
+
+    def __init__(self, job: RunJob, config: Any) -> None:
+        self.job, folder = job, Path(job.folder)
+        self.folder = folder
+        cls = agent_class(job.algo)
+        done = [c for c in job.checkpoints if checkpoint_path(folder, c).is_file()]
+        agent, self.resumed_from = _resume(
+            lambda path: cls.load(path, env=kin_panda.ENV_ID),
+            done,
+            lambda c: checkpoint_path(folder, c),
+            resume_path(folder),
+        )
+        if agent is None:
+            agent = cls(config, env=kin_panda.ENV_ID)
+        else:
+            record_resume(folder, int(self.resumed_from), exact=agent.run_state_restored)
+        self.agent: Agent = agent
+        self.evals = {c: _evaluation(folder, c, job) for c in done}
+        self.pending = [c for c in job.checkpoints if c not in done]
+        self.log = MetricsLog(folder, agent.num_timesteps if self.resumed_from else None,
+                              job.tensorboard)  # fmt: skip
+        self.start, self.start_steps = time.perf_counter(), agent.num_timesteps
+        self.next_save = agent.num_timesteps + job.save_every
+
+    def checkpoint(self, agent: Agent, c: int) -> None:
+        agent.save(checkpoint_path(self.folder, c), **agent.resume_options)
+        self.next_save = agent.num_timesteps + self.job.save_every  # a resume point too
+        self.evals[c] = _evaluation(self.folder, c, self.job, agent)
+        self.log.scalar("eval/success_rate", self.evals[c]["success_rate"], agent.num_timesteps)
+
+    def callback(self, agent: Agent, metrics: dict[str, float]) -> bool:
+        self.log.write({"timesteps": float(agent.num_timesteps), **metrics})
+        while self.pending and agent.num_timesteps >= self.pending[0]:
+            self.checkpoint(agent, self.pending.pop(0))
+        if self.job.save_every and agent.num_timesteps >= self.next_save and self.pending:
+            agent.save(resume_path(self.folder), **agent.resume_options)
+            self.next_save = agent.num_timesteps + self.job.save_every
+        return True
+
+    def finish(
+        self, status: str, error: str | None, extra: dict[str, Any] | None = None
+    ) -> dict[str, Any]:
+        """Checkpoints still due (a budget reached between callbacks), then ``result.json``."""
+        try:
+            if status == "complete":
+                while self.pending:
+                    self.checkpoint(self.agent, self.pending.pop(0))
+        finally:
+            self.log.close()
+        if not self.pending:  # every checkpoint written: the resume point has served
+            resume_path(self.folder).unlink(missing_ok=True)
+        elapsed = time.perf_counter() - self.start
+        return _finish_run(self.job, status, error, self.agent.num_timesteps, self.evals, elapsed,
+                           self.start_steps, self.resumed_from, extra)  # fmt: skip
 
 
 def _resume(
@@ -258,8 +377,10 @@ def _finish_run(
     elapsed: float,
     start_steps: int,
     resumed_from: int | None,
+    extra: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Write and return ``result.json``: the run's evaluations, convergence and speed."""
+    """Write and return ``result.json``: the run's evaluations, convergence and speed (and
+    ``extra``, such as the seeds a stacked run trained with)."""
     folder = Path(job.folder)
     resumes = folder / "resumes.json"
     convergence = curve_convergence(read_curve(folder))
@@ -277,6 +398,7 @@ def _finish_run(
         "env_steps_per_s": (timesteps - start_steps) / max(elapsed, 1e-9),
         "resumed_from": resumed_from,
         "resumes": json.loads(resumes.read_text()) if resumes.is_file() else [],
+        **(extra or {}),
     }
     write_json(folder / "result.json", result)
     return result
@@ -389,8 +511,19 @@ def _evaluation(folder: Path, c: int, job: RunJob, agent: Agent | None = None) -
     return record
 
 
-def run_jobs(jobs: Sequence[RunJob], workers: int, poll_s: float = 2.0) -> list[dict[str, Any]]:
-    """Run every job, ``workers`` processes at a time, with a progress bar over runs.
+def _task(jobs: tuple[RunJob, ...]) -> list[tuple[str, dict[str, Any] | None]]:
+    """One worker task: a run alone, or several stacked (:func:`stack_jobs`)."""
+    if len(jobs) == 1:
+        return [try_train_run(jobs[0])]
+    return try_train_stacked(jobs)
+
+
+def run_jobs(
+    jobs: Sequence[RunJob], workers: int, poll_s: float = 2.0, stack: int = 1
+) -> list[dict[str, Any]]:
+    """Run every job, ``workers`` processes at a time, with a progress bar over tasks; with
+    ``stack`` > 1, up to that many seeds of one SAC config train together in one process
+    (:func:`train_stacked`).
 
     Runs another process is training (a second copy of the same command) are left to it and
     waited for: taken up here only if their owner dies first, so every run is trained by one
@@ -399,7 +532,13 @@ def run_jobs(jobs: Sequence[RunJob], workers: int, poll_s: float = 2.0) -> list[
     results: dict[str, dict[str, Any]] = {}
     todo = list(jobs)
     while todo:
-        outcomes = dict(map_in_processes(try_train_run, todo, workers, unit="run", desc="runs"))
+        tasks = stack_jobs(todo, stack)
+        unit = "run" if stack == 1 else "task"
+        outcomes = {
+            folder: result
+            for task in map_in_processes(_task, tasks, workers, unit=unit, desc="runs")
+            for folder, result in task
+        }
         results.update({folder: r for folder, r in outcomes.items() if r is not None})
         busy = [job for job in todo if outcomes[job.folder] is None]
         if busy:

@@ -250,19 +250,23 @@ def soft_target(
     ent_coef: torch.Tensor | float,
     gamma: float,
 ) -> torch.Tensor:
-    """``r + gamma (1 - terminated) (min_i Q'_i(s', a') - alpha log pi(a'|s'))``; next_q (2, B)."""
-    soft_value = next_q.min(dim=0).values - ent_coef * next_log_prob
+    """``r + gamma (1 - terminated) (min_i Q'_i(s', a') - alpha log pi(a'|s'))``.
+
+    next_q is (..., 2, B), the rest (..., B): a leading axis of seeds trained together
+    (:class:`algos.stacked.StackedSAC`) passes through every loss term here.
+    """
+    soft_value = next_q.min(dim=-2).values - ent_coef * next_log_prob
     return rewards + gamma * (1.0 - terminated) * soft_value
 
 
 def critic_loss(q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """SB3's ``0.5 * sum_i MSE(Q_i(s, a), target)`` for (2, B) q-values."""
-    return 0.5 * ((q - target) ** 2).mean(dim=1).sum()
+    """SB3's ``0.5 * sum_i MSE(Q_i(s, a), target)`` for (..., 2, B) q-values, (..., B) targets."""
+    return 0.5 * ((q - target.unsqueeze(-2)) ** 2).mean(dim=-1).sum(dim=-1)
 
 
 def actor_loss(q_pi: torch.Tensor, log_prob: torch.Tensor, ent_coef: torch.Tensor | float):
-    """``mean(alpha log pi(a|s) - min_i Q_i(s, a))`` with a ~ pi reparametrised; q_pi (2, B)."""
-    return (ent_coef * log_prob - q_pi.min(dim=0).values).mean()
+    """``mean(alpha log pi(a|s) - min_i Q_i(s, a))``, a ~ pi reparametrised; q_pi (..., 2, B)."""
+    return (ent_coef * log_prob - q_pi.min(dim=-2).values).mean(dim=-1)
 
 
 def temperature_loss(
@@ -270,11 +274,32 @@ def temperature_loss(
 ) -> torch.Tensor:
     """SB3's ``-mean(log alpha * (log pi + target_entropy))``: alpha rises when the policy's
     entropy (-log pi) is below the target, and falls when above."""
-    return -(log_ent_coef * (log_prob.detach() + target_entropy)).mean()
+    return -(log_ent_coef * (log_prob.detach() + target_entropy)).mean(dim=-1)
 
 
 LOG_INTERVAL = 1000
 """Env steps between two calls of ``SAC.learn``'s callback (and metrics rows), by default."""
+
+
+class Window:
+    """Speed over the env steps since the last metrics row: env steps per second of wall time,
+    and gradient steps per second of the time spent in updates."""
+
+    def __init__(self, timesteps: int) -> None:
+        self.restart(timesteps, time.perf_counter())
+
+    def restart(self, timesteps: int, now: float) -> None:
+        self.start, self.timesteps, self.grads, self.grads_time = now, timesteps, 0, 0.0
+
+    def trained(self, steps: int, seconds: float) -> None:
+        self.grads += steps
+        self.grads_time += seconds
+
+    def steps_per_s(self, timesteps: int, now: float) -> float:
+        return (timesteps - self.timesteps) / max(now - self.start, 1e-9)
+
+    def gradient_steps_per_s(self) -> float:
+        return self.grads / self.grads_time if self.grads_time > 0 else float("nan")
 
 
 class SAC(Agent):
@@ -313,6 +338,7 @@ class SAC(Agent):
         self._losses: list[torch.Tensor] = []  # per gradient step, since the last metrics
         self._window_steps = 0  # env steps since the last update (for gradient_steps=-1)
         self._theta: np.ndarray | None = None  # gSDE's matrices for acting, (N, latent, A)
+        self.group: Any = None  # the StackedSAC this agent trains in, if any
 
     # --- inference ------------------------------------------------------------------------------
     @torch.no_grad()
@@ -348,67 +374,75 @@ class SAC(Agent):
         the metrics of the steps since the last call; returning ``False`` stops.
         """
         require(log_interval >= 1, "log_interval", log_interval, ">= 1")
+        if self.group is not None:
+            raise RuntimeError("this agent trains in a StackedSAC: call the group's learn")
         target = self._learning_target(total_timesteps)
-        cfg, N = self.config, self.config.n_envs
         obs = self._reset_env()
         layers = self.actor.numpy_layers()  # views: they follow every optimiser step
         self._theta = None  # gSDE's exploration matrices for acting, drawn at the first act
-        window_start, window_steps0, window_grads = time.perf_counter(), self.num_timesteps, 0
-        grads_time = 0.0
+        window = Window(self.num_timesteps)
         next_log = self.num_timesteps + log_interval
         bar = tqdm(total=total_timesteps, disable=not progress_bar, unit="step")
         with denormals_as_zero(self.flush_denormals), bar:
             while self.num_timesteps < target:
-                actions = self._act(obs, layers)
-                new_obs, rewards, terminated, truncated, infos = self.env.step(actions)
-                ended = terminated | truncated
-                next_obs = new_obs
-                if ended.any():
-                    next_obs = new_obs.copy()
-                    next_obs[ended] = final_observations(infos, ended)
-                self.buffer.add(obs, actions, rewards, next_obs, terminated)
-                self.stats.update(rewards, terminated, truncated, infos)
-                obs = new_obs
-                self._obs = obs
-                self.num_timesteps += N
-                self._window_steps += 1
-                bar.update(N)
-
-                # --- learn ----------------------------------------------------------------
-                if self._window_steps >= cfg.train_freq:
-                    collected = self._window_steps * N
-                    self._window_steps = 0
-                    if self.num_timesteps > cfg.learning_starts:
-                        steps = cfg.gradient_steps if cfg.gradient_steps > 0 else collected
-                        start = time.perf_counter()
-                        self._train(steps)
-                        grads_time += time.perf_counter() - start
-                        window_grads += steps
-
-                # --- report ---------------------------------------------------------------
+                obs = self._env_step(obs, layers)
+                bar.update(self.config.n_envs)
+                steps = self._due_gradient_steps()
+                if steps:
+                    start = time.perf_counter()
+                    self._train(steps)
+                    window.trained(steps, time.perf_counter() - start)
                 if self.num_timesteps >= next_log or self.num_timesteps >= target:
                     next_log = self.num_timesteps + log_interval
-                    check_parameters_finite(self.actor, self.num_gradient_steps)
-                    check_parameters_finite(self.critic, self.num_gradient_steps)
-                    now = time.perf_counter()
-                    metrics = {
-                        "timesteps": float(self.num_timesteps),
-                        "gradient_steps": float(self.num_gradient_steps),
-                        **self.stats.summary(),
-                        **self._loss_summary(),
-                        "ent_coef": self.ent_coef(),
-                        "steps_per_s": (self.num_timesteps - window_steps0)
-                        / max(now - window_start, 1e-9),
-                        "gradient_steps_per_s": window_grads / grads_time
-                        if grads_time > 0
-                        else float("nan"),
-                        "wall_s": now - self._start_time,
-                    }
-                    window_start, window_steps0, window_grads = now, self.num_timesteps, 0
-                    grads_time = 0.0
-                    if callback is not None and callback(self, metrics) is False:
+                    if callback is not None and callback(self, self._metrics(window)) is False:
                         break
         return self
+
+    def _env_step(self, obs: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray]]):
+        """Act in every sub-env, store the transitions and count them; the new observations."""
+        actions = self._act(obs, layers)
+        new_obs, rewards, terminated, truncated, infos = self.env.step(actions)
+        ended = terminated | truncated
+        next_obs = new_obs
+        if ended.any():
+            next_obs = new_obs.copy()
+            next_obs[ended] = final_observations(infos, ended)
+        self.buffer.add(obs, actions, rewards, next_obs, terminated)
+        self.stats.update(rewards, terminated, truncated, infos)
+        self._obs = new_obs
+        self.num_timesteps += self.config.n_envs
+        self._window_steps += 1
+        return new_obs
+
+    def _due_gradient_steps(self) -> int:
+        """The gradient steps due after this env step (0 if none), closing the collection
+        window every ``train_freq`` env steps (updates start after ``learning_starts``)."""
+        cfg = self.config
+        if self._window_steps < cfg.train_freq:
+            return 0
+        collected = self._window_steps * cfg.n_envs
+        self._window_steps = 0
+        if self.num_timesteps <= cfg.learning_starts:
+            return 0
+        return cfg.gradient_steps if cfg.gradient_steps > 0 else collected
+
+    def _metrics(self, window: Window) -> dict[str, float]:
+        """The metrics row of the steps since the last one (checks the weights are finite)."""
+        check_parameters_finite(self.actor, self.num_gradient_steps)
+        check_parameters_finite(self.critic, self.num_gradient_steps)
+        now = time.perf_counter()
+        metrics = {
+            "timesteps": float(self.num_timesteps),
+            "gradient_steps": float(self.num_gradient_steps),
+            **self.stats.summary(),
+            **self._loss_summary(),
+            "ent_coef": self.ent_coef(),
+            "steps_per_s": window.steps_per_s(self.num_timesteps, now),
+            "gradient_steps_per_s": window.gradient_steps_per_s(),
+            "wall_s": now - self._start_time,
+        }
+        window.restart(self.num_timesteps, now)
+        return metrics
 
     def _act(self, obs: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
         """(N, A) actions for the env: uniform before ``learning_starts`` (unless gSDE at
@@ -496,10 +530,12 @@ class SAC(Agent):
 
     # --- files ----------------------------------------------------------------------------------
     def _state(self, include_buffer: bool = False) -> dict[str, Any]:
+        # Copies: in a StackedSAC the weights are views of the group's storage, which
+        # torch.save would write whole into every seed's file.
         state = {
-            "actor": self.actor.state_dict(),
-            "critic": self.critic.state_dict(),
-            "critic_target": self.critic_target.state_dict(),
+            "actor": _copies(self.actor.state_dict()),
+            "critic": _copies(self.critic.state_dict()),
+            "critic_target": _copies(self.critic_target.state_dict()),
             "log_ent_coef": self.log_ent_coef.detach().clone(),
             "actor_optimizer": self.actor_optimizer.state_dict(),
             "critic_optimizer": self.critic_optimizer.state_dict(),
@@ -530,6 +566,10 @@ class SAC(Agent):
         self.num_gradient_steps = int(state["num_gradient_steps"])
         if "buffer" in state:
             self.buffer.load_state_dict(state["buffer"])
+
+
+def _copies(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {name: tensor.clone() for name, tensor in state.items()}
 
 
 def sac_config(preset: str = "sb3", **overrides: Any) -> SACConfig:

@@ -37,8 +37,9 @@ def test_quick_bench_prints_every_table(capsys: pytest.CaptureFixture[str]) -> N
         "ours, batched-64 preset, n_envs=64",
     }
     sac = table(out, "# SAC training throughput")
-    assert set(sac) == {"ours, sb3 preset, n_envs=1", "SB3, the same hyperparameters",
-                        bench.SB3_FLUSHED_ROW}  # fmt: skip
+    assert set(sac) == {"ours, sb3 preset, n_envs=1", bench.stacked_row(3),
+                        "SB3, the same hyperparameters", bench.SB3_FLUSHED_ROW}  # fmt: skip
+    assert re.search(r"3 seeds stacked train [0-9,]+ env steps/s in all: [0-9.]+x one seed", out)
     for rate in [*ppo.values(), *sac.values()]:
         assert float(rate.replace(",", "")) > 0
 
