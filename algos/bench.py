@@ -238,6 +238,16 @@ def sac_step_costs(repeats: int, steps: int = 50) -> list[tuple[str, float]]:
                 times[name].append((time.perf_counter() - start) / steps * 1e3)
         return statistics.median(times["ours"]), statistics.median(times["theirs"])
 
+    from algos.stacked import StackedSAC
+
+    members = [SAC(sac_config("sb3", seed=s), env=kin_panda.ENV_ID) for s in range(3)]
+    for member in members:
+        member.learn(member.config.learning_starts + 200)
+    group = StackedSAC(members)
+
+    def stacked_step() -> None:
+        group._train(1)
+
     ours_adam, theirs_adam = adam_steps()
     return [
         ("one gradient step (temperature, critics, actor, targets)", median_ms(full)),
@@ -248,7 +258,13 @@ def sac_step_costs(repeats: int, steps: int = 50) -> list[tuple[str, float]]:
         ("twin critics forward + backward, two modules", median_ms(separate)),
         (ADAM_ROW, ours_adam),
         ("torch.optim.Adam over the same parameters as SB3 lays them out", theirs_adam),
+        (STACKED_STEP_ROW, median_ms(stacked_step)),
+        (STACKED_MATMUL_ROW, matmul_ms(stacked_step, steps)),
     ]  # fmt: skip
+
+
+STACKED_STEP_ROW = "3 seeds stacked: one gradient step of all three"
+STACKED_MATMUL_ROW = "its matrix products alone (3 seeds stacked)"
 
 
 ADAM_ROW = "Adam step over the twin critics: ours (fused, one flat buffer)"

@@ -54,6 +54,7 @@ def test_quick_bench_prints_every_table(capsys: pytest.CaptureFixture[str]) -> N
     assert float(step["the same passes under bf16 autocast"]) > 0
     assert float(step[bench.ADAM_ROW]) > 0
     assert float(step["torch.optim.Adam over the same parameters as SB3 lays them out"]) > 0
+    assert 0 < float(step[bench.STACKED_MATMUL_ROW]) < float(step[bench.STACKED_STEP_ROW])
     bound = re.search(r"at most ([0-9.]+)x over SB3 at fp32", out)
     assert bound is not None and float(bound.group(1)) > 0
 
