@@ -210,6 +210,7 @@ def train_stacked(jobs: Sequence[RunJob]) -> dict[str, dict[str, Any] | None]:
                 group = StackedSAC([run.agent for run in runs])  # type: ignore[misc]
                 group.learn(todo, callback=lambda a, m: by_agent[id(a)].callback(a, m),
                             progress_bar=owned[0].progress_bar)  # fmt: skip
+                group.release()  # each agent solo again, as it finished
         except BaseException:
             for run in runs:
                 run.log.close()

@@ -276,7 +276,7 @@ class StackedSAC:
                     try:
                         obs[k] = self.members[k]._env_step(obs[k], layers[k])
                     except NonFiniteError as error:  # a non-finite action
-                        self.errors[k] = error
+                        self._stop(k, error)
                 # Every live member closes its collection window; they are in lockstep.
                 steps = [self.members[k]._due_gradient_steps() for k in live][0]  # noqa: RUF015
                 bar.update(self.config.n_envs)
@@ -297,12 +297,40 @@ class StackedSAC:
             try:
                 metrics = member._metrics(_copy(window))
             except NonFiniteError as error:
-                self.errors[k] = error
+                self._stop(k, error)
                 continue
             self.sync(k)
             if callback is not None and callback(member, metrics) is False:
-                self._stopped.add(k)
+                self._stop(k)
         window.restart(self.members[0].num_timesteps, time.perf_counter())
+
+    def _stop(self, k: int, error: NonFiniteError | None = None) -> None:
+        """Member k leaves the training (diverged, or its callback said stop) as it is now."""
+        if error is not None:
+            self.errors[k] = error
+        else:
+            self._stopped.add(k)
+        self.release(k)
+
+    def release(self, k: int | None = None) -> None:
+        """Give member k (every member: None) its own storage again, with the group's current
+        values: it is a solo agent from then on, which the group no longer updates. A member
+        that stops training in :meth:`learn` is released there, in the state it stopped in."""
+        for i in range(self.n) if k is None else [k]:
+            m = self.members[i]
+            if m.group is not self:
+                continue
+            self.sync(i)
+            with torch.no_grad():
+                for flat in (m.critic_flat, m.target_flat, m.ent_coef_flat):
+                    values = torch.cat([p.detach().reshape(-1) for p in flat.params])
+                    flat.param.data.copy_(values)
+                    for param, view in zip(flat.params, flat.views(flat.param.data), strict=True):
+                        param.data = view
+            m.buffer.rows = m.buffer.rows.clone()
+            m.group = None
+            if i not in self.errors:
+                self._stopped.add(i)
 
     def sync(self, k: int) -> None:
         """Member k's optimiser moments and step counts from the group's (its weights are
@@ -315,8 +343,7 @@ class StackedSAC:
     def _gaussian(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(K, B, A) pre-tanh means and stds, (K, B, width) features: ``Actor.gaussian``."""
         latent = self.trunk(obs)
-        # The head member by member, with Actor.gaussian's own op: a batched product with the
-        # bias broadcast reduces the bias's gradient in another order, an ulp apart at times.
+        # The head member by member, with Actor.gaussian's own op (an nn.Linear's F.linear).
         out = torch.stack(
             [F.linear(latent[k], self.head_weight[k], self.head_bias[k, 0]) for k in range(self.n)]
         )
@@ -396,19 +423,23 @@ class StackedSAC:
             losses = torch.stack([q_loss.detach(), pi_loss.detach(), ent_loss.detach()], dim=1)
             finite = torch.isfinite(losses).all(dim=1).tolist()
             for k in self.active():
-                if not finite[k]:
+                if not finite[k]:  # as SAC._train raises: after the optimisers, before Polyak
                     names = ("critic loss", "actor loss", "temperature loss")
                     bad = names[int(torch.nonzero(~torch.isfinite(losses[k]))[0, 0])]
-                    self.errors[k] = NonFiniteError(bad, members[k].num_gradient_steps)
-            counter = step if cfg.target_update_per_call else members[0].num_gradient_steps
+                    self._stop(k, NonFiniteError(bad, members[k].num_gradient_steps))
+            active = self.active()
+            if not active:
+                return
+            count = members[active[0]].num_gradient_steps  # the same for every active member
+            counter = step if cfg.target_update_per_call else count
             if counter % cfg.target_update_interval == 0:
                 polyak_update(self.target.flat.param, self.critic.flat.param, cfg.tau)
-            for k, m in enumerate(members):
-                m._losses.append(losses[k])
-                m.num_gradient_steps += 1
-        for k, m in enumerate(members):
-            m.num_updates += 1
-            self.actor.store_params(k, m.actor_flat)
+            for k in active:
+                members[k]._losses.append(losses[k])
+                members[k].num_gradient_steps += 1
+        for k in self.active():
+            members[k].num_updates += 1
+            self.actor.store_params(k, members[k].actor_flat)
 
 
 def _without_seed(agent: SAC) -> dict:

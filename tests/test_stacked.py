@@ -139,14 +139,36 @@ def test_a_diverging_seed_stops_alone_and_the_others_train_on():
     assert list(group.errors) == [1]
     assert "critic loss" in str(group.errors[1]) and "diverged" in str(group.errors[1])
     assert members[1].num_timesteps == 101 and len(rows[8]) == 4  # as alone: step, update, NaN
+    assert members[1].group is None and not torch.isfinite(members[1].critic.q.weights[0]).all()
     assert_same_run(solo, members[0], rows_solo[7], rows[7])
 
 
-def test_a_callback_returning_false_stops_its_seed_only():
+def test_a_callback_returning_false_stops_its_seed_only_in_the_state_it_stopped_in():
+    (solo,), rows_solo = train_alone((1,), 50)
     members = agents((0, 1))
-    group = StackedSAC(members)
-    group.learn(100, callback=lambda a, m: a.seed != 1 or a.num_timesteps < 50, log_interval=25)
+    rows = []
+
+    def callback(agent, metrics):
+        if agent.seed == 1:
+            rows.append(metrics)
+        return agent.seed != 1 or agent.num_timesteps < 50
+
+    StackedSAC(members).learn(100, callback=callback, log_interval=25)
     assert [m.num_timesteps for m in members] == [100, 50]
+    assert members[1].group is None  # released: a solo agent again, which the group left alone
+    assert_same_run(solo, members[1], rows_solo[1], rows)
+
+
+def test_a_released_member_trains_on_alone():
+    (solo,), rows_solo = train_alone((2,), 160)
+    members = agents((2, 3))
+    group = StackedSAC(members)
+    group.learn(100)
+    group.release()
+    assert all(m.group is None for m in members)
+    rows = []
+    members[0].learn(60, callback=lambda a, m: rows.append(m), log_interval=25)
+    assert_same_run(solo, members[0], rows_solo[2][-len(rows) :], rows)
 
 
 def test_what_cannot_be_stacked_is_refused_by_name():
