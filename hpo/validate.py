@@ -40,6 +40,7 @@ from algos.experiment import Experiment, prepare
 from algos.parsing import command_parser, parse_int_list
 from algos.processes import stop_on_sigterm
 from algos.registry import algorithm
+from algos.runs import DEFAULT_SAVE_EVERY
 from hpo.storage import STORAGE_ENV, StudyError, open_storage
 
 DEFAULT_SEEDS = (100, 101, 102)
@@ -112,6 +113,7 @@ def train_argv(
     eval_targets: int,
     folder: Path,
     jobs: int,
+    save_every: int = DEFAULT_SAVE_EVERY,
 ) -> list[str]:
     """The ``algos.train`` command line of the validation runs."""
     return [
@@ -119,6 +121,7 @@ def train_argv(
         "--seeds", ",".join(map(str, seeds)), "--timesteps", str(timesteps),
         "--checkpoints", ",".join(map(str, checkpoints)), "--eval-targets", str(eval_targets),
         "--out", str(folder), "--name", "validation", "--jobs", str(jobs), "--no-tensorboard",
+        "--save-every", str(save_every),
     ]  # fmt: skip
 
 
@@ -131,6 +134,7 @@ def plan(
     checkpoints: Sequence[int] = DEFAULT_CHECKPOINTS,
     eval_targets: int = N_TARGETS,
     jobs: int = 2,
+    save_every: int = DEFAULT_SAVE_EVERY,
 ) -> tuple[Experiment, list[optuna.trial.FrozenTrial]]:
     """The validation experiment of ``study`` (in ``folder/validation``), its config files
     written; ``ValueError`` names what is wrong before anything is written."""
@@ -163,7 +167,8 @@ def plan(
     for trial, path in zip(trials, paths, strict=True):
         if not path.is_file():
             save_trial_config(study, trial, path)
-    argv = train_argv(algo, paths, seeds, timesteps, checkpoints, eval_targets, folder, jobs)
+    argv = train_argv(algo, paths, seeds, timesteps, checkpoints, eval_targets, folder, jobs,
+                      save_every)  # fmt: skip
     return prepare(argv), trials
 
 
@@ -294,6 +299,9 @@ def build_parser():
                    help="steps evaluated on the paper's test")  # fmt: skip
     p.add_argument("--eval-targets", type=int, default=N_TARGETS, help="targets of each test")
     p.add_argument("--jobs", type=int, default=2, help="runs trained in parallel processes")
+    p.add_argument("--save-every", type=int, default=DEFAULT_SAVE_EVERY,
+                   help="env steps between resume points (a slow SAC config: fewer steps lose "
+                   "less to a stop); a rerun may change it")  # fmt: skip
     p.add_argument(
         "--storage",
         default=None,
@@ -324,6 +332,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             checkpoints=parse_int_list(args.checkpoints, "checkpoint"),
             eval_targets=args.eval_targets,
             jobs=args.jobs,
+            save_every=args.save_every,
         )
     except (ValueError, StudyError) as error:
         parser.error(str(error))

@@ -158,7 +158,8 @@ def test_a_validation_killed_mid_run_resumes_to_exactly_its_runs(tiny_study, tmp
     victim.send_signal(signal.SIGKILL)  # mid-run: no handler runs
     victim.wait()
     assert not (folder / "validation.json").exists()
-    assert subprocess.run(command, capture_output=True).returncode == 0
+    rerun = [*command, "--save-every", "1024"]  # resume points are not part of the request
+    assert subprocess.run(rerun, capture_output=True).returncode == 0
     runs = sorted(folder.glob("validation/trial_*/seed_*/result.json"))
     assert len(runs) == 4
     resumed = [json.loads(p.read_text()) for p in folder.glob("validation/*/seed_*/resumes.json")]
