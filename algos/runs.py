@@ -195,10 +195,13 @@ def train_stacked(jobs: Sequence[RunJob]) -> dict[str, dict[str, Any] | None]:
         if len(steps) > 1:
             print(f"runs of {owned[0].label!r} resumed at different steps {sorted(steps)}: "
                   "training them one after another", file=sys.stderr)  # fmt: skip
-            for run in runs:
-                run.log.close()
-            for job in owned:
-                results[job.folder] = _train_owned_run(job)
+            for i, (job, run) in enumerate(zip(owned, runs, strict=True)):
+                try:
+                    results[job.folder] = _learn_alone(run)
+                except BaseException:
+                    for later in runs[i + 1 :]:
+                        later.log.close()
+                    raise
             return results
         seeds = [job.seed for job in owned]
         extra = {"stacked_with": seeds}
@@ -266,14 +269,18 @@ def _train_owned_run(job: RunJob) -> dict[str, Any]:
     save_config(config, folder / "config.json", algo=job.algo, label=job.label, seed=job.seed)
     if job.library == "sb3":
         return _train_sb3_run(job, config)
-    run = OursRun(job, config)
+    return _learn_alone(OursRun(job, config))
+
+
+def _learn_alone(run: OursRun) -> dict[str, Any]:
+    """Train one :class:`OursRun` to its budget by itself and finish it."""
     status, error = "complete", None
     try:
-        if job.timesteps > run.agent.num_timesteps:
+        if run.job.timesteps > run.agent.num_timesteps:
             run.agent.learn(
-                job.timesteps - run.agent.num_timesteps,
+                run.job.timesteps - run.agent.num_timesteps,
                 callback=run.callback,
-                progress_bar=job.progress_bar,
+                progress_bar=run.job.progress_bar,
             )
     except NonFiniteError as diverged:
         status, error = "diverged", str(diverged)

@@ -235,3 +235,24 @@ def test_train_stacks_seeds_records_it_and_resumes(tmp_path, capsys):
     with pytest.raises(SystemExit):
         train.main(["--algo", "ppo", "--stack-seeds", "2", "--out", str(tmp_path)])
     assert "only our SAC trains stacked" in capsys.readouterr().err
+
+
+def test_runs_resumed_at_different_steps_train_one_after_another(tmp_path, capsys):
+    from algos.runs import train_run, train_stacked
+
+    def make(seed, timesteps, checkpoints):
+        config = {"seed": seed, "learning_starts": 100, "batch_size": 32, "net_arch": [32, 32]}
+        return RunJob(algo="sac", label="a", seed=seed, config=config, timesteps=timesteps,
+                      checkpoints=checkpoints, n_targets=20, eval_seed=0,
+                      folder=str(tmp_path / f"seed_{seed}"), tensorboard=False,
+                      progress_bar=False, torch_threads=1)  # fmt: skip
+
+    train_run(make(0, 300, (300,)))  # seed 0 alone to 300 steps: a checkpoint there
+    (tmp_path / "seed_0" / "result.json").unlink()
+    results = train_stacked([make(0, 400, (300, 400)), make(1, 400, (300, 400))])
+    assert "resumed at different steps [0, 300]" in capsys.readouterr().err
+    for folder, result in results.items():
+        assert result["status"] == "complete" and "stacked_with" not in result, folder
+        assert [e["checkpoint"] for e in result["evaluations"]] == [300, 400]
+    resumes = json.loads((tmp_path / "seed_0" / "resumes.json").read_text())
+    assert [r["from"] for r in resumes] == [300]  # recorded once
