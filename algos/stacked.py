@@ -39,6 +39,7 @@ the others train on.
 
 from __future__ import annotations
 
+import copy
 import time
 from collections.abc import Callable, Sequence
 
@@ -295,7 +296,7 @@ class StackedSAC:
         for k in self.active():
             member = self.members[k]
             try:
-                metrics = member._metrics(_copy(window))
+                metrics = member._metrics(copy.copy(window))  # it restarts its copy
             except NonFiniteError as error:
                 self._stop(k, error)
                 continue
@@ -446,10 +447,3 @@ def _without_seed(agent: SAC) -> dict:
     config = config_to_dict(agent.config)
     config.pop("seed")
     return config
-
-
-def _copy(window: Window) -> Window:
-    """The group's speed window, for one member's row (each member reads it, then it restarts)."""
-    copy = Window.__new__(Window)
-    copy.__dict__.update(window.__dict__)
-    return copy
