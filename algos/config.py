@@ -101,6 +101,13 @@ def config_to_dict(config: Any) -> dict[str, Any]:
     return json.loads(json.dumps(dataclasses.asdict(config)))
 
 
+def without_seed(config: Any) -> dict[str, Any]:
+    """A config (dataclass or its dict) as plain data without its ``seed``: what runs of one
+    config on several seeds share (an experiment's record, a stacked group's check)."""
+    data = config if isinstance(config, Mapping) else config_to_dict(config)
+    return {k: v for k, v in data.items() if k != "seed"}
+
+
 def _coerce(annotation: Any, value: Any) -> Any:
     """Convert file/CLI data to the field's type: lists to tuples, ints to floats."""
     origin = typing.get_origin(annotation)

@@ -20,7 +20,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from algos.config import config_to_dict, write_json
+from algos.config import config_to_dict, without_seed, write_json
 from algos.evaluate import EVAL_SEED, N_TARGETS, evaluation_targets
 from algos.parsing import command_parser, parse_int_list, parse_set
 from algos.provenance import machine, versions
@@ -149,7 +149,7 @@ def request_record(
     """
     configs = {}
     for job in jobs:
-        configs.setdefault(job.label, {k: v for k, v in job.config.items() if k != "seed"})
+        configs.setdefault(job.label, without_seed(job.config))
     return json.loads(
         json.dumps(
             {

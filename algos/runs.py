@@ -22,7 +22,7 @@ import torch
 
 import kin_panda
 from algos.agent import Agent, NonFiniteError
-from algos.config import config_from_dict, save_config, write_json
+from algos.config import config_from_dict, save_config, without_seed, write_json
 from algos.evaluate import evaluate
 from algos.processes import FolderBusy, FolderLock, map_in_processes
 from algos.provenance import record_resume
@@ -243,8 +243,7 @@ def stack_jobs(jobs: Sequence[RunJob], stack: int) -> list[tuple[RunJob, ...]]:
     groups: dict[Any, list[RunJob]] = {}
     for job in jobs:
         if stack > 1 and job.algo == "sac" and job.library == "ours":
-            config = {k: v for k, v in job.config.items() if k != "seed"}
-            key: Any = (job.label, json.dumps(config, sort_keys=True))
+            key: Any = (job.label, json.dumps(without_seed(job.config), sort_keys=True))
         else:
             key = job.folder
         groups.setdefault(key, []).append(job)

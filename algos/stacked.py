@@ -50,7 +50,7 @@ from tqdm.auto import tqdm
 
 from algos.agent import NonFiniteError, denormals_as_zero
 from algos.buffers import Batch
-from algos.config import config_to_dict
+from algos.config import without_seed
 from algos.networks import StackedMLP
 from algos.optim import Adam, FlatParameters, polyak_update
 from algos.sac import (
@@ -125,7 +125,7 @@ class StackedSAC:
         if not members:
             raise ValueError("StackedSAC needs at least one SAC agent")
         first = members[0]
-        base = _without_seed(first)
+        base = without_seed(first.config)
         for m in members:
             if not isinstance(m, SAC):
                 raise TypeError(f"StackedSAC stacks SAC agents, got {type(m).__name__}")
@@ -133,7 +133,7 @@ class StackedSAC:
                 raise ValueError("every agent of a StackedSAC needs an env to train in")
             if m.group is not None:
                 raise ValueError("an agent already trains in another StackedSAC")
-            if _without_seed(m) != base:
+            if without_seed(m.config) != base:
                 raise ValueError("StackedSAC trains one config: the agents' configs differ")
             counters = (m.num_timesteps, m.num_gradient_steps, m._window_steps)
             if counters != (first.num_timesteps, first.num_gradient_steps, first._window_steps):
@@ -441,9 +441,3 @@ class StackedSAC:
         for k in self.active():
             members[k].num_updates += 1
             self.actor.store_params(k, members[k].actor_flat)
-
-
-def _without_seed(agent: SAC) -> dict:
-    config = config_to_dict(agent.config)
-    config.pop("seed")
-    return config
