@@ -1,0 +1,214 @@
+"""Which score window ranks a study's trials as the horizon does: ``python -m hpo.window``.
+
+    python -m hpo.window results/hpo-default-ppo
+    python -m hpo.window results/hpo-default-ppo --validated runs/window/ppo-window
+
+A study scores a trial by the mean of its last ``--score-last`` evaluations (``hpo.run``). A
+config that learns early and falls, or that touches a high score once at the end, is ranked
+differently by different windows. This command rescores a finished study's complete trials
+with every window the study's stored evaluations allow (the last 1, 2, ... evaluations) and
+shows, for each:
+
+- its ``--top`` trials, and for each one validated at the horizon (``hpo.validate``'s
+  ``validation/`` in the study folder, and any ``--validated`` ``algos.train`` experiment whose
+  configs are labelled ``trial_N``) the lowest 95% lower bound over its checkpoints, the number
+  ``hpo.validate`` picks by;
+- how many of those top trials the last evaluation alone also puts on top.
+
+It also counts the trials whose score moved by more than the test's noise within the budget:
+those that ended below their best evaluation (fell) and those whose last step rose past the
+evaluation before it. Nothing is trained: the figures come from the study's journal and the
+experiments' ``summary.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import optuna
+from optuna.trial import FrozenTrial, TrialState
+
+from algos.parsing import command_parser
+from algos.summary import steps_label
+from hpo.storage import StudyError
+from hpo.validate import load_study_folder, worst_lower_bound
+
+LABEL = re.compile(r"trial_(\d+)$")
+
+
+def window_scores(trial: FrozenTrial, steps: Sequence[int]) -> dict[int, float]:
+    """Window length -> the mean of the trial's last that many evaluations, for every length
+    whose evaluations the trial holds (a SAC trial skips those before ``learning_starts``)."""
+    scores = {}
+    for k in range(1, len(steps) + 1):
+        window = steps[-k:]
+        if not all(s in trial.intermediate_values for s in window):
+            break
+        scores[k] = sum(trial.intermediate_values[s] for s in window) / k
+    return scores
+
+
+def validated_trials(roots: Sequence[Path]) -> dict[int, dict[str, Any]]:
+    """Trial number -> its validated success cells, from each experiment's ``summary.json``;
+    the experiments must share one test (targets, seed, steps)."""
+    found: dict[int, dict[str, Any]] = {}
+    tests = {}
+    for root in roots:
+        summary, request = root / "summary.json", root / "experiment.json"
+        if not summary.is_file() or not request.is_file():
+            raise ValueError(f"{root}: no finished algos.train experiment (summary.json)")
+        evaluation = json.loads(request.read_text())["request"]["evaluation"]
+        tests[root] = (evaluation["n_targets"], evaluation["seed"], evaluation["max_steps"])
+        for name, variant in json.loads(summary.read_text())["variants"].items():
+            match = LABEL.match(name)
+            if match and variant["success"]:
+                found[int(match.group(1))] = variant["success"]
+    if len(set(tests.values())) > 1:
+        raise ValueError(
+            "the validated experiments used different tests: "
+            + "; ".join(f"{r}: {t[0]:,} targets, seed {t[1]}" for r, t in tests.items())
+        )
+    return found
+
+
+def noise(value: float, n_targets: int) -> float:
+    """Two binomial standard errors of a success rate measured on ``n_targets`` targets."""
+    return 2 * math.sqrt(max(value * (1 - value), 1e-12) / n_targets)
+
+
+def analyse(
+    study: optuna.Study, validated: dict[int, dict[str, Any]], top: int = 3
+) -> dict[str, Any]:
+    """Every window's ranking, the validated worst lower bounds of its top trials, and the
+    in-budget moves; see the module's text."""
+    settings = study.user_attrs.get("settings")
+    if settings is None:
+        raise ValueError(f"study {study.study_name!r} was not made by hpo.run")
+    n = settings["n_evaluations"]
+    steps = [round(settings["timesteps"] * (i + 1) / n) for i in range(n)]
+    n_targets = settings["eval_targets"] * len(settings["seeds"])
+    trials = [
+        t
+        for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+        if steps[-1] in t.intermediate_values
+    ]
+    scored = {t.number: window_scores(t, steps) for t in trials}
+    lengths = [k for k in range(1, n + 1) if all(k in s for s in scored.values())]
+    first = sorted(scored, key=lambda t: (-scored[t][1], t))
+    windows = []
+    for k in lengths:
+        order = sorted(scored, key=lambda t: (-scored[t][k], t))
+        picks = [
+            {
+                "trial": t,
+                "score": scored[t][k],
+                "worst_lower_bound": worst_lower_bound(validated[t]) if t in validated else None,
+            }
+            for t in order[:top]
+        ]
+        windows.append(
+            {
+                "last": k,
+                "steps": steps[-k:],
+                "top": picks,
+                "shared": len(set(order[:top]) & set(first[:top])),
+            }
+        )
+    fell, rose = [], []
+    for t in trials:
+        values = [t.intermediate_values[s] for s in steps if s in t.intermediate_values]
+        last = values[-1]
+        if max(values) - last > noise(max(values), n_targets):
+            fell.append({"trial": t.number, "best": max(values), "last": last})
+        if len(values) > 1 and last - values[-2] > noise(last, n_targets):
+            rose.append({"trial": t.number, "before": values[-2], "last": last})
+    return {
+        "study": study.study_name,
+        "steps": steps,
+        "score_last": settings.get("score_last", 1),
+        "n_targets": n_targets,
+        "complete": len(trials),
+        "windows": windows,
+        "fell": sorted(fell, key=lambda r: r["last"] - r["best"]),
+        "rose": sorted(rose, key=lambda r: r["before"] - r["last"]),
+    }
+
+
+def markdown(result: dict[str, Any]) -> str:
+    """The analysis as the tables ``python -m hpo.window`` prints."""
+
+    def pct(value: float) -> str:
+        return f"{100 * value:.2f}"
+
+    lines = [
+        f"study {result['study']!r}: {result['complete']} complete trials, evaluated at "
+        f"{', '.join(f'{s:,}' for s in result['steps'])} steps on {result['n_targets']:,} "
+        f"targets (all seeds); the study scored the last {result['score_last']}.",
+        "",
+        "| score: mean of the last | top trials: score (%), validated worst lower bound (%) "
+        f"| of the top {len(result['windows'][0]['top']) if result['windows'] else 0}, also on "
+        "top by the last alone |",
+        "|---|---|---|",
+    ]
+    for w in result["windows"]:
+        picks = ", ".join(
+            f"{p['trial']}: {pct(p['score'])}"
+            + (f" ({pct(p['worst_lower_bound'])})" if p["worst_lower_bound"] is not None else "")
+            for p in w["top"]
+        )
+        steps = ", ".join(steps_label(s) for s in w["steps"])
+        lines.append(f"| {w['last']} ({steps}) | {picks} | {w['shared']} |")
+
+    def largest(rows: list[dict[str, Any]], before: str) -> str:
+        shown = ", ".join(
+            f"trial {r['trial']} {pct(r[before])} -> {pct(r['last'])}" for r in rows[:3]
+        )
+        return f" (largest: {shown})" if rows else ""
+
+    lines += [
+        "",
+        f"Within the budget, {len(result['fell'])} of {result['complete']} complete trials ended "
+        "below their best evaluation by more than two standard errors of the test"
+        f"{largest(result['fell'], 'best')}; {len(result['rose'])} rose that much at their last "
+        f"evaluation{largest(result['rose'], 'before')}.",
+    ]
+    return "\n".join(lines)
+
+
+def build_parser():
+    p = command_parser("python -m hpo.window", __doc__)
+    p.add_argument("folder", type=Path, help="the study's folder (hpo.run's --out/--study-name)")
+    p.add_argument("--validated", type=Path, nargs="*", default=[],
+                   help="more algos.train experiments of the study's trials (labels trial_N), "
+                   "on the validation's test")  # fmt: skip
+    p.add_argument("--top", type=int, default=3, help="trials shown per window")
+    p.add_argument("--storage", default=None, help="the study's storage if not the folder's")
+    p.add_argument("--study-name", default=None, help="default: the journal's only study")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(None if argv is None else list(argv))
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    try:
+        if args.top < 1:
+            raise ValueError(f"--top={args.top}: must be >= 1")
+        study = load_study_folder(args.folder, args.storage, args.study_name)
+        roots = [r for r in [args.folder / "validation"] if (r / "summary.json").is_file()]
+        validated = validated_trials([*roots, *args.validated])
+        result = analyse(study, validated, top=args.top)
+    except (ValueError, StudyError) as error:
+        parser.error(str(error))
+    print(markdown(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
