@@ -117,6 +117,24 @@ def write_plots(study: optuna.Study, folder: Path) -> dict[str, Path | str]:
     return written
 
 
+def trained_steps(study: optuna.Study) -> dict[str, Any]:
+    """What the pruner saved: env steps the complete and pruned trials trained over all their
+    seeds, the same trials' steps had none been stopped early, and how many pruned trials
+    stopped at each evaluation step (0: before their first, a SAC trial that diverged). A trial
+    pruned between evaluations (diverged) counts up to its last one: a lower bound."""
+    settings = study.user_attrs.get("settings", {})
+    budget, seeds = settings.get("timesteps"), len(settings.get("seeds", [0]))
+    trained = unpruned = 0
+    stops: dict[int, int] = {}
+    for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.PRUNED)):
+        last = max(t.intermediate_values, default=0)
+        trained += seeds * (budget if t.state == TrialState.COMPLETE else last)
+        unpruned += seeds * budget
+        if t.state == TrialState.PRUNED:
+            stops[last] = stops.get(last, 0) + 1
+    return {"trained": trained, "unpruned": unpruned, "pruned_at": dict(sorted(stops.items()))}
+
+
 def summary_table(study: optuna.Study, algo: str) -> str:
     """Markdown: each searched field's default (the baseline trial) and best value, the scores."""
     best, base = best_trial(study), baseline_trial(study)
@@ -159,6 +177,16 @@ def summary_table(study: optuna.Study, algo: str) -> str:
 
     metric = study.user_attrs.get("settings", {}).get("metric", "success")
     lines.append(f"| **score ({metric})** | {score(base)} | {score(best)} |")
+    steps = trained_steps(study)
+    if study.user_attrs.get("settings", {}).get("timesteps") and steps["unpruned"]:
+        stops = ", ".join(
+            f"{n} at {s:,}" if s else f"{n} before their first evaluation"
+            for s, n in steps["pruned_at"].items()
+        )
+        share = steps["trained"] / steps["unpruned"]
+        text = (f"The complete and pruned trials trained {steps['trained']:,} env steps over "
+                f"their seeds, {share:.0%} of what they would have unpruned")  # fmt: skip
+        lines += ["", text + (f" (pruned: {stops})." if stops else ".")]
     sittings = study.user_attrs.get("sittings", [])
     if sittings:
         total = spent_wall_s(study)

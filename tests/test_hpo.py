@@ -435,3 +435,21 @@ def test_known_configs_are_enqueued_once_and_a_config_outside_the_space_is_refus
     with pytest.raises(StudyError, match="gradient_steps=64 is outside the search space"):
         open_study(storage, "t", dataclasses.replace(settings, enqueue=(str(outside),)), {})
     assert "t" not in {s.study_name for s in optuna.get_all_study_summaries(storage)}
+
+
+def test_the_summary_says_how_many_env_steps_the_pruner_saved():
+    from hpo.outputs import summary_table, trained_steps
+
+    study = optuna.create_study(direction="maximize")
+    study.set_user_attr("settings", {"timesteps": 20000, "seeds": [0, 1]})
+    create = optuna.trial.create_trial
+    study.add_trial(create(value=0.9, intermediate_values={10000: 0.5, 20000: 0.9}))
+    study.add_trial(create(state=TrialState.PRUNED, value=None, intermediate_values={10000: 0.1}))
+    study.add_trial(create(state=TrialState.PRUNED, value=None))  # diverged before evaluating
+    study.add_trial(create(state=TrialState.FAIL, value=None, intermediate_values={10000: 0.3}))
+    steps = trained_steps(study)  # the failed trial was not the pruner's doing: left out
+    assert steps == {"trained": 2 * (20000 + 10000), "unpruned": 2 * 3 * 20000,
+                     "pruned_at": {0: 1, 10000: 1}}  # fmt: skip
+    text = summary_table(study, "ppo")
+    assert "trained 60,000 env steps over their seeds, 50% of what they would have unpruned" in text
+    assert "(pruned: 1 before their first evaluation, 1 at 10,000)" in text
