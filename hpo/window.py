@@ -11,7 +11,8 @@ shows, for each:
 
 - its ``--top`` trials, and for each one validated at the horizon (``hpo.validate``'s
   ``validation/`` in the study folder, and any ``--validated`` ``algos.train`` experiment whose
-  configs are labelled ``trial_N``) the lowest 95% lower bound over its checkpoints, the number
+  configs are labelled ``trial_N``, each checked to be that trial's config) the lowest 95% lower
+  bound over its checkpoints, the number
   ``hpo.validate`` picks by;
 - how many of those top trials the last evaluation alone also puts on top.
 
@@ -23,6 +24,7 @@ experiments' ``summary.json``.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import re
@@ -34,9 +36,11 @@ from typing import Any
 import optuna
 from optuna.trial import FrozenTrial, TrialState
 
+from algos.config import without_seed
 from algos.parsing import command_parser
 from algos.summary import steps_label
 from hpo.storage import StudyError
+from hpo.study import StudySettings
 from hpo.validate import load_study_folder, worst_lower_bound
 
 LABEL = re.compile(r"trial_(\d+)$")
@@ -77,6 +81,27 @@ def validated_trials(roots: Sequence[Path]) -> dict[int, dict[str, Any]]:
     return found
 
 
+def check_validated(study: optuna.Study, roots: Sequence[Path]) -> None:
+    """``ValueError`` unless every ``trial_N`` an experiment validated trained study trial N's
+    own config (another study's experiment shares the labels, not the configs)."""
+    trials = {t.number: t for t in study.get_trials(deepcopy=False)}
+    for root in roots:
+        configs = json.loads((root / "experiment.json").read_text())["request"]["configs"]
+        for name, config in configs.items():
+            match = LABEL.match(name)
+            if not match:
+                continue
+            trial = trials.get(int(match.group(1)))
+            own = without_seed(trial.user_attrs.get("config", {})) if trial else None
+            if own is None or json.dumps(own, sort_keys=True) != json.dumps(
+                without_seed(config), sort_keys=True
+            ):
+                raise ValueError(
+                    f"{root}: {name} is not the config of trial {match.group(1)} of study "
+                    f"{study.study_name!r}"
+                )
+
+
 def noise(value: float, n_targets: int) -> float:
     """Two binomial standard errors of a success rate measured on ``n_targets`` targets."""
     return 2 * math.sqrt(max(value * (1 - value), 1e-12) / n_targets)
@@ -90,9 +115,10 @@ def analyse(
     settings = study.user_attrs.get("settings")
     if settings is None:
         raise ValueError(f"study {study.study_name!r} was not made by hpo.run")
-    n = settings["n_evaluations"]
-    steps = [round(settings["timesteps"] * (i + 1) / n) for i in range(n)]
-    n_targets = settings["eval_targets"] * len(settings["seeds"])
+    fields = {f.name for f in dataclasses.fields(StudySettings)}
+    study_settings = StudySettings(**{k: v for k, v in settings.items() if k in fields})
+    steps, n = study_settings.evaluation_steps, study_settings.n_evaluations
+    n_targets = study_settings.eval_targets * len(study_settings.seeds)
     trials = [
         t
         for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
@@ -131,7 +157,7 @@ def analyse(
     return {
         "study": study.study_name,
         "steps": steps,
-        "score_last": settings.get("score_last", 1),
+        "score_last": study_settings.score_last,
         "n_targets": n_targets,
         "complete": len(trials),
         "windows": windows,
@@ -202,7 +228,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ValueError(f"--top={args.top}: must be >= 1")
         study = load_study_folder(args.folder, args.storage, args.study_name)
         roots = [r for r in [args.folder / "validation"] if (r / "summary.json").is_file()]
-        validated = validated_trials([*roots, *args.validated])
+        roots += args.validated
+        check_validated(study, roots)
+        validated = validated_trials(roots)
         result = analyse(study, validated, top=args.top)
     except (ValueError, StudyError) as error:
         parser.error(str(error))

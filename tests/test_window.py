@@ -29,19 +29,21 @@ def study_folder(tmp_path):
     settings = {"algo": "ppo", "timesteps": 20000, "n_evaluations": 4, "eval_targets": 10000,
                 "seeds": [0], "score_last": 1}  # fmt: skip
     study.set_user_attr("settings", settings)
-    for curve in CURVES.values():
-        study.add_trial(
-            create_trial(value=curve[-1], intermediate_values=dict(zip(STEPS, curve, strict=True)))
-        )
+    for number, curve in CURVES.items():
+        values = dict(zip(STEPS, curve, strict=True))
+        config = {"learning_rate": number, "seed": None}
+        study.add_trial(create_trial(value=curve[-1], intermediate_values=values,
+                                     user_attrs={"config": config}))  # fmt: skip
     study.add_trial(
         create_trial(state=TrialState.PRUNED, intermediate_values={5000: 0.99}, value=None)
     )
     return folder, study
 
 
-def experiment(folder, seed, variants):
+def experiment(folder, seed, variants, configs=None):
     folder.mkdir(parents=True)
-    request = {"request": {"evaluation": {"n_targets": 100000, "seed": seed, "max_steps": 5}}}
+    evaluation = {"n_targets": 100000, "seed": seed, "max_steps": 5}
+    request = {"request": {"evaluation": evaluation, "configs": configs or {}}}
     (folder / "experiment.json").write_text(json.dumps(request))
     (folder / "summary.json").write_text(json.dumps({"checkpoints": [], "variants": variants}))
     return folder
@@ -82,12 +84,18 @@ def test_validated_runs_are_read_by_label_and_must_share_one_test(tmp_path):
 
 def test_the_command_prints_every_window_with_the_validated_bounds(study_folder, tmp_path, capsys):
     folder, _ = study_folder
-    runs = experiment(tmp_path / "runs", 7, {"trial_1": {"success": {"20000": cell(0.9, 0.42, 1)}}})
+    variants = {"trial_1": {"success": {"20000": cell(0.9, 0.42, 1)}}}
+    runs = experiment(tmp_path / "runs", 7, variants, {"trial_1": {"learning_rate": 1}})
     assert main([str(folder), "--validated", str(runs), "--top", "2"]) == 0
     out = capsys.readouterr().out
     assert "| 1 (20K) | 1: 90.00 (42.00), 0: 88.00 | 2 |" in out
     assert "| 2 (15K, 20K) | 0: 88.00, 1: 80.00 (42.00) | 2 |" in out
     assert "1 of 3 complete trials ended below their best" in out
+    # another study's experiment: the same label, another config
+    other = experiment(tmp_path / "other", 7, variants, {"trial_1": {"learning_rate": 5}})
+    with pytest.raises(SystemExit):
+        main([str(folder), "--validated", str(other)])
+    assert "trial_1 is not the config of trial 1 of study 'toy'" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exit_info:
         main([str(tmp_path / "nothing")])
     assert exit_info.value.code == 2
