@@ -12,8 +12,7 @@ shows, for each:
 - its ``--top`` trials, and for each one validated at the horizon (``hpo.validate``'s
   ``validation/`` in the study folder, and any ``--validated`` ``algos.train`` experiment whose
   configs are labelled ``trial_N``, each checked to be that trial's config) the lowest 95% lower
-  bound over its checkpoints, the number
-  ``hpo.validate`` picks by;
+  bound over its checkpoints, the number ``hpo.validate`` picks by;
 - how many of those top trials the last evaluation alone also puts on top.
 
 It also counts the trials whose score moved by more than the test's noise within the budget:
