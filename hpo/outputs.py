@@ -126,7 +126,8 @@ def trained_steps(study: optuna.Study) -> dict[str, Any]:
     budget, seeds = settings.get("timesteps"), len(settings.get("seeds", [0]))
     trained = unpruned = 0
     stops: dict[int, int] = {}
-    for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.PRUNED)):
+    finished = (TrialState.COMPLETE, TrialState.PRUNED)
+    for t in study.get_trials(deepcopy=False, states=finished) if budget else []:
         last = max(t.intermediate_values, default=0)
         trained += seeds * (budget if t.state == TrialState.COMPLETE else last)
         unpruned += seeds * budget
@@ -178,7 +179,7 @@ def summary_table(study: optuna.Study, algo: str) -> str:
     metric = study.user_attrs.get("settings", {}).get("metric", "success")
     lines.append(f"| **score ({metric})** | {score(base)} | {score(best)} |")
     steps = trained_steps(study)
-    if study.user_attrs.get("settings", {}).get("timesteps") and steps["unpruned"]:
+    if steps["unpruned"]:  # 0 without trials or a budget to count against
         stops = ", ".join(
             f"{n} at {s:,}" if s else f"{n} before their first evaluation"
             for s, n in steps["pruned_at"].items()

@@ -35,6 +35,7 @@ from typing import Any
 import optuna
 from optuna.trial import FrozenTrial, TrialState
 
+from algos.compare import evaluation_key
 from algos.config import without_seed
 from algos.parsing import command_parser
 from algos.summary import steps_label
@@ -63,11 +64,10 @@ def validated_trials(roots: Sequence[Path]) -> dict[int, dict[str, Any]]:
     found: dict[int, dict[str, Any]] = {}
     tests = {}
     for root in roots:
-        summary, request = root / "summary.json", root / "experiment.json"
-        if not summary.is_file() or not request.is_file():
+        summary = root / "summary.json"
+        if not summary.is_file() or not (root / "experiment.json").is_file():
             raise ValueError(f"{root}: no finished algos.train experiment (summary.json)")
-        evaluation = json.loads(request.read_text())["request"]["evaluation"]
-        tests[root] = (evaluation["n_targets"], evaluation["seed"], evaluation["max_steps"])
+        tests[root] = evaluation_key(root)
         for name, variant in json.loads(summary.read_text())["variants"].items():
             match = LABEL.match(name)
             if match and variant["success"]:
