@@ -11,6 +11,10 @@ SB3's interleaved so that machine noise falls on both; ratios are taken between 
 same run. Each process uses one torch
 thread (``--torch-threads``), which is fastest for these small networks on CPU.
 
+The SAC table has a second peer where SBX is installed (``sbx-rl``, SB3's JAX port: ``pip
+install -e '.[sbx]'``), timed in the same loop after its JIT compilation in the warm-up; with
+one torch thread, XLA gets one too (``XLA_FLAGS``, unless already set).
+
 Our agents train with subnormal floats flushed to zero (``algos.agent.denormals_as_zero``);
 SB3 does not, so the SAC table also times SB3 in our mode, and a paper-best SAC's gradient step
 with and without flushing (``--subnormal-steps`` of training first, or
@@ -22,6 +26,7 @@ test, bootstrap intervals).
 
 from __future__ import annotations
 
+import os
 import platform
 import statistics
 import tempfile
@@ -43,7 +48,7 @@ from algos.optim import Adam, FlatParameters
 from algos.parsing import command_parser
 from algos.ppo import PPO, ppo_config
 from algos.sac import SAC, SACConfig, TwinCritics, sac_config
-from algos.sb3 import copy_sac_into_sb3, sb3_ppo, sb3_sac
+from algos.sb3 import copy_sac_into_sb3, sb3_ppo, sb3_sac, sbx_available, sbx_sac
 from kin_panda import EVAL_MAX_EPISODE_STEPS
 
 
@@ -77,13 +82,14 @@ def stacked_row(n: int) -> str:
 
 
 def sac_speed_table(
-    steps: int, repeats: int, with_sb3: bool, stack: int = 3
+    steps: int, repeats: int, with_sb3: bool, stack: int = 3, with_sbx: bool = False
 ) -> list[tuple[str, float]]:
     """(row, median env steps/s after learning_starts) at SB3's defaults, n_envs=1: ours, ours
-    with ``stack`` seeds stacked (per seed), SB3's."""
+    with ``stack`` seeds stacked (per seed), SB3's, and SBX's (JIT-compiled during the warm-up,
+    which is not timed)."""
     config = sac_config("sb3", seed=0)
     warmup = config.learning_starts + 50
-    ours, stacked, theirs, theirs_flushed = [], [], [], []
+    ours, stacked, theirs, theirs_flushed, jax_port = [], [], [], [], []
     seeds = [sac_config("sb3", seed=s) for s in range(stack)]
     for _ in range(repeats):
         ours.append(sac_rate(SAC(config, env=kin_panda.ENV_ID), warmup, steps, False))
@@ -93,16 +99,22 @@ def sac_speed_table(
             theirs.append(sac_rate(sb3_sac(config), warmup, steps, True))
             with denormals_as_zero():
                 theirs_flushed.append(sac_rate(sb3_sac(config), warmup, steps, True))
+        if with_sbx:
+            jax_port.append(sac_rate(sbx_sac(config), warmup, steps, True))
     rows = [("ours, sb3 preset, n_envs=1", statistics.median(ours))]
     if stack > 1:
         rows.append((stacked_row(stack), statistics.median(stacked)))
     if with_sb3:
         rows.append(("SB3, the same hyperparameters", statistics.median(theirs)))
         rows.append((SB3_FLUSHED_ROW, statistics.median(theirs_flushed)))
+    if with_sbx:
+        rows.append((SBX_ROW, statistics.median(jax_port)))
     return rows
 
 
 SB3_FLUSHED_ROW = "SB3, the same, subnormals flushed as ours (denormals_as_zero)"
+SBX_ROW = "SBX (sbx-rl, SB3 on JAX), the same hyperparameters"
+SBX_ONE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 
 
 def subnormal_costs(
@@ -412,6 +424,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--steps", type=int, default=3 * 2048, help="env steps per timed run")
     parser.add_argument("--torch-threads", type=int, default=1, help="torch.set_num_threads")
     parser.add_argument("--no-sb3", action="store_true", help="skip the SB3 rows")
+    parser.add_argument("--no-sbx", action="store_true", help="skip the SBX (JAX) SAC row")
     parser.add_argument("--naive-targets", type=int, default=2_000,
                         help="--algo eval: targets the naive loop is timed on")  # fmt: skip
     parser.add_argument("--algo", choices=["ppo", "sac", "eval", "all"], default="all",
@@ -434,6 +447,13 @@ def main(argv: list[str] | None = None) -> None:
         except ImportError:
             print("stable-baselines3 is not installed (pip install -e '.[bench]'): no SB3 rows")
             with_sb3 = False
+    with_sbx = with_sb3 and not args.no_sbx and args.algo in ("sac", "all")
+    if with_sbx:
+        if args.torch_threads == 1:  # XLA's counterpart of one torch thread, set before jax loads
+            os.environ.setdefault("XLA_FLAGS", SBX_ONE_THREAD)
+        with_sbx = sbx_available()
+        if not with_sbx:
+            print("sbx-rl is not installed (pip install -e '.[sbx]'): no SBX row")
     machine = (
         f"{platform.node()}: {platform.processor() or platform.machine()}, torch "
         f"{torch.__version__} with {torch.get_num_threads()} thread(s)"
@@ -452,8 +472,11 @@ def main(argv: list[str] | None = None) -> None:
     if args.algo in ("sac", "all"):
         print(f"\n# SAC training throughput on {kin_panda.ENV_ID} (after learning_starts)")
         print(f"{machine}; median of {args.repeats} runs of {args.sac_steps:,} env steps")
-        rates = sac_speed_table(args.sac_steps, args.repeats, with_sb3)
+        rates = sac_speed_table(args.sac_steps, args.repeats, with_sb3, with_sbx=with_sbx)
         print_rates(rates)
+        if with_sbx:
+            over_sbx = dict(rates)["ours, sb3 preset, n_envs=1"] / dict(rates)[SBX_ROW]
+            print(f"\nours over SBX: {over_sbx:.2f}x (XLA_FLAGS={os.environ.get('XLA_FLAGS')!r})")
         alone, each = dict(rates)["ours, sb3 preset, n_envs=1"], dict(rates)[stacked_row(3)]
         print(f"\n3 seeds stacked train {3 * each:,.0f} env steps/s in all: {3 * each / alone:.2f}x"
               " one seed alone (the speed-up of training 3 seeds, one process)")  # fmt: skip

@@ -85,28 +85,38 @@ def sb3_ppo(config: PPOConfig):
     )
 
 
-def sb3_sac(config: SACConfig):
-    """SB3's SAC with the same hyperparameters (the fields both libraries have)."""
-    import stable_baselines3 as sb3
+def _sac_arguments(config: SACConfig) -> dict[str, Any]:
+    """The SAC arguments SB3 and SBX share, from our config (SB3's names are ours)."""
     from stable_baselines3.common.env_util import make_vec_env
 
     ent_coef: float | str = config.ent_coef
     if config.learn_ent_coef:
         ent_coef = "auto" if config.ent_coef == 1.0 else f"auto_{config.ent_coef}"
+    return {
+        "env": make_vec_env(kin_panda.ENV_ID, n_envs=config.n_envs, seed=config.seed),
+        "learning_rate": config.learning_rate,
+        "buffer_size": config.buffer_size,
+        "learning_starts": config.learning_starts,
+        "batch_size": config.batch_size,
+        "tau": config.tau,
+        "gamma": config.gamma,
+        "train_freq": config.train_freq,
+        "gradient_steps": config.gradient_steps,
+        "ent_coef": ent_coef,
+        "target_entropy": "auto" if config.target_entropy is None else config.target_entropy,
+        "seed": config.seed,
+        "device": "cpu",
+    }
+
+
+def sb3_sac(config: SACConfig):
+    """SB3's SAC with the same hyperparameters (the fields both libraries have)."""
+    import stable_baselines3 as sb3
+
     return sb3.SAC(
         "MlpPolicy",
-        make_vec_env(kin_panda.ENV_ID, n_envs=config.n_envs, seed=config.seed),
-        learning_rate=config.learning_rate,
-        buffer_size=config.buffer_size,
-        learning_starts=config.learning_starts,
-        batch_size=config.batch_size,
-        tau=config.tau,
-        gamma=config.gamma,
-        train_freq=config.train_freq,
-        gradient_steps=config.gradient_steps,
-        ent_coef=ent_coef,
+        **_sac_arguments(config),
         target_update_interval=config.target_update_interval,
-        target_entropy="auto" if config.target_entropy is None else config.target_entropy,
         use_sde=config.use_sde,
         sde_sample_freq=config.sde_sample_freq,
         use_sde_at_warmup=config.use_sde_at_warmup,
@@ -116,8 +126,41 @@ def sb3_sac(config: SACConfig):
             "log_std_init": config.log_std_init,
             "clip_mean": config.clip_mean,
         },
-        seed=config.seed,
-        device="cpu",
+    )
+
+
+def sbx_available() -> bool:
+    """Whether SBX (``sbx-rl``, SB3's JAX port) can be imported."""
+    try:
+        import sbx  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def sbx_sac(config: SACConfig):
+    """SBX's SAC (``sbx-rl``: SB3's API on JAX) with the same hyperparameters: a second peer for
+    speed. SBX updates the targets after every gradient step and has no gSDE in SAC (its
+    ``use_sde`` keeps one noise sample), so a config that needs either is refused, not
+    approximated."""
+    if config.use_sde:
+        raise ValueError("sbx_sac: SBX's SAC has no gSDE (use_sde=True is not comparable)")
+    if config.target_update_interval != 1:
+        raise ValueError(
+            f"sbx_sac: target_update_interval={config.target_update_interval}: SBX updates the "
+            "targets after every gradient step (1)"
+        )
+    import flax.linen
+    import sbx
+
+    activation = {"tanh": flax.linen.tanh, "relu": flax.linen.relu, "elu": flax.linen.elu}
+    return sbx.SAC(
+        "MlpPolicy",
+        **_sac_arguments(config),
+        policy_kwargs={
+            "net_arch": list(config.net_arch),
+            "activation_fn": activation[config.activation],
+        },
     )
 
 

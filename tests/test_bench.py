@@ -7,6 +7,8 @@ import re
 import pytest
 
 from algos import bench
+from algos.sac import sac_config
+from algos.sb3 import sbx_available, sbx_sac
 
 
 def table(text: str, header: str) -> dict[str, str]:
@@ -37,8 +39,11 @@ def test_quick_bench_prints_every_table(capsys: pytest.CaptureFixture[str]) -> N
         "ours, batched-64 preset, n_envs=64",
     }
     sac = table(out, "# SAC training throughput")
-    assert set(sac) == {"ours, sb3 preset, n_envs=1", bench.stacked_row(3),
-                        "SB3, the same hyperparameters", bench.SB3_FLUSHED_ROW}  # fmt: skip
+    peers = {"SB3, the same hyperparameters", bench.SB3_FLUSHED_ROW}
+    if sbx_available():  # the dev extra installs it: CI times SBX too
+        peers.add(bench.SBX_ROW)
+        assert re.search(r"ours over SBX: [0-9.]+x", out)
+    assert set(sac) == {"ours, sb3 preset, n_envs=1", bench.stacked_row(3), *peers}
     assert re.search(r"3 seeds stacked train [0-9,]+ env steps/s in all: [0-9.]+x one seed", out)
     for rate in [*ppo.values(), *sac.values()]:
         assert float(rate.replace(",", "")) > 0
@@ -82,3 +87,21 @@ def test_subnormal_timing_from_a_checkpoint(tmp_path) -> None:
     assert rows["speed-up from flushing (x)"] > 0 and rows[bench.SB3_SAME_STATE_ROW] > 0
     with pytest.raises(ValueError, match="no replay buffer"):
         bench.subnormal_costs(1, 0, tmp_path / "without.pt", steps=2)
+
+
+def test_sbx_peer_refuses_what_sbx_cannot_do() -> None:
+    """SBX's SAC has no gSDE and updates its targets every step: such configs are refused."""
+    with pytest.raises(ValueError, match="gSDE"):
+        sbx_sac(sac_config("paper-best"))
+    with pytest.raises(ValueError, match="target_update_interval=40"):
+        sbx_sac(sac_config("paper-best", use_sde=False))
+
+
+def test_sbx_peer_gets_our_hyperparameters() -> None:
+    pytest.importorskip("sbx")
+    config = sac_config("sb3", seed=0, batch_size=64, gamma=0.9, net_arch=(32, 16))
+    model = sbx_sac(config)
+    assert (model.batch_size, model.gamma, model.tau) == (64, 0.9, config.tau)
+    assert (model.buffer_size, model.learning_starts) == (config.buffer_size, 100)
+    assert model.ent_coef_init == "auto" and model.policy.net_arch_qf == [32, 16]
+    assert model.seed == 0 and model.gradient_steps == config.gradient_steps
