@@ -8,10 +8,8 @@ from __future__ import annotations
 
 import collections
 import contextlib
-import ctypes
 import io
 import os
-import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -95,44 +93,6 @@ def denormals_as_zero(enabled: bool = True) -> Iterator[None]:
     finally:
         if changed:
             torch.set_flush_denormal(before)
-
-
-M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc's <malloc.h>
-MMAP_THRESHOLD_BYTES = 32 * 2**20
-"""Blocks below this come from the heap, not a fresh mapping: glibc's largest allowed value on a
-64-bit system. Larger ones (a replay buffer) are allocated once and keep their own mapping."""
-TRIM_THRESHOLD_BYTES = 2**30
-"""Free memory at the top of the heap up to this is kept for reuse, not handed back."""
-_freed_memory_kept: bool | None = None
-
-
-def keep_freed_memory() -> bool:
-    """Have glibc's malloc keep freed blocks for reuse instead of returning them to the kernel:
-    process-wide, from the first call on (there is no way back), a no-op returning ``False``
-    where the C library is not glibc (macOS, Windows, musl); ``True`` once it holds.
-
-    Why training needs it: PyTorch's CPU tensors come from ``malloc``, and a SAC gradient step at
-    batch 256 allocates and frees dozens of 256-512 KB activations and gradients. glibc serves
-    blocks over 128 KB with a fresh ``mmap`` (its threshold adapts, but the heap's top is still
-    trimmed back to the kernel once 2x that is free), so every step faulted its buffers back in:
-    451 page faults and about 4 ms of an 18 ms step, which XLA (SBX) never pays as it plans its
-    buffers ahead. With the thresholds raised, 41 faults and 14 ms (``python -m algos.bench
-    --algo sac``, BENCHMARKS.md). It changes no number: only where memory comes from. The cost
-    is memory: the process keeps its peak heap (tens of MB for these networks) until it exits.
-    The same effect outside this library is ``MALLOC_MMAP_THRESHOLD_``/``MALLOC_TRIM_THRESHOLD_``
-    in the environment, or jemalloc/tcmalloc preloaded.
-    """
-    global _freed_memory_kept
-    if _freed_memory_kept is None:
-        _freed_memory_kept = False
-        if sys.platform.startswith("linux") and os.confstr("CS_GNU_LIBC_VERSION"):
-            mallopt = ctypes.CDLL(None).mallopt  # the process's own C library
-            mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
-            _freed_memory_kept = bool(
-                mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES)
-                and mallopt(M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES)
-            )
-    return _freed_memory_kept
 
 
 def make_vector_env(env: str | gym.Env | VectorEnv, n_envs: int) -> VectorEnv:
@@ -283,22 +243,12 @@ class Agent:
     flush_denormals: bool = True
     """``learn`` runs under :func:`denormals_as_zero`; set ``agent.flush_denormals = False`` to
     train with subnormal arithmetic, as PyTorch (and SB3) do by default."""
-    keep_memory: bool = True
-    """``learn`` first calls :func:`keep_freed_memory` (process-wide, from then on); set
-    ``agent.keep_memory = False`` before the process's first ``learn`` to leave malloc as it is."""
 
     stats: EpisodeStats
     """The training episodes' running statistics (each algorithm makes its own)."""
     run_state_restored: bool = False
     """Whether :meth:`load` restored the run's state (the env mid-episode, every generator), so
     training goes on exactly as the saved run would have."""
-
-    def _numerics(self) -> contextlib.AbstractContextManager[None]:
-        """What ``learn`` trains under: freed memory kept (:attr:`keep_memory`), subnormals
-        flushed (:attr:`flush_denormals`)."""
-        if self.keep_memory:
-            keep_freed_memory()
-        return denormals_as_zero(self.flush_denormals)
 
     def __init__(self, config: Any, env: str | gym.Env | VectorEnv | None) -> None:
         self.config = config

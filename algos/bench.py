@@ -26,15 +26,12 @@ test, bootstrap intervals).
 
 from __future__ import annotations
 
-import collections
-import multiprocessing
 import os
 import platform
 import statistics
 import tempfile
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -85,89 +82,39 @@ def stacked_row(n: int) -> str:
 
 
 def sac_speed_table(
-    steps: int,
-    repeats: int,
-    with_sb3: bool,
-    stack: int = 3,
-    with_sbx: bool = False,
-    shipped: AsShipped | None = None,
+    steps: int, repeats: int, with_sb3: bool, stack: int = 3, with_sbx: bool = False
 ) -> list[tuple[str, float]]:
     """(row, median env steps/s after learning_starts) at SB3's defaults, n_envs=1: ours, ours
-    with ``stack`` seeds stacked (per seed), ours and the peers as they ship (in ``shipped``'s
-    fresh process: glibc's malloc untouched, subnormals as they come), SB3 in our mode (this
-    process: freed memory kept, subnormals flushed), SBX (JIT-compiled in the warm-up, which is
-    not timed)."""
+    with ``stack`` seeds stacked (per seed), SB3's, and SBX's (JIT-compiled during the warm-up,
+    which is not timed)."""
     config = sac_config("sb3", seed=0)
     warmup = config.learning_starts + 50
+    ours, stacked, theirs, theirs_flushed, jax_port = [], [], [], [], []
     seeds = [sac_config("sb3", seed=s) for s in range(stack)]
-    rates: dict[str, list[float]] = collections.defaultdict(list)
-    own = shipped or AsShipped(torch.get_num_threads())
-    try:
-        for _ in range(repeats):
-            agent = SAC(config, env=kin_panda.ENV_ID)
-            rates[OURS_ROW].append(sac_rate(agent, warmup, steps, False))
-            if stack > 1:
-                rates[stacked_row(stack)].append(stacked_rate(seeds, warmup, steps))
-            rates[OURS_SHIPPED_MALLOC_ROW].append(own.sac_rate("ours", warmup, steps))
-            if with_sb3:
-                rates[SB3_ROW].append(own.sac_rate("sb3", warmup, steps))
-                with denormals_as_zero():
-                    rates[SB3_OUR_MODE_ROW].append(sac_rate(sb3_sac(config), warmup, steps, True))
-            if with_sbx:
-                rates[SBX_ROW].append(own.sac_rate("sbx", warmup, steps))
-    finally:
-        if shipped is None:
-            own.close()
-    return [(row, statistics.median(values)) for row, values in rates.items()]
+    for _ in range(repeats):
+        ours.append(sac_rate(SAC(config, env=kin_panda.ENV_ID), warmup, steps, False))
+        if stack > 1:
+            stacked.append(stacked_rate(seeds, warmup, steps))
+        if with_sb3:
+            theirs.append(sac_rate(sb3_sac(config), warmup, steps, True))
+            with denormals_as_zero():
+                theirs_flushed.append(sac_rate(sb3_sac(config), warmup, steps, True))
+        if with_sbx:
+            jax_port.append(sac_rate(sbx_sac(config), warmup, steps, True))
+    rows = [("ours, sb3 preset, n_envs=1", statistics.median(ours))]
+    if stack > 1:
+        rows.append((stacked_row(stack), statistics.median(stacked)))
+    if with_sb3:
+        rows.append(("SB3, the same hyperparameters", statistics.median(theirs)))
+        rows.append((SB3_FLUSHED_ROW, statistics.median(theirs_flushed)))
+    if with_sbx:
+        rows.append((SBX_ROW, statistics.median(jax_port)))
+    return rows
 
 
-OURS_ROW = "ours, sb3 preset, n_envs=1"
-OURS_SHIPPED_MALLOC_ROW = "ours, glibc's malloc as it ships (a fresh process, keep_memory off)"
-SB3_ROW = "SB3, the same hyperparameters"
-SB3_OUR_MODE_ROW = "SB3, the same, in our mode (freed memory kept, subnormals flushed)"
+SB3_FLUSHED_ROW = "SB3, the same, subnormals flushed as ours (denormals_as_zero)"
 SBX_ROW = "SBX (sbx-rl, SB3 on JAX), the same hyperparameters"
 SBX_ONE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
-
-
-def _shipped_worker(threads: int) -> None:
-    torch.set_num_threads(threads)
-
-
-def _shipped_sac_rate(library: str, warmup: int, steps: int) -> float:
-    """:func:`sac_rate` at SB3's defaults in the worker: ``ours`` (malloc left alone), ``sb3``
-    or ``sbx``."""
-    config = sac_config("sb3", seed=0)
-    if library == "ours":
-        agent = SAC(config, env=kin_panda.ENV_ID)
-        agent.keep_memory = False
-        return sac_rate(agent, warmup, steps, False)
-    model = sb3_sac(config) if library == "sb3" else sbx_sac(config)
-    return sac_rate(model, warmup, steps, True)
-
-
-def _shipped_ppo_rate(steps: int) -> float:
-    return training_rate(lambda: sb3_ppo(ppo_config("sb3", seed=0)), steps)
-
-
-class AsShipped:
-    """A fresh process (``spawn``) that times the peers as a user runs them: this process keeps
-    freed memory from our first ``learn`` on (:func:`algos.agent.keep_freed_memory`, which no
-    call can undo), which would speed SB3's step up too. One worker for the whole benchmark, so
-    its timings interleave with ours; it inherits ``XLA_FLAGS`` from here."""
-
-    def __init__(self, threads: int) -> None:
-        self.pool = ProcessPoolExecutor(
-            1, multiprocessing.get_context("spawn"), _shipped_worker, (threads,)
-        )
-
-    def sac_rate(self, library: str, warmup: int, steps: int) -> float:
-        return self.pool.submit(_shipped_sac_rate, library, warmup, steps).result()
-
-    def ppo_rate(self, steps: int) -> float:
-        return self.pool.submit(_shipped_ppo_rate, steps).result()
-
-    def close(self) -> None:
-        self.pool.shutdown()
 
 
 def subnormal_costs(
@@ -440,26 +387,18 @@ def training_rate(make: Callable[[], Any], steps: int) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def ppo_speed_table(
-    steps: int, repeats: int, with_sb3: bool, shipped: AsShipped | None = None
-) -> list[tuple[str, float]]:
-    """(row, median steps/s): the sb3 preset (ours; SB3's as it ships, in ``shipped``'s fresh
-    process), then ours batched."""
+def ppo_speed_table(steps: int, repeats: int, with_sb3: bool) -> list[tuple[str, float]]:
+    """(row, median steps/s): the sb3 preset (ours, SB3's), then ours batched."""
     config = ppo_config("sb3", seed=0)
     ours: list[float] = []
     theirs: list[float] = []
-    own = shipped or AsShipped(torch.get_num_threads())
-    try:
-        for _ in range(repeats):
-            ours.append(training_rate(lambda: PPO(config, env=kin_panda.ENV_ID), steps))
-            if with_sb3:
-                theirs.append(own.ppo_rate(steps))
-    finally:
-        if shipped is None:
-            own.close()
-    rows = [(OURS_ROW, statistics.median(ours))]
+    for _ in range(repeats):
+        ours.append(training_rate(lambda: PPO(config, env=kin_panda.ENV_ID), steps))
+        if with_sb3:
+            theirs.append(training_rate(lambda: sb3_ppo(config), steps))
+    rows = [("ours, sb3 preset, n_envs=1", statistics.median(ours))]
     if with_sb3:
-        rows.append((SB3_ROW, statistics.median(theirs)))
+        rows.append(("SB3, the same hyperparameters", statistics.median(theirs)))
     for preset in ("batched-8", "batched-64"):
         batched = ppo_config(preset, seed=0)
         rates = [
@@ -471,7 +410,7 @@ def ppo_speed_table(
 
 
 def print_rates(rows: list[tuple[str, float]]) -> None:
-    peer = dict(rows).get(SB3_ROW)
+    peer = dict(rows).get("SB3, the same hyperparameters")
     print("| run | env steps/s | vs SB3 |\n|---|---|---|")
     for name, rate in rows:
         ratio = f"{rate / peer:.2f}x" if peer else "-"
@@ -515,7 +454,6 @@ def main(argv: list[str] | None = None) -> None:
         with_sbx = sbx_available()
         if not with_sbx:
             print("sbx-rl is not installed (pip install -e '.[sbx]'): no SBX row")
-    shipped = AsShipped(args.torch_threads) if args.algo != "eval" else None
     machine = (
         f"{platform.node()}: {platform.processor() or platform.machine()}, torch "
         f"{torch.__version__} with {torch.get_num_threads()} thread(s)"
@@ -523,7 +461,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.algo in ("ppo", "all"):
         print(f"# PPO training throughput on {kin_panda.ENV_ID}")
         print(f"{machine}; median of {args.repeats} runs of {args.steps:,} env steps")
-        print_rates(ppo_speed_table(args.steps, args.repeats, with_sb3, shipped))
+        print_rates(ppo_speed_table(args.steps, args.repeats, with_sb3))
     if args.algo in ("eval", "all"):
         print(f"\n# The paper's test ({N_TARGETS:,} targets, 5 steps), a 64-64 PPO policy")
         print(f"{machine}; median of {args.repeats} runs")
@@ -534,21 +472,17 @@ def main(argv: list[str] | None = None) -> None:
     if args.algo in ("sac", "all"):
         print(f"\n# SAC training throughput on {kin_panda.ENV_ID} (after learning_starts)")
         print(f"{machine}; median of {args.repeats} runs of {args.sac_steps:,} env steps")
-        rates = dict(sac_speed_table(args.sac_steps, args.repeats, with_sb3, with_sbx=with_sbx,
-                                     shipped=shipped))  # fmt: skip
-        print_rates(list(rates.items()))
-        print(f"\nkeeping freed memory: {rates[OURS_ROW] / rates[OURS_SHIPPED_MALLOC_ROW]:.2f}x "
-              "ours with glibc's malloc as it ships")  # fmt: skip
+        rates = sac_speed_table(args.sac_steps, args.repeats, with_sb3, with_sbx=with_sbx)
+        print_rates(rates)
         if with_sbx:
-            over_sbx = rates[OURS_ROW] / rates[SBX_ROW]
-            print(f"ours over SBX: {over_sbx:.2f}x (XLA_FLAGS={os.environ.get('XLA_FLAGS')!r})")
-        alone, each = rates[OURS_ROW], rates[stacked_row(3)]
+            over_sbx = dict(rates)["ours, sb3 preset, n_envs=1"] / dict(rates)[SBX_ROW]
+            print(f"\nours over SBX: {over_sbx:.2f}x (XLA_FLAGS={os.environ.get('XLA_FLAGS')!r})")
+        alone, each = dict(rates)["ours, sb3 preset, n_envs=1"], dict(rates)[stacked_row(3)]
         print(f"\n3 seeds stacked train {3 * each:,.0f} env steps/s in all: {3 * each / alone:.2f}x"
               " one seed alone (the speed-up of training 3 seeds, one process)")  # fmt: skip
         if with_sb3:
-            same_mode = rates[OURS_ROW] / rates[SB3_OUR_MODE_ROW]
-            print(f"\nours over SB3 in our mode (the same memory and floating-point modes): "
-                  f"{same_mode:.2f}x")  # fmt: skip
+            same_mode = dict(rates)["ours, sb3 preset, n_envs=1"] / dict(rates)[SB3_FLUSHED_ROW]
+            print(f"\nours over SB3 in the same floating-point mode: {same_mode:.2f}x")
         print(f"\nbf16 matrix units on this CPU: {cpu_matrix_units()}")
         print("| matrix product | ms |\n|---|---|")
         for name, ms in product_costs(args.repeats):
@@ -560,7 +494,7 @@ def main(argv: list[str] | None = None) -> None:
         if with_sb3:
             # env steps/s = gradient steps/s here: SB3's time per env step over our matrix
             # products is the most any fp32 implementation of this step could gain on SB3.
-            sb3_ms = 1e3 / rates[SB3_ROW]
+            sb3_ms = 1e3 / dict(rates)["SB3, the same hyperparameters"]
             floor = costs[MATMUL_ROW]
             print(f"\nSB3's {sb3_ms:.2f} ms per env step over our {floor:.2f} ms of matrix "
                   f"products: at most {sb3_ms / floor:.2f}x over SB3 at fp32")  # fmt: skip
@@ -575,8 +509,6 @@ def main(argv: list[str] | None = None) -> None:
         print("\n| replay buffer at buffer_size=1,000,000 | MB |\n|---|---|")
         for name, megabytes in buffer_memory(with_sb3):
             print(f"| {name} | {megabytes:,.0f} |")
-    if shipped is not None:
-        shipped.close()
 
 
 if __name__ == "__main__":

@@ -35,6 +35,7 @@ from algos.agent import (
     NonFiniteError,
     check_finite,
     check_parameters_finite,
+    denormals_as_zero,
     final_observations,
 )
 from algos.config import Param, check_field_types, config_from_preset, require, require_int
@@ -361,7 +362,7 @@ class PPO(Agent):
         """
         target = self._learning_target(total_timesteps)
         bar = tqdm(total=total_timesteps, disable=not progress_bar, unit="step")
-        with self._numerics(), bar:
+        with denormals_as_zero(self.flush_denormals), bar:
             while self.num_timesteps < target:
                 start = time.perf_counter()
                 rollout = self._collect_rollout()

@@ -36,6 +36,7 @@ from algos.agent import (
     EpisodeStats,
     NonFiniteError,
     check_parameters_finite,
+    denormals_as_zero,
     final_observations,
 )
 from algos.buffers import ReplayBuffer
@@ -382,7 +383,7 @@ class SAC(Agent):
         window = Window(self.num_timesteps)
         next_log = self.num_timesteps + log_interval
         bar = tqdm(total=total_timesteps, disable=not progress_bar, unit="step")
-        with self._numerics(), bar:
+        with denormals_as_zero(self.flush_denormals), bar:
             while self.num_timesteps < target:
                 obs = self._env_step(obs, layers)
                 bar.update(self.config.n_envs)

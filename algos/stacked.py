@@ -48,7 +48,7 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm.auto import tqdm
 
-from algos.agent import NonFiniteError
+from algos.agent import NonFiniteError, denormals_as_zero
 from algos.buffers import Batch
 from algos.config import without_seed
 from algos.networks import StackedMLP
@@ -267,7 +267,7 @@ class StackedSAC:
         window = Window(self.members[0].num_timesteps)
         next_log = self.members[0].num_timesteps + log_interval
         bar = tqdm(total=total_timesteps, disable=not progress_bar, unit="step")
-        with self.members[0]._numerics(), bar:
+        with denormals_as_zero(self.members[0].flush_denormals), bar:
             while self.active():
                 live = self.active()
                 lead = self.members[live[0]]

@@ -39,12 +39,11 @@ def test_quick_bench_prints_every_table(capsys: pytest.CaptureFixture[str]) -> N
         "ours, batched-64 preset, n_envs=64",
     }
     sac = table(out, "# SAC training throughput")
-    peers = {bench.SB3_ROW, bench.SB3_OUR_MODE_ROW}
+    peers = {"SB3, the same hyperparameters", bench.SB3_FLUSHED_ROW}
     if sbx_available():  # the dev extra installs it: CI times SBX too
         peers.add(bench.SBX_ROW)
         assert re.search(r"ours over SBX: [0-9.]+x", out)
-    assert set(sac) == {bench.OURS_ROW, bench.stacked_row(3), bench.OURS_SHIPPED_MALLOC_ROW, *peers}
-    assert re.search(r"keeping freed memory: [0-9.]+x ours with glibc's malloc as it ships", out)
+    assert set(sac) == {"ours, sb3 preset, n_envs=1", bench.stacked_row(3), *peers}
     assert re.search(r"3 seeds stacked train [0-9,]+ env steps/s in all: [0-9.]+x one seed", out)
     for rate in [*ppo.values(), *sac.values()]:
         assert float(rate.replace(",", "")) > 0
@@ -64,11 +63,7 @@ def test_quick_bench_prints_every_table(capsys: pytest.CaptureFixture[str]) -> N
     bound = re.search(r"at most ([0-9.]+)x over SB3 at fp32", out)
     assert bound is not None and float(bound.group(1)) > 0
 
-    assert re.search(
-        r"ours over SB3 in our mode \(the same memory and floating-point modes\): "
-        r"[0-9.]+x",
-        out,
-    )
+    assert re.search(r"ours over SB3 in the same floating-point mode: [0-9.]+x", out)
     subnormal = table(out, "| paper-best SAC after 20 env steps")
     share = float(subnormal["critics' Adam moments that are subnormal (%)"])
     assert 0 <= share <= 100 and float(subnormal["speed-up from flushing (x)"]) > 0

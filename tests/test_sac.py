@@ -2,9 +2,6 @@
 
 import inspect
 import math
-import os
-import subprocess
-import sys
 
 import gymnasium as gym
 import numpy as np
@@ -301,42 +298,6 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
-
-
-FREED_MEMORY_PROBE = """
-import os, resource, sys, torch
-import algos.agent
-from algos.sac import SAC, SACConfig
-agent = SAC(SACConfig(learning_starts=8, batch_size=8, net_arch=(8,), seed=0), "KinPandaReach-v0")
-agent.keep_memory = sys.argv[1] == "keep"
-agent.learn(16)
-def cycle():  # 16 x 512 KB, each written, then all freed: a SAC step's activations, roughly
-    blocks = [torch.ones(128 * 1024) for _ in range(16)]
-    del blocks
-for _ in range(5):
-    cycle()
-before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-for _ in range(50):
-    cycle()
-faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 50
-print(algos.agent._freed_memory_kept, faults)
-"""
-
-
-@pytest.mark.skipif(not hasattr(os, "confstr") or not os.confstr("CS_GNU_LIBC_VERSION"),
-                    reason="glibc's malloc only")  # fmt: skip
-def test_learn_keeps_freed_memory_so_a_step_does_not_fault_its_buffers_back_in():
-    """glibc hands freed 512 KB blocks back to the kernel, and every SAC step faulted them in
-    again: ``learn`` raises malloc's thresholds first (``keep_memory``), process-wide, in a
-    fresh process here, against one that keeps glibc's defaults."""
-    runs = {}
-    for mode in ("keep", "default"):
-        out = subprocess.run([sys.executable, "-c", FREED_MEMORY_PROBE, mode], check=True,
-                             capture_output=True, text=True).stdout.split()  # fmt: skip
-        runs[mode] = (out[0], float(out[1]))
-    assert runs["keep"][0] == "True" and runs["default"][0] == "None"  # never called: untouched
-    assert runs["default"][1] > 1000  # 8 MB faulted back in, every cycle
-    assert runs["keep"][1] < 0.05 * runs["default"][1]
 
 
 def test_learn_treats_subnormals_as_zero_and_restores_the_mode(one_torch_thread):
