@@ -185,11 +185,15 @@ def subnormal_costs(
 SB3_SAME_STATE_ROW = "SB3's gradient step from the same state, its own arithmetic (ms)"
 
 
-def sac_step_costs(repeats: int, steps: int = 50) -> list[tuple[str, float]]:
+def sac_step_costs(
+    repeats: int, steps: int = 50, with_sb3: bool = False, with_sbx: bool = False
+) -> list[tuple[str, float]]:
     """(row, median ms): one full SAC gradient step at SB3's defaults against the matrix
     products and the bare forward and backward passes it contains, those passes under bf16
     autocast (this CPU may have AMX), the twin critics as one stacked module against two, and
-    our Adam step over the critics against ``torch.optim.Adam`` as SB3 builds it."""
+    our Adam step over the critics against ``torch.optim.Adam`` as SB3 builds it; then SB3's
+    and SBX's own gradient step (``train(1, 256)``; SBX's one compiled update, waited for) on
+    their buffers after the same warm-up."""
     agent = SAC(sac_config("sb3", seed=0), env=kin_panda.ENV_ID)
     agent.learn(agent.config.learning_starts + 200)
     batch = agent.buffer.sample(agent.config.batch_size, agent.generator)
@@ -261,6 +265,13 @@ def sac_step_costs(repeats: int, steps: int = 50) -> list[tuple[str, float]]:
         group._train(1)
 
     ours_adam, theirs_adam = adam_steps()
+    peers = []
+    builders = {SB3_STEP_ROW: (with_sb3, sb3_sac), SBX_STEP_ROW: (with_sbx, sbx_sac)}
+    for name, (wanted, build) in builders.items():
+        if wanted:
+            peer = build(agent.config)
+            peer.learn(agent.config.learning_starts + 200)
+            peers.append((name, median_ms(lambda peer=peer: peer_step(peer))))
     return [
         ("one gradient step (temperature, critics, actor, targets)", median_ms(full)),
         (MATMUL_ROW, matmul_ms(full, steps)),
@@ -272,7 +283,22 @@ def sac_step_costs(repeats: int, steps: int = 50) -> list[tuple[str, float]]:
         ("torch.optim.Adam over the same parameters as SB3 lays them out", theirs_adam),
         (STACKED_STEP_ROW, median_ms(stacked_step)),
         (STACKED_MATMUL_ROW, matmul_ms(stacked_step, steps)),
+        *peers,
     ]  # fmt: skip
+
+
+def peer_step(model: Any) -> None:
+    """One gradient step of an SB3 or SBX SAC model, finished (JAX dispatches asynchronously)."""
+    model.train(gradient_steps=1, batch_size=model.batch_size)
+    state = getattr(model.policy, "actor_state", None)  # SBX's; SB3's policy has none
+    if state is not None:
+        import jax
+
+        jax.block_until_ready(state.params)
+
+
+SB3_STEP_ROW = "SB3's gradient step, the same hyperparameters"
+SBX_STEP_ROW = "SBX's gradient step, the same hyperparameters (one compiled update)"
 
 
 STACKED_STEP_ROW = "3 seeds stacked: one gradient step of all three"
@@ -488,7 +514,7 @@ def main(argv: list[str] | None = None) -> None:
         for name, ms in product_costs(args.repeats):
             print(f"| {name} | {ms:.3f} |", flush=True)
         print("\n| SAC gradient step, batch 256, 256-256 | ms |\n|---|---|")
-        costs = dict(sac_step_costs(args.repeats))
+        costs = dict(sac_step_costs(args.repeats, with_sb3=with_sb3, with_sbx=with_sbx))
         for name, ms in costs.items():
             print(f"| {name} | {ms:.2f} |", flush=True)
         if with_sb3:

@@ -60,6 +60,9 @@ def test_quick_bench_prints_every_table(capsys: pytest.CaptureFixture[str]) -> N
     assert float(step[bench.ADAM_ROW]) > 0
     assert float(step["torch.optim.Adam over the same parameters as SB3 lays them out"]) > 0
     assert 0 < float(step[bench.STACKED_MATMUL_ROW]) < float(step[bench.STACKED_STEP_ROW])
+    assert float(step[bench.SB3_STEP_ROW]) > 0
+    if sbx_available():
+        assert float(step[bench.SBX_STEP_ROW]) > 0
     bound = re.search(r"at most ([0-9.]+)x over SB3 at fp32", out)
     assert bound is not None and float(bound.group(1)) > 0
 
