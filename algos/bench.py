@@ -320,29 +320,50 @@ def cpu_matrix_units() -> str:
     return ", ".join(f"{name} {'yes' if has else 'no'}" for name, has in units.items())
 
 
-def product_costs(repeats: int, steps: int = 200) -> list[tuple[str, float]]:
+def product_costs(
+    repeats: int, steps: int = 200, with_jax: bool = False
+) -> list[tuple[str, float]]:
     """(row, median ms) of one 256x256x256 matrix product, the unit of SAC's step (sixteen of
     them at SB3's defaults), as the twin critics run it (``baddbmm`` over two members): fp32,
-    and bf16 weights and activations with no autocast, interleaved."""
+    bf16 weights and activations with no autocast, and (``with_jax``) the same fp32 product
+    jitted in JAX, as SBX runs it, interleaved."""
     generator = torch.Generator().manual_seed(0)
     tensors = [torch.randn(shape, generator=generator) for shape in
                ((2, 1, 256), (2, 256, 256), (2, 256, 256))]  # fmt: skip
-    modes = {"fp32": tensors, "bf16": [t.to(torch.bfloat16) for t in tensors]}
+    modes: dict[str, Callable[[], Any]] = {}
+    for name, (bias, x, weight) in {
+        "fp32": tensors,
+        "bf16": [t.to(torch.bfloat16) for t in tensors],
+    }.items():
+        modes[name] = lambda bias=bias, x=x, weight=weight: torch.baddbmm(bias, x, weight)
+    if with_jax:
+        import jax
+        import jax.numpy as jnp
+
+        arrays = [jnp.asarray(t.numpy()) for t in tensors]
+        product = jax.jit(lambda bias, x, weight: bias + x @ weight)
+        modes["jax"] = lambda: product(*arrays).block_until_ready()
     times: dict[str, list[float]] = {name: [] for name in modes}
     for _ in range(repeats):
-        for name, (bias, x, weight) in modes.items():
-            torch.baddbmm(bias, x, weight)
+        for name, run in modes.items():
+            run()  # JAX compiles here, outside the timing
             start = time.perf_counter()
             for _ in range(steps):
-                torch.baddbmm(bias, x, weight)
+                run()
             times[name].append((time.perf_counter() - start) / steps / 2 * 1e3)
-    return [
+    rows = [
         ("one 256x256x256 product, fp32", statistics.median(times["fp32"])),
         (
             "the same product in bf16 (bf16 weights and activations)",
             statistics.median(times["bf16"]),
         ),
     ]
+    if with_jax:
+        rows.append((JAX_PRODUCT_ROW, statistics.median(times["jax"])))
+    return rows
+
+
+JAX_PRODUCT_ROW = "the same fp32 product jitted in JAX (SBX's kernels)"
 
 
 MATMUL_OPS = frozenset({"aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm"})
@@ -511,7 +532,7 @@ def main(argv: list[str] | None = None) -> None:
             print(f"\nours over SB3 in the same floating-point mode: {same_mode:.2f}x")
         print(f"\nbf16 matrix units on this CPU: {cpu_matrix_units()}")
         print("| matrix product | ms |\n|---|---|")
-        for name, ms in product_costs(args.repeats):
+        for name, ms in product_costs(args.repeats, with_jax=with_sbx):
             print(f"| {name} | {ms:.3f} |", flush=True)
         print("\n| SAC gradient step, batch 256, 256-256 | ms |\n|---|---|")
         costs = dict(sac_step_costs(args.repeats, with_sb3=with_sb3, with_sbx=with_sbx))

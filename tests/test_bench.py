@@ -50,7 +50,11 @@ def test_quick_bench_prints_every_table(capsys: pytest.CaptureFixture[str]) -> N
 
     assert re.search(r"bf16 matrix units on this CPU: AVX512-BF16 (yes|no), AMX-BF16 (yes|no)", out)
     products = table(out, "| matrix product")
-    assert all(float(ms) > 0 for ms in products.values()) and len(products) == 2
+    assert all(float(ms) > 0 for ms in products.values())
+    assert (
+        len(products) == 2 + sbx_available()
+        and (bench.JAX_PRODUCT_ROW in products) == sbx_available()
+    )
 
     step = table(out, "| SAC gradient step")
     whole = float(step["one gradient step (temperature, critics, actor, targets)"])
