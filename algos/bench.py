@@ -48,7 +48,14 @@ from algos.optim import Adam, FlatParameters
 from algos.parsing import command_parser
 from algos.ppo import PPO, ppo_config
 from algos.sac import SAC, SACConfig, TwinCritics, sac_config
-from algos.sb3 import copy_sac_into_sb3, sb3_ppo, sb3_sac, sbx_available, sbx_sac
+from algos.sb3 import (
+    copy_sac_into_sb3,
+    sb3_available,
+    sb3_ppo,
+    sb3_sac,
+    sbx_available,
+    sbx_sac,
+)
 from kin_panda import EVAL_MAX_EPISODE_STEPS
 
 
@@ -488,12 +495,9 @@ def main(argv: list[str] | None = None) -> None:
         args.naive_targets = 200
     torch.set_num_threads(args.torch_threads)
     with_sb3 = not args.no_sb3
-    if with_sb3:
-        try:
-            import stable_baselines3  # noqa: F401
-        except ImportError:
-            print("stable-baselines3 is not installed (pip install -e '.[bench]'): no SB3 rows")
-            with_sb3 = False
+    if with_sb3 and not sb3_available():
+        print("stable-baselines3 is not installed (pip install -e '.[bench]'): no SB3 rows")
+        with_sb3 = False
     with_sbx = with_sb3 and not args.no_sbx and args.algo in ("sac", "all")
     if with_sbx:
         if args.torch_threads == 1:  # XLA's counterpart of one torch thread, set before jax loads

@@ -9,6 +9,7 @@ optional dependency (``pip install stable-baselines3``, in the ``dev`` and ``ben
 
 from __future__ import annotations
 
+import importlib
 import io
 import math
 import os
@@ -29,13 +30,18 @@ SAC_METRICS_EVERY = LOG_INTERVAL
 """Env steps between two metrics rows of an SB3 SAC run: our SAC's default ``log_interval``."""
 
 
-def sb3_available() -> bool:
-    """Whether stable-baselines3 can be imported."""
+def _importable(module: str) -> bool:
+    """Whether ``module`` imports (not only installed: a broken install counts as absent)."""
     try:
-        import stable_baselines3  # noqa: F401
+        importlib.import_module(module)
     except ImportError:
         return False
     return True
+
+
+def sb3_available() -> bool:
+    """Whether stable-baselines3 can be imported."""
+    return _importable("stable_baselines3")
 
 
 def require_sb3() -> None:
@@ -131,11 +137,7 @@ def sb3_sac(config: SACConfig):
 
 def sbx_available() -> bool:
     """Whether SBX (``sbx-rl``, SB3's JAX port) can be imported."""
-    try:
-        import sbx  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    return _importable("sbx")
 
 
 def sbx_sac(config: SACConfig):

@@ -92,9 +92,7 @@ def check_validated(study: optuna.Study, roots: Sequence[Path]) -> None:
                 continue
             trial = trials.get(int(match.group(1)))
             own = without_seed(trial.user_attrs.get("config", {})) if trial else None
-            if own is None or json.dumps(own, sort_keys=True) != json.dumps(
-                without_seed(config), sort_keys=True
-            ):
+            if own != without_seed(config):  # both plain JSON data
                 raise ValueError(
                     f"{root}: {name} is not the config of trial {match.group(1)} of study "
                     f"{study.study_name!r}"
