@@ -64,7 +64,7 @@ def write_trials_csv(study: optuna.Study, algo: str, path: Path) -> Path:
     out = io.StringIO()
     writer = csv.writer(out)
     writer.writerow(["number", "state", "score", "wall_s", *names, "baseline", "known",
-                     "reason"])  # fmt: skip
+                     "resumed_at", "reason"])  # fmt: skip
     for t in study.get_trials(deepcopy=False):
         reason = t.user_attrs.get("fail_reason") or t.user_attrs.get("pruned_reason") or ""
         writer.writerow(
@@ -76,6 +76,7 @@ def write_trials_csv(study: optuna.Study, algo: str, path: Path) -> Path:
                 *(t.params.get(n, "") for n in names),
                 bool(t.user_attrs.get("baseline")),
                 t.user_attrs.get("known", ""),
+                min(t.user_attrs["resumed"].values()) if t.user_attrs.get("resumed") else "",
                 reason,
             ]
         )

@@ -34,6 +34,7 @@ import time
 from collections.abc import Sequence
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import optuna
 import torch
@@ -47,6 +48,7 @@ from hpo.outputs import dashboard_hint, write_outputs
 from hpo.storage import STORAGE_ENV, HeartbeatOptions, StudyError, open_storage, redact_argv
 from hpo.study import (
     DEFAULT_BUDGET_H,
+    DEFAULT_RESUME_EVERY,
     DEFAULT_TRIALS,
     METRICS,
     PRUNERS,
@@ -70,6 +72,8 @@ def by_algo(field: str, show=str) -> str:
             values[algo] = DEFAULT_TRIALS[algo]
         elif field == "time_budget":
             values[algo] = DEFAULT_BUDGET_H[algo]
+        elif field == "resume_every":
+            values[algo] = DEFAULT_RESUME_EVERY[algo]
         else:
             values[algo] = getattr(StudySettings.for_algo(algo), field)
     return "(default: " + ", ".join(f"{a.upper()} {show(v)}" for a, v in values.items()) + ")"
@@ -97,6 +101,14 @@ def parse_hours(text: str) -> float | None:
             f"--time-budget {text!r}: hours (4, 4h), minutes (90m), or none for no budget"
         )
     return hours
+
+
+def _steps(text: str, flag: str) -> int:
+    """One number of env steps >= 0 (``2k``, ``2e3`` and ``2000`` are the same)."""
+    values = parse_int_list(text, flag)
+    if len(values) != 1 or values[0] < 0:
+        raise ValueError(f"{flag} {text!r}: one number of env steps, >= 0")
+    return values[0]
 
 
 def _seeds(seeds: tuple[int, ...]) -> str:
@@ -166,11 +178,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="database storages: silence after which a trial is failed")  # fmt: skip
     p.add_argument("--retry-stale", type=int, default=beat.retry,
                    help="database storages: re-run a stale trial's parameters N times")  # fmt: skip
+    p.add_argument("--resume-every", type=str, default=per_algo, metavar="STEPS",
+                   help="env steps between a trial's resume points, so a trial stopped from "
+                        "outside goes on where it stopped when its config runs again; 0: none "
+                        + by_algo("resume_every"))  # fmt: skip
     p.add_argument("--out", type=Path, default=Path("runs/hpo"), help="parent of study folders")
     p.add_argument("--validate", type=int, nargs="?", const=3, default=0, metavar="K",
                    help="then train the K (3) best trials again to 100K steps on unseen seeds "
                         "(python -m hpo.validate); 0: no validation")  # fmt: skip
     return p
+
+
+def _resume(folder: Path, every: int) -> dict[str, Any]:
+    """``run_worker``'s resume arguments: trials' points under ``folder/resume/``, or none."""
+    return {"resume_folder": folder / "resume" if every else None, "save_every": every}
 
 
 def _worker_process(
@@ -183,6 +204,7 @@ def _worker_process(
     index: int,
     stored: int,
     deadline: float | None,
+    resume_every: int,
 ) -> None:
     """A spawned worker: its own storage connection, a sampler seeded apart from the others
     (and from earlier sittings': ``stored`` trials were in the study when this one began)."""
@@ -196,7 +218,8 @@ def _worker_process(
         pruner=make_pruner(settings),
     )
     with contextlib.suppress(KeyboardInterrupt):  # the trial is recorded as interrupted
-        run_worker(study, settings, n_trials, Path(folder) / "slots.lock", deadline=deadline)
+        run_worker(study, settings, n_trials, Path(folder) / "slots.lock", deadline=deadline,
+                   **_resume(Path(folder), resume_every))  # fmt: skip
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -239,6 +262,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ValueError(f"--workers={args.workers}: must be >= 1")
         if args.validate < 0:
             raise ValueError(f"--validate={args.validate}: must be >= 0")
+        every = getattr(args, "resume_every", None)
+        args.resume_every = (
+            DEFAULT_RESUME_EVERY[args.algo] if every is None else _steps(every, "--resume-every")
+        )
         resolve_config(settings.algo, settings.base)  # a bad --base is refused before any file
         name = args.study_name or f"kin-panda-{args.algo}"
         folder = args.out / name
@@ -343,6 +370,7 @@ def _run_workers(
                 index,
                 stored,
                 deadline,
+                args.resume_every,
             ),
         )
         for index in range(1, args.workers)
@@ -361,7 +389,7 @@ def _run_workers(
     interrupted = False
     try:
         run_worker(study, settings, args.n_trials, folder / "slots.lock", on_trial=on_trial,
-                   deadline=deadline)  # fmt: skip
+                   deadline=deadline, **_resume(folder, args.resume_every))  # fmt: skip
         while any(child.is_alive() for child in children):
             time.sleep(1.0)
             on_trial(None)  # type: ignore[arg-type]

@@ -11,9 +11,11 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import hashlib
 import json
 import math
 import os
+import shutil
 import signal
 import socket
 import threading
@@ -30,7 +32,7 @@ from optuna.trial import TrialState
 
 import kin_panda
 from algos.agent import NonFiniteError
-from algos.config import check_space, config_from_dict, config_to_dict
+from algos.config import check_space, config_from_dict, config_to_dict, write_json
 from algos.evaluate import evaluate
 from algos.registry import algorithm, resolve_config
 from hpo.storage import StudyError
@@ -118,6 +120,10 @@ ALGO_DEFAULTS: dict[str, dict[str, Any]] = {
 
 DEFAULT_TRIALS = {"ppo": 150, "sac": 40}
 """``--n-trials`` of the default study per algorithm."""
+DEFAULT_RESUME_EVERY = {"ppo": 0, "sac": 2_000}
+"""``--resume-every`` of the default study per algorithm: env steps between a trial's resume
+points (:class:`TrialResume`; 0: none). A SAC trial can take an hour and be stopped by the end
+of a sitting; a PPO trial takes seconds, less than writing its points would save."""
 DEFAULT_BUDGET_H: dict[str, float | None] = {"ppo": None, "sac": 4.0}
 """``--time-budget`` of the default study per algorithm, in hours of wall time over every
 sitting: a SAC study on this project's 2-core machine stops there whatever its trial count
@@ -306,42 +312,165 @@ def scored_steps(settings: StudySettings, config: Any) -> list[int]:
     return [s for s in steps[: -settings.score_last] if s > starts] + window
 
 
-def objective(trial: optuna.Trial, settings: StudySettings) -> float:
-    """Train the trial's config on every seed, evaluate at each scored step, report, score."""
+class TrialResume:
+    """Resume points of one trial's training, so a trial stopped from outside (Ctrl-C, the time
+    budget, the end of a sitting) goes on where it stopped when its config runs again.
+
+    A stopped trial's config is enqueued again (:func:`requeue`, :func:`ensure_baseline`), and
+    the next sitting runs it as a new trial. With resume points, that trial loads each seed's
+    agent from its last point (``save_every`` env steps apart, and at every evaluation) and
+    takes the evaluations already made from ``values.json`` (reported again, so the pruner
+    decides on them with the study as it stands now) instead of training from step 0. Agents
+    resume bit for bit (``Agent.resume_options``), so the trial scores what the uninterrupted
+    one would have. The points live in ``folder/<key>/``, the key a hash of the trial's config
+    (a requeued trial has its stopped one's config), and are removed once the trial ends by
+    itself. The SAC study spent about 10 of its first study's trials' compute on trials
+    stopped between sittings, an hour each at worst; a 20K-step SAC trial's point is a few MB.
+    """
+
+    def __init__(self, folder: Path, config: Any, seeds: tuple[int, ...], save_every: int) -> None:
+        text = json.dumps(config_to_dict(config), sort_keys=True)
+        self.folder = Path(folder) / hashlib.sha256(text.encode()).hexdigest()[:16]
+        self.seeds, self.save_every = seeds, save_every
+        self.next_save = [save_every] * len(seeds)
+
+    def _agent_path(self, i: int) -> Path:
+        return self.folder / f"seed_{self.seeds[i]}.pt"
+
+    def load(
+        self, cls: Any, config: Any, steps: list[int]
+    ) -> tuple[list[Any] | None, dict[int, float]]:
+        """The seeds' agents and the evaluations so far, or (None, {}) with nothing to resume.
+
+        Every seed must have its point, each at or before the first of ``steps`` with no stored
+        value (the order :func:`objective` writes them in guarantees it); anything else is
+        ignored with a message and the trial starts from step 0."""
+        if not self.folder.is_dir():
+            return None, {}
+        values_path = self.folder / "values.json"
+        try:
+            stored = json.loads(values_path.read_text()) if values_path.is_file() else {}
+            values = {int(step): float(v) for step, v in stored.get("values", {}).items()}
+            agents = [cls.load(self._agent_path(i), env=kin_panda.ENV_ID)
+                      for i in range(len(self.seeds))]  # fmt: skip
+        except (OSError, ValueError) as error:
+            print(f"trial resume point in {self.folder} ignored: {error}", flush=True)
+            return None, {}
+        first_open = next((s for s in steps if s not in values), steps[-1])
+        expected = [config_to_dict(dataclasses.replace(config, seed=s)) for s in self.seeds]
+        if [config_to_dict(a.config) for a in agents] != expected or any(
+            a.num_timesteps > first_open for a in agents
+        ):
+            print(f"trial resume point in {self.folder} ignored: not this trial's", flush=True)
+            return None, {}
+        for i, agent in enumerate(agents):
+            self.next_save[i] = agent.num_timesteps + self.save_every
+        return agents, values
+
+    def save_agent(self, i: int, agent: Any) -> None:
+        self.folder.mkdir(parents=True, exist_ok=True)
+        agent.save(self._agent_path(i), **agent.resume_options)
+        self.next_save[i] = agent.num_timesteps + self.save_every
+
+    def due(self, i: int, agent: Any) -> bool:
+        return self.save_every > 0 and agent.num_timesteps >= self.next_save[i]
+
+    def save_values(self, values: dict[int, float]) -> None:
+        self.folder.mkdir(parents=True, exist_ok=True)
+        write_json(self.folder / "values.json", {"values": {str(k): v for k, v in values.items()}})
+
+    def remove(self) -> None:
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+
+def objective(
+    trial: optuna.Trial,
+    settings: StudySettings,
+    resume_folder: Path | None = None,
+    save_every: int = 0,
+) -> float:
+    """Train the trial's config on every seed, evaluate at each scored step, report, score.
+
+    With ``resume_folder``, the training is resumable (:class:`TrialResume`), from points
+    every ``save_every`` env steps (0: at the evaluations only) and at each evaluation."""
     config = trial_config(settings, trial)
     trial.set_user_attr("config", config_to_dict(config))
     cls = algorithm(settings.algo).agent_class
-    agents = [
-        cls(dataclasses.replace(config, seed=seed), env=kin_panda.ENV_ID) for seed in settings.seeds
-    ]
-    last_metrics: list[dict[str, float]] = [{} for _ in agents]
+    resume = (
+        TrialResume(resume_folder, config, settings.seeds, save_every)
+        if resume_folder is not None
+        else None
+    )
     steps = scored_steps(settings, config)
+    agents, values = resume.load(cls, config, steps) if resume is not None else (None, {})
+    if agents is None:
+        agents = [cls(dataclasses.replace(config, seed=s), env=kin_panda.ENV_ID)
+                  for s in settings.seeds]  # fmt: skip
+    else:
+        resumed = zip(settings.seeds, agents, strict=True)
+        trial.set_user_attr("resumed", {str(seed): a.num_timesteps for seed, a in resumed})
+    try:
+        value = _train_and_score(trial, settings, agents, steps, values, resume)
+    except (OutOfTime, KeyboardInterrupt):  # stopped from outside: its config runs again
+        raise
+    except BaseException:
+        if resume is not None:
+            resume.remove()
+        raise
+    if resume is not None:
+        resume.remove()
+    return value
+
+
+def _train_and_score(
+    trial: optuna.Trial,
+    settings: StudySettings,
+    agents: list[Any],
+    steps: list[int],
+    values: dict[int, float],
+    resume: TrialResume | None,
+) -> float:
+    last_metrics: list[dict[str, float]] = [{} for _ in agents]
     window = set(settings.evaluation_steps[-settings.score_last :])
     in_window: list[float] = []
     for step in steps:
-        for i, agent in enumerate(agents):
-            if step > agent.num_timesteps:
+        stored = step in values  # evaluated before the trial was stopped: the same value again
+        if not stored:
+            for i, agent in enumerate(agents):
+                if step > agent.num_timesteps:
 
-                def keep(agent: Any, metrics: dict[str, float], i: int = i) -> None:
-                    last_metrics[i] = metrics
+                    def keep(agent: Any, metrics: dict[str, float], i: int = i) -> None:
+                        last_metrics[i] = metrics
+                        if resume is not None and resume.due(i, agent):
+                            resume.save_agent(i, agent)
 
-                agent.learn(step - agent.num_timesteps, callback=keep)
-        if settings.metric == "success":
-            scores = [
-                evaluate(a, n_targets=settings.eval_targets, seed=settings.eval_seed).success_rate
-                for a in agents
-            ]
-        else:
-            scores = [m.get("ep_rew_mean", math.nan) for m in last_metrics]
-        value = float(np.mean(scores))
-        if not math.isfinite(value):
-            raise NonFiniteError(f"score ({settings.metric})", step)
-        trial.report(value, step)
+                    agent.learn(step - agent.num_timesteps, callback=keep)
+            values[step] = _score(settings, agents, last_metrics)
+        trial.report(values[step], step)
         if step in window:
-            in_window.append(value)
+            in_window.append(values[step])
         if step != steps[-1] and trial.should_prune():
-            raise optuna.TrialPruned(f"pruned at {step} env steps with {value:.4f}")
+            raise optuna.TrialPruned(f"pruned at {step} env steps with {values[step]:.4f}")
+        if resume is not None and not stored and step != steps[-1]:
+            for i, agent in enumerate(agents):  # the agents first, so that no agent is ever
+                resume.save_agent(i, agent)  # past the first step with no stored value
+            resume.save_values(values)
     return float(np.mean(in_window))
+
+
+def _score(settings: StudySettings, agents: list[Any], last_metrics: list[dict[str, float]]):
+    """The trial's value at this step: the mean over its seeds' agents."""
+    if settings.metric == "success":
+        scores = [
+            evaluate(a, n_targets=settings.eval_targets, seed=settings.eval_seed).success_rate
+            for a in agents
+        ]
+    else:
+        scores = [m.get("ep_rew_mean", math.nan) for m in last_metrics]
+    value = float(np.mean(scores))
+    if not math.isfinite(value):
+        raise NonFiniteError(f"score ({settings.metric})", agents[0].num_timesteps)
+    return value
 
 
 # --- workers ----------------------------------------------------------------------------------
@@ -581,6 +710,8 @@ def run_worker(
     on_trial: Callable[[optuna.trial.FrozenTrial], None] | None = None,
     max_failed: int | None = None,
     deadline: float | None = None,
+    resume_folder: Path | None = None,
+    save_every: int = 0,
 ) -> int:
     """Run trials until the study holds ``n_trials`` completed, pruned or running ones, or the
     clock passes ``deadline`` (``time.time()``: the study's time budget); returns how many this
@@ -592,7 +723,9 @@ def run_worker(
     slot is run again) until ``max_failed`` trials (default ``n_trials``) have failed by
     themselves. Ctrl-C ends the running trial FAIL (:data:`INTERRUPTED`) and re-raises. At the
     deadline the running trial ends FAIL (:data:`OUT_OF_TIME`) and no other starts. Either way
-    its config is enqueued again (:func:`requeue`).
+    its config is enqueued again (:func:`requeue`), and with ``resume_folder`` its training
+    goes on from its last resume point (:class:`TrialResume`, every ``save_every`` env steps)
+    when that config runs.
     """
     slots = TrialSlots(study, n_trials, lock_path, max_failed, deadline)
     ran = 0
@@ -602,7 +735,7 @@ def run_worker(
         heartbeat = Heartbeat(study, trial)
         try:
             with deadline_timer(deadline):
-                value = objective(trial, settings)
+                value = objective(trial, settings, resume_folder, save_every)
         except (OutOfTime, KeyboardInterrupt) as stop:  # stopped from outside
             heartbeat.close()
             trial.set_user_attr(

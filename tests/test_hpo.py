@@ -7,6 +7,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import optuna
@@ -14,10 +15,18 @@ import pytest
 from optuna.trial import FixedTrial, TrialState
 
 from algos.agent import NonFiniteError
-from algos.config import Param, check_space, config_from_dict, config_to_dict, load_config
+from algos.config import (
+    Param,
+    check_space,
+    config_from_dict,
+    config_to_dict,
+    load_config,
+    save_config,
+)
 from algos.ppo import PRESETS as PPO_PRESETS
 from algos.ppo import PPOConfig, fit_sampled
 from algos.registry import algorithm, resolve_config
+from algos.sac import SAC, sac_config
 from algos.train import main as train_main
 from hpo.run import main, parse_hours
 from hpo.storage import (
@@ -31,6 +40,7 @@ from hpo.study import (
     OUT_OF_TIME,
     StudySettings,
     TooManyFailures,
+    TrialResume,
     TrialSlots,
     baseline_params,
     counted_trials,
@@ -314,10 +324,10 @@ def test_a_diverging_trial_is_pruned_with_its_reason_and_the_study_completes(tmp
     study = open_study(storage, "s", settings, {})
     real = __import__("hpo.study", fromlist=["objective"]).objective
 
-    def objective(trial, settings):
+    def objective(trial, settings, *resume):
         if trial.number == 1:
             raise NonFiniteError("policy loss", 3)
-        return real(trial, settings)
+        return real(trial, settings, *resume)
 
     monkeypatch.setattr("hpo.study.objective", objective)
     assert run_worker(study, settings, 3, tmp_path / "lock") == 3  # it holds its slot
@@ -332,7 +342,7 @@ def test_a_study_whose_every_trial_fails_stops(tmp_path, monkeypatch):
     storage, _ = open_storage(None, tmp_path)
     study = open_study(storage, "s", settings, {})
 
-    def objective(trial, settings):
+    def objective(trial, settings, *resume):
         raise RuntimeError("a bug, not a config")
 
     monkeypatch.setattr("hpo.study.objective", objective)
@@ -416,6 +426,104 @@ def test_a_trial_is_not_evaluated_before_it_has_learned_and_scores_its_last_eval
     steps = study.trials[0].intermediate_values
     assert sorted(steps) == [512, 1024, 1536, 2048]
     assert value == pytest.approx((steps[1536] + steps[2048]) / 2)
+
+
+def _sac_trial(tmp_path: Path) -> tuple[StudySettings, dict]:
+    """A small SAC study's settings (4,000 steps, evaluated at 2K and 4K) and one point."""
+    save_config(sac_config("paper-default", net_arch=(32, 32)), tmp_path / "base.json")
+    base = str(tmp_path / "base.json")
+    settings = StudySettings(algo="sac", base=base, timesteps=4000, n_evaluations=2,
+                             eval_targets=100, seeds=(0,), pruner="none")  # fmt: skip
+    point = {"buffer_size": 1000, "learning_starts": 100, "batch_size": 16, "tau": 0.005,
+             "gamma": 0.99, "learning_rate": 3e-4, "ent_coef": 0.1,
+             "target_update_interval": 1, "gradient_steps": 1, "use_sde": False}  # fmt: skip
+    return settings, point
+
+
+def _one_trial(settings: StudySettings, point: dict, *resume: Any) -> tuple[float, dict, Any]:
+    study = optuna.create_study(direction="maximize")
+    study.enqueue_trial(point)
+    trial = study.ask()
+    value = objective(trial, settings, *resume)
+    return value, study.trials[0].intermediate_values, study.trials[0].user_attrs
+
+
+def test_a_trial_stopped_mid_training_goes_on_from_its_resume_point_to_the_same_score(
+    tmp_path, monkeypatch
+):
+    settings, point = _sac_trial(tmp_path)
+    value, steps, _ = _one_trial(settings, point)  # uninterrupted, no resume points
+    folder = tmp_path / "resume"
+    real = TrialResume.save_agent
+
+    def stop_at_3000(self, i, agent):  # a Ctrl-C just after the point between 2K and 4K
+        real(self, i, agent)
+        if agent.num_timesteps == 3000:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(TrialResume, "save_agent", stop_at_3000)
+    with pytest.raises(KeyboardInterrupt):
+        _one_trial(settings, point, folder, 1000)
+    (kept,) = folder.iterdir()
+    assert sorted(p.name for p in kept.iterdir()) == ["seed_0.pt", "values.json"]
+    monkeypatch.setattr(TrialResume, "save_agent", real)
+    learned = []
+    monkeypatch.setattr("algos.sac.SAC._train", _counting(learned, SAC._train))
+    again, again_steps, attrs = _one_trial(settings, point, folder, 1000)
+    assert attrs["resumed"] == {"0": 3000}
+    assert sum(learned) == 1000  # only 3K -> 4K trained again
+    assert again == value and again_steps == steps  # bit for bit the uninterrupted trial
+    assert not folder.exists() or not any(folder.iterdir())  # removed once the trial ended
+
+
+def _counting(calls: list, train: Any) -> Any:
+    def counted(self, gradient_steps):
+        calls.append(gradient_steps)
+        return train(self, gradient_steps)
+
+    return counted
+
+
+@pytest.mark.parametrize(
+    ("args", "folder", "every"),
+    [(["--algo", "sac"], "resume", 2000), (["--algo", "ppo"], None, 0),
+     (["--algo", "ppo", "--resume-every", "1k"], "resume", 1000)],
+)  # fmt: skip
+def test_the_sac_study_keeps_resume_points_by_default(tmp_path, monkeypatch, args, folder, every):
+    seen = {}
+
+    def worker(*positional, resume_folder=None, save_every=0, **rest):
+        seen.update(resume_folder=resume_folder, save_every=save_every)
+        return 0
+
+    monkeypatch.setattr("hpo.run.run_worker", worker)
+    assert run(tmp_path, *args, "--workers", "1", "--n-trials", "1") == 0
+    study = tmp_path / f"kin-panda-{args[1]}"
+    assert seen == {"resume_folder": folder and study / folder, "save_every": every}
+
+
+def test_a_bad_resume_interval_is_refused(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        run(tmp_path, "--resume-every", "-5")
+    assert "--resume-every" in capsys.readouterr().err
+
+
+def test_a_trial_resume_point_that_is_not_this_trials_is_ignored(tmp_path, capsys):
+    settings, point = _sac_trial(tmp_path)
+    config = trial_config(settings, FixedTrial(point))
+    resume = TrialResume(tmp_path / "resume", config, settings.seeds, 1000)
+    resume.folder.mkdir(parents=True)
+    (resume.folder / "seed_0.pt").write_bytes(b"not a checkpoint")
+    assert resume.load(SAC, config, [2000, 4000]) == (None, {})
+    assert "ignored" in capsys.readouterr().out
+    # an agent past the first step with no stored value cannot be this trial's
+    agent = SAC(dataclasses.replace(config, seed=0), env="KinPandaReach-v0")
+    agent.learn(3000)
+    resume.save_agent(0, agent)
+    assert resume.load(SAC, config, [2000, 4000]) == (None, {})
+    resume.save_values({2000: 0.5})
+    agents, values = resume.load(SAC, config, [2000, 4000])
+    assert values == {2000: 0.5} and agents[0].num_timesteps == 3000
 
 
 def test_known_configs_are_enqueued_once_and_a_config_outside_the_space_is_refused(tmp_path):
