@@ -22,6 +22,7 @@ ones (``validation.json`` holds the same as data).
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import os
@@ -104,6 +105,12 @@ def save_trial_config(
                 score=trial.value, **metadata)  # fmt: skip
 
 
+SAVE_EVERY = {"ppo": DEFAULT_SAVE_EVERY, "sac": 2_000}
+"""Env steps between a validation run's resume points, per algorithm: SAC's tuned configs can
+train 3.5 env steps/s here (the 2026-12-15 study's trial 43, 17 gradient steps per env step),
+so 10,000 steps would be 50 minutes lost to a stop."""
+
+
 def train_argv(
     algo: str,
     configs: Sequence[Path],
@@ -134,14 +141,16 @@ def plan(
     checkpoints: Sequence[int] = DEFAULT_CHECKPOINTS,
     eval_targets: int = N_TARGETS,
     jobs: int = 2,
-    save_every: int = DEFAULT_SAVE_EVERY,
+    save_every: int | None = None,
 ) -> tuple[Experiment, list[optuna.trial.FrozenTrial]]:
     """The validation experiment of ``study`` (in ``folder/validation``), its config files
-    written; ``ValueError`` names what is wrong before anything is written."""
+    written; ``ValueError`` names what is wrong before anything is written. ``save_every``:
+    env steps between resume points (default: :data:`SAVE_EVERY` of the study's algorithm)."""
     settings = study.user_attrs.get("settings")
     if settings is None:
         raise ValueError(f"study {study.study_name!r} was not made by hpo.run")
     algo = settings["algo"]
+    save_every = SAVE_EVERY.get(algo, DEFAULT_SAVE_EVERY) if save_every is None else save_every
     if top_k < 1:
         raise ValueError(f"--top-k={top_k}: must be >= 1")
     used = set(settings["seeds"]) & set(seeds)
@@ -299,9 +308,10 @@ def build_parser():
                    help="steps evaluated on the paper's test")  # fmt: skip
     p.add_argument("--eval-targets", type=int, default=N_TARGETS, help="targets of each test")
     p.add_argument("--jobs", type=int, default=2, help="runs trained in parallel processes")
-    p.add_argument("--save-every", type=int, default=DEFAULT_SAVE_EVERY,
-                   help="env steps between resume points (a slow SAC config: fewer steps lose "
-                   "less to a stop); a rerun may change it")  # fmt: skip
+    per_algo = ", ".join(f"{a.upper()} {n}" for a, n in SAVE_EVERY.items())
+    p.add_argument("--save-every", type=int, default=argparse.SUPPRESS,
+                   help=f"env steps between resume points; a rerun may change it (default: "
+                   f"{per_algo})")  # fmt: skip
     p.add_argument(
         "--storage",
         default=None,
@@ -332,7 +342,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             checkpoints=parse_int_list(args.checkpoints, "checkpoint"),
             eval_targets=args.eval_targets,
             jobs=args.jobs,
-            save_every=args.save_every,
+            save_every=getattr(args, "save_every", None),
         )
     except (ValueError, StudyError) as error:
         parser.error(str(error))

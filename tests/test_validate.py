@@ -184,6 +184,10 @@ def test_the_sac_pipeline_study_validation_report_row(tmp_path, capsys):
     paper_best = study.trials[1]  # learning_starts 7,126: only the score window is evaluated
     assert sorted(paper_best.intermediate_values) == [1125, 1500]
     assert paper_best.value == pytest.approx(np.mean(list(paper_best.intermediate_values.values())))
+    # SAC's validation runs keep resume points every 2,000 steps unless told (PPO's 10,000)
+    experiment, _ = validation.plan(study, folder, top_k=2, seeds=[5], timesteps=1500,
+                                    checkpoints=[1500], eval_targets=200, jobs=1)  # fmt: skip
+    assert {job.save_every for job in experiment.jobs} == {2000}
     assert main([str(folder), "--top-k", "2", "--seeds", "5", *budget, "--checkpoints", "1500",
                  "--jobs", "1"]) == 0  # fmt: skip
     record = json.loads((folder / "validation.json").read_text())
