@@ -337,32 +337,40 @@ class TrialResume:
     def _agent_path(self, i: int) -> Path:
         return self.folder / f"seed_{self.seeds[i]}.pt"
 
-    def load(
-        self, cls: Any, config: Any, steps: list[int]
-    ) -> tuple[list[Any] | None, dict[int, float]]:
-        """The seeds' agents and the evaluations so far, or (None, {}) with nothing to resume.
+    def load(self, cls: Any, config: Any, steps: list[int]) -> tuple[list[Any], dict[int, float]]:
+        """Each seed's agent, from its point or new, and the evaluations made so far.
 
-        Every seed must have its point, each at or before the first of ``steps`` with no stored
-        value (the order :func:`objective` writes them in guarantees it); anything else is
-        ignored with a message and the trial starts from step 0."""
+        A point must lie at or before the first of ``steps`` with no stored value (the order
+        :func:`objective` writes them in guarantees it): training is the same whatever steps it
+        pauses at, so such an agent goes on as the uninterrupted trial's would. Points that
+        cannot be read, or are not this trial's, are ignored with a message: the trial starts
+        from step 0."""
+
+        def new(seed: int) -> Any:
+            return cls(dataclasses.replace(config, seed=seed), env=kin_panda.ENV_ID)
+
         if not self.folder.is_dir():
-            return None, {}
+            return [new(seed) for seed in self.seeds], {}
         values_path = self.folder / "values.json"
         try:
             stored = json.loads(values_path.read_text()) if values_path.is_file() else {}
             values = {int(step): float(v) for step, v in stored.get("values", {}).items()}
-            agents = [cls.load(self._agent_path(i), env=kin_panda.ENV_ID)
-                      for i in range(len(self.seeds))]  # fmt: skip
+            agents = [
+                cls.load(self._agent_path(i), env=kin_panda.ENV_ID)
+                if self._agent_path(i).is_file()
+                else new(seed)
+                for i, seed in enumerate(self.seeds)
+            ]
         except (OSError, ValueError) as error:
             print(f"trial resume point in {self.folder} ignored: {error}", flush=True)
-            return None, {}
+            return [new(seed) for seed in self.seeds], {}
         first_open = next((s for s in steps if s not in values), steps[-1])
         expected = [config_to_dict(dataclasses.replace(config, seed=s)) for s in self.seeds]
         if [config_to_dict(a.config) for a in agents] != expected or any(
             a.num_timesteps > first_open for a in agents
         ):
             print(f"trial resume point in {self.folder} ignored: not this trial's", flush=True)
-            return None, {}
+            return [new(seed) for seed in self.seeds], {}
         for i, agent in enumerate(agents):
             self.next_save[i] = agent.num_timesteps + self.save_every
         return agents, values
@@ -402,13 +410,15 @@ def objective(
         else None
     )
     steps = scored_steps(settings, config)
-    agents, values = resume.load(cls, config, steps) if resume is not None else (None, {})
-    if agents is None:
+    if resume is not None:
+        agents, values = resume.load(cls, config, steps)
+        if any(a.num_timesteps for a in agents):
+            resumed = zip(settings.seeds, agents, strict=True)
+            trial.set_user_attr("resumed", {str(seed): a.num_timesteps for seed, a in resumed})
+    else:
         agents = [cls(dataclasses.replace(config, seed=s), env=kin_panda.ENV_ID)
                   for s in settings.seeds]  # fmt: skip
-    else:
-        resumed = zip(settings.seeds, agents, strict=True)
-        trial.set_user_attr("resumed", {str(seed): a.num_timesteps for seed, a in resumed})
+        values = {}
     try:
         value = _train_and_score(trial, settings, agents, steps, values, resume)
     except (OutOfTime, KeyboardInterrupt):  # stopped from outside: its config runs again

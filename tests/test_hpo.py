@@ -514,16 +514,30 @@ def test_a_trial_resume_point_that_is_not_this_trials_is_ignored(tmp_path, capsy
     resume = TrialResume(tmp_path / "resume", config, settings.seeds, 1000)
     resume.folder.mkdir(parents=True)
     (resume.folder / "seed_0.pt").write_bytes(b"not a checkpoint")
-    assert resume.load(SAC, config, [2000, 4000]) == (None, {})
+
+    def load() -> tuple[list[int], dict]:
+        agents, values = resume.load(SAC, config, [2000, 4000])
+        return [a.num_timesteps for a in agents], values
+
+    assert load() == ([0], {})  # new agents
     assert "ignored" in capsys.readouterr().out
     # an agent past the first step with no stored value cannot be this trial's
     agent = SAC(dataclasses.replace(config, seed=0), env="KinPandaReach-v0")
     agent.learn(3000)
     resume.save_agent(0, agent)
-    assert resume.load(SAC, config, [2000, 4000]) == (None, {})
+    assert load() == ([0], {})
+    assert "not this trial's" in capsys.readouterr().out
     resume.save_values({2000: 0.5})
-    agents, values = resume.load(SAC, config, [2000, 4000])
-    assert values == {2000: 0.5} and agents[0].num_timesteps == 3000
+    assert load() == ([3000], {2000: 0.5})
+    # a seed with no point yet (stopped while an earlier seed trained) starts new, the rest go on
+    two = TrialResume(tmp_path / "two", config, (0, 1), 1000)
+    two.folder.mkdir(parents=True, exist_ok=True)
+    two.save_agent(0, agent)
+    agents, _ = two.load(SAC, config, [2000, 4000])
+    assert [a.num_timesteps for a in agents] == [0, 0]  # 3000 > 2000, nothing stored: ignored
+    two.save_values({2000: 0.5})
+    agents, _ = two.load(SAC, config, [2000, 4000])
+    assert [(a.num_timesteps, a.config.seed) for a in agents] == [(3000, 0), (0, 1)]
 
 
 def test_known_configs_are_enqueued_once_and_a_config_outside_the_space_is_refused(tmp_path):
