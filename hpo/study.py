@@ -324,8 +324,8 @@ class TrialResume:
     resume bit for bit (``Agent.resume_options``), so the trial scores what the uninterrupted
     one would have. The points live in ``folder/<key>/``, the key a hash of the trial's config
     (a requeued trial has its stopped one's config), and are removed once the trial ends by
-    itself. The SAC study spent about 10 of its first study's trials' compute on trials
-    stopped between sittings, an hour each at worst; a 20K-step SAC trial's point is a few MB.
+    itself. The 2026-12-15 SAC study lost the training of 10 trials to stops between sittings,
+    up to an hour each; a 20K-step SAC trial's point is a few MB.
     """
 
     def __init__(self, folder: Path, config: Any, seeds: tuple[int, ...], save_every: int) -> None:
@@ -440,7 +440,6 @@ def _train_and_score(
     values: dict[int, float],
     resume: TrialResume | None,
 ) -> float:
-    last_metrics: list[dict[str, float]] = [{} for _ in agents]
     window = set(settings.evaluation_steps[-settings.score_last :])
     in_window: list[float] = []
     for step in steps:
@@ -450,12 +449,11 @@ def _train_and_score(
                 if step > agent.num_timesteps:
 
                     def keep(agent: Any, metrics: dict[str, float], i: int = i) -> None:
-                        last_metrics[i] = metrics
                         if resume is not None and resume.due(i, agent):
                             resume.save_agent(i, agent)
 
                     agent.learn(step - agent.num_timesteps, callback=keep)
-            values[step] = _score(settings, agents, last_metrics)
+            values[step] = _score(settings, agents, step)
         trial.report(values[step], step)
         if step in window:
             in_window.append(values[step])
@@ -468,18 +466,20 @@ def _train_and_score(
     return float(np.mean(in_window))
 
 
-def _score(settings: StudySettings, agents: list[Any], last_metrics: list[dict[str, float]]):
-    """The trial's value at this step: the mean over its seeds' agents."""
+def _score(settings: StudySettings, agents: list[Any], step: int) -> float:
+    """The trial's value at ``step``: the mean over its seeds' agents of the 5-step success on
+    the study's targets, or of the training episodes' mean reward (SB3's ep_rew_mean, from the
+    agent's running statistics, which a resume point restores)."""
     if settings.metric == "success":
         scores = [
             evaluate(a, n_targets=settings.eval_targets, seed=settings.eval_seed).success_rate
             for a in agents
         ]
     else:
-        scores = [m.get("ep_rew_mean", math.nan) for m in last_metrics]
+        scores = [a.stats.summary()["ep_rew_mean"] for a in agents]
     value = float(np.mean(scores))
     if not math.isfinite(value):
-        raise NonFiniteError(f"score ({settings.metric})", agents[0].num_timesteps)
+        raise NonFiniteError(f"score ({settings.metric})", step)
     return value
 
 

@@ -23,8 +23,8 @@ from algos.config import (
     load_config,
     save_config,
 )
+from algos.ppo import PPO, PPOConfig, fit_sampled
 from algos.ppo import PRESETS as PPO_PRESETS
-from algos.ppo import PPOConfig, fit_sampled
 from algos.registry import algorithm, resolve_config
 from algos.sac import SAC, sac_config
 from algos.train import main as train_main
@@ -426,6 +426,19 @@ def test_a_trial_is_not_evaluated_before_it_has_learned_and_scores_its_last_eval
     steps = study.trials[0].intermediate_values
     assert sorted(steps) == [512, 1024, 1536, 2048]
     assert value == pytest.approx((steps[1536] + steps[2048]) / 2)
+
+
+def test_the_reward_metric_scores_the_training_episodes_mean_reward():
+    ppo = StudySettings(timesteps=1024, n_evaluations=2, eval_targets=200, seeds=(0,),
+                        pruner="none", metric="reward")  # fmt: skip
+    study = optuna.create_study(direction="maximize")
+    study.enqueue_trial(baseline_params(ppo))
+    value = objective(study.ask(), ppo)
+    config = trial_config(ppo, FixedTrial(baseline_params(ppo)))
+    alone = PPO(dataclasses.replace(config, seed=0), env="KinPandaReach-v0")
+    rows = []
+    alone.learn(1024, callback=lambda agent, metrics: rows.append(metrics["ep_rew_mean"]))
+    assert value == rows[-1] and value < 0  # SB3's ep_rew_mean at the end: a negative distance
 
 
 def _sac_trial(tmp_path: Path) -> tuple[StudySettings, dict]:
