@@ -270,9 +270,19 @@ class Experiment:
         """Create or check experiment.json (``ValueError`` on another request); True: resuming."""
         return open_experiment(self.root, self.request, self.argv)
 
-    def run(self) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-        """Train what is not complete, then summarise: (results, summary). Ctrl-C propagates."""
-        results = run_jobs(self.jobs, self.workers, stack=self.stack)
+    def run(
+        self, stop_at: dict[str, int] | None = None
+    ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+        """Train what is not complete, then summarise: (results, summary). Ctrl-C propagates.
+
+        ``stop_at`` (variant label -> env step): those variants' runs train no further than
+        that step this time, and are paused there (``RunJob.stop_at``), not finished."""
+        stop_at = stop_at or {}
+        jobs = [
+            dataclasses.replace(job, stop_at=stop_at[job.label]) if job.label in stop_at else job
+            for job in self.jobs
+        ]
+        results = run_jobs(jobs, self.workers, stack=self.stack)
         summary = summarise(self.jobs, results, self.root)
         if self.ceiling:
             job = self.jobs[0]

@@ -60,6 +60,19 @@ class RunJob:
     """"ours" (algos/) or "sb3" (Stable-Baselines3's agent with the same config)."""
     save_every: int = DEFAULT_SAVE_EVERY
     """Env steps between resume points (``checkpoints/resume.pt``); 0: checkpoints only."""
+    stop_at: int | None = None
+    """Train no further than this env step in this call (our agents only): a run stopped there
+    short of ``timesteps`` is paused, not finished (no ``result.json``; its checkpoints are
+    written and a later call resumes it). Not part of the request, like ``save_every``."""
+
+    @property
+    def target(self) -> int:
+        """The env step this call trains to."""
+        return self.timesteps if self.stop_at is None else min(self.stop_at, self.timesteps)
+
+
+PAUSED = "paused"
+"""The status of a run stopped at its job's ``stop_at``: resumable, no ``result.json``."""
 
 
 class MetricsLog:
@@ -206,7 +219,7 @@ def train_stacked(jobs: Sequence[RunJob]) -> dict[str, dict[str, Any] | None]:
         seeds = [job.seed for job in owned]
         extra = {"stacked_with": seeds}
         by_agent = {id(run.agent): run for run in runs}
-        todo = owned[0].timesteps - runs[0].agent.num_timesteps
+        todo = owned[0].target - runs[0].agent.num_timesteps
         group = None
         try:
             if todo > 0:
@@ -267,6 +280,8 @@ def _train_owned_run(job: RunJob) -> dict[str, Any]:
     folder.mkdir(parents=True, exist_ok=True)
     save_config(config, folder / "config.json", algo=job.algo, label=job.label, seed=job.seed)
     if job.library == "sb3":
+        if job.stop_at is not None:
+            raise ValueError("stop_at: SB3's runs train to their budget in one call")
         return _train_sb3_run(job, config)
     return _learn_alone(OursRun(job, config))
 
@@ -275,9 +290,9 @@ def _learn_alone(run: OursRun) -> dict[str, Any]:
     """Train one :class:`OursRun` to its budget by itself and finish it."""
     status, error = "complete", None
     try:
-        if run.job.timesteps > run.agent.num_timesteps:
+        if run.job.target > run.agent.num_timesteps:
             run.agent.learn(
-                run.job.timesteps - run.agent.num_timesteps,
+                run.job.target - run.agent.num_timesteps,
                 callback=run.callback,
                 progress_bar=run.job.progress_bar,
             )
@@ -336,7 +351,11 @@ class OursRun:
     def finish(
         self, status: str, error: str | None, extra: dict[str, Any] | None = None
     ) -> dict[str, Any]:
-        """Checkpoints still due (a budget reached between callbacks), then ``result.json``."""
+        """Checkpoints still due (a budget reached between callbacks), then ``result.json``; a
+        complete run stopped short of its budget (``job.stop_at``) is :meth:`pause` d instead."""
+        stopped = self.job.stop_at is not None and self.agent.num_timesteps < self.job.timesteps
+        if status == "complete" and stopped:
+            return self.pause(extra)
         try:
             if status == "complete":
                 while self.pending:
@@ -348,6 +367,29 @@ class OursRun:
         elapsed = time.perf_counter() - self.start
         return _finish_run(self.job, status, error, self.agent.num_timesteps, self.evals, elapsed,
                            self.start_steps, self.resumed_from, extra)  # fmt: skip
+
+    def pause(self, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+        """Stopped at ``job.stop_at``: the checkpoints due so far written (each one a resume
+        point), no ``result.json``; returns what the run has, with status :data:`PAUSED`."""
+        try:
+            while self.pending and self.agent.num_timesteps >= self.pending[0]:
+                self.checkpoint(self.agent, self.pending.pop(0))
+        finally:
+            self.log.close()
+        job, elapsed = self.job, time.perf_counter() - self.start
+        return {
+            "algo": job.algo,
+            "library": job.library,
+            "label": job.label,
+            "seed": job.seed,
+            "status": PAUSED,
+            "error": None,
+            "timesteps": self.agent.num_timesteps,
+            "evaluations": [self.evals[c] for c in sorted(self.evals)],
+            "wall_s": elapsed,
+            "env_steps_per_s": (self.agent.num_timesteps - self.start_steps) / max(elapsed, 1e-9),
+            **(extra or {}),
+        }
 
 
 def _resume(

@@ -14,7 +14,7 @@ import numpy as np
 
 import kin_panda
 from algos.config import atomic_write_bytes, atomic_write_png, write_json
-from algos.runs import CURVE_METRIC, RunJob, curve_convergence, read_curve
+from algos.runs import CURVE_METRIC, PAUSED, RunJob, curve_convergence, read_curve
 from algos.stats import (
     CONVERGENCE_FRACTION,
     INTERVAL,
@@ -52,7 +52,8 @@ def summarise(
         ]
         summary["variants"][label] = {
             "seeds": [r["seed"] for r in runs],
-            "diverged": [r["seed"] for r in runs if r["status"] != "complete"],
+            "diverged": [r["seed"] for r in runs if r["status"] == "diverged"],
+            "paused": [r["seed"] for r in runs if r["status"] == PAUSED],
             "success": {str(c): a.to_dict() for c, a in success.items()},
             "mean_steps_on_success": aggregate(steps_needed, bounds=STEPS_BOUNDS).to_dict(),
             # From each run's curve with today's measure, not result.json's value at its end.
@@ -118,6 +119,8 @@ def report_markdown(summary: dict[str, Any], jobs: Sequence[RunJob], figure: Pat
         )
         if data["diverged"]:
             lines.append(f"|  | diverged on seeds {data['diverged']} | | | |")
+        if data.get("paused"):
+            lines.append(f"|  | paused short of the budget on seeds {data['paused']} | | | |")
     lines += [
         "",
         f"Convergence: the first step at which the training curve ({CURVE_METRIC}), smoothed as "

@@ -17,7 +17,8 @@ its mean success, ties broken by the study's score. A config that is good at the
 falls later has a low worst checkpoint, and one that is good on average but unsteady over seeds
 has a low bound. ``best_config.json`` becomes that config; the study's own best stays in
 ``study_best_config.json``, and ``summary.md`` shows the study's scores beside the validated
-ones (``validation.json`` holds the same as data).
+ones (``validation.json`` holds the same as data). A trial that can no longer be the pick once
+the study's best is validated stops at the first checkpoint (:func:`validate`'s two stages).
 """
 
 from __future__ import annotations
@@ -73,13 +74,16 @@ def label(trial: optuna.trial.FrozenTrial) -> str:
     return f"trial_{trial.number}"
 
 
+def lower_bound(cell: dict[str, float]) -> float:
+    """A checkpoint's 95% lower bound (its mean where one seed gives no bound)."""
+    low = cell.get("ci_low", math.nan)
+    return cell["mean"] if cell.get("n", 0) < 2 or not math.isfinite(low) else low
+
+
 def worst_lower_bound(success: dict[str, dict[str, float]]) -> float:
-    """The lowest 95% lower bound over checkpoints (the mean where one seed gives no bound)."""
-    bounds = []
-    for cell in success.values():
-        low = cell.get("ci_low", math.nan)
-        bounds.append(cell["mean"] if cell.get("n", 0) < 2 or not math.isfinite(low) else low)
-    return min(bounds)
+    """The lowest 95% lower bound over the checkpoints reached (:func:`lower_bound`)."""
+    reached = [lower_bound(cell) for cell in success.values() if cell.get("n", 1) > 0]
+    return min(reached, default=math.nan)
 
 
 def falls(success: dict[str, dict[str, float]]) -> bool:
@@ -185,9 +189,25 @@ def validate(
     study: optuna.Study, folder: Path, experiment: Experiment, trials: Sequence[Any]
 ) -> dict[str, Any]:
     """Train what is not complete, choose, and write best_config.json, validation.json and the
-    validation section of summary.md; returns validation.json's content."""
+    validation section of summary.md; returns validation.json's content.
+
+    In two stages, so no run trains where it cannot change the pick: first the study's best
+    to the horizon and the others to the first checkpoint only; then, to the horizon, only
+    those whose lower bound at the first checkpoint is not below the best's worst lower
+    bound. A trial's worst lower bound is at most its first checkpoint's, so one below can
+    never be the pick (:func:`choose`): it stays paused there, resumable, and its row says so."""
     experiment.open()
-    _, summary = experiment.run()
+    first = min(experiment.request["checkpoints"])
+    lead, others = label(trials[0]), [label(t) for t in trials[1:]]
+    _, summary = experiment.run(stop_at=dict.fromkeys(others, first))
+    bar = worst_lower_bound(summary["variants"][lead]["success"])
+    stopped = {
+        name: lower_bound(summary["variants"][name]["success"][str(first)])
+        for name in others
+        if lower_bound(summary["variants"][name]["success"][str(first)]) < bar
+    }
+    if len(stopped) < len(others):
+        _, summary = experiment.run(stop_at=dict.fromkeys(stopped, first))
     settings = study.user_attrs["settings"]
     rows = []
     for trial in trials:
@@ -201,6 +221,7 @@ def validate(
                 or ("baseline" if trial.user_attrs.get("baseline") else None),
                 "success": variant["success"],
                 "diverged": variant["diverged"],
+                "stopped_at": first if label(trial) in stopped else None,
             }
         )
     pick = choose(rows)
@@ -215,6 +236,7 @@ def validate(
         "study_budget": settings["timesteps"],
         "chosen": pick["trial"],
         "study_best": rows[0]["trial"],
+        "stop_bar": {"trial": trials[0].number, "worst_lower_bound": bar},
         "rows": [
             {
                 **r,
@@ -263,6 +285,9 @@ def validation_table(record: dict[str, Any]) -> str:
         cells = []
         for c in checkpoints:
             cell = row["success"][str(c)]
+            if row.get("stopped_at") is not None and c > row["stopped_at"]:
+                cells.append("not trained")
+                continue
             cells.append(
                 f"{100 * cell['mean']:.2f} [{100 * cell['ci_low']:.2f}, "
                 f"{100 * cell['ci_high']:.2f}]"
@@ -278,6 +303,18 @@ def validation_table(record: dict[str, Any]) -> str:
         )
     lines += ["", f"best_config.json is the pick by {record['rule']}; the study's own best is "
               "study_best_config.json."]  # fmt: skip
+    stopped = [r for r in record["rows"] if r.get("stopped_at") is not None]
+    if stopped:
+        bar = record["stop_bar"]
+        names = ", ".join(
+            f"{r['trial']} ({100 * lower_bound(r['success'][str(r['stopped_at'])]):.2f})"
+            for r in stopped
+        )
+        lines += ["", f"Stopped at {stopped[0]['stopped_at']:,} steps, where their lower bound "
+                  f"lies below trial {bar['trial']}'s worst ({100 * bar['worst_lower_bound']:.2f}"
+                  f"): trials {names}. A trial's worst lower bound is at most that, so no later "
+                  "checkpoint could make one the pick; rerunning hpo.validate keeps them "
+                  "paused there."]  # fmt: skip
     return "\n".join(lines)
 
 

@@ -159,3 +159,45 @@ def test_a_run_killed_between_resume_points_resumes_bit_identical(batched_config
         a = PPO.load(run / "checkpoints" / f"step_{c}.pt")
         b = PPO.load(whole / "checkpoints" / f"step_{c}.pt")
         assert torch.equal(weights(a), weights(b))
+
+
+@pytest.mark.parametrize("stack", [1, 2])
+def test_a_run_paused_at_a_checkpoint_goes_on_to_the_uninterrupted_runs_numbers(stack, tmp_path):
+    """``stop_at`` (hpo.validate's first stage): paused, not finished, then resumed exactly;
+    stacked SAC seeds too."""
+    from algos.config import save_config
+    from algos.experiment import prepare
+    from algos.runs import PAUSED
+    from algos.sac import sac_config
+
+    small = tmp_path / "small.json"
+    save_config(sac_config("sb3", **{k: v for k, v in SMALL_SAC.items() if k != "seed"}), small)
+
+    def experiment(name: str):
+        return prepare(["--algo", "sac", "--config", str(small), "--seeds", "0,1",
+                        "--timesteps", "600", "--checkpoints", "300,600", "--eval-targets", "200",
+                        "--out", str(tmp_path), "--name", name, "--no-tensorboard",
+                        "--stack-seeds", str(stack)])  # fmt: skip
+
+    whole = experiment("whole")
+    whole.open()
+    _, reference = whole.run()
+    paused = experiment("paused")
+    paused.open()
+    label = paused.jobs[0].label
+    results, summary = paused.run(stop_at={label: 300})
+    assert {r["status"] for r in results} == {PAUSED}
+    assert summary["variants"][label]["paused"] == [0, 1]
+    assert paused.complete_runs() == 0  # no result.json: not finished
+    assert summary["variants"][label]["success"]["600"]["n"] == 0
+    again, _ = paused.run(stop_at={label: 300})  # paused again: nothing trained
+    assert [r["timesteps"] for r in again] == [300, 300]
+    results, summary = paused.run()
+    assert {r["status"] for r in results} == {"complete"} and paused.complete_runs() == 2
+    same = [json.dumps(s["variants"][label]["success"]) for s in (summary, reference)]
+    assert same[0] == same[1]  # as text: an IQM of two seeds is nan, and nan != nan
+    for seed in (0, 1):
+        ours, theirs = (tmp_path / n / label / f"seed_{seed}" for n in ("paused", "whole"))
+        assert (ours / "eval" / "step_600.json").read_text() == (
+            theirs / "eval" / "step_600.json"
+        ).read_text()

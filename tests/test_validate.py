@@ -203,3 +203,50 @@ def test_the_sac_pipeline_study_validation_report_row(tmp_path, capsys):
     assert row["seeds"] == [5]  # the validation's seeds, not the report's 0-1: nothing retrained
     assert row["success"]["1500"]["values"] == chosen["success"]["1500"]["values"]
     assert "| tuned | 1 |" in (report / "report.md").read_text()
+
+
+class StagedExperiment:
+    """An experiment whose runs give set success cells: what :func:`validate`'s two stages ask
+    of it, without training."""
+
+    def __init__(self, cells: dict[str, dict[str, dict]]) -> None:
+        self.cells = cells
+        self.request = {"seeds": [5, 6, 7], "timesteps": 3000, "checkpoints": [1000, 3000],
+                        "evaluation": {"n_targets": 200}}  # fmt: skip
+        self.calls: list[dict[str, int]] = []
+
+    def open(self) -> bool:
+        return False
+
+    def run(self, stop_at=None):
+        self.calls.append(dict(stop_at or {}))
+        empty = cell(float("nan"), float("nan"), float("nan"), n=0)
+        variants = {
+            name: {"diverged": [], "success": {c: (v if name not in (stop_at or {}) or c == "1000"
+                                                   else empty) for c, v in by_step.items()}}
+            for name, by_step in self.cells.items()
+        }  # fmt: skip
+        return [], {"variants": variants}
+
+
+def test_a_trial_that_cannot_be_the_pick_stops_at_the_first_checkpoint(tiny_study, tmp_path):
+    folder = tmp_path / "kin-panda-ppo"
+    subprocess.run(["cp", "-r", str(tiny_study), str(folder)], check=True)
+    study = load(folder)
+    lead, level, low = top_trials(study, 3)
+    experiment = StagedExperiment({
+        f"trial_{lead.number}": {"1000": cell(0.90, 0.89, 0.91), "3000": cell(0.90, 0.88, 0.92)},
+        # its lower bound at 1K (0.89) is not below the lead's worst (0.88): it may still win
+        f"trial_{level.number}": {"1000": cell(0.90, 0.89, 0.91), "3000": cell(0.91, 0.90, 0.92)},
+        # 0.70 < 0.88: its worst lower bound can only be lower; stopped at 1K
+        f"trial_{low.number}": {"1000": cell(0.75, 0.70, 0.80), "3000": cell(0.99, 0.98, 1.0)},
+    })  # fmt: skip
+    record = validation.validate(study, folder, experiment, [lead, level, low])
+    first = dict.fromkeys([f"trial_{level.number}", f"trial_{low.number}"], 1000)
+    assert experiment.calls == [first, {f"trial_{low.number}": 1000}]
+    rows = {r["trial"]: r for r in record["rows"]}
+    assert rows[low.number]["stopped_at"] == 1000 and rows[level.number]["stopped_at"] is None
+    assert rows[low.number]["worst_lower_bound"] == 0.70  # from the checkpoint it reached
+    assert record["chosen"] == level.number  # its worst lower bound, 0.89, beats the lead's 0.88
+    summary = (folder / "summary.md").read_text()
+    assert "not trained" in summary and f"trials {low.number} (70.00)" in summary
