@@ -189,6 +189,10 @@ def summary_table(study: optuna.Study, algo: str) -> str:
         text = (f"The complete and pruned trials trained {steps['trained']:,} env steps over "
                 f"their seeds, {share:.0%} of what they would have unpruned")  # fmt: skip
         lines += ["", text + (f" (pruned: {stops})." if stops else ".")]
+    resumed = [t.number for t in study.get_trials(deepcopy=False) if t.user_attrs.get("resumed")]
+    if resumed:
+        lines += ["", f"Trials {', '.join(map(str, resumed))} went on from the resume points of "
+                  "a trial stopped from outside (`resumed_at` in trials.csv)."]  # fmt: skip
     sittings = study.user_attrs.get("sittings", [])
     if sittings:
         total = spent_wall_s(study)

@@ -28,6 +28,7 @@ from algos.ppo import PRESETS as PPO_PRESETS
 from algos.registry import algorithm, resolve_config
 from algos.sac import SAC, sac_config
 from algos.train import main as train_main
+from hpo.outputs import summary_table
 from hpo.run import main, parse_hours
 from hpo.storage import (
     StudyError,
@@ -487,6 +488,32 @@ def test_a_trial_stopped_mid_training_goes_on_from_its_resume_point_to_the_same_
     assert sum(learned) == 1000  # only 3K -> 4K trained again
     assert again == value and again_steps == steps  # bit for bit the uninterrupted trial
     assert not folder.exists() or not any(folder.iterdir())  # removed once the trial ended
+
+
+def test_a_stopped_trials_config_runs_again_from_its_points_and_the_summary_says_so(
+    tmp_path, monkeypatch
+):
+    settings, point = _sac_trial(tmp_path)
+    storage, _ = open_storage(None, tmp_path / "study")
+    study = open_study(storage, "s", settings, {})
+    study.enqueue_trial(point)  # a sampled config, as far as requeue is concerned
+    real = TrialResume.save_agent
+
+    def ctrl_c_at_3000(self, i, agent):
+        real(self, i, agent)
+        if agent.num_timesteps == 3000:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(TrialResume, "save_agent", ctrl_c_at_3000)
+    resume = {"resume_folder": tmp_path / "study" / "resume", "save_every": 1000}
+    with pytest.raises(KeyboardInterrupt):
+        run_worker(study, settings, 1, tmp_path / "lock", **resume)
+    monkeypatch.setattr(TrialResume, "save_agent", real)
+    assert run_worker(study, settings, 1, tmp_path / "lock", **resume) == 1
+    stopped, again = study.trials
+    assert stopped.state == TrialState.FAIL and again.state == TrialState.COMPLETE
+    assert again.params == stopped.params and again.user_attrs["resumed"] == {"0": 3000}
+    assert "Trials 1 went on from the resume points" in summary_table(study, "sac")
 
 
 def _counting(calls: list, train: Any) -> Any:
