@@ -200,12 +200,9 @@ def validate(
     first = min(experiment.request["checkpoints"])
     lead, others = label(trials[0]), [label(t) for t in trials[1:]]
     _, summary = experiment.run(stop_at=dict.fromkeys(others, first))
-    bar = worst_lower_bound(summary["variants"][lead]["success"])
-    stopped = {
-        name: lower_bound(summary["variants"][name]["success"][str(first)])
-        for name in others
-        if lower_bound(summary["variants"][name]["success"][str(first)]) < bar
-    }
+    variants = summary["variants"]
+    bar = worst_lower_bound(variants[lead]["success"])
+    stopped = [n for n in others if lower_bound(variants[n]["success"][str(first)]) < bar]
     if len(stopped) < len(others):
         _, summary = experiment.run(stop_at=dict.fromkeys(stopped, first))
     settings = study.user_attrs["settings"]
@@ -221,7 +218,8 @@ def validate(
                 or ("baseline" if trial.user_attrs.get("baseline") else None),
                 "success": variant["success"],
                 "diverged": variant["diverged"],
-                "stopped_at": first if label(trial) in stopped else None,
+                # paused there: a run an earlier validation trained to the end stays whole
+                "stopped_at": first if variant.get("paused") else None,
             }
         )
     pick = choose(rows)
@@ -399,6 +397,9 @@ def run_validation(
     )
     try:
         record = validate(study, folder, experiment, trials)
+    except ValueError as error:  # another experiment in validation/: nothing was trained
+        print(f"hpo.validate: error: {error}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(
             f"\ninterrupted: {experiment.complete_runs()} of {len(experiment.jobs)} runs "

@@ -221,9 +221,11 @@ class StagedExperiment:
     def run(self, stop_at=None):
         self.calls.append(dict(stop_at or {}))
         empty = cell(float("nan"), float("nan"), float("nan"), n=0)
+        stop_at = stop_at or {}
         variants = {
-            name: {"diverged": [], "success": {c: (v if name not in (stop_at or {}) or c == "1000"
-                                                   else empty) for c, v in by_step.items()}}
+            name: {"diverged": [], "paused": [5, 6, 7] if name in stop_at else [],
+                   "success": {c: v if name not in stop_at or c == "1000" else empty
+                               for c, v in by_step.items()}}
             for name, by_step in self.cells.items()
         }  # fmt: skip
         return [], {"variants": variants}
