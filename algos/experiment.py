@@ -276,13 +276,17 @@ class Experiment:
         """Train what is not complete, then summarise: (results, summary). Ctrl-C propagates.
 
         ``stop_at`` (variant label -> env step): those variants' runs train no further than
-        that step this time, and are paused there (``RunJob.stop_at``), not finished."""
+        that step this time, and are paused there (``RunJob.stop_at``), not finished; they run
+        first, the short runs whose numbers a caller is waiting for."""
         stop_at = stop_at or {}
         jobs = [
             dataclasses.replace(job, stop_at=stop_at[job.label]) if job.label in stop_at else job
             for job in self.jobs
         ]
-        results = run_jobs(jobs, self.workers, stack=self.stack)
+        jobs.sort(key=lambda job: job.stop_at is None)  # stable: the order within each kept
+        done = dict(zip((j.folder for j in jobs), run_jobs(jobs, self.workers, stack=self.stack),
+                        strict=True))  # fmt: skip
+        results = [done[job.folder] for job in self.jobs]  # in the request's order
         summary = summarise(self.jobs, results, self.root)
         if self.ceiling:
             job = self.jobs[0]
