@@ -169,6 +169,15 @@ def request_record(
     )
 
 
+def _comparable(request: dict[str, Any]) -> dict[str, Any]:
+    """What a rerun must match: the request without where each variant's config was read from
+    (its full config is in ``configs``), so a study folder moved, or named by another path,
+    resumes its validation (``hpo.validate``)."""
+    variants = [{k: v for k, v in variant.items() if k != "source"}
+                for variant in request.get("variants", [])]  # fmt: skip
+    return {**request, "variants": variants}
+
+
 def open_experiment(root: Path, request: dict[str, Any], argv: Sequence[str]) -> bool:
     """Create ``root/experiment.json``, or check that it holds the same request.
 
@@ -183,8 +192,9 @@ def open_experiment(root: Path, request: dict[str, Any], argv: Sequence[str]) ->
         if existing.get("format") != EXPERIMENT_FORMAT:
             raise ValueError(f"{path} is not a kin-panda experiment; choose another --name")
         old = existing.get("request", {})
-        if old != request:
-            differ = sorted(k for k in set(old) | set(request) if old.get(k) != request.get(k))
+        if _comparable(old) != _comparable(request):
+            differ = sorted(k for k in set(old) | set(request)
+                            if _comparable(old).get(k) != _comparable(request).get(k))  # fmt: skip
             raise ValueError(
                 f"{root} holds a different experiment ({', '.join(differ)} differ): refusing to "
                 "mix runs. Rerun its own command to resume it, or pick another --name/--out."

@@ -103,6 +103,18 @@ def test_validation_end_to_end_outputs_and_resume(tiny_study, tmp_path, capsys):
     assert "## Validation at the horizon" in (folder / "summary.md").read_text()
 
 
+def test_a_moved_study_folder_resumes_its_validation(tiny_study, tmp_path, capsys):
+    folder = tmp_path / "kin-panda-ppo"
+    subprocess.run(["cp", "-r", str(tiny_study), str(folder)], check=True)
+    assert main([str(folder), *TINY_VALIDATION]) == 0
+    moved = tmp_path / "elsewhere" / "kin-panda-ppo"  # its config files now at another path
+    moved.parent.mkdir()
+    folder.rename(moved)
+    capsys.readouterr()
+    assert main([str(moved), *TINY_VALIDATION]) == 0
+    assert "4 of 4 runs complete" in capsys.readouterr().out  # read back, nothing retrained
+
+
 def test_bad_validation_requests_are_refused_before_anything_is_written(tiny_study, capsys):
     before = sorted(p.name for p in tiny_study.iterdir())
     for args, message in [
