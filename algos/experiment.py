@@ -192,9 +192,9 @@ def open_experiment(root: Path, request: dict[str, Any], argv: Sequence[str]) ->
         if existing.get("format") != EXPERIMENT_FORMAT:
             raise ValueError(f"{path} is not a kin-panda experiment; choose another --name")
         old = existing.get("request", {})
-        if _comparable(old) != _comparable(request):
-            differ = sorted(k for k in set(old) | set(request)
-                            if _comparable(old).get(k) != _comparable(request).get(k))  # fmt: skip
+        before, now = _comparable(old), _comparable(request)
+        if before != now:
+            differ = sorted(k for k in set(before) | set(now) if before.get(k) != now.get(k))
             raise ValueError(
                 f"{root} holds a different experiment ({', '.join(differ)} differ): refusing to "
                 "mix runs. Rerun its own command to resume it, or pick another --name/--out."

@@ -341,12 +341,16 @@ class OursRun:
 
     def callback(self, agent: Agent, metrics: dict[str, float]) -> bool:
         self.log.write({"timesteps": float(agent.num_timesteps), **metrics})
-        while self.pending and agent.num_timesteps >= self.pending[0]:
-            self.checkpoint(agent, self.pending.pop(0))
+        self._checkpoints_due(agent)
         if self.job.save_every and agent.num_timesteps >= self.next_save and self.pending:
             agent.save(resume_path(self.folder), **agent.resume_options)
             self.next_save = agent.num_timesteps + self.job.save_every
         return True
+
+    def _checkpoints_due(self, agent: Agent) -> None:
+        """Write the checkpoints ``agent`` has reached (each with its evaluation)."""
+        while self.pending and agent.num_timesteps >= self.pending[0]:
+            self.checkpoint(agent, self.pending.pop(0))
 
     def finish(
         self, status: str, error: str | None, extra: dict[str, Any] | None = None
@@ -372,24 +376,12 @@ class OursRun:
         """Stopped at ``job.stop_at``: the checkpoints due so far written (each one a resume
         point), no ``result.json``; returns what the run has, with status :data:`PAUSED`."""
         try:
-            while self.pending and self.agent.num_timesteps >= self.pending[0]:
-                self.checkpoint(self.agent, self.pending.pop(0))
+            self._checkpoints_due(self.agent)
         finally:
             self.log.close()
-        job, elapsed = self.job, time.perf_counter() - self.start
-        return {
-            "algo": job.algo,
-            "library": job.library,
-            "label": job.label,
-            "seed": job.seed,
-            "status": PAUSED,
-            "error": None,
-            "timesteps": self.agent.num_timesteps,
-            "evaluations": [self.evals[c] for c in sorted(self.evals)],
-            "wall_s": elapsed,
-            "env_steps_per_s": (self.agent.num_timesteps - self.start_steps) / max(elapsed, 1e-9),
-            **(extra or {}),
-        }
+        elapsed = time.perf_counter() - self.start
+        return _run_record(self.job, PAUSED, None, self.agent.num_timesteps, self.evals, elapsed,
+                           self.start_steps, self.resumed_from, extra)  # fmt: skip
 
 
 def _resume(
@@ -428,8 +420,26 @@ def _finish_run(
     resumed_from: int | None,
     extra: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Write and return ``result.json``: the run's evaluations, convergence and speed (and
-    ``extra``, such as the seeds a stacked run trained with)."""
+    """Write and return ``result.json`` (:func:`_run_record`)."""
+    result = _run_record(job, status, error, timesteps, evals, elapsed, start_steps,
+                         resumed_from, extra)  # fmt: skip
+    write_json(Path(job.folder) / "result.json", result)
+    return result
+
+
+def _run_record(
+    job: RunJob,
+    status: str,
+    error: str | None,
+    timesteps: int,
+    evals: dict[int, dict[str, Any]],
+    elapsed: float,
+    start_steps: int,
+    resumed_from: int | None,
+    extra: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The run's evaluations, convergence and speed (and ``extra``, such as the seeds a stacked
+    run trained with): what ``result.json`` holds."""
     folder = Path(job.folder)
     resumes = folder / "resumes.json"
     convergence = curve_convergence(read_curve(folder))
@@ -449,7 +459,6 @@ def _finish_run(
         "resumes": json.loads(resumes.read_text()) if resumes.is_file() else [],
         **(extra or {}),
     }
-    write_json(folder / "result.json", result)
     return result
 
 
