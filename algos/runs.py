@@ -369,8 +369,9 @@ class OursRun:
         if not self.pending:  # every checkpoint written: the resume point has served
             resume_path(self.folder).unlink(missing_ok=True)
         elapsed = time.perf_counter() - self.start
-        return _finish_run(self.job, status, error, self.agent.num_timesteps, self.evals, elapsed,
-                           self.start_steps, self.resumed_from, extra)  # fmt: skip
+        return _write_result(self.job, _run_record(
+            self.job, status, error, self.agent.num_timesteps, self.evals, elapsed,
+            self.start_steps, self.resumed_from, extra))  # fmt: skip
 
     def pause(self, extra: dict[str, Any] | None = None) -> dict[str, Any]:
         """Stopped at ``job.stop_at``: the checkpoints due so far written (each one a resume
@@ -409,20 +410,8 @@ def _resume(
     return agent, step
 
 
-def _finish_run(
-    job: RunJob,
-    status: str,
-    error: str | None,
-    timesteps: int,
-    evals: dict[int, dict[str, Any]],
-    elapsed: float,
-    start_steps: int,
-    resumed_from: int | None,
-    extra: dict[str, Any] | None = None,
-) -> dict[str, Any]:
-    """Write and return ``result.json`` (:func:`_run_record`)."""
-    result = _run_record(job, status, error, timesteps, evals, elapsed, start_steps,
-                         resumed_from, extra)  # fmt: skip
+def _write_result(job: RunJob, result: dict[str, Any]) -> dict[str, Any]:
+    """Write ``result.json`` (a :func:`_run_record`) and return it."""
     write_json(Path(job.folder) / "result.json", result)
     return result
 
@@ -547,8 +536,8 @@ def _train_sb3_run(job: RunJob, config: Any) -> dict[str, Any]:
         for path in (sb3_resume_path(folder), sb3.buffer_path(sb3_resume_path(folder))):
             path.unlink(missing_ok=True)
     elapsed = time.perf_counter() - start
-    return _finish_run(job, status, error, model.num_timesteps, evals, elapsed, start_steps,
-                       resumed_from)  # fmt: skip
+    return _write_result(job, _run_record(job, status, error, model.num_timesteps, evals, elapsed,
+                                          start_steps, resumed_from))  # fmt: skip
 
 
 def _evaluation(folder: Path, c: int, job: RunJob, agent: Agent | None = None) -> dict[str, Any]:
