@@ -558,6 +558,23 @@ def _evaluation(folder: Path, c: int, job: RunJob, agent: Agent | None = None) -
     return record
 
 
+def paused_on_record(job: RunJob) -> dict[str, Any] | None:
+    """A run asked to stop short of its budget (``job.stop_at``) whose evaluations up to there
+    are all on record: its :data:`PAUSED` result, read from ``eval/`` with nothing loaded or
+    trained; None for any other run. A decision at ``stop_at`` needs the evaluations, not the
+    weights, so a committed folder (evaluations kept, checkpoints not) is decided again as it
+    was; the weights are rebuilt, by the same deterministic training, only if the run goes on."""
+    folder = Path(job.folder)
+    if job.stop_at is None or job.target >= job.timesteps or (folder / "result.json").is_file():
+        return None
+    due = [c for c in job.checkpoints if c <= job.target]
+    recorded = all((folder / "eval" / f"step_{c}.json").is_file() for c in due)
+    if job.target not in due or not recorded:
+        return None
+    evals = {c: _evaluation(folder, c, job) for c in due}
+    return _run_record(job, PAUSED, None, job.target, evals, 0.0, job.target, None)
+
+
 def _task(jobs: tuple[RunJob, ...]) -> list[tuple[str, dict[str, Any] | None]]:
     """One worker task: a run alone, or several stacked (:func:`stack_jobs`)."""
     if len(jobs) == 1:
@@ -577,7 +594,13 @@ def run_jobs(
     process at a time and the two commands share the runs between them.
     """
     results: dict[str, dict[str, Any]] = {}
-    todo = list(jobs)
+    todo = []
+    for job in jobs:
+        paused = paused_on_record(job)
+        if paused is None:
+            todo.append(job)
+        else:
+            results[job.folder] = paused
     while todo:
         tasks = stack_jobs(todo, stack)
         unit = "run" if stack == 1 else "task"

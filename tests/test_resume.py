@@ -4,6 +4,7 @@ the metrics, weights and evaluations of the run that was never stopped (same mac
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -192,7 +193,14 @@ def test_a_run_paused_at_a_checkpoint_goes_on_to_the_uninterrupted_runs_numbers(
     assert summary["variants"][label]["success"]["600"]["n"] == 0
     again, _ = paused.run(stop_at={label: 300})  # paused again: nothing trained
     assert [r["timesteps"] for r in again] == [300, 300]
-    results, summary = paused.run()
+    runs = [tmp_path / "paused" / label / f"seed_{seed}" for seed in (0, 1)]
+    for run in runs:  # as a committed folder comes: evaluations kept, checkpoints not
+        shutil.rmtree(run / "checkpoints")
+    again, summary = paused.run(stop_at={label: 300})  # decided from the record: no training
+    assert [r["status"] for r in again] == [PAUSED, PAUSED]
+    assert not any((run / "checkpoints").exists() for run in runs)
+    assert summary["variants"][label]["success"]["300"]["n"] == 2
+    results, summary = paused.run()  # the weights are rebuilt by the same training
     assert {r["status"] for r in results} == {"complete"} and paused.complete_runs() == 2
     same = [json.dumps(s["variants"][label]["success"]) for s in (summary, reference)]
     assert same[0] == same[1]  # as text: an IQM of two seeds is nan, and nan != nan
