@@ -13,7 +13,8 @@ trains for ``--timesteps`` env steps and is scored by the 5-step success rate on
 The study lives in its storage (by default Optuna's journal file under ``runs/hpo/<study>/``);
 rerunning the same command resumes it until ``--n-trials`` trials exist, counted over all
 workers, or until ``--time-budget`` hours of wall time are spent over all its sittings (SAC's
-default study: 4 h; a trial running at the budget stops and is run again by a rerun with a
+default study: 4 h, all of which it takes on a 2-core machine, finishing 32 of its 40 trials,
+measured 2026-12-17; a trial running at the budget stops and is run again by a rerun with a
 larger one). Ctrl-C stops cleanly: finished trials are kept, the interrupted ones run again on the
 rerun. The folder receives best_config.json (``python -m algos.train --config`` loads it),
 trials.csv, summary.md and the plots.
@@ -130,7 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--time-budget", default=per_algo, metavar="HOURS",
                    help="wall time of the whole study, over every sitting (4, 4h, 90m; none): "
                         "no trial starts past it and a running one stops, failed 'out of time' "
-                        "(a rerun with a larger budget runs its slot again) "
+                        "(a rerun with a larger budget runs its slot again); the default SAC "
+                        "study takes all of its 4 h on 2 cores, 32 of its 40 trials finished "
+                        "(measured 2026-12-17) "
                         + by_algo("time_budget", _hours))  # fmt: skip
     p.add_argument("--timesteps", type=str, default=str(d.timesteps),
                    help="env steps per trial (20k, 2e4 and 20000 are the same)")  # fmt: skip
