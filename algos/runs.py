@@ -139,6 +139,11 @@ def checkpoint_path(folder: Path, checkpoint: int) -> Path:
     return folder / "checkpoints" / f"step_{checkpoint}.pt"
 
 
+def evaluation_path(folder: Path, checkpoint: int) -> Path:
+    """The paper's test of checkpoint ``checkpoint``, as :func:`_evaluation` writes it."""
+    return folder / "eval" / f"step_{checkpoint}.json"
+
+
 def resume_path(folder: Path) -> Path:
     """The run's latest resume point between checkpoints (overwritten; removed when done)."""
     return folder / "checkpoints" / "resume.pt"
@@ -542,7 +547,7 @@ def _train_sb3_run(job: RunJob, config: Any) -> dict[str, Any]:
 
 def _evaluation(folder: Path, c: int, job: RunJob, agent: Agent | None = None) -> dict[str, Any]:
     """The paper's test of checkpoint ``c``: read from eval/, or run and written there."""
-    path = folder / "eval" / f"step_{c}.json"
+    path = evaluation_path(folder, c)
     if agent is None and path.is_file():
         return json.loads(path.read_text())
     if agent is None and job.library == "sb3":  # a checkpoint saved just before a kill
@@ -568,7 +573,7 @@ def paused_on_record(job: RunJob) -> dict[str, Any] | None:
     if job.stop_at is None or job.target >= job.timesteps or (folder / "result.json").is_file():
         return None
     due = [c for c in job.checkpoints if c <= job.target]
-    recorded = all((folder / "eval" / f"step_{c}.json").is_file() for c in due)
+    recorded = all(evaluation_path(folder, c).is_file() for c in due)
     if job.target not in due or not recorded:
         return None
     evals = {c: _evaluation(folder, c, job) for c in due}
