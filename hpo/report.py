@@ -7,10 +7,11 @@
 For each algorithm it trains the configs ``sb3`` and ``paper-default`` (the defaults),
 ``paper-best`` (the paper's TPE pick), ``tuned`` (the best config of one of our studies: a study
 folder or ``best_config.json`` given with ``--tuned``, or a study run here with ``--run-study``;
-never a study it was not told of) and ``sb3-agent-paper-default`` (Stable-Baselines3's own
-agent on the paper's default config, and ``sb3-agent-sb3`` on SB3's own defaults, when
-stable-baselines3 is installed) on the same seeds, each an
-``algos.train`` experiment with checkpoints evaluated on the paper's 5-step test. Then it writes
+never a study it was not told of; a tuned row of another pick already in the folder is
+kept aside, under ``<out>/<algo>/retired/``) and ``sb3-agent-paper-default``
+(Stable-Baselines3's own agent on the paper's default config, and ``sb3-agent-sb3`` on SB3's
+own defaults, when stable-baselines3 is installed) on the same seeds, each an ``algos.train``
+experiment with checkpoints evaluated on the paper's 5-step test. Then it writes
 ``<out>/report.md`` with its figures beside it. Every experiment resumes, so rerunning the
 command finishes what an interrupted one left; the report is drawn from every experiment under
 ``<out>``, so a later run that adds an algorithm or a config completes the same report.
@@ -115,6 +116,25 @@ def run_study(
     if code != 0:
         raise KeyboardInterrupt if code == 130 else RuntimeError(f"hpo.run exited with {code}")
     return find_best_config(folder / "study")
+
+
+def retire_tuned_row(best: Path, folder: Path) -> Path | None:
+    """Move ``folder``'s tuned row aside when it is another pick than ``best``; returns where.
+
+    The row (``tuned/``, ``tuned.json`` and the ``study/`` it was drawn from) is another study's
+    pick, or another validation's, when its ``tuned.json`` is not ``best``'s bytes: the report
+    is to show ``best`` now, and the old row's runs are kept, whole, under
+    ``folder/retired/tuned-<UTC time>/`` rather than mixed with the new ones or refused."""
+    tuned = folder / "tuned.json"
+    if not tuned.is_file() or tuned.read_bytes() == best.read_bytes():
+        return None
+    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+    place = folder / "retired" / f"tuned-{stamp}"
+    place.mkdir(parents=True)
+    for name in ("tuned", "study", "tuned.json"):  # tuned.json last: it marks the row as there
+        if (folder / name).exists():
+            (folder / name).rename(place / name)
+    return place
 
 
 def adopt_study(best: Path, folder: Path) -> Path:
@@ -328,6 +348,10 @@ def plan(
                         file=sys.stderr,
                     )
                     continue
+                retired = retire_tuned_row(best, folder)
+                if retired is not None:
+                    print(f"{algo}: the tuned row there was another pick than {best}; it is "
+                          f"kept in {retired}")  # fmt: skip
                 source = str(adopt_study(best, folder))
                 runs = validated_runs(given, args)
                 if runs is not None:

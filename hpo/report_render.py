@@ -228,11 +228,18 @@ def study_section(algo: str, folder: Path) -> list[str]:
     if not tuned.is_file():
         return ["No study was given for this algorithm (`--tuned`, or `--run-study`)."]
     record = json.loads(tuned.read_text())
-    settings = record.get("settings", {})
+    settings = record.get("settings")
+    if not settings:  # a config file written by hand, not by hpo.run: no study to describe
+        return [f"The tuned config (`{algo}/tuned.json`) was given as a file that names no study."]
+
+    def count(key: str) -> str:
+        value = settings.get(key)
+        return f"{value:,}" if isinstance(value, int) else "?"
+
     lines = [
         f"The tuned config is trial {record.get('trial')} of study `{record.get('study')}` "
         f"(score {record.get('score', math.nan):.4f}: {settings.get('metric', 'success')} on "
-        f"{settings.get('eval_targets', '?'):,} targets after {settings.get('timesteps', '?'):,} "
+        f"{count('eval_targets')} targets after {count('timesteps')} "
         f"steps, seeds {settings.get('seeds')}; TPE after {settings.get('n_startup_trials')} "
         f"random trials, {settings.get('pruner')} pruner). Importance: "
         f"{IMPORTANCE.__name__}.",

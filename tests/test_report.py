@@ -199,6 +199,36 @@ def test_the_tuned_row_comes_only_from_a_study_the_command_names(tmp_path, monke
     assert not (out / "ppo" / "tuned.json").exists()
 
 
+def test_a_tuned_row_of_another_pick_is_kept_aside_not_mixed_or_refused(tmp_path, capsys):
+    # The report's tuned row was study A's pick; told of study B, it shows B's and keeps A's.
+    picks = {"a": {"n_steps": 64, "batch_size": 32}, "b": {"n_steps": 64, "batch_size": 64}}
+    for name, config in picks.items():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "best_config.json").write_text(json.dumps({"config": config}))
+        (tmp_path / name / "summary.md").write_text(f"study {name}\n")
+    out = tmp_path / "report"
+    tiny = ["--algo", "ppo", "--configs", "tuned", "--timesteps", "128", "--checkpoints", "128",
+            "--seeds", "0", "--eval-targets", "50", "--jobs", "1", "--out", str(out)]  # fmt: skip
+    assert main([*tiny, "--tuned", f"ppo={tmp_path / 'a'}"]) == 0
+    row = out / "ppo" / "tuned"
+    first = json.loads((row / "experiment.json").read_text())["request"]["configs"]["tuned"]
+    assert first["batch_size"] == 32
+    result_a = (row / "tuned" / "seed_0" / "result.json").read_bytes()
+    assert main([*tiny, "--tuned", f"ppo={tmp_path / 'b'}"]) == 0
+    assert "ppo: the tuned row there was another pick than" in capsys.readouterr().out
+    now = json.loads((row / "experiment.json").read_text())["request"]["configs"]["tuned"]
+    assert now["batch_size"] == 64
+    assert (out / "ppo" / "study" / "summary.md").read_text() == "study b\n"
+    (kept,) = (out / "ppo" / "retired").iterdir()
+    assert (kept / "tuned" / "tuned" / "seed_0" / "result.json").read_bytes() == result_a
+    assert (kept / "study" / "summary.md").read_text() == "study a\n"
+    assert json.loads((kept / "tuned.json").read_text())["config"]["batch_size"] == 32
+    # The same pick again: nothing is moved, nothing retrained.
+    assert main([*tiny, "--tuned", f"ppo={tmp_path / 'b'}"]) == 0
+    assert len(list((out / "ppo" / "retired").iterdir())) == 1
+    assert "was given as a file that names no study" in (out / "report.md").read_text()
+
+
 def test_provenance_names_the_runs_that_were_resumed():
     row = _row("sac", "sb3", [0.88, 0.89])
     row.results.extend([{"seed": 1, "resumed_from": None, "wall_s": 10.0},
