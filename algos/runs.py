@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from tqdm.auto import tqdm
 
 import kin_panda
 from algos.agent import Agent, NonFiniteError
@@ -343,6 +344,7 @@ class OursRun:
         self.next_save = agent.num_timesteps + self.job.save_every  # a resume point too
         self.evals[c] = _evaluation(self.folder, c, self.job, agent)
         self.log.scalar("eval/success_rate", self.evals[c]["success_rate"], agent.num_timesteps)
+        progress_line(self.job, agent.num_timesteps, self.start_steps, self.start, self.evals[c])
 
     def callback(self, agent: Agent, metrics: dict[str, float]) -> bool:
         self.log.write({"timesteps": float(agent.num_timesteps), **metrics})
@@ -350,6 +352,7 @@ class OursRun:
         if self.job.save_every and agent.num_timesteps >= self.next_save and self.pending:
             agent.save(resume_path(self.folder), **agent.resume_options)
             self.next_save = agent.num_timesteps + self.job.save_every
+            progress_line(self.job, agent.num_timesteps, self.start_steps, self.start)
         return True
 
     def _checkpoints_due(self, agent: Agent) -> None:
@@ -388,6 +391,28 @@ class OursRun:
         elapsed = time.perf_counter() - self.start
         return _run_record(self.job, PAUSED, None, self.agent.num_timesteps, self.evals, elapsed,
                            self.start_steps, self.resumed_from, extra)  # fmt: skip
+
+
+def progress_line(
+    job: RunJob,
+    steps: int,
+    start_steps: int,
+    start: float,
+    evaluation: dict[str, Any] | None = None,
+) -> None:
+    """A run's progress as one line on stderr, at its resume points and evaluations, when it
+    has no progress bar of its own (``--jobs`` > 1: the parent's bar counts finished runs only,
+    and a SAC run can take hours): its steps, speed and time to go, and the success measured."""
+    if job.progress_bar:
+        return
+    elapsed = time.perf_counter() - start
+    rate = (steps - start_steps) / elapsed if elapsed > 0 else 0.0
+    left = f", {tqdm.format_interval((job.target - steps) / rate)} to go" if rate > 0 else ""
+    line = f"{job.label} seed {job.seed}: {steps:,} of {job.target:,} env steps"
+    line += f" ({rate:.1f}/s{left})"
+    if evaluation is not None:
+        line += f"; success {evaluation['success_rate']:.2%} on {evaluation['n_targets']:,} targets"
+    print(line, file=sys.stderr, flush=True)
 
 
 def _resume(
@@ -504,7 +529,7 @@ def _train_sb3_run(job: RunJob, config: Any) -> dict[str, Any]:
         record_resume(folder, int(resumed_from), exact=False)  # SB3 does not save its env
     evals = {c: _evaluation(folder, c, job) for c in done}
     log = MetricsLog(folder, model.num_timesteps if resumed_from else None, job.tensorboard)
-    start_steps = model.num_timesteps
+    start, start_steps = time.perf_counter(), model.num_timesteps
     next_save = model.num_timesteps + job.save_every
 
     def on_checkpoint(model: Any, c: int) -> None:
@@ -513,6 +538,7 @@ def _train_sb3_run(job: RunJob, config: Any) -> dict[str, Any]:
         next_save = model.num_timesteps + job.save_every  # a checkpoint is a resume point too
         evals[c] = _evaluation(folder, c, job, model)
         log.scalar("eval/success_rate", evals[c]["success_rate"], model.num_timesteps)
+        progress_line(job, model.num_timesteps, start_steps, start, evals[c])
 
     def on_point(model: Any) -> None:
         nonlocal next_save
@@ -520,12 +546,12 @@ def _train_sb3_run(job: RunJob, config: Any) -> dict[str, Any]:
         if job.save_every and model.num_timesteps >= next_save and pending:
             sb3.save_sb3(model, sb3_resume_path(folder), include_buffer)
             next_save = model.num_timesteps + job.save_every
+            progress_line(job, model.num_timesteps, start_steps, start)
 
     def on_metrics(model: Any, row: dict[str, float]) -> None:
         log.write({"timesteps": float(model.num_timesteps), **row})
 
     pending = [c for c in job.checkpoints if c not in done]
-    start = time.perf_counter()
     status, error = "complete", None
     try:
         if pending:

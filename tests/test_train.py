@@ -485,3 +485,30 @@ def test_both_libraries_checkpoint_the_same_work(algo, tmp_path):
         ]
         steps[library] = [e["timesteps"] for e in result["evaluations"]]
     assert steps["ours"] == steps["sb3"] == expected
+
+
+@pytest.mark.parametrize("library", ["ours", "sb3"])
+def test_a_run_without_its_own_bar_prints_a_line_at_each_resume_point_and_evaluation(
+    tmp_path, capsys, library
+):
+    # --jobs 2: the parent's bar counts finished runs, so each run says how far it is.
+    from algos.experiment import prepare
+
+    if library == "sb3":
+        pytest.importorskip("stable_baselines3")
+    argv = ["--algo", "ppo", "--config", "sb3", "--timesteps", "6144", "--checkpoints",
+            "4096,6144", "--save-every", "2048", "--jobs", "2", "--eval-targets", "50",
+            "--no-tensorboard", "--out", str(tmp_path), "--library", library,
+            "--name", "x"]  # fmt: skip
+    experiment = prepare(argv)
+    experiment.open()
+    job = experiment.jobs[0]
+    assert not job.progress_bar
+    train_run(job)
+    lines = [x for x in capsys.readouterr().err.splitlines() if x.startswith("sb3 seed 0: ")]
+    assert [x.split(" env steps")[0] for x in lines] == [
+        f"sb3 seed 0: {steps} of 6,144" for steps in ("2,048", "4,096", "6,144")
+    ]
+    assert "to go" in lines[0] and "success" not in lines[0]  # a resume point
+    success = json.loads((Path(job.folder) / "eval" / "step_4096.json").read_text())
+    assert lines[1].endswith(f"; success {success['success_rate']:.2%} on 50 targets")
