@@ -472,13 +472,33 @@ def _run_record(
         "timesteps": timesteps,
         "evaluations": [evals[c] for c in sorted(evals)],
         "convergence_steps": convergence,
-        "wall_s": elapsed,
+        "wall_s": elapsed,  # this sitting's, as the rate below
         "env_steps_per_s": (timesteps - start_steps) / max(elapsed, 1e-9),
+        "training_wall_s": training_wall_s(folder, elapsed),
         "resumed_from": resumed_from,
         "resumes": json.loads(resumes.read_text()) if resumes.is_file() else [],
         **(extra or {}),
     }
     return result
+
+
+def training_wall_s(folder: Path, this_sitting: float | None = None) -> float | None:
+    """The run's training wall time over all its sittings, in seconds.
+
+    ``metrics.csv``'s ``wall_s`` restarts at each resume (``resumes.json`` gives the step each
+    sitting went on from, and the rows past it were dropped), so this is the last value of each
+    sitting's rows, summed; ``this_sitting``, when given, stands for the last sitting's. Work a
+    kill lost past the point the next sitting resumed from is not counted. ``None`` when the log
+    has no ``wall_s`` (Stable-Baselines3's runs)."""
+    rows = [r for r in read_metrics(folder / "metrics.csv") if "wall_s" in r]
+    if not rows:
+        return this_sitting
+    resumes = folder / "resumes.json"
+    starts = [int(e["from"]) for e in json.loads(resumes.read_text())] if resumes.is_file() else []
+    steps = [r["timesteps"] for r in rows]
+    ends = {max((i for i, s in enumerate(steps) if s <= start), default=-1) for start in starts}
+    earlier = sum(rows[i]["wall_s"] for i in ends if 0 <= i < len(rows) - 1)
+    return float(earlier + (rows[-1]["wall_s"] if this_sitting is None else this_sitting))
 
 
 def read_curve(folder: Path) -> tuple[np.ndarray, np.ndarray]:

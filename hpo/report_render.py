@@ -171,13 +171,14 @@ def library_table(rows: Sequence[Row]) -> list[str]:
 def speed_table(rows: Sequence[Row]) -> list[str]:
     """Wall-clock and env steps/s of every run, and ours against SB3's on the same config."""
     lines = [
-        "| config | library | runs | wall-clock per run, s (median) | env steps/s, mean [95% CI] |",
+        "| config | library | runs | wall-clock per run over its sittings, s (median) | "
+        "env steps/s of its last sitting, mean [95% CI] |",
         "|---|---|---|---|---|",
     ]
     rates = {}
     for row in rows:
         library = row.experiment["request"].get("library", "ours")
-        walls = [r["wall_s"] for r in row.results]
+        walls = [r["training_wall_s"] for r in row.results]
         rate = aggregate([r["env_steps_per_s"] for r in row.results], bounds=NONNEGATIVE)
         rates[row.config] = rate.mean
         lines.append(
@@ -398,11 +399,12 @@ def provenance(history: list[dict], rows: Sequence[Row]) -> list[str]:
         lines.append(f"- {entry['date']}: `{entry['command']}` ({entry['wall_s'] / 60:.1f} min)")
     total = sum(entry["wall_s"] for entry in history)
     runs = [result for row in rows for result in row.results]
-    cpu = sum(r["wall_s"] for r in runs)
+    cpu = sum(r["training_wall_s"] for r in runs)
     lines += [
         "",
         f"Time: {total / 60:.1f} min of report commands here; the {len(runs)} training runs "
-        f"took {cpu / 3600:.2f} h of process time in all (some ran before, as `algos.train` "
+        f"took {cpu / 3600:.2f} h of process time in all, over all their sittings (a resumed SB3 "
+        "run counts its last sitting only; some ran before, as `algos.train` "
         "commands whose experiments the report resumed: each experiment's command is in its "
         "`experiment.json`).",
     ]

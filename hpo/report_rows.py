@@ -19,7 +19,7 @@ from typing import Any
 from algos.config import config_to_dict
 from algos.experiment import Variant
 from algos.registry import resolve_config
-from algos.runs import RunJob
+from algos.runs import RunJob, training_wall_s
 from algos.stats import (
     SUCCESS_BOUNDS,
     Aggregate,
@@ -163,6 +163,15 @@ def as_aggregate(data: dict[str, Any], bounds: tuple[float, float] | None = None
     return aggregate(data["values"], bounds=bounds)
 
 
+def run_result(folder: Path) -> dict[str, Any]:
+    """A run's ``result.json``, with its ``training_wall_s`` (all its sittings) worked out from
+    its folder when a run older than that field lacks it (:func:`algos.runs.training_wall_s`)."""
+    result = json.loads((folder / "result.json").read_text())
+    if result.get("training_wall_s") is None:
+        result["training_wall_s"] = training_wall_s(folder, result["wall_s"])
+    return result
+
+
 def load_rows(out: Path, algo: str) -> list[Row]:
     """The report's rows of ``algo`` found under ``out/algo``, in :data:`CONFIGS` order."""
     rows = []
@@ -172,7 +181,7 @@ def load_rows(out: Path, algo: str) -> list[Row]:
             continue
         experiment = json.loads((root / "experiment.json").read_text())
         summary = json.loads((root / "summary.json").read_text())
-        results = [json.loads(p.read_text()) for p in sorted(root.glob("*/seed_*/result.json"))]
+        results = [run_result(p.parent) for p in sorted(root.glob("*/seed_*/result.json"))]
         rows.append(Row(algo, config, root, experiment, summary, results))
     return rows
 

@@ -231,9 +231,13 @@ def test_a_tuned_row_of_another_pick_is_kept_aside_not_mixed_or_refused(tmp_path
 
 def test_provenance_names_the_runs_that_were_resumed():
     row = _row("sac", "sb3", [0.88, 0.89])
-    row.results.extend([{"seed": 1, "resumed_from": None, "wall_s": 10.0},
-                        {"seed": 0, "resumed_from": 30_000, "wall_s": 20.0}])  # fmt: skip
+    row.results.extend([{"seed": 1, "resumed_from": None, "wall_s": 10.0,
+                         "training_wall_s": 3600.0},
+                        {"seed": 0, "resumed_from": 30_000, "wall_s": 20.0,
+                         "training_wall_s": 7200.0}])  # fmt: skip
     lines = report_render.provenance([], [row])
+    assert any("runs took 3.00 h of process time in all, over all their sittings" in line
+               for line in lines)  # fmt: skip
     (line,) = [line for line in lines if line.startswith("- `sac/sb3`")]
     assert line.endswith("not bit-identical to an uninterrupted run: seed 0 from 30,000 steps")
     row.experiment = {"versions": {"git": "a" * 40}}
@@ -251,8 +255,16 @@ def test_provenance_names_the_runs_that_were_resumed():
     assert line.endswith("bit-identical to an uninterrupted run on this machine): seed 0 from "
                          "20,000 steps")  # fmt: skip
     clean = _row("sac", "paper-default", [0.01, 0.02])
-    clean.results.append({"seed": 0, "resumed_from": None, "wall_s": 5.0})
+    clean.results.append({"seed": 0, "resumed_from": None, "wall_s": 5.0, "training_wall_s": 5.0})
     assert not any("interrupted" in line for line in report_render.provenance([], [clean]))
+
+
+def test_a_result_older_than_training_wall_s_gets_it_from_its_folder(tmp_path):
+    """Runs committed before result.json had the field: their sittings, from metrics.csv."""
+    (tmp_path / "result.json").write_text(json.dumps({"seed": 0, "wall_s": 30.0}))
+    (tmp_path / "metrics.csv").write_text("timesteps,wall_s\n1000,50.0\n2000,100.0\n3000,25.0\n")
+    (tmp_path / "resumes.json").write_text(json.dumps([{"from": 2000}]))
+    assert report_rows.run_result(tmp_path)["training_wall_s"] == 100.0 + 30.0
 
 
 def test_rows_not_yet_in_the_report_are_listed_with_their_progress(tmp_path):

@@ -17,7 +17,7 @@ import torch
 
 from algos.ppo import PPO
 from algos.registry import resolve_config
-from algos.runs import read_metrics
+from algos.runs import read_metrics, training_wall_s
 from algos.sac import SAC
 from kin_panda.vector import KinPandaReachVectorEnv
 
@@ -147,6 +147,8 @@ def test_a_run_killed_between_resume_points_resumes_bit_identical(batched_config
     whole = tmp_path / "whole" / "batched" / "seed_0"
     (resume,) = json.loads((run / "resumes.json").read_text())
     assert resume["exact"] and resume["from"] % 512 == 0  # from a rollout boundary
+    result = json.loads((run / "result.json").read_text())  # the killed sitting's time counts
+    assert result["training_wall_s"] > result["wall_s"] > 0
     strip = [
         {k: v for k, v in r.items() if k not in TIMING} for r in read_metrics(run / "metrics.csv")
     ]
@@ -160,6 +162,20 @@ def test_a_run_killed_between_resume_points_resumes_bit_identical(batched_config
         a = PPO.load(run / "checkpoints" / f"step_{c}.pt")
         b = PPO.load(whole / "checkpoints" / f"step_{c}.pt")
         assert torch.equal(weights(a), weights(b))
+
+
+def test_training_wall_time_sums_the_sittings_a_log_holds(tmp_path):
+    """metrics.csv's wall_s restarts at each resume; the rows a kill lost are gone from it."""
+    rows = [(1000, 10.0), (2000, 20.0), (3000, 5.0), (4000, 7.0), (5000, 14.0)]
+    lines = ["timesteps,ep_rew_mean,wall_s", *(f"{s},-1.0,{w}" for s, w in rows)]
+    (tmp_path / "metrics.csv").write_text("\n".join(lines) + "\n")
+    assert training_wall_s(tmp_path) == 14.0  # one sitting, no resumes.json
+    (tmp_path / "resumes.json").write_text(json.dumps([{"from": 2000}, {"from": 3000}]))
+    assert training_wall_s(tmp_path) == 20.0 + 5.0 + 14.0
+    assert training_wall_s(tmp_path, this_sitting=16.0) == 20.0 + 5.0 + 16.0
+    (tmp_path / "metrics.csv").write_text("timesteps,ep_rew_mean\n1000,-1.0\n")  # SB3's log
+    assert training_wall_s(tmp_path, this_sitting=3.0) == 3.0
+    assert training_wall_s(tmp_path) is None
 
 
 @pytest.mark.parametrize("stack", [1, 2])
