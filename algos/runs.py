@@ -498,6 +498,8 @@ def training_wall_s(folder: Path, this_sitting: float | None = None) -> float | 
     steps = [r["timesteps"] for r in rows]
     ends = {max((i for i, s in enumerate(steps) if s <= start), default=-1) for start in starts}
     earlier = sum(rows[i]["wall_s"] for i in ends if 0 <= i < len(rows) - 1)
+    if len(rows) - 1 in ends:  # the last sitting went on past every row and wrote none
+        return float(earlier + rows[-1]["wall_s"] + (this_sitting or 0.0))
     return float(earlier + (rows[-1]["wall_s"] if this_sitting is None else this_sitting))
 
 

@@ -173,6 +173,9 @@ def test_training_wall_time_sums_the_sittings_a_log_holds(tmp_path):
     (tmp_path / "resumes.json").write_text(json.dumps([{"from": 2000}, {"from": 3000}]))
     assert training_wall_s(tmp_path) == 20.0 + 5.0 + 14.0
     assert training_wall_s(tmp_path, this_sitting=16.0) == 20.0 + 5.0 + 16.0
+    resumes = [{"from": 2000}, {"from": 3000}, {"from": 5000}]  # killed after the last row
+    (tmp_path / "resumes.json").write_text(json.dumps(resumes))
+    assert training_wall_s(tmp_path, this_sitting=2.0) == 20.0 + 5.0 + 14.0 + 2.0
     (tmp_path / "metrics.csv").write_text("timesteps,ep_rew_mean\n1000,-1.0\n")  # SB3's log
     assert training_wall_s(tmp_path, this_sitting=3.0) == 3.0
     assert training_wall_s(tmp_path) is None
