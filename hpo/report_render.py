@@ -403,8 +403,8 @@ def provenance(history: list[dict], rows: Sequence[Row]) -> list[str]:
     lines += [
         "",
         f"Time: {total / 60:.1f} min of report commands here; the {len(runs)} training runs "
-        f"took {cpu / 3600:.2f} h of process time in all, over all their sittings (a resumed SB3 "
-        "run counts its last sitting only; some ran before, as `algos.train` "
+        f"took {cpu / 3600:.2f} h in all, their wall times summed over all their sittings "
+        "(a resumed SB3 run counts its last sitting only; some ran before, as `algos.train` "
         "commands whose experiments the report resumed: each experiment's command is in its "
         "`experiment.json`).",
     ]

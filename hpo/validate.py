@@ -42,7 +42,7 @@ from algos.experiment import Experiment, prepare
 from algos.parsing import command_parser, parse_int_list
 from algos.processes import stop_on_sigterm
 from algos.registry import algorithm
-from algos.runs import DEFAULT_SAVE_EVERY
+from algos.runs import DEFAULT_SAVE_EVERY, training_wall_s
 from hpo.storage import STORAGE_ENV, StudyError, open_storage
 
 DEFAULT_SEEDS = (100, 101, 102)
@@ -235,6 +235,8 @@ def validate(
         "chosen": pick["trial"],
         "study_best": rows[0]["trial"],
         "stop_bar": {"trial": trials[0].number, "worst_lower_bound": bar},
+        # every run's training over all its sittings (runs train side by side: core-seconds)
+        "training_s": sum(training_wall_s(Path(job.folder)) or 0.0 for job in experiment.jobs),
         "rows": [
             {
                 **r,
@@ -301,6 +303,10 @@ def validation_table(record: dict[str, Any]) -> str:
         )
     lines += ["", f"best_config.json is the pick by {record['rule']}; the study's own best is "
               "study_best_config.json."]  # fmt: skip
+    if "training_s" in record:  # validations before 2026-12-17 did not record it
+        lines += ["", f"Training: {record['training_s'] / 3600:.2f} h, the runs' wall times "
+                  "summed, each over all its sittings (time a run was paused or shared its core "
+                  "counts; work a kill lost and redone does not)."]  # fmt: skip
     stopped = [r for r in record["rows"] if r.get("stopped_at") is not None]
     if stopped:
         bar = record["stop_bar"]

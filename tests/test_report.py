@@ -236,7 +236,7 @@ def test_provenance_names_the_runs_that_were_resumed():
                         {"seed": 0, "resumed_from": 30_000, "wall_s": 20.0,
                          "training_wall_s": 7200.0}])  # fmt: skip
     lines = report_render.provenance([], [row])
-    assert any("runs took 3.00 h of process time in all, over all their sittings" in line
+    assert any("runs took 3.00 h in all, their wall times summed over all their sittings" in line
                for line in lines)  # fmt: skip
     (line,) = [line for line in lines if line.startswith("- `sac/sb3`")]
     assert line.endswith("not bit-identical to an uninterrupted run: seed 0 from 30,000 steps")

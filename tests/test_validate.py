@@ -85,6 +85,10 @@ def test_validation_end_to_end_outputs_and_resume(tiny_study, tmp_path, capsys):
     assert own["trial"] == study.best_trial.number
     summary = (folder / "summary.md").read_text()
     assert "## Validation at the horizon" in summary and "| trial | study score (%) |" in summary
+    assert (
+        record["training_s"] > 0
+        and "the runs' wall times summed, each over all its sittings" in summary
+    )
     assert "## Validation at the horizon" in out
     runs = sorted(folder.glob("validation/trial_*/seed_*/result.json"))
     assert len(runs) == 4  # 2 trials x 2 seeds
@@ -226,6 +230,7 @@ class StagedExperiment:
         self.request = {"seeds": [5, 6, 7], "timesteps": 3000, "checkpoints": [1000, 3000],
                         "evaluation": {"n_targets": 200}}  # fmt: skip
         self.calls: list[dict[str, int]] = []
+        self.jobs: list = []  # no run folders: nothing trained
 
     def open(self) -> bool:
         return False
