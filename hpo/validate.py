@@ -235,7 +235,7 @@ def validate(
         "chosen": pick["trial"],
         "study_best": rows[0]["trial"],
         "stop_bar": {"trial": trials[0].number, "worst_lower_bound": bar},
-        # every run's training over all its sittings (runs train side by side: core-seconds)
+        # every run over all its sittings, summed (runs train side by side, --jobs at a time)
         "training_s": sum(training_wall_s(Path(job.folder)) or 0.0 for job in experiment.jobs),
         "rows": [
             {
