@@ -7,6 +7,7 @@ resumes an interrupted run from the later of its last checkpoint and its resume 
 
 from __future__ import annotations
 
+import bisect
 import csv
 import dataclasses
 import json
@@ -496,7 +497,7 @@ def training_wall_s(folder: Path, this_sitting: float | None = None) -> float | 
     resumes = folder / "resumes.json"
     starts = [int(e["from"]) for e in json.loads(resumes.read_text())] if resumes.is_file() else []
     steps = [r["timesteps"] for r in rows]
-    ends = {max((i for i, s in enumerate(steps) if s <= start), default=-1) for start in starts}
+    ends = {bisect.bisect_right(steps, start) - 1 for start in starts}  # steps only grow
     earlier = sum(rows[i]["wall_s"] for i in ends if 0 <= i < len(rows) - 1)
     if len(rows) - 1 in ends:  # the last sitting went on past every row and wrote none
         return float(earlier + rows[-1]["wall_s"] + (this_sitting or 0.0))
