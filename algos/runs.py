@@ -14,7 +14,7 @@ import json
 import math
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -248,6 +248,13 @@ def train_stacked(jobs: Sequence[RunJob]) -> dict[str, dict[str, Any] | None]:
     finally:
         for lock in locks:
             lock.release()
+
+
+def stacked_groups(results: Iterable[dict[str, Any]]) -> list[tuple[int, ...]]:
+    """The seed groups that trained together in one process (``stacked_with`` in each run's
+    ``result.json``), in seed order; none for runs that trained alone."""
+    groups = {tuple(r["stacked_with"]) for r in results if len(r.get("stacked_with") or []) > 1}
+    return sorted(groups)
 
 
 def try_train_stacked(jobs: Sequence[RunJob]) -> list[tuple[str, dict[str, Any] | None]]:

@@ -193,6 +193,11 @@ def summary_table(study: optuna.Study, algo: str) -> str:
     if resumed:
         lines += ["", f"Trials {', '.join(map(str, resumed))} went on from the resume points of "
                   "a trial stopped from outside (`resumed_at` in trials.csv)."]  # fmt: skip
+    stacked = [t for t in study.get_trials(deepcopy=False) if t.user_attrs.get("stacked")]
+    if stacked:
+        lines += ["", f"{len(stacked)} trial(s) trained their seeds stacked (`--stack-seeds`: "
+                  "together in one process, each as alone up to float rounding; the groups are "
+                  "each trial's `stacked` attribute)."]  # fmt: skip
     sittings = study.user_attrs.get("sittings", [])
     if sittings:
         total = spent_wall_s(study)

@@ -212,6 +212,8 @@ def train_argv(algo: str, config: str, source: str, args: argparse.Namespace) ->
     argv = [str(item) for pair in options.items() for item in pair]
     if config in LIBRARY_ROWS:
         argv += ["--library", "sb3"]
+    elif algo == "sac" and args.stack_seeds > 1:  # our SAC only: SB3's agents train alone
+        argv += ["--stack-seeds", str(args.stack_seeds)]
     return argv
 
 
@@ -252,6 +254,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--study-timesteps", default="20000",
                    help="with --run-study: env steps per trial")  # fmt: skip
     p.add_argument("--jobs", type=int, default=2, help="training processes")
+    p.add_argument("--stack-seeds", type=int, default=1, metavar="N",
+                   help="our SAC rows: up to N seeds of a row trained together in one process "
+                        "(algos.stacked: each as alone up to float rounding; the report's "
+                        "provenance names them)")  # fmt: skip
     p.add_argument("--out", type=Path, default=Path("runs/report"),
                    help="the report's folder: report.md and one experiment per row")  # fmt: skip
     p.add_argument("--render-only", action="store_true", help="write the report, train nothing")

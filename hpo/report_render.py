@@ -14,7 +14,7 @@ import numpy as np
 
 from algos.experiment import Variant, oracle_ceiling
 from algos.registry import algorithm, resolve_config
-from algos.runs import CURVE_METRIC
+from algos.runs import CURVE_METRIC, stacked_groups
 from algos.stats import (
     DIFFERENCE_INTERVAL,
     INTERVAL,
@@ -425,6 +425,13 @@ def provenance(history: list[dict], rows: Sequence[Row]) -> list[str]:
                 "; interrupted and resumed exactly (env state and generators restored: "
                 "bit-identical to an uninterrupted run on this machine): "
                 + ", ".join(f"seed {r['seed']} from {resumed_steps(r, record)}" for r in exact)
+            )
+        stacked = stacked_groups(row.results)
+        if stacked:
+            note += (
+                "; trained stacked (`--stack-seeds`, `algos.stacked`: each seed as alone up to "
+                "float rounding, learning parity in BENCHMARKS.md): "
+                + ", ".join("seeds " + ", ".join(map(str, group)) for group in stacked)
             )
         lines.append(
             f"- `{row.algo}/{row.config}` ({record.get('created', '?')}, git "

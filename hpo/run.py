@@ -185,6 +185,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="env steps between a trial's resume points, so a trial stopped from "
                         "outside goes on where it stopped when its config runs again; 0: none "
                         + by_algo("resume_every"))  # fmt: skip
+    p.add_argument("--stack-seeds", type=int, default=1, metavar="N",
+                   help="SAC: up to N seeds of a trial (--seeds) trained together in one "
+                        "process, and of a validated one (--validate) (algos.stacked: each as "
+                        "alone up to float rounding; the trial's 'stacked' attribute names "
+                        "them)")  # fmt: skip
     p.add_argument("--out", type=Path, default=Path("runs/hpo"), help="parent of study folders")
     p.add_argument("--validate", type=int, nargs="?", const=3, default=0, metavar="K",
                    help="then train the K (3) best trials again to 100K steps on unseen seeds "
@@ -192,9 +197,11 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _resume(folder: Path, every: int) -> dict[str, Any]:
-    """``run_worker``'s resume arguments: trials' points under ``folder/resume/``, or none."""
-    return {"resume_folder": folder / "resume" if every else None, "save_every": every}
+def _resume(folder: Path, every: int, stack: int = 1) -> dict[str, Any]:
+    """``run_worker``'s training arguments: trials' resume points under ``folder/resume/`` (or
+    none), and the SAC seeds trained together."""
+    return {"resume_folder": folder / "resume" if every else None, "save_every": every,
+            "stack": stack}  # fmt: skip
 
 
 def _worker_process(
@@ -208,6 +215,7 @@ def _worker_process(
     stored: int,
     deadline: float | None,
     resume_every: int,
+    stack: int = 1,
 ) -> None:
     """A spawned worker: its own storage connection, a sampler seeded apart from the others
     (and from earlier sittings': ``stored`` trials were in the study when this one began)."""
@@ -222,7 +230,7 @@ def _worker_process(
     )
     with contextlib.suppress(KeyboardInterrupt):  # the trial is recorded as interrupted
         run_worker(study, settings, n_trials, Path(folder) / "slots.lock", deadline=deadline,
-                   **_resume(Path(folder), resume_every))  # fmt: skip
+                   **_resume(Path(folder), resume_every, stack))  # fmt: skip
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -265,6 +273,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ValueError(f"--workers={args.workers}: must be >= 1")
         if args.validate < 0:
             raise ValueError(f"--validate={args.validate}: must be >= 0")
+        if args.stack_seeds < 1 or (args.stack_seeds > 1 and args.algo != "sac"):
+            raise ValueError(f"--stack-seeds={args.stack_seeds}: >= 1, and above 1 for SAC "
+                             "only (our SAC is the agent that trains stacked)")  # fmt: skip
         every = getattr(args, "resume_every", None)
         args.resume_every = (
             DEFAULT_RESUME_EVERY[args.algo] if every is None else _steps(every, "--resume-every")
@@ -340,7 +351,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     if args.validate:
         try:
-            experiment, trials = validate_plan(study, folder, top_k=args.validate)
+            experiment, trials = validate_plan(study, folder, top_k=args.validate,
+                                               stack_seeds=args.stack_seeds)  # fmt: skip
         except ValueError as error:
             print(f"no validation: {error}", file=sys.stderr)
             return 1
@@ -374,6 +386,7 @@ def _run_workers(
                 stored,
                 deadline,
                 args.resume_every,
+                args.stack_seeds,
             ),
         )
         for index in range(1, args.workers)
@@ -392,7 +405,8 @@ def _run_workers(
     interrupted = False
     try:
         run_worker(study, settings, args.n_trials, folder / "slots.lock", on_trial=on_trial,
-                   deadline=deadline, **_resume(folder, args.resume_every))  # fmt: skip
+                   deadline=deadline,
+                   **_resume(folder, args.resume_every, args.stack_seeds))  # fmt: skip
         while any(child.is_alive() for child in children):
             time.sleep(1.0)
             on_trial(None)  # type: ignore[arg-type]

@@ -396,13 +396,20 @@ def objective(
     settings: StudySettings,
     resume_folder: Path | None = None,
     save_every: int = 0,
+    stack: int = 1,
 ) -> float:
     """Train the trial's config on every seed, evaluate at each scored step, report, score.
 
     With ``resume_folder``, the training is resumable (:class:`TrialResume`), from points
-    every ``save_every`` env steps (0: at the evaluations only) and at each evaluation."""
+    every ``save_every`` env steps (0: at the evaluations only) and at each evaluation. With
+    ``stack`` > 1, a SAC trial's seeds train together, up to ``stack`` at a time
+    (:class:`algos.stacked.StackedSAC`: each as alone up to float rounding); the trial's
+    ``stacked`` user attribute then gives the seed groups."""
     config = trial_config(settings, trial)
     trial.set_user_attr("config", config_to_dict(config))
+    groups = stack_groups(settings, stack)
+    if any(len(g) > 1 for g in groups):
+        trial.set_user_attr("stacked", [[settings.seeds[i] for i in g] for g in groups])
     cls = algorithm(settings.algo).agent_class
     resume = (
         TrialResume(resume_folder, config, settings.seeds, save_every)
@@ -420,7 +427,7 @@ def objective(
                   for s in settings.seeds]  # fmt: skip
         values = {}
     try:
-        value = _train_and_score(trial, settings, agents, steps, values, resume)
+        value = _train_and_score(trial, settings, agents, steps, values, resume, groups)
     except (OutOfTime, KeyboardInterrupt):  # stopped from outside: its config runs again
         raise
     except BaseException:
@@ -432,6 +439,44 @@ def objective(
     return value
 
 
+def stack_groups(settings: StudySettings, stack: int) -> list[list[int]]:
+    """The trial's seeds (their indices) in groups trained together: our SAC's up to ``stack``
+    at a time, any other algorithm's (or ``stack`` 1) one by one."""
+    if stack < 1:
+        raise ValueError(f"--stack-seeds={stack}: must be >= 1")
+    n = len(settings.seeds)
+    size = stack if settings.algo == "sac" else 1
+    return [list(range(i, min(i + size, n))) for i in range(0, n, size)]
+
+
+def _learn_to(
+    step: int, agents: list[Any], groups: list[list[int]], resume: TrialResume | None
+) -> None:
+    """Train every agent to ``step`` env steps: a group of several SAC agents at the same step
+    together (a diverged one's ``NonFiniteError`` raised once they stop), any other alone."""
+
+    position = {id(agent): i for i, agent in enumerate(agents)}
+
+    def keep(agent: Any, metrics: dict[str, float]) -> None:
+        i = position[id(agent)]
+        if resume is not None and resume.due(i, agent):
+            resume.save_agent(i, agent)
+
+    for group in groups:
+        todo = [i for i in group if step > agents[i].num_timesteps]
+        if len(todo) > 1 and len({agents[i].num_timesteps for i in todo}) == 1:
+            from algos.stacked import StackedSAC
+
+            stacked = StackedSAC([agents[i] for i in todo])
+            stacked.learn(step - agents[todo[0]].num_timesteps, callback=keep)
+            stacked.release()
+            if stacked.errors:
+                raise stacked.errors[min(stacked.errors)]
+            continue
+        for i in todo:  # alone, or members resumed at different steps
+            agents[i].learn(step - agents[i].num_timesteps, callback=keep)
+
+
 def _train_and_score(
     trial: optuna.Trial,
     settings: StudySettings,
@@ -439,20 +484,14 @@ def _train_and_score(
     steps: list[int],
     values: dict[int, float],
     resume: TrialResume | None,
+    groups: list[list[int]],
 ) -> float:
     window = set(settings.evaluation_steps[-settings.score_last :])
     in_window: list[float] = []
     for step in steps:
         stored = step in values  # evaluated before the trial was stopped: the same value again
         if not stored:
-            for i, agent in enumerate(agents):
-                if step > agent.num_timesteps:
-
-                    def keep(agent: Any, metrics: dict[str, float], i: int = i) -> None:
-                        if resume is not None and resume.due(i, agent):
-                            resume.save_agent(i, agent)
-
-                    agent.learn(step - agent.num_timesteps, callback=keep)
+            _learn_to(step, agents, groups, resume)
             values[step] = _score(settings, agents, step)
         trial.report(values[step], step)
         if step in window:
@@ -722,6 +761,7 @@ def run_worker(
     deadline: float | None = None,
     resume_folder: Path | None = None,
     save_every: int = 0,
+    stack: int = 1,
 ) -> int:
     """Run trials until the study holds ``n_trials`` completed, pruned or running ones, or the
     clock passes ``deadline`` (``time.time()``: the study's time budget); returns how many this
@@ -735,7 +775,7 @@ def run_worker(
     deadline the running trial ends FAIL (:data:`OUT_OF_TIME`) and no other starts. Either way
     its config is enqueued again (:func:`requeue`), and with ``resume_folder`` its training
     goes on from its last resume point (:class:`TrialResume`, every ``save_every`` env steps)
-    when that config runs.
+    when that config runs. ``stack``: SAC seeds of a trial trained together (:func:`objective`).
     """
     slots = TrialSlots(study, n_trials, lock_path, max_failed, deadline)
     ran = 0
@@ -745,7 +785,7 @@ def run_worker(
         heartbeat = Heartbeat(study, trial)
         try:
             with deadline_timer(deadline):
-                value = objective(trial, settings, resume_folder, save_every)
+                value = objective(trial, settings, resume_folder, save_every, stack)
         except (OutOfTime, KeyboardInterrupt) as stop:  # stopped from outside
             heartbeat.close()
             trial.set_user_attr(

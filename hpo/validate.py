@@ -42,7 +42,7 @@ from algos.experiment import Experiment, prepare
 from algos.parsing import command_parser, parse_int_list
 from algos.processes import stop_on_sigterm
 from algos.registry import algorithm
-from algos.runs import DEFAULT_SAVE_EVERY, training_wall_s
+from algos.runs import DEFAULT_SAVE_EVERY, stacked_groups, training_wall_s
 from hpo.storage import STORAGE_ENV, StudyError, open_storage
 
 DEFAULT_SEEDS = (100, 101, 102)
@@ -125,6 +125,7 @@ def train_argv(
     folder: Path,
     jobs: int,
     save_every: int = DEFAULT_SAVE_EVERY,
+    stack_seeds: int = 1,
 ) -> list[str]:
     """The ``algos.train`` command line of the validation runs."""
     return [
@@ -132,7 +133,7 @@ def train_argv(
         "--seeds", ",".join(map(str, seeds)), "--timesteps", str(timesteps),
         "--checkpoints", ",".join(map(str, checkpoints)), "--eval-targets", str(eval_targets),
         "--out", str(folder), "--name", "validation", "--jobs", str(jobs), "--no-tensorboard",
-        "--save-every", str(save_every),
+        "--save-every", str(save_every), "--stack-seeds", str(stack_seeds),
     ]  # fmt: skip
 
 
@@ -146,10 +147,12 @@ def plan(
     eval_targets: int = N_TARGETS,
     jobs: int = 2,
     save_every: int | None = None,
+    stack_seeds: int = 1,
 ) -> tuple[Experiment, list[optuna.trial.FrozenTrial]]:
     """The validation experiment of ``study`` (in ``folder/validation``), its config files
     written; ``ValueError`` names what is wrong before anything is written. ``save_every``:
-    env steps between resume points (default: :data:`SAVE_EVERY` of the study's algorithm)."""
+    env steps between resume points (default: :data:`SAVE_EVERY` of the study's algorithm);
+    ``stack_seeds``: SAC seeds of a trial trained together (``algos.train --stack-seeds``)."""
     settings = study.user_attrs.get("settings")
     if settings is None:
         raise ValueError(f"study {study.study_name!r} was not made by hpo.run")
@@ -157,6 +160,8 @@ def plan(
     save_every = SAVE_EVERY.get(algo, DEFAULT_SAVE_EVERY) if save_every is None else save_every
     if top_k < 1:
         raise ValueError(f"--top-k={top_k}: must be >= 1")
+    if stack_seeds > 1 and algo != "sac":
+        raise ValueError(f"--stack-seeds={stack_seeds}: only SAC trains stacked, not {algo}")
     used = set(settings["seeds"]) & set(seeds)
     if used:
         raise ValueError(f"--seeds {sorted(used)}: the study trains on them; validate on others")
@@ -181,7 +186,7 @@ def plan(
         if not path.is_file():
             save_trial_config(study, trial, path)
     argv = train_argv(algo, paths, seeds, timesteps, checkpoints, eval_targets, folder, jobs,
-                      save_every)  # fmt: skip
+                      save_every, stack_seeds)  # fmt: skip
     return prepare(argv), trials
 
 
@@ -199,12 +204,13 @@ def validate(
     experiment.open()
     first = min(experiment.request["checkpoints"])
     lead, others = label(trials[0]), [label(t) for t in trials[1:]]
-    _, summary = experiment.run(stop_at=dict.fromkeys(others, first))
+    results, summary = experiment.run(stop_at=dict.fromkeys(others, first))
     variants = summary["variants"]
     bar = worst_lower_bound(variants[lead]["success"])
     stopped = [n for n in others if lower_bound(variants[n]["success"][str(first)]) < bar]
     if len(stopped) < len(others):
-        _, summary = experiment.run(stop_at=dict.fromkeys(stopped, first))
+        later, summary = experiment.run(stop_at=dict.fromkeys(stopped, first))
+        results = [*results, *later]  # a run paused in stage 1 is not trained in stage 2
     settings = study.user_attrs["settings"]
     rows = []
     for trial in trials:
@@ -220,6 +226,7 @@ def validate(
                 "diverged": variant["diverged"],
                 # paused there: a run an earlier validation trained to the end stays whole
                 "stopped_at": first if variant.get("paused") else None,
+                "stacked_with": stacked_groups(r for r in results if r["label"] == label(trial)),
             }
         )
     pick = choose(rows)
@@ -307,6 +314,15 @@ def validation_table(record: dict[str, Any]) -> str:
         lines += ["", f"Training: {record['training_s'] / 3600:.2f} h, the runs' wall times "
                   "summed, each over all its sittings (time a run was paused or shared its core "
                   "counts; work a kill lost and redone does not)."]  # fmt: skip
+    stacked = [r for r in record["rows"] if r.get("stacked_with")]
+    if stacked:
+        groups = "; ".join(
+            f"trial {r['trial']}, " + " and ".join(
+                "seeds " + ", ".join(map(str, g)) for g in r["stacked_with"])
+            for r in stacked
+        )  # fmt: skip
+        lines += ["", f"Trained stacked (`--stack-seeds`: several seeds of a trial in one "
+                  f"process, each as alone up to float rounding): {groups}."]  # fmt: skip
     stopped = [r for r in record["rows"] if r.get("stopped_at") is not None]
     if stopped:
         bar = record["stop_bar"]
@@ -349,6 +365,10 @@ def build_parser():
                    help="steps evaluated on the paper's test")  # fmt: skip
     p.add_argument("--eval-targets", type=int, default=N_TARGETS, help="targets of each test")
     p.add_argument("--jobs", type=int, default=2, help="runs trained in parallel processes")
+    p.add_argument("--stack-seeds", type=int, default=1, metavar="N",
+                   help="SAC: up to N seeds of a trial trained together in one process "
+                        "(algos.stacked: each as alone up to float rounding; summary.md names "
+                        "them)")  # fmt: skip
     per_algo = ", ".join(f"{a.upper()} {n}" for a, n in SAVE_EVERY.items())
     p.add_argument("--save-every", type=int, default=argparse.SUPPRESS,
                    help=f"env steps between resume points; a rerun may change it (default: "
@@ -384,6 +404,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             eval_targets=args.eval_targets,
             jobs=args.jobs,
             save_every=getattr(args, "save_every", None),
+            stack_seeds=args.stack_seeds,
         )
     except (ValueError, StudyError) as error:
         parser.error(str(error))

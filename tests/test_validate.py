@@ -221,6 +221,47 @@ def test_the_sac_pipeline_study_validation_report_row(tmp_path, capsys):
     assert "| tuned | 1 |" in (report / "report.md").read_text()
 
 
+def test_sac_seeds_stacked_in_a_trial_its_validation_and_the_report_say_so(
+    tmp_path, capsys, monkeypatch
+):
+    """--stack-seeds through the pipeline: a SAC trial's two seeds train together, so do the
+    validation's, and the study's summary, the validation's and the report's provenance name
+    the groups (that stacked seeds train as alone is tests/test_stacked.py's)."""
+    from algos.stacked import StackedSAC
+    from hpo.report import main as report_main
+
+    groups = []  # the seeds of each StackedSAC this process trains (the trial's: --workers 1)
+    learn = StackedSAC.learn
+    monkeypatch.setattr(StackedSAC, "learn", lambda self, *a, **k: groups.append(
+        [m.seed for m in self.members]) or learn(self, *a, **k))  # fmt: skip
+
+    # paper-default, the baseline: 1,000 steps of warm-up, then 300 updates per seed
+    budget = ["--timesteps", "1300", "--eval-targets", "100"]
+    with pytest.raises(SystemExit):  # PPO has no stacked agent
+        run_main(["--out", str(tmp_path), "--stack-seeds", "2", *TINY_STUDY, "--n-trials", "1"])
+    assert "--stack-seeds=2: >= 1, and above 1 for SAC only" in capsys.readouterr().err
+    assert run_main(["--algo", "sac", *budget, "--n-trials", "1", "--workers", "1", "--seeds",
+                     "0,1", "--n-evaluations", "1", "--score-last", "1", "--stack-seeds", "2",
+                     "--out", str(tmp_path)]) == 0  # fmt: skip
+    folder = tmp_path / "kin-panda-sac"
+    trial = load(folder).trials[0]
+    assert trial.user_attrs["stacked"] == [[0, 1]]
+    assert trial.state == optuna.trial.TrialState.COMPLETE
+    assert groups == [[0, 1]]  # one evaluation: one stacked stretch of training
+    assert "1 trial(s) trained their seeds stacked" in (folder / "summary.md").read_text()
+    assert main([str(folder), "--top-k", "1", "--seeds", "5,6", *budget, "--checkpoints", "1300",
+                 "--jobs", "1", "--stack-seeds", "2"]) == 0  # fmt: skip
+    record = json.loads((folder / "validation.json").read_text())
+    assert record["rows"][0]["stacked_with"] == [[5, 6]]
+    assert "Trained stacked" in (folder / "summary.md").read_text()
+    report = tmp_path / "report"
+    assert report_main(["--algo", "sac", "--configs", "tuned", "--tuned", f"sac={folder}",
+                        *budget, "--checkpoints", "1300", "--jobs", "1", "--out",
+                        str(report)]) == 0  # fmt: skip
+    text = (report / "report.md").read_text()
+    assert "trained stacked (`--stack-seeds`" in text and "seeds 5, 6" in text
+
+
 class StagedExperiment:
     """An experiment whose runs give set success cells: what :func:`validate`'s two stages ask
     of it, without training."""
