@@ -454,7 +454,6 @@ def _learn_to(
 ) -> None:
     """Train every agent to ``step`` env steps: a group of several SAC agents at the same step
     together (a diverged one's ``NonFiniteError`` raised once they stop), any other alone."""
-
     position = {id(agent): i for i, agent in enumerate(agents)}
 
     def keep(agent: Any, metrics: dict[str, float]) -> None:
