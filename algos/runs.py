@@ -257,6 +257,17 @@ def stacked_groups(results: Iterable[dict[str, Any]]) -> list[tuple[int, ...]]:
     return sorted(groups)
 
 
+def process_wall_s(results: Iterable[dict[str, Any]]) -> float:
+    """The training wall time of the processes behind ``results`` (each run's
+    ``training_wall_s``, over all its sittings), summed: seeds stacked in one process
+    (``stacked_with``) share its time, which counts once."""
+    groups: dict[tuple[Any, ...], float] = {}
+    for r in results:
+        key = (r.get("label"), *(r.get("stacked_with") or [r["seed"]]))
+        groups[key] = max(groups.get(key, 0.0), r.get("training_wall_s") or 0.0)
+    return sum(groups.values())
+
+
 def try_train_stacked(jobs: Sequence[RunJob]) -> list[tuple[str, dict[str, Any] | None]]:
     """:func:`train_stacked` as the worker pool's task: (folder, result or None) per run."""
     return list(train_stacked(jobs).items())

@@ -14,7 +14,7 @@ import numpy as np
 
 from algos.experiment import Variant, oracle_ceiling
 from algos.registry import algorithm, resolve_config
-from algos.runs import CURVE_METRIC, stacked_groups
+from algos.runs import CURVE_METRIC, process_wall_s, stacked_groups
 from algos.stats import (
     DIFFERENCE_INTERVAL,
     INTERVAL,
@@ -399,7 +399,7 @@ def provenance(history: list[dict], rows: Sequence[Row]) -> list[str]:
         lines.append(f"- {entry['date']}: `{entry['command']}` ({entry['wall_s'] / 60:.1f} min)")
     total = sum(entry["wall_s"] for entry in history)
     runs = [result for row in rows for result in row.results]
-    cpu = sum(r["training_wall_s"] for r in runs)
+    cpu = sum(process_wall_s(row.results) for row in rows)
     lines += [
         "",
         f"Time: {total / 60:.1f} min of report commands here; the {len(runs)} training runs "

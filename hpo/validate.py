@@ -42,7 +42,7 @@ from algos.experiment import Experiment, prepare
 from algos.parsing import command_parser, parse_int_list
 from algos.processes import stop_on_sigterm
 from algos.registry import algorithm
-from algos.runs import DEFAULT_SAVE_EVERY, stacked_groups, training_wall_s
+from algos.runs import DEFAULT_SAVE_EVERY, process_wall_s, stacked_groups, training_wall_s
 from hpo.storage import STORAGE_ENV, StudyError, open_storage
 
 DEFAULT_SEEDS = (100, 101, 102)
@@ -242,8 +242,7 @@ def validate(
         "chosen": pick["trial"],
         "study_best": rows[0]["trial"],
         "stop_bar": {"trial": trials[0].number, "worst_lower_bound": bar},
-        # every run over all its sittings, summed (runs train side by side, --jobs at a time)
-        "training_s": sum(training_wall_s(Path(job.folder)) or 0.0 for job in experiment.jobs),
+        "training_s": training_s(experiment, results),
         "rows": [
             {
                 **r,
@@ -265,6 +264,21 @@ def validate(
     text = text.split(VALIDATION_HEADING)[0].rstrip("\n")
     atomic_write_bytes(summary_path, (text + "\n\n" + validation_table(record) + "\n").encode())
     return record
+
+
+def training_s(experiment: Experiment, results: Sequence[dict[str, Any]]) -> float:
+    """The validation's training time: every run over all its sittings, read from its folder
+    (:func:`algos.runs.training_wall_s`), a stacked process's seeds counting it once."""
+    stacked = {(r["label"], r["seed"]): r.get("stacked_with") for r in results}
+    return process_wall_s(
+        {
+            "label": job.label,
+            "seed": job.seed,
+            "stacked_with": stacked.get((job.label, job.seed)),
+            "training_wall_s": training_wall_s(Path(job.folder)),
+        }
+        for job in experiment.jobs
+    )
 
 
 VALIDATION_HEADING = "## Validation at the horizon"

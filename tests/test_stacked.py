@@ -256,3 +256,14 @@ def test_runs_resumed_at_different_steps_train_one_after_another(tmp_path, capsy
         assert [e["checkpoint"] for e in result["evaluations"]] == [300, 400]
     resumes = json.loads((tmp_path / "seed_0" / "resumes.json").read_text())
     assert [r["from"] for r in resumes] == [300]  # recorded once
+
+
+def test_a_stacked_process_counts_its_training_time_once():
+    from algos.runs import process_wall_s
+
+    alone = [{"label": "a", "seed": s, "training_wall_s": 10.0} for s in (0, 1)]
+    stacked = [{"label": "b", "seed": s, "stacked_with": [0, 1, 2], "training_wall_s": 30.0}
+               for s in (0, 1, 2)]  # fmt: skip
+    assert process_wall_s(alone) == 20.0
+    assert process_wall_s(stacked) == 30.0
+    assert process_wall_s(alone + stacked) == 50.0

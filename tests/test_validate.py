@@ -14,6 +14,7 @@ import pytest
 from algos.config import load_config
 from algos.ppo import PRESETS as PPO_PRESETS
 from algos.ppo import PPOConfig
+from algos.runs import training_wall_s
 from hpo import validate as validation
 from hpo.run import main as run_main
 from hpo.storage import open_storage
@@ -254,6 +255,9 @@ def test_sac_seeds_stacked_in_a_trial_its_validation_and_the_report_say_so(
     record = json.loads((folder / "validation.json").read_text())
     assert record["rows"][0]["stacked_with"] == [[5, 6]]
     assert "Trained stacked" in (folder / "summary.md").read_text()
+    runs = [folder / "validation" / f"trial_{record['chosen']}" / f"seed_{s}" for s in (5, 6)]
+    walls = [training_wall_s(run) for run in runs]
+    assert record["training_s"] == max(walls) > 0  # one process for both seeds: counted once
     report = tmp_path / "report"
     assert report_main(["--algo", "sac", "--configs", "tuned", "--tuned", f"sac={folder}",
                         *budget, "--checkpoints", "1300", "--jobs", "1", "--out",
