@@ -197,7 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _resume(folder: Path, every: int, stack: int = 1) -> dict[str, Any]:
+def _training_args(folder: Path, every: int, stack: int = 1) -> dict[str, Any]:
     """``run_worker``'s training arguments: trials' resume points under ``folder/resume/`` (or
     none), and the SAC seeds trained together."""
     return {"resume_folder": folder / "resume" if every else None, "save_every": every,
@@ -230,7 +230,7 @@ def _worker_process(
     )
     with contextlib.suppress(KeyboardInterrupt):  # the trial is recorded as interrupted
         run_worker(study, settings, n_trials, Path(folder) / "slots.lock", deadline=deadline,
-                   **_resume(Path(folder), resume_every, stack))  # fmt: skip
+                   **_training_args(Path(folder), resume_every, stack))  # fmt: skip
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -406,7 +406,7 @@ def _run_workers(
     try:
         run_worker(study, settings, args.n_trials, folder / "slots.lock", on_trial=on_trial,
                    deadline=deadline,
-                   **_resume(folder, args.resume_every, args.stack_seeds))  # fmt: skip
+                   **_training_args(folder, args.resume_every, args.stack_seeds))  # fmt: skip
         while any(child.is_alive() for child in children):
             time.sleep(1.0)
             on_trial(None)  # type: ignore[arg-type]
