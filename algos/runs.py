@@ -176,8 +176,8 @@ def train_stacked(jobs: Sequence[RunJob]) -> dict[str, dict[str, Any] | None]:
     stacked). ``result.json`` records the seeds it was stacked with.
 
     Returns each folder's result, or None for a run another live process is training. Runs
-    already complete are read back; runs resumed at different steps (one trained alone
-    further than the others) cannot share updates and train one after another."""
+    already complete are read back; the others go on together from the latest step they all
+    have a usable point at (:class:`OursRun`)."""
     from algos.stacked import StackedSAC
 
     results: dict[str, dict[str, Any] | None] = {}
@@ -204,36 +204,43 @@ def train_stacked(jobs: Sequence[RunJob]) -> dict[str, dict[str, Any] | None]:
             return results
         torch.set_num_threads(owned[0].torch_threads)
         cls = agent_class(owned[0].algo)
+        seeds = tuple(job.seed for job in owned)
+        found = [ours_points(job) for job in owned]
+        # The members go on from the latest step at which every one of them has a usable
+        # point, so that they train in step (a kill between two members' saves leaves them
+        # apart); a member with a later point goes back to it and trains the same steps again.
+        common = set.intersection(*({p.step for p in points} for points, _ in found))
+        at = max(common, default=0)
+        for job, (points, _) in zip(owned, found, strict=True):
+            if points and points[0].step > at:
+                print(f"{job.label} seed {job.seed} goes on from {at:,} env steps, not from "
+                      f"its {points[0].step:,}, to train in step with seeds {list(seeds)}",
+                      file=sys.stderr, flush=True)  # fmt: skip
         runs = []
-        for job in owned:
+        for job, points in zip(owned, found, strict=True):
             config = config_from_dict(cls.config_class, job.config)
             Path(job.folder).mkdir(parents=True, exist_ok=True)
             save_config(config, Path(job.folder) / "config.json", algo=job.algo, label=job.label,
                         seed=job.seed)  # fmt: skip
-            runs.append(OursRun(job, config))
-        steps = {run.agent.num_timesteps for run in runs}
-        if len(steps) > 1:
-            print(f"runs of {owned[0].label!r} resumed at different steps {sorted(steps)}: "
-                  "training them one after another", file=sys.stderr)  # fmt: skip
-            for i, (job, run) in enumerate(zip(owned, runs, strict=True)):
-                try:
-                    results[job.folder] = _learn_alone(run)
-                except BaseException:
-                    for later in runs[i + 1 :]:
-                        later.log.close()
-                    raise
-            return results
-        seeds = [job.seed for job in owned]
-        extra = {"stacked_with": seeds}
+            runs.append(OursRun(job, config, points, at_most=at, group=seeds))
         by_agent = {id(run.agent): run for run in runs}
         todo = owned[0].target - runs[0].agent.num_timesteps
         group = None
         try:
             if todo > 0:
                 group = StackedSAC([run.agent for run in runs])  # type: ignore[misc]
-                group.learn(todo, callback=lambda a, m: by_agent[id(a)].callback(a, m),
-                            progress_bar=owned[0].progress_bar)  # fmt: skip
+                # Every member's checkpoints and resume point are saved before any is
+                # evaluated, so a kill during the evaluations leaves the members in step.
+                group.learn(
+                    todo,
+                    callback=lambda a, m: by_agent[id(a)].record(a, m),
+                    progress_bar=owned[0].progress_bar,
+                    after_callbacks=lambda: [run.evaluate_saved() for run in runs],
+                )
                 group.release()  # each agent solo again, as it finished
+            for k, run in enumerate(runs):
+                if group is None or k not in group.errors:
+                    run.save_remaining()
         except BaseException:
             for run in runs:
                 run.log.close()
@@ -241,9 +248,9 @@ def train_stacked(jobs: Sequence[RunJob]) -> dict[str, dict[str, Any] | None]:
         for k, (job, run) in enumerate(zip(owned, runs, strict=True)):
             error = None if group is None else group.errors.get(k)
             if error is not None:
-                results[job.folder] = run.finish("diverged", str(error), extra)
+                results[job.folder] = run.finish("diverged", str(error))
             else:
-                results[job.folder] = run.finish("complete", None, extra)
+                results[job.folder] = run.finish("complete", None)
         return results
     finally:
         for lock in locks:
@@ -329,55 +336,101 @@ def _learn_alone(run: OursRun) -> dict[str, Any]:
     return run.finish(status, error)
 
 
+def ours_points(job: RunJob) -> tuple[list[Point], dict[int, dict[str, Any]]]:
+    """:func:`run_points` for a run of our agent."""
+    cls, folder = agent_class(job.algo), Path(job.folder)
+    return run_points(job, lambda path: cls.load(path, env=kin_panda.ENV_ID),
+                      lambda c: checkpoint_path(folder, c), resume_path(folder))  # fmt: skip
+
+
 class OursRun:
     """One run of our agent in its folder: resumed (or made) on construction, then trained by
     whoever calls ``agent.learn`` with :meth:`callback` (alone, or as a member of a
     :class:`algos.stacked.StackedSAC`), and closed by :meth:`finish`. The callback writes the
-    metrics rows, the checkpoints with their evaluations, and the resume points."""
+    metrics rows, the checkpoints with their evaluations, and the resume points.
 
-    def __init__(self, job: RunJob, config: Any) -> None:
+    The run goes on from its latest usable point (:func:`run_points`; ``found`` when the caller
+    has read them) at or before ``at_most`` env steps. Checkpoints and evaluations at or before
+    that point are kept as they are on record; every one past it is written again, when the
+    training reaches it, from the agent at its step: never one from a later agent. ``group``
+    names the seeds this sitting trains stacked with (None: alone): a resume is recorded exact
+    only where the saved state was trained the same way, since stacking rounds differently."""
+
+    def __init__(
+        self,
+        job: RunJob,
+        config: Any,
+        found: tuple[list[Point], dict[int, dict[str, Any]]] | None = None,
+        at_most: int | None = None,
+        group: tuple[int, ...] | None = None,
+    ) -> None:
         self.job, folder = job, Path(job.folder)
         self.folder = folder
         cls = agent_class(job.algo)
-        done = [c for c in job.checkpoints if checkpoint_path(folder, c).is_file()]
-        agent, self.resumed_from = _resume(
-            lambda path: cls.load(path, env=kin_panda.ENV_ID),
-            done,
-            lambda c: checkpoint_path(folder, c),
-            resume_path(folder),
-        )
-        if agent is None:
+        points, records = found if found is not None else ours_points(job)
+        point = next((p for p in points if at_most is None or p.step <= at_most), None)
+        if point is None:
             agent = cls(config, env=kin_panda.ENV_ID)
+            self.resumed_from: int | None = None
         else:
-            record_resume(folder, int(self.resumed_from), exact=agent.run_state_restored)
+            agent = cls.load(point.path, env=kin_panda.ENV_ID)
+            self.resumed_from = agent.num_timesteps
+            same_mode = getattr(agent, "saved_in_group", None) == group
+            done = agent.num_timesteps >= job.target  # nothing left to train in this sitting
+            exact = agent.run_state_restored and (same_mode or done)
+            record_resume(folder, agent.num_timesteps, exact=exact)
         self.agent: Agent = agent
-        self.evals = {c: _evaluation(folder, c, job) for c in done}
-        self.pending = [c for c in job.checkpoints if c not in done]
-        self.log = MetricsLog(folder, agent.num_timesteps if self.resumed_from else None,
-                              job.tensorboard)  # fmt: skip
-        self.start, self.start_steps = time.perf_counter(), agent.num_timesteps
-        self.next_save = agent.num_timesteps + job.save_every
+        step = agent.num_timesteps
+        due = [c for c in job.checkpoints if c <= step]
+        self.evals = {c: records[c] if c in records else _evaluation(folder, c, job) for c in due}
+        self.pending = [c for c in job.checkpoints if c > step]
+        self.unevaluated: list[int] = []  # saved, their evaluations to come
+        self.log = MetricsLog(folder, step if self.resumed_from else None, job.tensorboard)
+        self.start, self.start_steps = time.perf_counter(), step
+        self.next_save = step + job.save_every
 
-    def checkpoint(self, agent: Agent, c: int) -> None:
+    def save_checkpoint(self, agent: Agent, c: int) -> None:
+        """Checkpoint ``c``'s file from ``agent`` (at its step); its evaluation is
+        :meth:`evaluate_saved`'s."""
         agent.save(checkpoint_path(self.folder, c), **agent.resume_options)
         self.next_save = agent.num_timesteps + self.job.save_every  # a resume point too
-        self.evals[c] = _evaluation(self.folder, c, self.job, agent)
-        self.log.scalar("eval/success_rate", self.evals[c]["success_rate"], agent.num_timesteps)
-        progress_line(self.job, agent.num_timesteps, self.start_steps, self.start, self.evals[c])
+        self.unevaluated.append(c)
 
-    def callback(self, agent: Agent, metrics: dict[str, float]) -> bool:
+    def evaluate_saved(self) -> None:
+        """The paper's test of the checkpoints saved since the last call (the agent has not
+        trained since: a stacked group saves every member before it evaluates any)."""
+        agent = self.agent
+        while self.unevaluated:
+            c = self.unevaluated.pop(0)
+            self.evals[c] = _evaluation(self.folder, c, self.job, agent)
+            self.log.scalar("eval/success_rate", self.evals[c]["success_rate"], agent.num_timesteps)
+            progress_line(self.job, agent.num_timesteps, self.start_steps, self.start,
+                          self.evals[c])  # fmt: skip
+
+    def record(self, agent: Agent, metrics: dict[str, float]) -> bool:
+        """The callback's first half: the metrics row, the checkpoints due and the resume
+        point, saved; nothing evaluated."""
         self.log.write({"timesteps": float(agent.num_timesteps), **metrics})
-        self._checkpoints_due(agent)
+        while self.pending and agent.num_timesteps >= self.pending[0]:
+            self.save_checkpoint(agent, self.pending.pop(0))
         if self.job.save_every and agent.num_timesteps >= self.next_save and self.pending:
             agent.save(resume_path(self.folder), **agent.resume_options)
             self.next_save = agent.num_timesteps + self.job.save_every
             progress_line(self.job, agent.num_timesteps, self.start_steps, self.start)
         return True
 
-    def _checkpoints_due(self, agent: Agent) -> None:
-        """Write the checkpoints ``agent`` has reached (each with its evaluation)."""
-        while self.pending and agent.num_timesteps >= self.pending[0]:
-            self.checkpoint(agent, self.pending.pop(0))
+    def callback(self, agent: Agent, metrics: dict[str, float]) -> bool:
+        """The agent's callback for a run trained alone: :meth:`record`, then the evaluations."""
+        self.record(agent, metrics)
+        self.evaluate_saved()
+        return True
+
+    def save_remaining(self) -> None:
+        """The checkpoints the agent has reached that are still to save (a budget or a
+        ``stop_at`` reached between callbacks), saved from the agent as it ended; evaluated by
+        :meth:`finish` or :meth:`pause`."""
+        while self.pending and self.agent.num_timesteps >= self.pending[0]:
+            self.save_checkpoint(self.agent, self.pending.pop(0))
 
     def finish(
         self, status: str, error: str | None, extra: dict[str, Any] | None = None
@@ -389,13 +442,14 @@ class OursRun:
             return self.pause(extra)
         try:
             if status == "complete":
-                while self.pending:
-                    self.checkpoint(self.agent, self.pending.pop(0))
+                self.save_remaining()
+            self.evaluate_saved()
         finally:
             self.log.close()
         if not self.pending:  # every checkpoint written: the resume point has served
             resume_path(self.folder).unlink(missing_ok=True)
         elapsed = time.perf_counter() - self.start
+        extra = {**self._provenance(), **(extra or {})}
         return _write_result(self.job, _run_record(
             self.job, status, error, self.agent.num_timesteps, self.evals, elapsed,
             self.start_steps, self.resumed_from, extra))  # fmt: skip
@@ -404,12 +458,20 @@ class OursRun:
         """Stopped at ``job.stop_at``: the checkpoints due so far written (each one a resume
         point), no ``result.json``; returns what the run has, with status :data:`PAUSED`."""
         try:
-            self._checkpoints_due(self.agent)
+            self.save_remaining()
+            self.evaluate_saved()
         finally:
             self.log.close()
         elapsed = time.perf_counter() - self.start
         return _run_record(self.job, PAUSED, None, self.agent.num_timesteps, self.evals, elapsed,
-                           self.start_steps, self.resumed_from, extra)  # fmt: skip
+                           self.start_steps, self.resumed_from,
+                           {**self._provenance(), **(extra or {})})  # fmt: skip
+
+    def _provenance(self) -> dict[str, Any]:
+        """``stacked_with``: the seeds the run trained stacked with, in this or an earlier
+        sitting (our SAC agents keep it in their saved state)."""
+        stacked = getattr(self.agent, "stacked_with", None)
+        return {} if stacked is None else {"stacked_with": list(stacked)}
 
 
 def progress_line(
@@ -434,29 +496,87 @@ def progress_line(
     print(line, file=sys.stderr, flush=True)
 
 
-def _resume(
+@dataclasses.dataclass(frozen=True)
+class Point:
+    """A saved state a run can go on from: a checkpoint's file or the resume point."""
+
+    step: int
+    """The env steps the saved agent has taken."""
+    path: Path
+    checkpoint: int | None
+    """The checkpoint this file is (None: the resume point between checkpoints)."""
+
+
+def run_points(
+    job: RunJob,
     load: Callable[[Path], Any],
-    done: Sequence[int],
     checkpoint: Callable[[int], Path],
     resume: Path,
-) -> tuple[Any, int | None]:
-    """The agent (ours or SB3's model) to continue from, and its step: the later of the last
-    checkpoint saved (``done``, each step's file given by ``checkpoint``) and the resume point
-    ``resume``, read with ``load``. A resume point that cannot be read is ignored with a message:
-    checkpoints are kept apart, so the run goes on from the last of them."""
-    agent, step = None, None
-    if done:
-        step = max(done)
-        agent = load(checkpoint(step))
+    companions: Callable[[Path], Sequence[Path]] = lambda path: (),
+) -> tuple[list[Point], dict[int, dict[str, Any]]]:
+    """The run's points it can go on from, latest first, and its evaluations on record (by
+    checkpoint, :func:`read_evaluation`). The points are each read with ``load`` (checkpoint
+    ``c``'s file at ``checkpoint(c)``, the resume point at ``resume``), and usable: every
+    checkpoint the point is past has its evaluation on record or a readable file to make it
+    from. A point past a checkpoint that has neither would leave it to a later agent, so it is
+    passed over, with one line, for an earlier one (or a fresh start).
+
+    A file that cannot be read (truncated, foreign) is set aside as ``<name>.damaged`` (with
+    its ``companions``, such as SB3's replay buffer), with one line on stderr naming it, and the
+    run goes on from the next valid point."""
+    folder = Path(job.folder)
+    files = [(c, checkpoint(c)) for c in job.checkpoints if checkpoint(c).is_file()]
     if resume.is_file():
+        files.append((None, resume))
+    points = []
+    for c, path in files:
         try:
-            latest = load(resume)
+            step = int(load(path).num_timesteps)
         except ValueError as error:  # AgentFileError, or SB3's unreadable model or buffer
-            print(f"ignored: {error}", file=sys.stderr)
+            for damaged in (path, *companions(path)):
+                if damaged.is_file():
+                    damaged.replace(damaged.with_name(f"{damaged.name}.damaged"))
+            print(f"skipped: {error} (set aside as {path.name}.damaged); going on from the "
+                  "run's next valid point", file=sys.stderr, flush=True)  # fmt: skip
+            continue
+        points.append(Point(step, path, c))
+    points.sort(key=lambda p: (p.step, p.checkpoint is not None), reverse=True)
+    records = {c: read_evaluation(folder, c) for c in job.checkpoints}
+    recorded = {c: r for c, r in records.items() if r is not None}
+    files_ok = {p.checkpoint for p in points if p.checkpoint is not None}
+    usable = []
+    for point in points:
+        missing = [c for c in job.checkpoints
+                   if c <= point.step and c not in recorded and c not in files_ok]  # fmt: skip
+        if missing:
+            print(f"{folder / 'checkpoints' / point.path.name} ({point.step:,} env steps) is past "
+                  f"checkpoint {missing[0]:,}, which has neither its file nor its evaluation: "
+                  "going on from an earlier point", file=sys.stderr, flush=True)  # fmt: skip
         else:
-            if agent is None or latest.num_timesteps > agent.num_timesteps:
-                agent, step = latest, latest.num_timesteps
-    return agent, step
+            usable.append(point)
+    return usable, recorded
+
+
+def read_evaluation(folder: Path, c: int) -> dict[str, Any] | None:
+    """Checkpoint ``c``'s evaluation on record in ``eval/``, or None: none, or one that cannot
+    be read (said in one line naming the file: the run makes it again from its checkpoint, or
+    trains to it again)."""
+    path = evaluation_path(folder, c)
+    if not path.is_file():
+        return None
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        record, reason = None, f"not readable JSON ({error})"
+    else:
+        reason = "not an evaluation of this checkpoint"
+        fits = isinstance(record, dict) and record.get("checkpoint") == c
+        if not fits or not isinstance(record.get("success_rate"), int | float):
+            record = None
+    if record is None:
+        print(f"{path}: {reason}; ignored, the run evaluates checkpoint {c:,} again",
+              file=sys.stderr, flush=True)  # fmt: skip
+    return record
 
 
 def _write_result(job: RunJob, result: dict[str, Any]) -> dict[str, Any]:
@@ -554,21 +674,21 @@ def _train_sb3_run(job: RunJob, config: Any) -> dict[str, Any]:
 
     folder = Path(job.folder)
     include_buffer = job.algo == "sac"
-    done = [c for c in job.checkpoints if sb3_checkpoint_path(folder, c).is_file()]
-    for stale in (folder / "eval").glob("step_*.json"):  # evaluated, then its model lost
-        if int(stale.stem.removeprefix("step_")) not in done:
-            stale.unlink()
-    model, resumed_from = _resume(
+    points, records = run_points(
+        job,
         lambda path: sb3.load_sb3(job.algo, config, path, include_buffer),
-        done,
         lambda c: sb3_checkpoint_path(folder, c),
         sb3_resume_path(folder),
+        companions=lambda path: [sb3.buffer_path(path)],
     )
-    if model is None:
-        model = sb3.make_sb3(job.algo, config)
+    if points:
+        model = sb3.load_sb3(job.algo, config, points[0].path, include_buffer)
+        resumed_from: int | None = int(model.num_timesteps)
+        record_resume(folder, model.num_timesteps, exact=False)  # SB3 does not save its env
     else:
-        record_resume(folder, int(resumed_from), exact=False)  # SB3 does not save its env
-    evals = {c: _evaluation(folder, c, job) for c in done}
+        model, resumed_from = sb3.make_sb3(job.algo, config), None
+    due = [c for c in job.checkpoints if c <= model.num_timesteps]
+    evals = {c: records[c] if c in records else _evaluation(folder, c, job) for c in due}
     log = MetricsLog(folder, model.num_timesteps if resumed_from else None, job.tensorboard)
     start, start_steps = time.perf_counter(), model.num_timesteps
     next_save = model.num_timesteps + job.save_every
@@ -592,7 +712,7 @@ def _train_sb3_run(job: RunJob, config: Any) -> dict[str, Any]:
     def on_metrics(model: Any, row: dict[str, float]) -> None:
         log.write({"timesteps": float(model.num_timesteps), **row})
 
-    pending = [c for c in job.checkpoints if c not in done]
+    pending = [c for c in job.checkpoints if c > model.num_timesteps]  # the rest are on record
     status, error = "complete", None
     try:
         if pending:
@@ -613,10 +733,9 @@ def _train_sb3_run(job: RunJob, config: Any) -> dict[str, Any]:
 
 
 def _evaluation(folder: Path, c: int, job: RunJob, agent: Agent | None = None) -> dict[str, Any]:
-    """The paper's test of checkpoint ``c``: read from eval/, or run and written there."""
+    """The paper's test of checkpoint ``c``, run on ``agent`` (at its step) or on the
+    checkpoint's file, and written to eval/ (:func:`read_evaluation` reads it back)."""
     path = evaluation_path(folder, c)
-    if agent is None and path.is_file():
-        return json.loads(path.read_text())
     if agent is None and job.library == "sb3":  # a checkpoint saved just before a kill
         from algos import sb3
 
@@ -640,10 +759,9 @@ def paused_on_record(job: RunJob) -> dict[str, Any] | None:
     if job.stop_at is None or job.target >= job.timesteps or (folder / "result.json").is_file():
         return None
     due = [c for c in job.checkpoints if c <= job.target]
-    recorded = all(evaluation_path(folder, c).is_file() for c in due)
-    if job.target not in due or not recorded:
+    evals = {c: read_evaluation(folder, c) for c in due}
+    if job.target not in due or any(e is None for e in evals.values()):
         return None
-    evals = {c: _evaluation(folder, c, job) for c in due}
     return _run_record(job, PAUSED, None, job.target, evals, 0.0, job.target, None)
 
 

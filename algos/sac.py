@@ -339,6 +339,11 @@ class SAC(Agent):
         self._window_steps = 0  # env steps since the last update (for gradient_steps=-1)
         self._theta: np.ndarray | None = None  # gSDE's matrices for acting, (N, latent, A)
         self.group: Any = None  # the StackedSAC this agent trains in, if any
+        # Provenance, kept in the run state: the seeds of the group the saved state was trained
+        # in (None: alone), and of the last group it ever trained in (``algos.runs`` records an
+        # exact resume only where the training mode goes on as it was).
+        self.saved_in_group: tuple[int, ...] | None = None
+        self.stacked_with: tuple[int, ...] | None = None
 
     # --- inference ------------------------------------------------------------------------------
     @torch.no_grad()
@@ -548,11 +553,17 @@ class SAC(Agent):
 
     def _extra_run_state(self) -> dict[str, Any]:
         # The NumPy generator of warm-up actions and rollout noise, and the collection window.
-        return {"rng": self._rng.bit_generator.state, "window_steps": self._window_steps}
+        group = None if self.group is None else [m.seed for m in self.group.members]
+        stacked = None if self.stacked_with is None else list(self.stacked_with)
+        return {"rng": self._rng.bit_generator.state, "window_steps": self._window_steps,
+                "group": group, "stacked_with": stacked}  # fmt: skip
 
     def _load_extra_run_state(self, state: dict[str, Any]) -> None:
         self._rng.bit_generator.state = state["rng"]
         self._window_steps = int(state["window_steps"])
+        group, stacked = state.get("group"), state.get("stacked_with")  # absent before 2026-12-18
+        self.saved_in_group = None if group is None else tuple(int(s) for s in group)
+        self.stacked_with = None if stacked is None else tuple(int(s) for s in stacked)
 
     def _load_state(self, state: dict[str, Any]) -> None:
         self.actor.load_state_dict(state["actor"])

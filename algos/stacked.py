@@ -240,6 +240,7 @@ class StackedSAC:
         self.row_offsets = (torch.arange(K) * buffer.capacity)[:, None]  # (K, 1)
         for m in members:
             m.group = self
+            m.stacked_with = tuple(x.seed for x in members)
 
     # --- training -----------------------------------------------------------------------------
     def active(self) -> list[int]:
@@ -252,10 +253,13 @@ class StackedSAC:
         callback: Callback | None = None,
         progress_bar: bool = False,
         log_interval: int = LOG_INTERVAL,
+        after_callbacks: Callable[[], object] | None = None,
     ) -> StackedSAC:
         """:meth:`algos.sac.SAC.learn` for every member at once: ``callback(member, metrics)``
         runs for each member every ``log_interval`` env steps and at the end (returning
-        ``False`` stops that member). A member that diverges stops and its error goes to
+        ``False`` stops that member), then ``after_callbacks()`` once (the runner saves every
+        member's files in the callbacks and evaluates them there, so that the members' saved
+        states stay in step). A member that diverges stops and its error goes to
         :attr:`errors`; the others go on."""
         if log_interval < 1:
             raise ValueError(f"log_interval={log_interval}: must be >= 1")
@@ -289,6 +293,8 @@ class StackedSAC:
                 if now_steps >= next_log or now_steps >= targets[live[0]]:
                     next_log = now_steps + log_interval
                     self._report(window, callback)
+                    if after_callbacks is not None:
+                        after_callbacks()
         return self
 
     def _report(self, window: Window, callback: Callback | None) -> None:

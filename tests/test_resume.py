@@ -228,3 +228,203 @@ def test_a_run_paused_at_a_checkpoint_goes_on_to_the_uninterrupted_runs_numbers(
         assert (ours / "eval" / "step_600.json").read_text() == (
             theirs / "eval" / "step_600.json"
         ).read_text()
+
+
+# --- the kill/resume matrix: damaged files, and stacked members killed at every checkpoint ---
+
+
+class Killed(BaseException):
+    """What a kill leaves: the files written so far, nothing else run (a test's SIGKILL)."""
+
+
+def run_job(tmp_path, name, algo="ppo", seed=0, n_envs=None, **fields):
+    from algos.config import config_to_dict
+    from algos.runs import RunJob
+
+    config = {"ppo": {"n_steps": 64, "n_envs": 8, "batch_size": 64},
+              "sac": {k: v for k, v in SMALL_SAC.items() if k != "seed"}}[algo]  # fmt: skip
+    config = {**config, "seed": seed, **({} if n_envs is None else {"n_envs": n_envs})}
+    config = config_to_dict(resolve_config(algo, "sb3", config))
+    base = {"algo": algo, "label": "a", "seed": seed, "config": config, "n_targets": 300,
+            "eval_seed": 7, "folder": str(tmp_path / name / f"seed_{seed}"),
+            "tensorboard": False, "progress_bar": False, "torch_threads": 1}  # fmt: skip
+    return RunJob(**{**base, **fields})
+
+
+def run_files(folder: Path) -> dict[str, object]:
+    """What a run's numbers are: its evaluations, metrics (timing aside), checkpoint weights."""
+    files: dict[str, object] = {}
+    for path in sorted((folder / "eval").glob("*.json")):
+        files[path.name] = path.read_text()
+    rows = [
+        {k: v for k, v in r.items() if k not in TIMING}
+        for r in read_metrics(folder / "metrics.csv")
+    ]
+    files["metrics"] = rows
+    for path in sorted((folder / "checkpoints").glob("step_*.pt")):
+        files[path.name] = weights(
+            CLASSES[json.loads((folder / "config.json").read_text())["algo"]].load(path)
+        )
+    return files
+
+
+def assert_same_files(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for key in a:
+        if isinstance(a[key], torch.Tensor):
+            assert torch.equal(a[key], b[key]), key
+        else:
+            assert a[key] == b[key], key
+
+
+def kill_when(monkeypatch, method: str, when) -> None:
+    """Raise :class:`Killed` in ``OursRun.<method>`` the first time ``when(run, *args)`` holds,
+    after the method has run (what it wrote is on disk, as at a kill just after it)."""
+    from algos.runs import OursRun
+
+    original = getattr(OursRun, method)
+    fired = []
+
+    def patched(self, *args):
+        out = original(self, *args)
+        if not fired and when(self, *args):
+            fired.append(True)
+            raise Killed
+        return out
+
+    monkeypatch.setattr(OursRun, method, patched)
+
+
+DAMAGE = [
+    "truncated checkpoint",
+    "deleted checkpoint",
+    "checkpoint and evaluation deleted",
+    "corrupt evaluation",
+    "evaluation of another checkpoint",
+    "truncated resume point",
+]
+
+
+@pytest.mark.parametrize("damage", DAMAGE)
+def test_a_damaged_or_missing_file_never_lets_a_later_agent_write_a_checkpoint(
+    damage, tmp_path, monkeypatch, capsys
+):
+    """Issue 37.1: a checkpoint or evaluation is only ever made from the agent at its step,
+    one on record is never overwritten by a later agent, and a damaged file is passed over for
+    the run's next valid point with one line naming it. Whatever was damaged, the rerun ends
+    with the uninterrupted run's numbers."""
+    from algos.runs import checkpoint_path, evaluation_path, resume_path, train_run
+
+    shape = {"timesteps": 3072, "checkpoints": (1024, 3072), "save_every": 512}
+    whole = run_job(tmp_path, "whole", **shape)
+    train_run(whole)
+    job = run_job(tmp_path, "killed", **shape)
+    folder = Path(job.folder)
+    with monkeypatch.context() as m:  # killed past the first checkpoint and two resume points
+        kill_when(m, "record", lambda run, agent, metrics: agent.num_timesteps >= 2048)
+        with pytest.raises(Killed):
+            train_run(job)
+    assert resume_path(folder).is_file() and PPO.load(resume_path(folder)).num_timesteps == 2048
+    record = evaluation_path(folder, 1024).read_text()
+    if damage == "truncated checkpoint":
+        path = checkpoint_path(folder, 1024)
+        path.write_bytes(path.read_bytes()[:1000])
+    elif damage == "deleted checkpoint":
+        checkpoint_path(folder, 1024).unlink()
+    elif damage == "checkpoint and evaluation deleted":
+        checkpoint_path(folder, 1024).unlink()
+        evaluation_path(folder, 1024).unlink()
+    elif damage == "corrupt evaluation":
+        evaluation_path(folder, 1024).write_text('{"checkpoint": 1024, "succ')
+    elif damage == "evaluation of another checkpoint":
+        evaluation_path(folder, 1024).write_text(json.dumps({"checkpoint": 3072}))
+    elif damage == "truncated resume point":
+        resume_path(folder).write_bytes(resume_path(folder).read_bytes()[:500])
+    capsys.readouterr()
+    result = train_run(job)
+    err = capsys.readouterr().err
+    assert result["status"] == "complete"
+    ours, reference = run_files(folder), run_files(Path(whole.folder))
+    if damage in ("deleted checkpoint", "truncated checkpoint"):
+        # Resumed from the later resume point: step 1024's file cannot be made again from the
+        # agent at its step, so it stays missing, and its evaluation stays as recorded.
+        assert evaluation_path(folder, 1024).read_text() == record
+        assert not checkpoint_path(folder, 1024).exists()
+        reference.pop("step_1024.pt")
+        assert json.loads((folder / "resumes.json").read_text())[-1]["from"] == 2048
+    assert_same_files(ours, reference)
+    messages = {
+        "truncated checkpoint": "step_1024.pt: not a readable kin-panda checkpoint",
+        "checkpoint and evaluation deleted": "which has neither its file nor its evaluation",
+        "corrupt evaluation": "step_1024.json: not readable JSON",
+        "evaluation of another checkpoint": "step_1024.json: not an evaluation of this checkpoint",
+        "truncated resume point": "resume.pt: not a readable kin-panda checkpoint",
+    }
+    if damage in messages:
+        assert messages[damage] in err
+        said = [line for line in err.splitlines() if line.strip() and not line.startswith("a seed")]
+        assert len(said) == 1, err
+    if damage.startswith("truncated"):
+        assert "set aside as" in err and list((folder / "checkpoints").glob("*.damaged"))
+
+
+STACK_JOB = {"algo": "sac", "timesteps": 3000, "checkpoints": (1000, 2000, 3000),
+             "save_every": 1000, "n_envs": 4}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def stacked_reference(tmp_path_factory):
+    """Seeds 0 and 1 of a small SAC config trained stacked, uninterrupted."""
+    from algos.runs import train_stacked
+
+    root = tmp_path_factory.mktemp("stacked")
+    train_stacked([run_job(root, "whole", **STACK_JOB, seed=s) for s in (0, 1)])
+    return root / "whole"
+
+
+STACK_KILLS = [(c, when) for c in (1000, 2000, 3000) for when in ("between saves", "evaluating")]
+
+
+@pytest.mark.parametrize(
+    ("checkpoint", "when"), STACK_KILLS, ids=[f"{c}-{w}" for c, w in STACK_KILLS]
+)
+def test_stacked_seeds_killed_at_any_checkpoint_resume_in_step_and_exactly(
+    checkpoint, when, stacked_reference, tmp_path, monkeypatch, capsys
+):
+    """Issue 37.2: stacked members killed at a checkpoint, between two members' saves or
+    during the evaluations, go on stacked and in step: every member ends bit for bit as the
+    uninterrupted group, its resumes recorded exact and its ``stacked_with`` kept."""
+    from algos.runs import train_stacked
+
+    whole = stacked_reference
+    jobs = [run_job(tmp_path, "killed", **STACK_JOB, seed=s) for s in (0, 1)]
+    with monkeypatch.context() as m:
+        if when == "between saves":  # seed 0 saved its checkpoint, seed 1 not yet
+            kill_when(
+                m, "save_checkpoint", lambda run, agent, c: c == checkpoint and run.job.seed == 0
+            )
+        else:  # both saved, seed 0's evaluation written, seed 1's not
+            kill_when(
+                m, "evaluate_saved", lambda run: checkpoint in run.evals and run.job.seed == 0
+            )
+        with pytest.raises(Killed):
+            train_stacked(jobs)
+    capsys.readouterr()
+    results = train_stacked(jobs)
+    err = capsys.readouterr().err
+    if when == "between saves" and checkpoint > 1000:
+        assert (
+            f"seed 0 goes on from {checkpoint - 1000:,} env steps, not from its {checkpoint:,}"
+            in err
+        )
+    for seed in (0, 1):
+        killed = tmp_path / "killed" / f"seed_{seed}"
+        assert_same_files(run_files(killed), run_files(whole / f"seed_{seed}"))
+        result = results[str(killed)]
+        assert result["status"] == "complete" and result["stacked_with"] == [0, 1]
+        resumes = (
+            json.loads((killed / "resumes.json").read_text())
+            if (killed / "resumes.json").is_file()
+            else []
+        )
+        assert all(r["exact"] for r in resumes), resumes

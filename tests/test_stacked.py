@@ -237,7 +237,9 @@ def test_train_stacks_seeds_records_it_and_resumes(tmp_path, capsys):
     assert "only our SAC trains stacked" in capsys.readouterr().err
 
 
-def test_runs_resumed_at_different_steps_train_one_after_another(tmp_path, capsys):
+def test_runs_at_different_steps_go_on_stacked_from_their_common_step(tmp_path, capsys):
+    """Seed 0 trained alone to a checkpoint, seed 1 not at all: they train stacked from step 0
+    (seed 0 goes back, with one line), so nothing a stacked run records comes from a solo one."""
     from algos.runs import train_run, train_stacked
 
     def make(seed, timesteps, checkpoints):
@@ -250,12 +252,13 @@ def test_runs_resumed_at_different_steps_train_one_after_another(tmp_path, capsy
     train_run(make(0, 300, (300,)))  # seed 0 alone to 300 steps: a checkpoint there
     (tmp_path / "seed_0" / "result.json").unlink()
     results = train_stacked([make(0, 400, (300, 400)), make(1, 400, (300, 400))])
-    assert "resumed at different steps [0, 300]" in capsys.readouterr().err
+    assert "seed 0 goes on from 0 env steps, not from its 300" in capsys.readouterr().err
     for folder, result in results.items():
-        assert result["status"] == "complete" and "stacked_with" not in result, folder
+        assert result["status"] == "complete" and result["stacked_with"] == [0, 1], folder
         assert [e["checkpoint"] for e in result["evaluations"]] == [300, 400]
-    resumes = json.loads((tmp_path / "seed_0" / "resumes.json").read_text())
-    assert [r["from"] for r in resumes] == [300]  # recorded once
+        assert result["resumes"] == []
+    alone = SAC.load(tmp_path / "seed_0" / "checkpoints" / "step_300.pt", env=kin_panda.ENV_ID)
+    assert alone.saved_in_group == (0, 1)  # made again by the group
 
 
 def test_a_stacked_process_counts_its_training_time_once():

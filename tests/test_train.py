@@ -433,7 +433,7 @@ def test_an_unreadable_resume_point_falls_back_to_the_checkpoint(tiny_config, tm
         path.unlink()
     (run / "checkpoints" / "resume.pt").write_bytes(b"cut short by a full disk")
     assert run_cli(tiny_config, tmp_path) == 0
-    assert "ignored:" in capsys.readouterr().err
+    assert "skipped:" in capsys.readouterr().err
     result = json.loads((run / "result.json").read_text())
     assert result["resumed_from"] == 512 and result["status"] == "complete"
 
