@@ -12,12 +12,12 @@ the same targets is checked, not assumed.
 
 from __future__ import annotations
 
-import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from algos.config import read_json
 from algos.parsing import command_parser
 from algos.stats import mean_difference
 
@@ -28,13 +28,14 @@ def read_runs(root: Path) -> dict[str, dict[int, dict[str, Any]]]:
         raise ValueError(f"{root}: not an algos.train experiment (no experiment.json)")
     runs: dict[str, dict[int, dict[str, Any]]] = {}
     for path in sorted(root.glob("*/seed_*/result.json")):
-        result = json.loads(path.read_text())
+        result = read_json(path, "rerun the command that trained it to finish it again")
         runs.setdefault(result["label"], {})[int(result["seed"])] = result
     return runs
 
 
 def evaluation_key(root: Path) -> tuple[Any, ...]:
-    evaluation = json.loads((root / "experiment.json").read_text())["request"]["evaluation"]
+    record = read_json(root / "experiment.json", "the experiment cannot be compared")
+    evaluation = record["request"]["evaluation"]
     return evaluation["n_targets"], evaluation["seed"], evaluation["max_steps"]
 
 

@@ -202,6 +202,20 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
         raise
 
 
+class CorruptFile(ValueError):
+    """A file of the project's own (a result, an evaluation, an experiment's record) that
+    cannot be read: the message names it and says whether the command can go on without it."""
+
+
+def read_json(path: str | os.PathLike[str], then: str) -> Any:
+    """The JSON in ``path`` (NaN allowed); one that cannot be read raises :class:`CorruptFile`
+    naming the file, followed by ``then``: what the command does about it or what to do."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise CorruptFile(f"{path}: not readable JSON ({error}); {then}") from None
+
+
 def write_json(path: str | os.PathLike[str], data: Any) -> None:
     """``data`` as indented JSON (NaN allowed) with :func:`atomic_write_bytes`."""
     atomic_write_bytes(path, (json.dumps(data, indent=2, allow_nan=True) + "\n").encode())

@@ -20,9 +20,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from algos.config import config_to_dict, without_seed, write_json
+from algos.config import CorruptFile, config_to_dict, read_json, without_seed, write_json
 from algos.evaluate import EVAL_SEED, N_TARGETS, evaluation_targets
-from algos.parsing import command_parser, parse_int_list, parse_set
+from algos.parsing import command_parser, folder_name, parse_int_list, parse_set
 from algos.provenance import machine, versions
 from algos.registry import ALGOS, agent_class, resolve_config
 from algos.runs import DEFAULT_SAVE_EVERY, LIBRARIES, RunJob, run_jobs
@@ -186,8 +186,12 @@ def open_experiment(root: Path, request: dict[str, Any], argv: Sequence[str]) ->
     path = root / "experiment.json"
     if path.is_file():
         try:
-            existing = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as error:
+            existing = read_json(
+                path,
+                "the experiment's request is unknown: move the folder "
+                "away, or remove that file to make it anew (its runs are kept)",
+            )
+        except OSError as error:
             raise ValueError(f"{path} cannot be read ({error}); move the folder away") from None
         if existing.get("format") != EXPERIMENT_FORMAT:
             raise ValueError(f"{path} is not a kin-panda experiment; choose another --name")
@@ -318,7 +322,11 @@ def oracle_ceiling(path: Path, n_targets: int, eval_seed: int) -> float:
     """The oracle's 5-step ceiling on the test's targets, cached in ``path`` (slow to compute)."""
     key = {"n_targets": n_targets, "eval_seed": eval_seed, "max_steps": 5}
     if path.is_file():
-        cached = json.loads(path.read_text())
+        try:
+            cached = read_json(path, "computed again")
+        except CorruptFile as error:
+            print(error, file=sys.stderr)
+            cached = {}
         if all(cached.get(k) == v for k, v in key.items()):
             return float(cached["ceiling"])
     from kin_panda.oracle import success_ceiling
@@ -341,12 +349,17 @@ def prepare(argv: Sequence[str]) -> Experiment:
     sets = [parse_set(text) for text in args.set]
     if args.jobs < 1:
         raise ValueError(f"--jobs={args.jobs}: must be >= 1")
+    if args.torch_threads < 1:
+        raise ValueError(f"--torch-threads={args.torch_threads}: must be >= 1")
+    if args.eval_seed < 0:
+        raise ValueError(f"--eval-seed={args.eval_seed}: must be >= 0 (a NumPy seed)")
     if args.stack_seeds < 1:
         raise ValueError(f"--stack-seeds={args.stack_seeds}: must be >= 1")
     if args.stack_seeds > 1 and (args.algo != "sac" or args.library != "ours"):
         raise ValueError("--stack-seeds: only our SAC trains stacked (--algo sac --library ours)")
     variants = make_variants(args.config, sets)
-    name = args.name or default_name(args.algo, variants, sets)
+    name = default_name(args.algo, variants, sets) if args.name is None else args.name
+    folder_name(name, "--name")
     if args.library != "ours" and not args.name:
         name += f"-{args.library}-library"
     root = args.out / name

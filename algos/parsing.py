@@ -6,10 +6,15 @@ Shared by the training command (``algos.train``), the tuner (``hpo.run``) and th
 from __future__ import annotations
 
 import argparse
+import math
 import textwrap
 from typing import Any, NoReturn
 
 import yaml
+
+MAX_RANGE = 100_000
+"""The most values one ``a-b`` range may hold: a typo such as ``0-100000000`` is refused at once
+rather than hanging while it builds a hundred million seeds."""
 
 
 def parse_int_list(text: str, what: str = "value") -> list[int]:
@@ -22,7 +27,7 @@ def parse_int_list(text: str, what: str = "value") -> list[int]:
             value = float(part[:-1] if scale > 1 else part) * scale
         except ValueError:
             raise ValueError(f"{what} {part!r} is not an integer") from None
-        if value != int(value):
+        if not math.isfinite(value) or value != int(value):
             raise ValueError(f"{what} {part!r} is not an integer")
         return int(value)
 
@@ -35,10 +40,24 @@ def parse_int_list(text: str, what: str = "value") -> list[int]:
             a, b = number(low), number(high)
             if b < a:
                 raise ValueError(f"{what} range {part!r} runs backwards")
+            if b - a >= MAX_RANGE:
+                raise ValueError(f"{what} range {part!r} holds {b - a + 1:,} values; at most "
+                                 f"{MAX_RANGE:,}")  # fmt: skip
             values.update(range(a, b + 1))
         else:
             values.add(number(part))
     return sorted(values)
+
+
+def folder_name(text: str, flag: str) -> str:
+    """``text`` as the name of one folder under ``--out``: a single path component (no ``/``,
+    not ``.`` or ``..``, not empty), so that a name never writes outside the output folder."""
+    if not text.strip() or text in (".", "..") or "/" in text or "\\" in text or "\0" in text:
+        raise ValueError(
+            f"{flag} {text!r}: a name is one folder under --out (no '/', not '.' or '..', not "
+            "empty); to write elsewhere, give --out"
+        )
+    return text
 
 
 def parse_value(text: str) -> Any:

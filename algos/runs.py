@@ -24,7 +24,14 @@ from tqdm.auto import tqdm
 
 import kin_panda
 from algos.agent import Agent, NonFiniteError
-from algos.config import config_from_dict, save_config, without_seed, write_json
+from algos.config import (
+    CorruptFile,
+    config_from_dict,
+    read_json,
+    save_config,
+    without_seed,
+    write_json,
+)
 from algos.evaluate import evaluate
 from algos.processes import FolderBusy, FolderLock, map_in_processes
 from algos.provenance import record_resume
@@ -160,13 +167,12 @@ def train_run(job: RunJob) -> dict[str, Any]:
     run another live process is training raises :class:`algos.processes.FolderBusy`.
     """
     folder = Path(job.folder)
-    result_path = folder / "result.json"
-    if result_path.is_file():
-        return json.loads(result_path.read_text())
+    result = read_result(folder)
+    if result is not None:
+        return result
     with FolderLock(folder):
-        if result_path.is_file():  # finished by its owner while this process waited
-            return json.loads(result_path.read_text())
-        return _train_owned_run(job)
+        result = read_result(folder)  # finished by its owner while this process waited
+        return result if result is not None else _train_owned_run(job)
 
 
 def train_stacked(jobs: Sequence[RunJob]) -> dict[str, dict[str, Any] | None]:
@@ -185,9 +191,9 @@ def train_stacked(jobs: Sequence[RunJob]) -> dict[str, dict[str, Any] | None]:
     try:
         owned = []
         for job in jobs:
-            result_path = Path(job.folder) / "result.json"
-            if result_path.is_file():
-                results[job.folder] = json.loads(result_path.read_text())
+            result = read_result(Path(job.folder))
+            if result is not None:
+                results[job.folder] = result
                 continue
             lock = FolderLock(Path(job.folder))
             try:
@@ -196,8 +202,9 @@ def train_stacked(jobs: Sequence[RunJob]) -> dict[str, dict[str, Any] | None]:
                 results[job.folder] = None
                 continue
             locks.append(lock)
-            if result_path.is_file():  # finished by its owner while this process waited
-                results[job.folder] = json.loads(result_path.read_text())
+            result = read_result(Path(job.folder))  # finished by its owner while we waited
+            if result is not None:
+                results[job.folder] = result
             else:
                 owned.append(job)
         if not owned:
@@ -557,6 +564,21 @@ def run_points(
     return usable, recorded
 
 
+def read_result(folder: Path) -> dict[str, Any] | None:
+    """The run's ``result.json``, or None for a run not finished. One that cannot be read is
+    set aside as ``result.json.damaged``, said in one line, and the run is finished again from
+    its checkpoints and evaluations (nothing is lost: they are its record)."""
+    path = folder / "result.json"
+    if not path.is_file():
+        return None
+    try:
+        return read_json(path, "set aside as result.json.damaged; the run is finished again")
+    except CorruptFile as error:
+        path.replace(path.with_name("result.json.damaged"))
+        print(f"{error} from its checkpoints", file=sys.stderr, flush=True)
+        return None
+
+
 def read_evaluation(folder: Path, c: int) -> dict[str, Any] | None:
     """Checkpoint ``c``'s evaluation on record in ``eval/``, or None: none, or one that cannot
     be read (said in one line naming the file: the run makes it again from its checkpoint, or
@@ -808,8 +830,9 @@ def run_jobs(
         while busy and not todo:
             time.sleep(poll_s)
             for job in busy:
-                if (Path(job.folder) / "result.json").is_file():
-                    results[job.folder] = json.loads((Path(job.folder) / "result.json").read_text())
+                result = read_result(Path(job.folder))
+                if result is not None:
+                    results[job.folder] = result
                 elif not FolderLock.is_held(Path(job.folder)):  # its owner died: ours now
                     todo.append(job)
             busy = [j for j in busy if j.folder not in results and j not in todo]

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import math
+import sys
 import warnings
 from pathlib import Path
 from typing import Any
@@ -14,7 +14,14 @@ from typing import Any
 import optuna
 from optuna.trial import TrialState
 
-from algos.config import atomic_write_bytes, atomic_write_png, config_from_dict, save_config
+from algos.config import (
+    CorruptFile,
+    atomic_write_bytes,
+    atomic_write_png,
+    config_from_dict,
+    read_json,
+    save_config,
+)
 from algos.registry import algorithm
 from hpo.study import spent_wall_s, stopped
 from hpo.validate import validation_table
@@ -236,8 +243,14 @@ def write_outputs(study: optuna.Study, algo: str, folder: Path) -> dict[str, Any
     }
     written.update(write_plots(study, folder))
     table = summary_table(study, algo)
+    record = None
     if validation.is_file():
-        record = json.loads(validation.read_text())
+        try:
+            record = read_json(validation, "summary.md is written without its validation; "
+                               "rerun hpo.validate on the study to write it again")  # fmt: skip
+        except CorruptFile as error:
+            print(error, file=sys.stderr)
+    if record is not None:
         table += "\n\n" + validation_table(record)
         current = best_trial(study)
         if current is not None and record["study_best"] != current.number:

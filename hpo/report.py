@@ -33,13 +33,13 @@ from collections.abc import Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 
-from algos.config import atomic_write_bytes, write_json
+from algos.config import CorruptFile, atomic_write_bytes, read_json, write_json
 from algos.evaluate import EVAL_SEED, N_TARGETS
 from algos.experiment import Experiment, prepare
 from algos.parsing import command_parser, parse_int_list
 from algos.processes import stop_on_sigterm
 from algos.provenance import machine, versions
-from algos.registry import ALGOS, algorithm, presets
+from algos.registry import ALGOS, algorithm, presets, resolve_config
 from hpo.report_render import render
 from hpo.report_rows import (
     BASELINE,
@@ -163,8 +163,9 @@ def validated_runs(given: Path | None, args: argparse.Namespace) -> list[Path] |
     should show, and a SAC config's three 100K runs are hours on 2 cores."""
     if given is None or not (given / "validation.json").is_file():
         return None
-    record = json.loads((given / "validation.json").read_text())
-    request = json.loads((given / "validation" / "experiment.json").read_text())["request"]
+    then = f"rerun python -m hpo.validate {given} to write it again"
+    record = read_json(given / "validation.json", then)
+    request = read_json(given / "validation" / "experiment.json", then)["request"]
     same = (
         request["timesteps"] == parse_int_list(args.timesteps, "--timesteps")[0]
         and request["checkpoints"] == sorted(parse_int_list(args.checkpoints, "checkpoint"))
@@ -191,7 +192,7 @@ def adopt_runs(runs: Sequence[Path], experiment: Experiment) -> None:
             shutil.rmtree(target)
         skip = shutil.ignore_patterns("*.pt", "owner.lock", "result.json")  # result.json: last
         shutil.copytree(run, target, ignore=skip)
-        result = json.loads((run / "result.json").read_text())
+        result = read_json(run / "result.json", f"rerun python -m hpo.validate {run.parents[2]}")
         write_json(target / "result.json", {**result, "label": job.label, "adopted_from": str(run)})
 
 
@@ -284,7 +285,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(line)
     try:
         parse_int_list(args.seeds, "seed")
+        if args.stack_seeds < 1:
+            raise ValueError(f"--stack-seeds={args.stack_seeds}: must be >= 1")
         tuned_paths = parse_tuned(args.tuned)
+        if not args.render_only:
+            check_request(args, tuned_paths)  # every input read before anything is moved
         experiments = [] if args.render_only else plan(args, tuned_paths)
         for _, experiment, _ in experiments:
             experiment.open()
@@ -321,11 +326,37 @@ def main(argv: Sequence[str] | None = None) -> int:
             }
         )
     write_json(history_path, {"history": history})
-    text = render(args.out, sorted(ALGOS), history)
+    try:
+        text = render(args.out, sorted(ALGOS), history)
+    except CorruptFile as error:  # a row's record: the report cannot be rendered without it
+        print(f"python -m hpo.report: error: {error}", file=sys.stderr)
+        return 2
     atomic_write_bytes(args.out / "report.md", text.encode())
     print(text)
     print(f"written: {args.out}/report.md")
     return 0
+
+
+def check_request(args: argparse.Namespace, tuned_paths: dict[str, Path]) -> None:
+    """Read and check every row :func:`plan` will make, before it moves or writes anything:
+    each row's training command, and a tuned row's config as the file given (named as given,
+    not as the report's copy of it). Raises ``ValueError`` naming the first at fault."""
+    for algo in args.algo:
+        for config in args.configs:
+            source = LIBRARY_ROWS.get(config, config)
+            if config == "tuned":
+                if algo not in tuned_paths:
+                    continue  # run here (--run-study) or left out, as plan says
+                best = find_best_config(tuned_paths[algo])
+                assert best is not None  # parse_tuned checked it is there
+                try:
+                    resolve_config(algo, best)
+                except ValueError as error:
+                    raise ValueError(f"--tuned {algo}={tuned_paths[algo]}: {error}") from None
+                source = str(best)
+            elif config not in LIBRARY_ROWS and config not in presets(algo):
+                raise ValueError(f"{algo} has no preset {config!r}")
+            prepare(train_argv(algo, config, source, args))
 
 
 def plan(

@@ -4,7 +4,6 @@ study, hyperparameters, throughput and provenance, from the rows of :mod:`hpo.re
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -12,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from algos.config import read_json
 from algos.experiment import Variant, oracle_ceiling
 from algos.registry import algorithm, resolve_config
 from algos.runs import CURVE_METRIC, process_wall_s, stacked_groups
@@ -228,7 +228,7 @@ def study_section(algo: str, folder: Path) -> list[str]:
     tuned = folder / "tuned.json"
     if not tuned.is_file():
         return ["No study was given for this algorithm (`--tuned`, or `--run-study`)."]
-    record = json.loads(tuned.read_text())
+    record = read_json(tuned, "rerun hpo.report with --tuned to copy it again")
     settings = record.get("settings")
     if not settings:  # a config file written by hand, not by hpo.run: no study to describe
         return [f"The tuned config (`{algo}/tuned.json`) was given as a file that names no study."]
@@ -275,7 +275,7 @@ def missing_rows(out: Path, algo: str, rows: Sequence[Row]) -> list[str]:
         if not (root / "experiment.json").is_file():
             lines.append(f"- `{config}`: not started")
             continue
-        record = json.loads((root / "experiment.json").read_text())
+        record = read_json(root / "experiment.json", "move that row's folder away to train it anew")
         request = record["request"]
         label = request["variants"][0]["label"]
         runs = []

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from algos.config import config_to_dict
+from algos.config import config_to_dict, read_json
 from algos.experiment import Variant
 from algos.registry import resolve_config
 from algos.runs import RunJob, training_wall_s
@@ -166,7 +166,9 @@ def as_aggregate(data: dict[str, Any], bounds: tuple[float, float] | None = None
 def run_result(folder: Path) -> dict[str, Any]:
     """A run's ``result.json``, with its ``training_wall_s`` (all its sittings) worked out from
     its folder when a run older than that field lacks it (:func:`algos.runs.training_wall_s`)."""
-    result = json.loads((folder / "result.json").read_text())
+    result = read_json(
+        folder / "result.json", "rerun hpo.report (without --render-only) to finish the run again"
+    )
     if result.get("training_wall_s") is None:
         result["training_wall_s"] = training_wall_s(folder, result["wall_s"])
     return result
@@ -179,8 +181,9 @@ def load_rows(out: Path, algo: str) -> list[Row]:
         root = out / algo / config
         if not (root / "summary.json").is_file():
             continue
-        experiment = json.loads((root / "experiment.json").read_text())
-        summary = json.loads((root / "summary.json").read_text())
+        then = "rerun hpo.report (without --render-only) to write it again"
+        experiment = read_json(root / "experiment.json", then)
+        summary = read_json(root / "summary.json", then)
         results = [run_result(p.parent) for p in sorted(root.glob("*/seed_*/result.json"))]
         rows.append(Row(algo, config, root, experiment, summary, results))
     return rows

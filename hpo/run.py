@@ -41,10 +41,9 @@ import optuna
 import torch
 from tqdm import tqdm
 
-from algos.parsing import command_parser, parse_int_list
+from algos.parsing import command_parser, folder_name, parse_int_list
 from algos.processes import stop_on_sigterm
 from algos.provenance import machine, versions
-from algos.registry import resolve_config
 from hpo.outputs import dashboard_hint, write_outputs
 from hpo.storage import STORAGE_ENV, HeartbeatOptions, StudyError, open_storage, redact_argv
 from hpo.study import (
@@ -54,6 +53,7 @@ from hpo.study import (
     METRICS,
     PRUNERS,
     StudySettings,
+    check_settings,
     ensure_baseline,
     make_pruner,
     make_sampler,
@@ -84,11 +84,16 @@ def _hours(hours: float | None) -> str:
     return "none" if hours is None else f"{hours:g}h"
 
 
+MAX_BUDGET_H = 10_000.0
+"""The longest ``--time-budget``, in hours (over a year): the budget's timer cannot take one
+past the platform's time range (``--time-budget 1e9`` failed every trial)."""
+
+
 def parse_hours(text: str) -> float | None:
-    """``--time-budget``: hours (``4``, ``4h``, ``1.5``), minutes (``90m``), or ``none``/``0``
-    for no budget."""
+    """``--time-budget``: hours (``4``, ``4h``, ``1.5``), minutes (``90m``), or ``none`` or any
+    zero (``0``, ``0.0``, ``0m``) for no budget; at most :data:`MAX_BUDGET_H`."""
     value = text.strip().lower()
-    if value in ("none", "0", "0h", "0m"):
+    if value == "none":
         return None
     scale = 1.0
     if value.endswith(("h", "m")):
@@ -97,9 +102,12 @@ def parse_hours(text: str) -> float | None:
         hours = float(value) * scale
     except ValueError:
         hours = math.nan
-    if not (math.isfinite(hours) and hours > 0):
+    if hours == 0:
+        return None
+    if not (math.isfinite(hours) and 0 < hours <= MAX_BUDGET_H):
         raise ValueError(
-            f"--time-budget {text!r}: hours (4, 4h), minutes (90m), or none for no budget"
+            f"--time-budget {text!r}: hours (4, 4h) or minutes (90m), at most "
+            f"{MAX_BUDGET_H:,.0f} h, or none (or 0) for no budget"
         )
     return hours
 
@@ -129,12 +137,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="total trials of the study, over all workers and reruns "
                         + by_algo("n_trials"))  # fmt: skip
     p.add_argument("--time-budget", default=per_algo, metavar="HOURS",
-                   help="wall time of the whole study, over every sitting (4, 4h, 90m; none): "
-                        "no trial starts past it and a running one stops, failed 'out of time' "
-                        "(a rerun with a larger budget runs its slot again); the default SAC "
-                        "study takes all of its 4 h on 2 cores, 32 of its 40 trials finished "
-                        "(measured 2026-12-17) "
-                        + by_algo("time_budget", _hours))  # fmt: skip
+                   help="wall time of the whole study, over every sitting (4, 4h, 90m; none or "
+                        "0: no budget; at most 10,000 h): no trial starts past it and a running "
+                        "one stops, failed 'out of time' (a rerun with a larger budget runs its "
+                        "slot again) " + by_algo("time_budget", _hours))  # fmt: skip
     p.add_argument("--timesteps", type=str, default=str(d.timesteps),
                    help="env steps per trial (20k, 2e4 and 20000 are the same)")  # fmt: skip
     p.add_argument("--base", default=d.base,
@@ -280,8 +286,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.resume_every = (
             DEFAULT_RESUME_EVERY[args.algo] if every is None else _steps(every, "--resume-every")
         )
-        resolve_config(settings.algo, settings.base)  # a bad --base is refused before any file
-        name = args.study_name or f"kin-panda-{args.algo}"
+        check_settings(settings)  # a bad --base or --enqueue is refused before any file
+        name = f"kin-panda-{args.algo}" if args.study_name is None else args.study_name
+        folder_name(name, "--study-name")
         folder = args.out / name
         heartbeat = HeartbeatOptions(args.heartbeat_interval, args.grace_period, args.retry_stale)
         args.heartbeat = heartbeat

@@ -70,19 +70,68 @@ given: a URL with a password stays out of the process's arguments, which every u
 machine can read (``ps``), and out of shell history."""
 
 
+PUBLIC_QUERY_KEYS = frozenset({
+    "sslmode", "connect_timeout", "application_name", "target_session_attrs", "charset",
+    "driver", "gssencmode", "channel_binding", "keepalives", "keepalives_idle", "options",
+})  # fmt: skip
+"""Query parameters of a database URL shown as they are: settings, not credentials. Every
+other parameter's value is masked, whatever its name (libpq and psycopg take ``password=``,
+``sslpassword=`` and more in the query string, and a driver may add its own)."""
+
+
+def url_secrets(storage: str) -> list[str]:
+    """The credentials a storage URL carries, longest first: the password of ``user:password@``
+    and the value of every query parameter not in :data:`PUBLIC_QUERY_KEYS`; none for a path."""
+    from urllib.parse import parse_qsl, unquote, urlsplit
+
+    if "://" not in storage:
+        return []
+    try:
+        parts = urlsplit(storage)
+        found = [] if parts.password is None else [parts.password, unquote(parts.password)]
+    except ValueError:  # a port that is not a number, say: mask everything after the scheme
+        return [storage.split("://", 1)[1]]
+    found += [v for k, v in parse_qsl(parts.query, keep_blank_values=True)
+              if k.lower() not in PUBLIC_QUERY_KEYS and v]  # fmt: skip
+    found += [raw.partition("=")[2] for raw in parts.query.split("&")
+              if raw.partition("=")[0].lower() not in PUBLIC_QUERY_KEYS and "=" in raw]  # fmt: skip
+    if parts.fragment:
+        found.append(parts.fragment)
+    return sorted({f for f in found if f}, key=len, reverse=True)
+
+
+def mask_secrets(text: str, storage: str) -> str:
+    """``text`` (an error message, a command line) with every credential of ``storage``
+    (:func:`url_secrets`) replaced by ``***``."""
+    for secret in url_secrets(storage):
+        text = text.replace(secret, "***")
+    return text
+
+
 def printable_url(storage: str) -> str:
-    """``storage`` safe to print or record: a database URL's password masked as ``***``
-    (SQLAlchemy's ``make_url(...).render_as_string(hide_password=True)``); a journal path as
-    it is."""
+    """``storage`` safe to print or record: every credential a database URL carries masked as
+    ``***`` (:func:`mask_secrets`: the password of ``user:password@`` and every query value
+    that is not a known setting); a journal path as it is."""
+    from urllib.parse import urlsplit
+
     if "://" not in storage:
         return storage
-    from sqlalchemy.engine import make_url
-    from sqlalchemy.exc import ArgumentError
-
     try:
-        return make_url(storage).render_as_string(hide_password=True)
-    except (ArgumentError, ValueError):
+        parts = urlsplit(storage)
+        password = parts.password
+    except ValueError:
         return "<an unreadable storage URL>"
+    netloc = parts.netloc
+    if password is not None:
+        user, _, host = netloc.rpartition("@")
+        netloc = f"{user.partition(':')[0]}:***@{host}"
+    query = "&".join(
+        raw if "=" not in raw or raw.partition("=")[0].lower() in PUBLIC_QUERY_KEYS
+        else f"{raw.partition('=')[0]}=***"
+        for raw in parts.query.split("&")
+    ) if parts.query else ""  # fmt: skip
+    shown = f"{parts.scheme}://{netloc}{parts.path}" + (f"?{query}" if query else "")
+    return shown + ("#***" if parts.fragment else "")
 
 
 def redact_argv(argv: Sequence[str]) -> list[str]:
@@ -150,10 +199,11 @@ def open_storage(
             )
             return rdb, shown
     except ImportError as error:
-        raise StudyError(f"storage {shown!r} needs a database driver: {error}") from None
+        reason = mask_secrets(str(error), storage)
+        raise StudyError(f"storage {shown!r} needs a database driver: {reason}") from None
     except Exception as error:  # sqlalchemy raises many kinds for a bad or unreachable URL
         reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error)
-        reason = reason.replace(storage, shown)
+        reason = mask_secrets(str(reason).replace(storage, shown), storage)
         raise StudyError(f"storage {shown!r} cannot be opened: {reason}") from None
 
 

@@ -76,11 +76,13 @@ class StudySettings:
             (self.timesteps >= 1, "timesteps", ">= 1"),
             (1 <= self.n_evaluations <= self.timesteps, "n_evaluations", "in 1..timesteps"),
             (self.eval_targets >= 1, "eval_targets", ">= 1"),
+            (self.eval_seed >= 0, "eval_seed", ">= 0"),
             (len(self.seeds) >= 1 and min(self.seeds) >= 0, "seeds", "one or more seeds >= 0"),
             (self.metric in METRICS, "metric", f"one of {METRICS}"),
             (self.n_startup_trials >= 0, "n_startup_trials", ">= 0"),
             (self.pruner in PRUNERS, "pruner", f"one of {PRUNERS}"),
             (1 <= self.score_last <= self.n_evaluations, "score_last", "in 1..n_evaluations"),
+            (self.sampler_seed >= 0, "sampler_seed", ">= 0"),
         ]
         for ok, name, rule in checks:
             if not ok:
@@ -128,6 +130,19 @@ DEFAULT_BUDGET_H: dict[str, float | None] = {"ppo": None, "sac": 4.0}
 """``--time-budget`` of the default study per algorithm, in hours of wall time over every
 sitting: a SAC study on this project's 2-core machine stops there whatever its trial count
 (PPO's 150 trials take minutes: no budget)."""
+
+
+def check_settings(settings: StudySettings) -> Any:
+    """What a study of ``settings`` reads besides its storage, checked before anything is
+    written: the base config (returned), the search space against the config dataclass, and
+    every enqueued config (a bad file or a point outside the space). ``ValueError`` or
+    :class:`StudyError` names the first at fault."""
+    algo = algorithm(settings.algo)
+    base = resolve_config(settings.algo, settings.base)
+    check_space(algo.agent_class.config_class, algo.search_space, base, algo.fit_sampled)
+    for source in settings.enqueue:
+        known_params(settings, source)
+    return base
 
 
 def settings_match(old: dict[str, Any], new: StudySettings) -> list[str]:
@@ -227,11 +242,7 @@ def open_study(
     the search space is checked against the config dataclass.
     """
     algo = algorithm(settings.algo)
-    cls = algo.agent_class.config_class
-    base = resolve_config(settings.algo, settings.base)
-    check_space(cls, algo.search_space, base, algo.fit_sampled)
-    for source in settings.enqueue:  # a bad file or a point outside the space: refused now
-        known_params(settings, source)
+    base = check_settings(settings)
     existing = {s.study_name: s for s in optuna.get_all_study_summaries(storage)}
     if name in existing:
         attrs = _settled_attrs(storage, name, existing[name].user_attrs)
@@ -549,10 +560,15 @@ def reap_dead_workers(study: optuna.Study) -> list[int]:
         owner_host, _, pid = owner.rpartition(":")
         if owner_host != host or not pid.isdigit() or _alive(int(pid)):
             continue
+        reason = f"worker {owner} died"
         reasons = dict(study.user_attrs.get("dead_worker_trials", {}))
-        reasons[str(t.number)] = f"worker {owner} died"
+        reasons[str(t.number)] = reason
         study.set_user_attr("dead_worker_trials", reasons)
+        # The trial's own record says why, and its config runs again, as a trial stopped from
+        # outside does (a worker killed, or stopped by Ctrl-C before it could say so itself).
+        study._storage.set_trial_user_attr(t._trial_id, "fail_reason", reason)
         study.tell(t.number, state=TrialState.FAIL, skip_if_finished=True)
+        requeue(study, t)
         reaped.append(t.number)
     return reaped
 
@@ -739,15 +755,29 @@ class Heartbeat:
             self.thread.join()
 
 
-def requeue(study: optuna.Study, trial: optuna.Trial) -> None:
+@contextlib.contextmanager
+def sigint_held() -> Iterator[None]:
+    """SIGINT blocked inside (in the main thread; elsewhere a no-op); one that arrives is
+    delivered, as KeyboardInterrupt, when the block ends."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
+def requeue(study: optuna.Study, trial: optuna.Trial | optuna.trial.FrozenTrial) -> None:
     """Enqueue the config of a trial stopped from outside (Ctrl-C, the time budget), so the
     next sitting runs it first instead of a new sample: a sampled config is not lost with its
     trial (the SAC study's best-looking trial was still running when its sittings ended). The
-    baseline and known configs are enqueued again by :func:`ensure_baseline`."""
+    baseline and known configs keep their marks, so :func:`ensure_baseline` finds them waiting
+    and enqueues no second copy."""
     attrs = trial.user_attrs
-    if attrs.get("baseline") or "known" in attrs:
-        return
-    study.enqueue_trial(trial.params, user_attrs={"requeued_from": trial.number})
+    keep = {k: attrs[k] for k in ("baseline", "known") if k in attrs}  # still what they are
+    study.enqueue_trial(trial.params, user_attrs={**keep, "requeued_from": trial.number})
 
 
 def run_worker(
@@ -781,18 +811,24 @@ def run_worker(
     while (trial := slots.next()) is not None:
         start = time.perf_counter()
         value, state = None, TrialState.COMPLETE
-        heartbeat = Heartbeat(study, trial)
+        heartbeat = None
         try:
+            heartbeat = Heartbeat(study, trial)
             with deadline_timer(deadline):
                 value = objective(trial, settings, resume_folder, save_every, stack)
         except (OutOfTime, KeyboardInterrupt) as stop:  # stopped from outside
-            heartbeat.close()
-            trial.set_user_attr(
-                "fail_reason", OUT_OF_TIME if isinstance(stop, OutOfTime) else INTERRUPTED
-            )
-            trial.set_user_attr("wall_s", time.perf_counter() - start)
-            study.tell(trial, state=TrialState.FAIL)
-            requeue(study, trial)
+            # Recorded with SIGINT held back: a second Ctrl-C (the terminal signals every
+            # worker, and the first worker passes one on) must not cut the record short and
+            # leave the trial running with no reason and its config not enqueued again.
+            with sigint_held():
+                if heartbeat is not None:
+                    heartbeat.close()
+                trial.set_user_attr(
+                    "fail_reason", OUT_OF_TIME if isinstance(stop, OutOfTime) else INTERRUPTED
+                )
+                trial.set_user_attr("wall_s", time.perf_counter() - start)
+                study.tell(trial, state=TrialState.FAIL)
+                requeue(study, trial)
             if isinstance(stop, KeyboardInterrupt):
                 raise
             break
@@ -809,7 +845,8 @@ def run_worker(
         except Exception as error:  # the study survives a crashed trial, with the reason
             trial.set_user_attr("fail_reason", f"{type(error).__name__}: {error}")
             state = TrialState.FAIL
-        heartbeat.close()
+        if heartbeat is not None:
+            heartbeat.close()
         trial.set_user_attr("wall_s", time.perf_counter() - start)
         frozen = study.tell(trial, value, state=state)
         ran += 1

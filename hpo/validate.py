@@ -28,6 +28,7 @@ import json
 import math
 import os
 import sys
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -36,7 +37,7 @@ import optuna
 import torch
 from optuna.trial import TrialState
 
-from algos.config import atomic_write_bytes, config_from_dict, save_config, write_json
+from algos.config import atomic_write_bytes, config_from_dict, read_json, save_config, write_json
 from algos.evaluate import N_TARGETS
 from algos.experiment import Experiment, prepare
 from algos.parsing import command_parser, parse_int_list
@@ -172,7 +173,8 @@ def plan(
     wanted = [label(t) for t in trials]
     existing = root / "experiment.json"
     if existing.is_file():
-        held = [v["label"] for v in json.loads(existing.read_text())["request"]["variants"]]
+        then = f"move {root} away to validate again"
+        held = [v["label"] for v in read_json(existing, then)["request"]["variants"]]
         if held != wanted:
             raise ValueError(
                 f"{root} validated {', '.join(held)}; the study's top {top_k} is now "
@@ -181,6 +183,12 @@ def plan(
     cls = algorithm(algo).agent_class.config_class
     for trial in trials:  # every config checked before any file is written
         config_from_dict(cls, trial.user_attrs["config"])
+    with tempfile.TemporaryDirectory() as scratch:  # the whole command checked, nothing kept
+        drafts = [Path(scratch) / f"{label(t)}.json" for t in trials]
+        for trial, path in zip(trials, drafts, strict=True):
+            save_trial_config(study, trial, path)
+        prepare(train_argv(algo, drafts, seeds, timesteps, checkpoints, eval_targets, folder,
+                           jobs, save_every, stack_seeds))  # fmt: skip
     paths = [folder / "validation_configs" / f"{label(t)}.json" for t in trials]
     for trial, path in zip(trials, paths, strict=True):
         if not path.is_file():

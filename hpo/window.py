@@ -24,7 +24,6 @@ experiments' ``summary.json``.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import re
 import sys
@@ -36,7 +35,7 @@ import optuna
 from optuna.trial import FrozenTrial, TrialState
 
 from algos.compare import evaluation_key
-from algos.config import without_seed
+from algos.config import read_json, without_seed
 from algos.parsing import command_parser
 from algos.summary import steps_label
 from hpo.storage import StudyError
@@ -68,7 +67,8 @@ def validated_trials(roots: Sequence[Path]) -> dict[int, dict[str, Any]]:
         if not summary.is_file() or not (root / "experiment.json").is_file():
             raise ValueError(f"{root}: no finished algos.train experiment (summary.json)")
         tests[root] = evaluation_key(root)
-        for name, variant in json.loads(summary.read_text())["variants"].items():
+        then = "rerun hpo.validate to write it again"
+        for name, variant in read_json(summary, then)["variants"].items():
             match = LABEL.match(name)
             if match and variant["success"]:
                 found[int(match.group(1))] = variant["success"]
@@ -85,7 +85,8 @@ def check_validated(study: optuna.Study, roots: Sequence[Path]) -> None:
     own config (another study's experiment shares the labels, not the configs)."""
     trials = {t.number: t for t in study.get_trials(deepcopy=False)}
     for root in roots:
-        configs = json.loads((root / "experiment.json").read_text())["request"]["configs"]
+        record = read_json(root / "experiment.json", "rerun hpo.validate to write it again")
+        configs = record["request"]["configs"]
         for name, config in configs.items():
             match = LABEL.match(name)
             if not match:

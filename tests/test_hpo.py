@@ -193,6 +193,36 @@ def test_storage_urls_are_shown_and_recorded_without_their_password():
     assert "s3cret" not in str(error.value) and "***" in str(error.value)
 
 
+@pytest.mark.parametrize(
+    "url",
+    [
+        "postgresql://kin@127.0.0.1:1/x?password=s3cret",  # libpq's and psycopg's own
+        "postgresql://kin@127.0.0.1:1/x?sslmode=disable&sslpassword=s3cret",
+        "postgresql+psycopg://kin@127.0.0.1:1/x?connect_timeout=1&any_future_token=s3cret",
+        "postgresql://kin:s3cret@127.0.0.1:1/x?password=s3cret#s3cret",
+    ],
+)
+def test_every_credential_a_url_carries_is_masked_everywhere(url, tmp_path, capsys, monkeypatch):
+    """Issue 37.8: a password in the query string (or any parameter that is not a known
+    setting) is masked on the console, in errors, and in the stored command."""
+    shown = printable_url(url)
+    assert "s3cret" not in shown and "***" in shown
+    assert "sslmode=disable" in printable_url(url) or "sslmode" not in url  # settings shown
+    assert "s3cret" not in " ".join(redact_argv(["--storage", url, f"--storage={url}"]))
+    with pytest.raises(StudyError) as error:  # no server on port 1: the error names it masked
+        open_storage(url, tmp_path)
+    assert "s3cret" not in str(error.value)
+    for argv, env in ((["--storage", url], None), ([], url)):  # the command line, or the env
+        if env is None:
+            monkeypatch.delenv("KIN_PANDA_STORAGE", raising=False)
+        else:
+            monkeypatch.setenv("KIN_PANDA_STORAGE", env)
+        with pytest.raises(SystemExit):
+            run(tmp_path, "--n-trials", "1", *argv)
+        captured = capsys.readouterr()
+        assert "s3cret" not in captured.out + captured.err
+
+
 def test_a_sqlite_storage_gets_its_folder_and_a_refused_base_writes_nothing(tmp_path, capsys):
     db = tmp_path / "not" / "yet" / "studies.db"
     _, shown = open_storage(f"sqlite:///{db}", tmp_path)
@@ -300,6 +330,63 @@ def test_a_damaged_middle_record_is_refused_by_line_and_cut_keeps_the_trials_bef
     assert len(counted) == 3
 
 
+def test_ctrl_c_of_two_workers_loses_no_trial(tmp_path):
+    """Issue 37.9: Ctrl-C (SIGINT to the whole process group, as a terminal sends it) while
+    two workers run trials. Every stopped trial ends FAIL with its reason, its config is
+    enqueued again and runs first in the rerun, which completes the study's count."""
+    import os
+    import signal
+
+    command = [sys.executable, "-m", "hpo.run", "--out", str(tmp_path), "--timesteps", "8192",
+               "--n-evaluations", "2", "--eval-targets", "200", "--n-startup-trials", "2",
+               "--seeds", "0", "--n-trials", "6", "--workers", "2"]  # fmt: skip
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                               start_new_session=True)  # fmt: skip
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and process.poll() is None:
+        time.sleep(0.5)
+        try:
+            running = load(tmp_path).get_trials(states=(TrialState.RUNNING,))
+        except KeyError:  # the study is not made yet
+            continue
+        if len(running) == 2:
+            break
+    time.sleep(1.0)
+    os.killpg(process.pid, signal.SIGINT)
+    assert process.wait(timeout=300) == 130
+    trials = load(tmp_path).get_trials()
+    stopped = [t for t in trials if t.state in (TrialState.FAIL, TrialState.RUNNING)]
+    assert len(stopped) == 2, [(t.number, t.state) for t in trials]
+    # A worker stopped mid-trial records it (FAIL, the reason, its config enqueued); one
+    # stopped before it could (as it created the trial) leaves it running, to be reaped.
+    rerun = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert rerun.returncode == 0, rerun.stderr[-2000:]
+    after = {t.number: t for t in load(tmp_path).get_trials()}
+    for t in stopped:
+        assert after[t.number].state == TrialState.FAIL
+        assert after[t.number].user_attrs.get("fail_reason"), t.number
+    counted = [t for t in after.values() if t.state in (TrialState.COMPLETE, TrialState.PRUNED)]
+    assert len(counted) == 6
+    ran_again = {t.user_attrs.get("requeued_from") for t in counted}
+    assert {t.number for t in stopped} <= ran_again  # each stopped config ran to the end
+
+
+def test_a_dead_workers_trial_is_failed_with_its_reason_and_its_config_runs_again(tmp_path):
+    """A trial left running by a worker that died before it could say so (SIGKILL, or Ctrl-C
+    while it was being created) is failed with the reason on its own record and requeued."""
+    from hpo.study import reap_dead_workers
+
+    study = optuna.create_study(storage=open_storage(None, tmp_path)[0], study_name="s")
+    trial = study.ask({"x": optuna.distributions.FloatDistribution(0, 1)})
+    trial.set_user_attr("worker", f"{socket.gethostname()}:{2**22 + 12345}")  # no such pid
+    assert reap_dead_workers(study) == [trial.number]
+    (failed,) = study.get_trials(states=(TrialState.FAIL,))
+    assert "died" in failed.user_attrs["fail_reason"]
+    (waiting,) = study.get_trials(states=(TrialState.WAITING,))
+    assert waiting.user_attrs["requeued_from"] == trial.number
+    assert waiting.system_attrs["fixed_params"] == failed.params
+
+
 def test_rerun_resumes_to_the_new_total_and_same_seed_same_study(tmp_path):
     RANDOM = ["--n-startup-trials", "10"]  # every trial drawn by the seeded random sampler
     run(tmp_path / "a", "--n-trials", "3", "--workers", "1", *RANDOM)
@@ -336,10 +423,12 @@ def test_the_time_budget_stops_the_study_and_a_larger_one_resumes_it(tmp_path, c
     assert 1 <= len(stopped) <= 2 and all(t.state == TrialState.FAIL for t in stopped)
     queued = [t for t in study.trials if t.state == TrialState.WAITING]
     assert len(study.trials) == len(stopped) + len(queued)  # no other trial started
-    # a stopped sampled config is queued again (the baseline is queued by the next sitting)
-    sampled = [t for t in stopped if not t.user_attrs.get("baseline")]
-    assert [t.params for t in queued] == [t.params for t in sampled]
-    assert [t.user_attrs["requeued_from"] for t in queued] == [t.number for t in sampled]
+    # every stopped config is queued again, the baseline keeping its mark (so the next
+    # sitting's ensure_baseline finds it waiting and queues no second copy)
+    assert [t.system_attrs["fixed_params"] for t in queued] == [t.params for t in stopped]
+    assert [t.user_attrs["requeued_from"] for t in queued] == [t.number for t in stopped]
+    baselines = [t.user_attrs.get("baseline", False) for t in stopped]
+    assert [t.user_attrs.get("baseline", False) for t in queued] == baselines
     (sitting,) = study.user_attrs["sittings"]
     assert sitting["out_of_time"] and sitting["wall_s"] < 60
     assert "time budget (0.001 h over every sitting) is spent" in capsys.readouterr().err
@@ -433,6 +522,29 @@ def test_a_dead_workers_trial_is_failed_and_its_slot_run_again(tmp_path):
     assert study.trials[0].state == TrialState.FAIL
     assert "died" in study.user_attrs["dead_worker_trials"]["0"]
     assert trial is not None and counted_trials(study) == 1  # the orphan no longer counts
+
+
+def test_a_bad_study_request_writes_nothing(tmp_path, capsys):
+    """Issue 37.4-6: every value is read and checked before the study's folder or journal is
+    made, and a name is one folder under --out."""
+    (tmp_path / "bad.json").write_text('{"learning_rate": "fast"}')
+    for args, message in [
+        (["--enqueue", "no-such-preset"], "unknown preset 'no-such-preset'"),
+        (["--enqueue", str(tmp_path / "bad.json")], "learning_rate='fast'"),
+        (["--sampler-seed", "-1"], "sampler_seed=-1: must be >= 0"),
+        (["--time-budget", "1e9"], "at most 10,000 h"),
+        (["--time-budget", "-1"], "--time-budget '-1'"),
+        (["--seeds", "0-100000000"], "at most 100,000"),
+        (["--timesteps", "inf"], "is not an integer"),
+        (["--study-name", "../../x"], "a name is one folder under --out"),
+        (["--study-name", ""], "a name is one folder under --out"),
+    ]:
+        with pytest.raises(SystemExit) as exit_info:
+            main(["--out", str(tmp_path / "runs"), *TINY, "--n-trials", "1", *args])
+        assert exit_info.value.code == 2
+        assert message in capsys.readouterr().err, args
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "x").exists()
+    assert parse_hours("0") is parse_hours("0.0") is parse_hours("0m") is None  # no budget
 
 
 def test_bad_input_is_refused_before_any_trial(tmp_path, capsys):

@@ -229,6 +229,38 @@ def test_a_tuned_row_of_another_pick_is_kept_aside_not_mixed_or_refused(tmp_path
     assert "was given as a file that names no study" in (out / "report.md").read_text()
 
 
+def test_a_garbage_tuned_config_moves_and_writes_nothing(tmp_path, capsys):
+    """Issue 37.4-5: a bad ``--tuned`` file is refused naming the file given, before the good
+    tuned row is moved aside or its tuned.json overwritten; a bad --stack-seeds is refused."""
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "best_config.json").write_text(json.dumps({"config": {"n_steps": 64}}))
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "best_config.json").write_text('{"config": {"n_steps": "many"}}')
+    out = tmp_path / "report"
+    tiny = ["--algo", "ppo", "--configs", "tuned", "--timesteps", "128", "--checkpoints", "128",
+            "--seeds", "0", "--eval-targets", "50", "--jobs", "1", "--out", str(out)]  # fmt: skip
+    assert main([*tiny, "--tuned", f"ppo={tmp_path / 'a'}"]) == 0
+    before = {p: p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+    capsys.readouterr()
+    for args, message in [
+        (["--tuned", f"ppo={tmp_path / 'bad'}"], f"--tuned ppo={tmp_path / 'bad'}: "),
+        (["--tuned", f"ppo={tmp_path / 'a'}", "--stack-seeds", "0"], "--stack-seeds=0"),
+    ]:
+        with pytest.raises(SystemExit) as exit_info:
+            main([*tiny, *args])
+        err = capsys.readouterr().err
+        assert exit_info.value.code == 2 and message in err, err
+    assert "n_steps='many'" in main_error(tiny, tmp_path, capsys)
+    after = {p: p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+    assert after == before  # nothing moved, nothing written
+
+
+def main_error(tiny, tmp_path, capsys) -> str:
+    with pytest.raises(SystemExit):
+        main([*tiny, "--tuned", f"ppo={tmp_path / 'bad'}"])
+    return capsys.readouterr().err
+
+
 def test_provenance_names_the_runs_that_were_resumed():
     row = _row("sac", "sb3", [0.88, 0.89])
     row.results.extend([{"seed": 1, "resumed_from": None, "wall_s": 10.0,

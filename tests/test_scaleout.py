@@ -79,7 +79,10 @@ def test_workers_on_postgres_reach_the_total(postgres_url, tmp_path):
     assert f"optuna-dashboard {postgres_url}" in done.stdout
 
 
-def test_a_password_is_never_printed_recorded_or_passed_on_the_command_line(postgres_url, tmp_path):
+@pytest.mark.parametrize("where", ["user:password@", "?password="])
+def test_a_password_is_never_printed_recorded_or_passed_on_the_command_line(
+    where, postgres_url, tmp_path
+):
     """A study on a password-protected role: the URL is given through $KIN_PANDA_STORAGE (as
     the scale-out recipe does) and, once, with --storage; the password is in no console line,
     no output file and no stored attribute (the server here trusts loopback, so the password
@@ -98,8 +101,13 @@ def test_a_password_is_never_printed_recorded_or_passed_on_the_command_line(post
         ):  # Optuna's tables may exist already
             connection.execute(sqlalchemy.text(f"GRANT ALL ON {grant} TO {role}"))
     admin.dispose()
-    url = make_url(postgres_url).set(username=role, password=password)
-    secret_url = url.render_as_string(hide_password=False)
+    if where == "user:password@":
+        url = make_url(postgres_url).set(username=role, password=password)
+        secret_url = url.render_as_string(hide_password=False)
+    else:  # libpq's and psycopg's query parameter (issue 37.8)
+        url = make_url(postgres_url).set(username=role, password=None)
+        url = url.update_query_dict({"password": password})
+        secret_url = url.render_as_string(hide_password=False)
     assert password in secret_url
     name = f"pw-{uuid.uuid4().hex[:8]}"
     from_env = subprocess.run(

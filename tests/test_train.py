@@ -95,12 +95,39 @@ def test_cli_bad_input_is_one_clear_line(tmp_path, capsys):
         (["--set", "normalize_advantage=yes"], "normalize_advantage='yes': must be true or false"),
         (["--set", "clip_range=abc"], "clip_range='abc': must be a number"),
         (["--set", "net_arch=64,64"], "net_arch=64: must be a list of integers such as [64, 64]"),
+        # issue 37.4-6: read and checked before experiment.json or any run is written
+        (["--torch-threads", "0"], "--torch-threads=0: must be >= 1"),
+        (["--eval-seed", "-1"], "--eval-seed=-1: must be >= 0"),
+        (["--timesteps", "inf"], "--timesteps 'inf' is not an integer"),
+        (["--seeds", "0-100000000"], "holds 100,000,001 values; at most 100,000"),
+        (["--name", "../../x"], "--name '../../x': a name is one folder under --out"),
+        (["--name", ""], "--name '': a name is one folder under --out"),
+        (["--name", "a/b"], "no '/'"),
     ]:
         with pytest.raises(SystemExit) as exit_info:
             main(["--algo", "ppo", "--out", str(tmp_path / "runs"), *args])
         assert exit_info.value.code == 2
         assert message in capsys.readouterr().err
     assert not (tmp_path / "runs").exists()  # nothing was created
+    assert not (tmp_path / "x").exists()
+
+
+def test_a_corrupt_result_is_named_set_aside_and_the_run_finished_again(
+    tiny_config, tmp_path, capsys
+):
+    """Issue 37.7: a result.json that cannot be read is one line naming it; the command goes
+    on, finishing the run again from its checkpoints, to the same numbers."""
+    run_cli(tiny_config, tmp_path)
+    run = tmp_path / "exp" / "tiny" / "seed_0"
+    before = json.loads((run / "result.json").read_text())
+    (run / "result.json").write_text('{"algo": "ppo", "evalu')
+    capsys.readouterr()
+    assert run_cli(tiny_config, tmp_path) == 0
+    err = capsys.readouterr().err
+    assert "seed_0/result.json: not readable JSON" in err and "finished again" in err
+    after = json.loads((run / "result.json").read_text())
+    assert after["evaluations"] == before["evaluations"]
+    assert (run / "result.json.damaged").read_text() == '{"algo": "ppo", "evalu'
 
 
 def test_a_tiny_experiment_end_to_end(tiny_config, tmp_path, capsys):

@@ -126,6 +126,13 @@ def test_bad_validation_requests_are_refused_before_anything_is_written(tiny_stu
         (["--seeds", "0,5"], "--seeds [0]: the study trains on them"),
         (["--top-k", "0"], "--top-k=0"),
         (["--timesteps", "1e3,2e3"], "one number"),
+        # issue 37.4: refused before validation_configs/ is written
+        (["--jobs", "0"], "--jobs=0: must be >= 1"),
+        (["--eval-targets", "0"], "--eval-targets"),
+        (["--checkpoints", "200000"], "each must be in 1..100000"),
+        (["--save-every", "-1"], "--save-every=-1: must be >= 0"),
+        (["--stack-seeds", "0"], "--stack-seeds=0"),
+        (["--seeds", "7-100000000"], "at most 100,000"),
     ]:
         with pytest.raises(SystemExit) as exit_info:
             main([str(tiny_study), *args])
@@ -134,6 +141,27 @@ def test_bad_validation_requests_are_refused_before_anything_is_written(tiny_stu
         main([str(tiny_study.parent / "nowhere")])
     assert "holds no journal.log" in capsys.readouterr().err
     assert sorted(p.name for p in tiny_study.iterdir()) == before
+
+
+def test_corrupt_validation_records_are_named(tiny_study, tmp_path, capsys):
+    """Issue 37.7: a corrupt validation/experiment.json or validation.json is one line naming
+    the file and what to do; nothing else is changed."""
+    folder = tmp_path / "kin-panda-ppo"
+    subprocess.run(["cp", "-r", str(tiny_study), str(folder)], check=True)
+    assert main([str(folder), *TINY_VALIDATION]) == 0
+    (folder / "validation" / "experiment.json").write_text("{not json")
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(folder), *TINY_VALIDATION])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2
+    assert "validation/experiment.json: not readable JSON" in err and "move" in err
+    from hpo.outputs import write_outputs
+
+    (folder / "validation.json").write_text("{not json")
+    write_outputs(load(folder), "ppo", folder)  # the study's outputs: written without it
+    err = capsys.readouterr().err
+    assert "validation.json: not readable JSON" in err and "rerun hpo.validate" in err
 
 
 def test_a_validation_of_another_top_k_is_refused(tiny_study, tmp_path, capsys):
@@ -183,6 +211,51 @@ def test_a_validation_killed_mid_run_resumes_to_exactly_its_runs(tiny_study, tmp
     assert resumed, "the killed run was resumed, not restarted"
     record = json.loads((folder / "validation.json").read_text())
     assert len(record["rows"]) == 2
+
+
+class Killed(BaseException):
+    """A kill in the middle of the validation's second stage (what it wrote is on disk)."""
+
+
+def test_a_validation_killed_in_its_second_stage_resumes_to_the_same_record(
+    tiny_study, tmp_path, monkeypatch
+):
+    """Issue 37: the kill/resume matrix's validation row. Killed while the second stage trains
+    a trial past its first checkpoint, the rerun gives the uninterrupted validation's record."""
+    from algos.runs import OursRun
+
+    args = ["--top-k", "2", "--seeds", "5,6", "--timesteps", "2048", "--checkpoints",
+            "1024,2048", "--eval-targets", "200", "--jobs", "1", "--save-every", "256"]  # fmt: skip
+    copies = {}
+    for name in ("whole", "killed"):
+        copies[name] = tmp_path / name / "kin-panda-ppo"
+        copies[name].parent.mkdir()
+        subprocess.run(["cp", "-r", str(tiny_study), str(copies[name])], check=True)
+    assert main([str(copies["whole"]), *args]) == 0
+    whole = json.loads((copies["whole"] / "validation.json").read_text())
+    lead = f"trial_{whole['study_best']}"
+    assert any(r["stopped_at"] is None for r in whole["rows"][1:]), "no second stage to kill"
+    original = OursRun.record
+
+    def record(self, agent, metrics):
+        out = original(self, agent, metrics)
+        if self.job.label != lead and agent.num_timesteps > 1536:  # past the first checkpoint
+            raise Killed
+        return out
+
+    with monkeypatch.context() as m:
+        m.setattr(OursRun, "record", record)
+        with pytest.raises(Killed):
+            main([str(copies["killed"]), *args])
+    assert not (copies["killed"] / "validation.json").exists()
+    assert main([str(copies["killed"]), *args]) == 0
+    killed = json.loads((copies["killed"] / "validation.json").read_text())
+    for record_ in (whole, killed):
+        record_.pop("training_s")
+    assert killed == whole
+    for path in (copies["whole"] / "validation").glob("trial_*/seed_*/eval/*.json"):
+        twin = copies["killed"] / path.relative_to(copies["whole"])
+        assert twin.read_text() == path.read_text(), path
 
 
 def test_the_sac_pipeline_study_validation_report_row(tmp_path, capsys):
