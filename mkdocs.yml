@@ -5,6 +5,8 @@ site_dir: site
 strict: true
 hooks:
   - docs/hooks.py
+exclude_docs: |
+  hooks.py
 theme:
   name: material
   features:
@@ -39,6 +41,10 @@ plugins:
       execute: true  # the notebooks are stored without outputs: run them for their plots
       allow_errors: false
       include_source: true
+      include: ["*.ipynb"]  # not docs/hooks.py: mkdocs-jupyter takes *.py too by default
+      # MathJax from the site itself (docs/hooks.py copies it there): every notebook page
+      # is two folders deep (notebooks/<name>/)
+      custom_mathjax_url: "../../assets/mathjax/MathJax.js?config=TeX-AMS-MML_HTMLorMML-full,Safe,local/kin-panda"
   - mkdocstrings:
       handlers:
         python:

@@ -1,16 +1,62 @@
 """The docs site builds strictly, with the four notebooks executed (tiny budgets: this is the test
 that runs them end to end) and their figures shown."""
 
+import functools
+import html
+import http.server
 import importlib.util
 import os
+import re
+import shutil
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = sorted(p.stem for p in (ROOT / "notebooks").glob("*.ipynb"))
+CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
+                  "--no-first-run", "--disable-background-networking",
+                  "--disable-component-update", "--disable-sync"]  # fmt: skip
+
+
+def hooks():
+    sys.path.insert(0, str(ROOT / "docs"))
+    try:
+        import hooks as module
+    finally:
+        sys.path.pop(0)
+    return module
+
+
+def test_the_readme_quotes_the_env_figures_benchmarks_md_holds():
+    """The docs home page takes them from BENCHMARKS.md at build time; the README's copy is
+    held to the same numbers (issue 38: the home page said 100x where the README said 116x)."""
+    figures = hooks().env_figures((ROOT / "BENCHMARKS.md").read_text())
+    readme = (ROOT / "README.md").read_text()
+    assert f"({figures['env_speedup']} panda-gym's steps per second" in readme
+    assert "{{ env_speedup }}" in (ROOT / "docs" / "index.md").read_text()
+
+
+def rendered_dom(site: Path, page: str, chromium: str, tmp_path: Path) -> str:
+    """The page's DOM after its scripts ran, in headless Chromium, served over http."""
+    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(site))
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        url = f"http://127.0.0.1:{server.server_address[1]}/{page}"
+        done = subprocess.run(
+            [chromium, *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'chromium'}",
+             "--virtual-time-budget=20000", "--dump-dom", url],
+            capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+    finally:
+        server.shutdown()
+    assert done.returncode == 0, done.stderr[-2000:]
+    return done.stdout
 
 
 @pytest.mark.slow
@@ -35,4 +81,26 @@ def test_the_site_builds_strictly_with_the_notebooks_rendered(tmp_path):
         assert page.count('src="data:image/png;base64,') >= 1, f"{name}: no figure rendered"
         assert "Traceback" not in page, name
     assert "Student t interval" in (site / "benchmarks" / "index.html").read_text()
-    assert "KinPandaReachVectorEnv" in (site / "api" / "index.html").read_text()
+    api = (site / "api" / "index.html").read_text()
+    assert "KinPandaReachVectorEnv" in api
+    assert not re.search(r":(class|func|meth|mod|attr):\s*<code>", api)  # no Sphinx role text
+    assert '<a href="#kin_panda.reach.KinPandaReachEnv"><code>' in api  # resolved, linked
+    assert not (site / "hooks").exists() and not (site / "hooks.py").exists()
+    home = (site / "index.html").read_text()
+    assert "116x panda-gym" in home and "{{" not in home
+    # The maths: MathJax from the site itself, on every notebook page.
+    for name in NOTEBOOKS:
+        page = site / "notebooks" / name / "index.html"
+        (src,) = re.findall(r'<script src="([^"]*MathJax\.js[^"]*)"', page.read_text())
+        assert not src.startswith("http"), src
+        assert (page.parent / src.split("?")[0]).resolve().is_file(), src
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chromium is None:
+        if os.environ.get("KIN_PANDA_REQUIRE_DOCS") == "1":
+            pytest.fail("KIN_PANDA_REQUIRE_DOCS=1 but chromium is not installed (.ci/run does)")
+        return
+    dom = rendered_dom(site, "notebooks/02_ppo_from_the_inside/", chromium, tmp_path)
+    typeset = dom.count('class="MathJax"')
+    assert typeset >= 4, f"{typeset} formulas typeset"
+    text = html.unescape(re.sub(r"<script.*?</script>|<[^>]+>", " ", dom, flags=re.S))
+    assert "\\delta_t" not in text.replace("MathJax", "")  # no raw TeX left on the page
