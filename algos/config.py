@@ -150,11 +150,18 @@ def config_from_dict(cls: type[C], data: Mapping[str, Any], base: C | None = Non
     return dataclasses.replace(base, **values)  # type: ignore[type-var]
 
 
-def load_config(cls: type[C], source: str | os.PathLike[str], presets: Mapping[str, Any]) -> C:
+def load_config(
+    cls: type[C],
+    source: str | os.PathLike[str],
+    presets: Mapping[str, Any],
+    algo: str | None = None,
+) -> C:
     """A config from a preset name (``presets``) or a ``.json`` / ``.yaml`` / ``.yml`` file.
 
     A file may hold the fields at its top level, or under ``"config"`` (what the training and
     tuning commands write, beside their metadata), optionally with a ``"preset"`` to start from.
+    A file that records another algorithm (``"algo"``, as the commands write it) than ``algo``
+    is refused as that algorithm's config, not field by field.
     """
     text = str(source)
     if text in presets:
@@ -171,6 +178,12 @@ def load_config(cls: type[C], source: str | os.PathLike[str], presets: Mapping[s
         raise ValueError(f"config file {text!r} cannot be read: {error}") from None
     if not isinstance(data, dict):
         raise ValueError(f"config file {text!r} must hold a mapping of fields")
+    recorded = data.get("algo")
+    if algo is not None and isinstance(recorded, str) and recorded != algo:
+        raise ValueError(
+            f'config file {text!r} is a {recorded.upper()} config (its "algo" is '
+            f"{recorded!r}), not {algo.upper()}'s: give --algo {recorded}"
+        )
     if "config" in data and isinstance(data["config"], dict):
         data = data["config"]
     data = dict(data)

@@ -178,6 +178,10 @@ def _comparable(request: dict[str, Any]) -> dict[str, Any]:
     return {**request, "variants": variants}
 
 
+class ExperimentClash(ValueError):
+    """The folder holds another experiment's request: nothing was written."""
+
+
 def open_experiment(root: Path, request: dict[str, Any], argv: Sequence[str]) -> bool:
     """Create ``root/experiment.json``, or check that it holds the same request.
 
@@ -199,7 +203,7 @@ def open_experiment(root: Path, request: dict[str, Any], argv: Sequence[str]) ->
         before, now = _comparable(old), _comparable(request)
         if before != now:
             differ = sorted(k for k in set(before) | set(now) if before.get(k) != now.get(k))
-            raise ValueError(
+            raise ExperimentClash(
                 f"{root} holds a different experiment ({', '.join(differ)} differ): refusing to "
                 "mix runs. Rerun its own command to resume it, or pick another --name/--out."
             )

@@ -55,5 +55,5 @@ def resolve_config(
     Raises ``ValueError`` naming the preset, file, field or value at fault.
     """
     cls = agent_class(algo).config_class
-    config = load_config(cls, source, presets(algo))
+    config = load_config(cls, source, presets(algo), algo)
     return config_from_dict(cls, overrides, config) if overrides else config

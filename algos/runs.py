@@ -495,9 +495,12 @@ def progress_line(
         return
     elapsed = time.perf_counter() - start
     rate = (steps - start_steps) / elapsed if elapsed > 0 else 0.0
-    left = f", {tqdm.format_interval((job.target - steps) / rate)} to go" if rate > 0 else ""
-    line = f"{job.label} seed {job.seed}: {steps:,} of {job.target:,} env steps"
-    line += f" ({rate:.1f}/s{left})"
+    if steps >= job.target:  # a rollout or vector step can end past the target: done
+        line = f"{job.label} seed {job.seed}: {steps:,} env steps, done ({rate:.1f}/s)"
+    else:
+        left = f", {tqdm.format_interval((job.target - steps) / rate)} to go" if rate > 0 else ""
+        line = f"{job.label} seed {job.seed}: {steps:,} of {job.target:,} env steps"
+        line += f" ({rate:.1f}/s{left})"
     if evaluation is not None:
         line += f"; success {evaluation['success_rate']:.2%} on {evaluation['n_targets']:,} targets"
     print(line, file=sys.stderr, flush=True)

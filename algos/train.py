@@ -47,7 +47,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 
-from algos.experiment import build_parser, prepare
+from algos.experiment import ExperimentClash, build_parser, prepare
 from algos.processes import stop_on_sigterm
 
 
@@ -56,7 +56,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     try:
         experiment = prepare(argv)
-        resuming = experiment.open()
+        try:
+            resuming = experiment.open()
+        except ExperimentClash as clash:
+            # A name made from the configs alone: the same recipe at another budget or on other
+            # seeds (a small first try, then the real one) goes to a folder of its own.
+            if any(a == "--name" or a.startswith("--name=") for a in argv):
+                raise
+            request = experiment.request
+            seeds = request["seeds"]
+            span = (f"{seeds[0]}-{seeds[-1]}" if seeds == list(range(seeds[0], seeds[-1] + 1))
+                    else "+".join(map(str, seeds)))  # fmt: skip
+            steps = request["timesteps"]
+            budget = f"{steps // 1000}k" if steps % 1000 == 0 else str(steps)
+            name = f"{experiment.root.name}-{budget}-seeds{span}"
+            experiment = prepare([*argv, "--name", name])
+            print(f"{str(clash).split(':')[0]}; this one goes to {experiment.root} (--name "
+                  "picks the folder)", file=sys.stderr)  # fmt: skip
+            resuming = experiment.open()
     except ValueError as error:
         parser.error(str(error))
     stop_on_sigterm()

@@ -91,18 +91,30 @@ def write_trials_csv(study: optuna.Study, algo: str, path: Path) -> Path:
     return path
 
 
+def score_name(settings: dict[str, Any]) -> str:
+    """What a trial's value is, as the study plots' axes name it (Optuna's "Objective Value")."""
+    if settings.get("metric", "success") == "reward":
+        return "training reward (ep_rew_mean, last evaluation)"
+    targets = settings.get("eval_targets")
+    return f"success (5-step, {targets:,} targets)" if targets else "success (5-step)"
+
+
 def write_plots(study: optuna.Study, folder: Path) -> dict[str, Path | str]:
     """optimization_history.png, parallel_coordinate.png and param_importances.png (matplotlib
     back end of ``optuna.visualization``); a plot that cannot be drawn yet (too few complete
     trials) is named with the reason instead."""
     import matplotlib.pyplot as plt  # optuna draws with pyplot; headless, it picks Agg itself
+    from matplotlib.ticker import NullFormatter
     from optuna.visualization import matplotlib as ovm
 
     evaluator = IMPORTANCE(target_quantile=0.1, region_quantile=1.0, evaluate_on_local=True)
+    score = score_name(study.user_attrs.get("settings", {}))
     plots = {
-        "optimization_history": lambda: ovm.plot_optimization_history(study),
-        "parallel_coordinate": lambda: ovm.plot_parallel_coordinate(study),
-        "param_importances": lambda: ovm.plot_param_importances(study, evaluator=evaluator),
+        "optimization_history": lambda: ovm.plot_optimization_history(study, target_name=score),
+        "parallel_coordinate": lambda: ovm.plot_parallel_coordinate(study, target_name=score),
+        "param_importances": lambda: ovm.plot_param_importances(
+            study, evaluator=evaluator, target_name=score
+        ),
     }
     written: dict[str, Path | str] = {}
     complete = len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)))
@@ -116,6 +128,18 @@ def write_plots(study: optuna.Study, folder: Path) -> dict[str, Path | str]:
                 axes = draw()
             figure = axes.flatten()[0].figure if hasattr(axes, "flatten") else axes.figure
             figure.set_size_inches(10, 5.5)
+            if name == "parallel_coordinate":  # an axis a parameter: room for each one's ticks
+                width = 1.6 * len(study.best_trial.params) + 3
+                figure.set_size_inches(max(10.0, width), 6.0)
+                main = axes.flatten()[0] if hasattr(axes, "flatten") else axes
+                for label in main.get_xticklabels():
+                    label.set_rotation(25)
+                    label.set_horizontalalignment("right")
+                for ax in figure.axes:  # log axes label their minor ticks too: not here
+                    ax.tick_params(which="both", labelsize=7)
+                    ax.yaxis.set_minor_formatter(NullFormatter())
+                    if ax is not main:  # each parameter's own axis: its grid would cross all
+                        ax.grid(False)
             figure.tight_layout()
             written[name] = atomic_write_png(figure, folder / f"{name}.png", dpi=110)
         except (ValueError, RuntimeError) as error:
@@ -142,6 +166,15 @@ def trained_steps(study: optuna.Study) -> dict[str, Any]:
         if t.state == TrialState.PRUNED:
             stops[last] = stops.get(last, 0) + 1
     return {"trained": trained, "unpruned": unpruned, "pruned_at": dict(sorted(stops.items()))}
+
+
+def budget_text(hours: float) -> str:
+    """A time budget as a person reads it: ``4 h``, ``1.5 h``, ``4 min``, ``3.6 s``."""
+    if hours >= 1:
+        return f"{hours:g} h"
+    if hours * 60 >= 1:
+        return f"{round(hours * 60, 2):g} min"
+    return f"{round(hours * 3600, 2):g} s"
 
 
 def summary_table(study: optuna.Study, algo: str) -> str:
@@ -213,8 +246,9 @@ def summary_table(study: optuna.Study, algo: str) -> str:
         budget = sittings[-1].get("time_budget_h")
         if budget is not None:
             spent = sittings[-1].get("out_of_time")
-            text += f" Time budget {budget:g} h" + (": spent, the study stopped there." if spent
-                                                    else ".")  # fmt: skip
+            text += f" Time budget {budget_text(budget)}" + (
+                ": spent, the study stopped there." if spent else "."
+            )
         lines += ["", text]
     return "\n".join(lines)
 

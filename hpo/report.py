@@ -341,6 +341,8 @@ def check_request(args: argparse.Namespace, tuned_paths: dict[str, Path]) -> Non
     """Read and check every row :func:`plan` will make, before it moves or writes anything:
     each row's training command, and a tuned row's config as the file given (named as given,
     not as the report's copy of it). Raises ``ValueError`` naming the first at fault."""
+    from algos.sb3 import sb3_available
+
     for algo in args.algo:
         for config in args.configs:
             source = LIBRARY_ROWS.get(config, config)
@@ -354,6 +356,8 @@ def check_request(args: argparse.Namespace, tuned_paths: dict[str, Path]) -> Non
                 except ValueError as error:
                     raise ValueError(f"--tuned {algo}={tuned_paths[algo]}: {error}") from None
                 source = str(best)
+            elif config in LIBRARY_ROWS and not sb3_available():
+                continue  # left out by plan, saying what to install
             elif config not in LIBRARY_ROWS and config not in presets(algo):
                 raise ValueError(f"{algo} has no preset {config!r}")
             prepare(train_argv(algo, config, source, args))
@@ -402,7 +406,8 @@ def plan(
             elif config in LIBRARY_ROWS:
                 if not sb3_available():
                     print(
-                        f"{algo}: stable-baselines3 is not installed; the {config} row is left out",
+                        f"{algo}: the {config} row needs Stable-Baselines3, which is not "
+                        'installed: pip install -e ".[bench]" and rerun to add it; left out now',
                         file=sys.stderr,
                     )
                     continue

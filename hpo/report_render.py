@@ -15,6 +15,7 @@ from algos.config import read_json
 from algos.experiment import Variant, oracle_ceiling
 from algos.registry import algorithm, resolve_config
 from algos.runs import CURVE_METRIC, process_wall_s, stacked_groups
+from algos.sb3 import sb3_available
 from algos.stats import (
     DIFFERENCE_INTERVAL,
     INTERVAL,
@@ -273,7 +274,11 @@ def missing_rows(out: Path, algo: str, rows: Sequence[Row]) -> list[str]:
             continue
         root = out / algo / config
         if not (root / "experiment.json").is_file():
-            lines.append(f"- `{config}`: not started")
+            if config in LIBRARY_ROWS and not sb3_available():
+                lines.append(f"- `{config}`: needs Stable-Baselines3, which is not installed: "
+                             "`pip install -e \".[bench]\"`, then rerun hpo.report")  # fmt: skip
+            else:
+                lines.append(f"- `{config}`: not started")
             continue
         record = read_json(root / "experiment.json", "move that row's folder away to train it anew")
         request = record["request"]
@@ -351,7 +356,7 @@ def render(out: Path, algos: Sequence[str], history: list[dict]) -> str:
             ]
         absent = missing_rows(out, algo, rows)
         if absent:
-            lines += ["", "Not in this report yet (rerun the row's command to go on):", "", *absent]
+            lines += ["", "Not in this report yet (rerun hpo.report to go on):", "", *absent]
         comparison = library_table(rows)
         if comparison:
             lines += ["", "### Ours and Stable-Baselines3's", "", *comparison]

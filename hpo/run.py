@@ -44,7 +44,7 @@ from tqdm import tqdm
 from algos.parsing import command_parser, folder_name, parse_int_list
 from algos.processes import stop_on_sigterm
 from algos.provenance import machine, versions
-from hpo.outputs import dashboard_hint, write_outputs
+from hpo.outputs import budget_text, dashboard_hint, write_outputs
 from hpo.storage import STORAGE_ENV, HeartbeatOptions, StudyError, open_storage, redact_argv
 from hpo.study import (
     DEFAULT_BUDGET_H,
@@ -78,6 +78,13 @@ def by_algo(field: str, show=str) -> str:
         else:
             values[algo] = getattr(StudySettings.for_algo(algo), field)
     return "(default: " + ", ".join(f"{a.upper()} {show(v)}" for a, v in values.items()) + ")"
+
+
+def _progress(done: int, asked: int) -> str:
+    """``3 of 6 trials done``; a study already past ``--n-trials`` says so, not ``150 of 6``."""
+    if done >= asked:
+        return f"{done} trials done, {asked} asked for: nothing to run (raise --n-trials for more)"
+    return f"{done} of {asked} trials done"
 
 
 def _hours(hours: float | None) -> str:
@@ -178,8 +185,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"RDB URL or journal .log path (default: ${STORAGE_ENV} if set, else the "
                         "study folder's journal); put a URL with a password in "
                         f"${STORAGE_ENV}, not here: arguments are visible in ps")  # fmt: skip
-    p.add_argument("--study-name", default=None,
-                   help="the study, its folder under --out (default: kin-panda-ALGO)")  # fmt: skip
+    p.add_argument("--study-name", default=argparse.SUPPRESS,
+                   help="the study, its folder under --out; default kin-panda-ALGO, as "
+                        "kin-panda-ppo")  # fmt: skip
     beat = HeartbeatOptions()
     p.add_argument("--heartbeat-interval", type=int, default=beat.interval,
                    help="database storages: seconds between a worker's heartbeats")  # fmt: skip
@@ -287,6 +295,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             DEFAULT_RESUME_EVERY[args.algo] if every is None else _steps(every, "--resume-every")
         )
         check_settings(settings)  # a bad --base or --enqueue is refused before any file
+        args.study_name = getattr(args, "study_name", None)
         name = f"kin-panda-{args.algo}" if args.study_name is None else args.study_name
         folder_name(name, "--study-name")
         folder = args.out / name
@@ -310,11 +319,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     already = _finished(study)
     spent = spent_wall_s(study)
     budget = "" if args.time_budget is None else (
-        f"; {spent / 3600:.2f} h of its {args.time_budget:g} h budget spent"
+        f"; {budget_text(spent / 3600)} of its {budget_text(args.time_budget)} budget spent"
     )  # fmt: skip
     print(
         f"study {name!r} ({args.algo}, {settings.timesteps:,} env steps per trial) in "
-        f"{storage_url}: {already} of {args.n_trials} trials done{budget}; "
+        f"{storage_url}: {_progress(already, args.n_trials)}{budget}; "
         f"{args.workers} worker(s)",
         flush=True,
     )
@@ -351,7 +360,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
     if out_of_time and _finished(study) < args.n_trials:
         print(
-            f"the study's time budget ({args.time_budget:g} h over every sitting) is spent: "
+            f"the study's time budget ({budget_text(args.time_budget)} over every sitting) is "
+            "spent: "
             f"{_finished(study)} of {args.n_trials} trials finished; rerun with a larger "
             "--time-budget to go on",
             file=sys.stderr,

@@ -363,8 +363,14 @@ def validation_table(record: dict[str, Any]) -> str:
 def load_study_folder(folder: Path, storage: str | None, name: str | None) -> optuna.Study:
     """The study of ``folder`` (its journal by default; a study folder copied elsewhere, such as
     ``results/hpo-default-ppo``, keeps its one study), or ``name`` in ``storage``."""
+    if storage is None and not folder.is_dir():
+        raise ValueError(f"{folder} does not exist: give the folder hpo.run wrote the study to "
+                         "(runs/hpo/kin-panda-ALGO by default)")  # fmt: skip
     if storage is None and not (folder / "journal.log").is_file():
-        raise ValueError(f"{folder} holds no journal.log: give --storage (or ${STORAGE_ENV})")
+        raise ValueError(
+            f"{folder} is not a study folder (it holds no journal.log, which hpo.run writes); "
+            f"for a study in a database, give --storage (or ${STORAGE_ENV})"
+        )
     backend, _ = open_storage(storage, folder)
     study_name = name or folder.name
     if name is None and storage is None:  # a copied folder: its journal holds one study

@@ -431,9 +431,9 @@ def test_the_time_budget_stops_the_study_and_a_larger_one_resumes_it(tmp_path, c
     assert [t.user_attrs.get("baseline", False) for t in queued] == baselines
     (sitting,) = study.user_attrs["sittings"]
     assert sitting["out_of_time"] and sitting["wall_s"] < 60
-    assert "time budget (0.001 h over every sitting) is spent" in capsys.readouterr().err
+    assert "time budget (3.6 s over every sitting) is spent" in capsys.readouterr().err
     summary = (tmp_path / "kin-panda-ppo" / "summary.md").read_text()
-    assert "Time budget 0.001 h: spent, the study stopped there." in summary
+    assert "Time budget 3.6 s: spent, the study stopped there." in summary
     assert f"{len(stopped)} of the failed were stopped by Ctrl-C or the time budget" in summary
     # spent: a rerun trains nothing and says so
     assert run(tmp_path, *long, "--time-budget", "0.001h") == 0
@@ -442,7 +442,7 @@ def test_the_time_budget_stops_the_study_and_a_larger_one_resumes_it(tmp_path, c
     assert len(ran) == len(stopped)
     queue = [t for t in trials if t.state == TrialState.WAITING]  # with the baseline now
     assert any(t.user_attrs.get("baseline") for t in queue)
-    assert "of its 0.001 h budget spent" in capsys.readouterr().out
+    assert "of its 3.6 s budget spent" in capsys.readouterr().out
     # a larger budget (8 s more than the first sitting took: its wall time includes the spawned
     # worker's start, which can outlast the budget): the queued configs run first, stopped at
     # the new budget; those do not count towards the failure limit (3)
@@ -522,6 +522,31 @@ def test_a_dead_workers_trial_is_failed_and_its_slot_run_again(tmp_path):
     assert study.trials[0].state == TrialState.FAIL
     assert "died" in study.user_attrs["dead_worker_trials"]["0"]
     assert trial is not None and counted_trials(study) == 1  # the orphan no longer counts
+
+
+def test_messages_point_the_right_way(tmp_path, capsys):
+    """Issue 38.7: a study past --n-trials, a sub-hour budget, a run past its target, and
+    --help without a doubled default or a measurement date."""
+    from algos.runs import RunJob, progress_line
+    from hpo.outputs import budget_text
+    from hpo.run import build_parser
+
+    assert run(tmp_path, "--n-trials", "2", "--workers", "1") == 0
+    capsys.readouterr()
+    assert run(tmp_path, "--n-trials", "1", "--workers", "1") == 0
+    out = capsys.readouterr().out
+    assert "2 trials done, 1 asked for: nothing to run" in out and "2 of 1" not in out
+    assert budget_text(4 / 60) == "4 min" and budget_text(4) == "4 h"
+    assert budget_text(0.001) == "3.6 s" and budget_text(1.5) == "1.5 h"
+    job = RunJob(algo="ppo", label="a", seed=0, config={}, timesteps=20_000,
+                 checkpoints=(20_000,), n_targets=1, eval_seed=0, folder="x",
+                 tensorboard=False, progress_bar=False, torch_threads=1)  # fmt: skip
+    progress_line(job, 20_480, 0, time.perf_counter() - 10)
+    err = capsys.readouterr().err
+    assert "20,480 env steps, done" in err and "-00:00" not in err and "of 20,000" not in err
+    text = build_parser().format_help()
+    assert "(default: None)" not in text.split("--study-name")[2].split("--")[0]
+    assert "measured" not in text and "2026-" not in text
 
 
 def test_a_bad_study_request_writes_nothing(tmp_path, capsys):

@@ -261,6 +261,31 @@ def main_error(tiny, tmp_path, capsys) -> str:
     return capsys.readouterr().err
 
 
+def test_without_sb3_the_report_says_what_to_install(tmp_path, monkeypatch, capsys):
+    """Issue 38.6: the main command installs only ``.``; SB3's rows then name the extra that
+    brings it, on the console and in report.md, instead of "rerun the row's command"."""
+    monkeypatch.setattr(report_render, "sb3_available", lambda: False)
+    lines = report_render.missing_rows(tmp_path, "sac", [])
+    sb3_rows = [line for line in lines if "sb3-agent" in line]
+    assert sb3_rows and all('pip install -e ".[bench]"' in line for line in sb3_rows)
+    import algos.sb3
+
+    monkeypatch.setattr(algos.sb3, "sb3_available", lambda: False)
+    out = tmp_path / "report"
+    assert main(["--algo", "ppo", "--configs", "sb3-agent-sb3", "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "needs Stable-Baselines3, which is not installed: pip install -e" in err
+
+
+def test_study_plots_name_the_score():
+    from hpo.outputs import score_name
+
+    assert score_name({"metric": "success", "eval_targets": 10_000}) == (
+        "success (5-step, 10,000 targets)"
+    )
+    assert score_name({"metric": "reward"}).startswith("training reward")
+
+
 def test_provenance_names_the_runs_that_were_resumed():
     row = _row("sac", "sb3", [0.88, 0.89])
     row.results.extend([{"seed": 1, "resumed_from": None, "wall_s": 10.0,

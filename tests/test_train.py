@@ -103,6 +103,11 @@ def test_cli_bad_input_is_one_clear_line(tmp_path, capsys):
         (["--name", "../../x"], "--name '../../x': a name is one folder under --out"),
         (["--name", ""], "--name '': a name is one folder under --out"),
         (["--name", "a/b"], "no '/'"),
+        # issue 38.7: another algorithm's config file is named as such, not field by field
+        (
+            ["--config", str(ROOT / "results" / "hpo-default-sac" / "best_config.json")],
+            "is a SAC config (its \"algo\" is 'sac'), not PPO's: give --algo sac",
+        ),
     ]:
         with pytest.raises(SystemExit) as exit_info:
             main(["--algo", "ppo", "--out", str(tmp_path / "runs"), *args])
@@ -128,6 +133,23 @@ def test_a_corrupt_result_is_named_set_aside_and_the_run_finished_again(
     after = json.loads((run / "result.json").read_text())
     assert after["evaluations"] == before["evaluations"]
     assert (run / "result.json.damaged").read_text() == '{"algo": "ppo", "evalu'
+
+
+def test_a_small_first_try_does_not_block_the_real_command(tiny_config, tmp_path, capsys):
+    """Issue 38.5: without --name, the same recipe at another budget or on other seeds goes to
+    a folder of its own, said in one line; with --name, a clash is still refused."""
+    base = ["--algo", "ppo", "--config", tiny_config, "--eval-targets", "100",
+            "--out", str(tmp_path)]  # fmt: skip
+    assert main([*base, "--timesteps", "512", "--seeds", "0"]) == 0
+    capsys.readouterr()
+    assert main([*base, "--timesteps", "1024", "--seeds", "0-1"]) == 0
+    err = capsys.readouterr().err
+    assert "holds a different experiment" in err and "tiny-1024-seeds0-1" in err
+    assert (tmp_path / "ppo-tiny-1024-seeds0-1" / "summary.json").is_file()
+    assert main([*base, "--timesteps", "1024", "--seeds", "0-1"]) == 0  # resumed there
+    with pytest.raises(SystemExit):
+        main([*base, "--timesteps", "1024", "--seeds", "0-2", "--name", "ppo-tiny"])
+    assert "refusing to mix runs" in capsys.readouterr().err
 
 
 def test_a_tiny_experiment_end_to_end(tiny_config, tmp_path, capsys):

@@ -137,9 +137,12 @@ def test_bad_validation_requests_are_refused_before_anything_is_written(tiny_stu
         with pytest.raises(SystemExit) as exit_info:
             main([str(tiny_study), *args])
         assert exit_info.value.code == 2 and message in capsys.readouterr().err, args
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit):  # issue 38.7: say what the folder is, or that it is not
         main([str(tiny_study.parent / "nowhere")])
-    assert "holds no journal.log" in capsys.readouterr().err
+    assert "nowhere does not exist" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main([str(tiny_study.parent)])
+    assert "is not a study folder (it holds no journal.log" in capsys.readouterr().err
     assert sorted(p.name for p in tiny_study.iterdir()) == before
 
 
