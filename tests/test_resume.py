@@ -428,3 +428,38 @@ def test_stacked_seeds_killed_at_any_checkpoint_resume_in_step_and_exactly(
             else []
         )
         assert all(r["exact"] for r in resumes), resumes
+
+
+def test_the_issues_stacked_reproduction_sigkilled_resumes_exactly(tmp_path):
+    """Issue 37.2 as reported: ``algos.train --stack-seeds 2`` SIGKILLed just after seed 0's
+    step_2000.pt appears; the rerun ends bit for bit as the uninterrupted command."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+
+    def command(name):
+        return [sys.executable, "-m", "algos.train", "--algo", "sac", "--config", "sb3",
+                "--set", "learning_starts=64", "--set", "batch_size=32", "--set",
+                "net_arch=[32,32]", "--set", "n_envs=4", "--stack-seeds", "2", "--seeds", "0-1",
+                "--timesteps", "3000", "--checkpoints", "1000,2000,3000", "--save-every", "1000",
+                "--eval-targets", "2000", "--out", str(tmp_path), "--name", name,
+                "--no-tensorboard"]  # fmt: skip
+
+    whole = subprocess.run(command("whole"), env=env, capture_output=True, text=True, timeout=600)
+    assert whole.returncode == 0, whole.stderr[-2000:]
+    process = subprocess.Popen(command("killed"), env=env, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)  # fmt: skip
+    (variant,) = [p.name for p in (tmp_path / "whole").iterdir() if p.is_dir()]
+    trigger = tmp_path / "killed" / variant / "seed_0" / "checkpoints" / "step_2000.pt"
+    deadline = time.monotonic() + 300
+    while not trigger.exists() and time.monotonic() < deadline and process.poll() is None:
+        time.sleep(0.005)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    assert trigger.exists(), "the run ended before it could be killed"
+    rerun = subprocess.run(command("killed"), env=env, capture_output=True, text=True, timeout=600)
+    assert rerun.returncode == 0, rerun.stderr[-2000:]
+    for seed in (0, 1):
+        ours = tmp_path / "killed" / variant / f"seed_{seed}"
+        assert_same_files(run_files(ours), run_files(tmp_path / "whole" / variant / f"seed_{seed}"))
+        result = json.loads((ours / "result.json").read_text())
+        assert result["stacked_with"] == [0, 1]
+        assert all(r["exact"] for r in result["resumes"]), result["resumes"]
