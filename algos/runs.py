@@ -495,7 +495,7 @@ def progress_line(
         return
     elapsed = time.perf_counter() - start
     rate = (steps - start_steps) / elapsed if elapsed > 0 else 0.0
-    if steps >= job.target:  # a rollout or vector step can end past the target: done
+    if steps > job.target:  # a rollout or vector step can end past the target: done
         line = f"{job.label} seed {job.seed}: {steps:,} env steps, done ({rate:.1f}/s)"
     else:
         left = f", {tqdm.format_interval((job.target - steps) / rate)} to go" if rate > 0 else ""

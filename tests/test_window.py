@@ -99,4 +99,4 @@ def test_the_command_prints_every_window_with_the_validated_bounds(study_folder,
     with pytest.raises(SystemExit) as exit_info:
         main([str(tmp_path / "nothing")])
     assert exit_info.value.code == 2
-    assert "holds no journal.log" in capsys.readouterr().err
+    assert "nothing does not exist" in capsys.readouterr().err
