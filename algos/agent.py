@@ -116,7 +116,12 @@ def make_vector_env(env: str | gym.Env | VectorEnv, n_envs: int) -> VectorEnv:
             raise ValueError(f"n_envs={n_envs} but the vector env has {env.num_envs} sub-envs")
         mode = env.metadata.get("autoreset_mode")
         if mode != AutoresetMode.SAME_STEP:
-            raise ValueError(f"the vector env must autoreset in SAME_STEP mode, got {mode}")
+            raise ValueError(
+                f"the vector env must autoreset in SAME_STEP mode (its final observation in the "
+                f"step's infos), got {mode}: pass the env id, or build it with "
+                "gymnasium.make_vec(id, n, vector_kwargs={'autoreset_mode': "
+                "gymnasium.vector.AutoresetMode.SAME_STEP})"
+            )
         return env
     if isinstance(env, gym.Env):
         if n_envs != 1:
@@ -250,7 +255,12 @@ class Agent:
     """Whether :meth:`load` restored the run's state (the env mid-episode, every generator), so
     training goes on exactly as the saved run would have."""
 
-    def __init__(self, config: Any, env: str | gym.Env | VectorEnv | None) -> None:
+    def __init__(
+        self,
+        config: Any,
+        env: str | gym.Env | VectorEnv | None,
+        spaces: dict[str, Any] | None = None,
+    ) -> None:
         self.config = config
         self.device = torch.device(config.device)
         random_seed = int(np.random.SeedSequence().entropy % 2**31)
@@ -262,8 +272,22 @@ class Agent:
         self.env: VectorEnv | None = None
         if env is not None:
             self.env = make_vector_env(env, config.n_envs)
-        # Without an env (a checkpoint loaded to predict) the dimensions are KinPandaReach-v0's.
-        self.obs_dim, self.action_dim = (13, 7) if self.env is None else self._dims(self.env)
+        # Without an env (a checkpoint loaded to predict) the spaces are the file's (``spaces``),
+        # else KinPandaReach-v0's.
+        if self.env is not None:
+            self.obs_dim, self.action_dim = self._dims(self.env)
+            box = self.env.single_action_space
+            low, high = box.low.astype(np.float32), box.high.astype(np.float32)
+        elif spaces is not None:
+            self.obs_dim, self.action_dim = int(spaces["obs_dim"]), int(spaces["action_dim"])
+            low = np.asarray(spaces["action_low"], dtype=np.float32)
+            high = np.asarray(spaces["action_high"], dtype=np.float32)
+        else:
+            self.obs_dim, self.action_dim = 13, 7
+            low, high = -np.ones(7, np.float32), np.ones(7, np.float32)
+        self.action_low, self.action_high = low, high
+        self.unit_actions = bool(np.all(low == -1.0) and np.all(high == 1.0))
+        """Actions in [-1, 1] already (KinPandaReach-v0): no rescaling anywhere."""
         self._obs: np.ndarray | None = None
         self._start_time = time.perf_counter()
 
@@ -275,9 +299,25 @@ class Agent:
             raise ValueError(f"observations must be a flat Box, got {obs_space}")
         if not isinstance(act_space, gym.spaces.Box) or len(act_space.shape) != 1:
             raise ValueError(f"actions must be a flat Box, got {act_space}")
-        if not (np.all(act_space.low == -1.0) and np.all(act_space.high == 1.0)):
-            raise ValueError(f"actions must be normalised to [-1, 1], got {act_space}")
+        if not (np.isfinite(act_space.low).all() and np.isfinite(act_space.high).all()):
+            raise ValueError(
+                f"actions must be a bounded Box (finite low and high), got {act_space}"
+            )
         return obs_space.shape[0], act_space.shape[0]
+
+    def to_env_actions(self, actions: np.ndarray) -> np.ndarray:
+        """Actions in [-1, 1] mapped onto the env's Box, as SB3's ``unscale_action`` maps a
+        squashed policy's (``low + (a + 1) / 2 * (high - low)``); unchanged for [-1, 1]."""
+        if self.unit_actions:
+            return actions
+        span = self.action_high - self.action_low
+        return (self.action_low + 0.5 * (actions + 1.0) * span).astype(np.float32)
+
+    def spaces_record(self) -> dict[str, Any]:
+        """The spaces a checkpoint records, so an agent loaded without an env predicts in them."""
+        return {"obs_dim": self.obs_dim, "action_dim": self.action_dim,
+                "action_low": self.action_low.tolist(),
+                "action_high": self.action_high.tolist()}  # fmt: skip
 
     def _reset_env(self) -> np.ndarray:
         assert self.env is not None
@@ -332,6 +372,7 @@ class Agent:
             "generator": self.generator.get_state(),
             "state": self._state(**options),
             "run_state": run_state,
+            "spaces": self.spaces_record(),
         }
         buffer = io.BytesIO()
         torch.save(payload, buffer)
@@ -359,7 +400,7 @@ class Agent:
         if payload.get("version") != FILE_VERSION:
             raise AgentFileError(f"{path}: checkpoint version {payload.get('version')} unknown")
         config = config_from_dict(cls.config_class, payload["config"])
-        agent = cls(config, env=env)
+        agent = cls(config, env=env, spaces=payload.get("spaces"))
         agent.num_timesteps = int(payload["num_timesteps"])
         agent.num_updates = int(payload["num_updates"])
         agent.seed = int(payload["seed"])

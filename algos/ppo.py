@@ -321,10 +321,13 @@ class PPO(Agent):
     config_class = PPOConfig
 
     def __init__(
-        self, config: PPOConfig | None = None, env: str | gym.Env | VectorEnv | None = None
+        self,
+        config: PPOConfig | None = None,
+        env: str | gym.Env | VectorEnv | None = None,
+        spaces: dict[str, Any] | None = None,
     ) -> None:
         config = config or PPOConfig()
-        super().__init__(config, env)
+        super().__init__(config, env, spaces)
         self.policy = ActorCritic(self.obs_dim, self.action_dim, config).to(self.device)
         # One contiguous buffer for all trained parameters: one Adam tensor, one norm.
         self.flat = FlatParameters([p for p in self.policy.parameters() if p.requires_grad])
@@ -334,7 +337,8 @@ class PPO(Agent):
     # --- inference ------------------------------------------------------------------------------
     @torch.no_grad()
     def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
-        """Actions in [-1, 1] for one (obs_dim,) or a batch (B, obs_dim) of observations."""
+        """Actions for one (obs_dim,) or a batch (B, obs_dim) of observations, clipped to the
+        env's Box as SB3's PPO clips them ([-1, 1] here)."""
         obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
         single = obs_t.ndim == 1
         obs_t = obs_t.unsqueeze(0) if single else obs_t
@@ -346,7 +350,10 @@ class PPO(Agent):
         else:
             noise = torch.randn(mean.shape, generator=self.generator)
             action = mean + self.policy.std(latent) * noise
-        action = action.clamp(-1.0, 1.0).cpu().numpy()
+        if self.unit_actions:
+            action = action.clamp(-1.0, 1.0).cpu().numpy()
+        else:
+            action = np.clip(action.cpu().numpy(), self.action_low, self.action_high)
         return action[0] if single else action
 
     # --- training -------------------------------------------------------------------------------
@@ -421,8 +428,9 @@ class PPO(Agent):
                 action = mean + np.matmul(latent[:, None, :], theta)[:, 0]
             # The stored action is the unclipped sample; only the env's copy is clipped.
             actions[t] = action
+            low, high = (-1.0, 1.0) if self.unit_actions else (self.action_low, self.action_high)
             obs, rewards[t], terminated[t], truncated[t], infos = self.env.step(
-                np.minimum(np.maximum(action, -1.0), 1.0)
+                np.minimum(np.maximum(action, low), high)
             )
             success[t] = infos.get("is_success", terminated[t])
             bootstrap = truncated[t] & ~terminated[t]

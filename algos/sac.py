@@ -310,10 +310,13 @@ class SAC(Agent):
     resume_options: ClassVar[dict[str, Any]] = {"include_buffer": True, "include_run_state": True}
 
     def __init__(
-        self, config: SACConfig | None = None, env: str | gym.Env | VectorEnv | None = None
+        self,
+        config: SACConfig | None = None,
+        env: str | gym.Env | VectorEnv | None = None,
+        spaces: dict[str, Any] | None = None,
     ) -> None:
         config = config or SACConfig()
-        super().__init__(config, env)
+        super().__init__(config, env, spaces)
         self.actor = Actor(self.obs_dim, self.action_dim, config).to(self.device)
         self.critic = TwinCritics(self.obs_dim, self.action_dim, config).to(self.device)
         self.critic_target = TwinCritics(self.obs_dim, self.action_dim, config).to(self.device)
@@ -348,7 +351,8 @@ class SAC(Agent):
     # --- inference ------------------------------------------------------------------------------
     @torch.no_grad()
     def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
-        """Actions in (-1, 1) for one (obs_dim,) or a batch (B, obs_dim) of observations."""
+        """Actions for one (obs_dim,) or a batch (B, obs_dim) of observations: the squashed
+        policy's (-1, 1) mapped onto the env's Box (:meth:`to_env_actions`, as SB3 does)."""
         obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
         single = obs_t.ndim == 1
         obs_t = obs_t.unsqueeze(0) if single else obs_t
@@ -356,7 +360,7 @@ class SAC(Agent):
             action = torch.tanh(self.actor(obs_t)[0])
         else:
             action = self.actor.sample(obs_t, self.generator)[0]
-        action = action.cpu().numpy()
+        action = self.to_env_actions(action.cpu().numpy())
         return action[0] if single else action
 
     def ent_coef(self) -> float:
@@ -405,8 +409,8 @@ class SAC(Agent):
 
     def _env_step(self, obs: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray]]):
         """Act in every sub-env, store the transitions and count them; the new observations."""
-        actions = self._act(obs, layers)
-        new_obs, rewards, terminated, truncated, infos = self.env.step(actions)
+        actions = self._act(obs, layers)  # in [-1, 1], as the buffer keeps them (SB3)
+        new_obs, rewards, terminated, truncated, infos = self.env.step(self.to_env_actions(actions))
         ended = terminated | truncated
         next_obs = new_obs
         if ended.any():

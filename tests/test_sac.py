@@ -463,3 +463,57 @@ def test_copy_into_sb3_with_gsde_acts_alike():
 )  # fmt: skip
 def test_values_at_the_bounds_are_accepted(field, value):
     assert getattr(SACConfig(**{field: value}), field) == value
+
+
+# --- any bounded Box action space (issue 38.9) ----------------------------------------------------
+
+
+def pendulum_return(agent, episodes: int = 10) -> float:
+    """Mean return of ``episodes`` deterministic episodes of Pendulum-v1, seeds 0.."""
+    env = gym.make("Pendulum-v1")
+    returns = []
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=episode)
+        total, done = 0.0, False
+        while not done:
+            obs, reward, terminated, truncated, _ = env.step(agent.predict(obs))
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    return float(np.mean(returns))
+
+
+def test_actions_are_mapped_onto_any_box_as_sb3_maps_them(tmp_path):
+    """Pendulum-v1 (actions in [-2, 2]) by its id, as SB3 and CleanRL take it: SAC maps its
+    squashed actions as SB3's ``unscale_action`` does, PPO clips to the bounds as SB3's PPO
+    does, and a checkpoint keeps the spaces, so it predicts in them loaded without an env."""
+    sac = SAC(sac_config("sb3", seed=0, learning_starts=50, batch_size=32), env="Pendulum-v1")
+    sac.learn(200)
+    squashed = np.linspace(-1, 1, 9, dtype=np.float32)[:, None]
+    theirs = sb3.SAC("MlpPolicy", "Pendulum-v1", device="cpu").policy
+    np.testing.assert_allclose(
+        sac.to_env_actions(squashed), theirs.unscale_action(squashed), rtol=1e-6
+    )
+    obs = np.random.default_rng(0).normal(size=(64, 3)).astype(np.float32)
+    actions = sac.predict(obs)
+    assert actions.shape == (64, 1) and np.abs(actions).max() <= 2.0
+    sac.save(tmp_path / "sac.pt")
+    alone = SAC.load(tmp_path / "sac.pt")  # no env: the file's spaces
+    assert (alone.obs_dim, alone.action_dim) == (3, 1)
+    np.testing.assert_array_equal(alone.predict(obs), actions)
+    ppo = PPO(PPOConfig(seed=0, n_steps=64, batch_size=32), env="Pendulum-v1")
+    ppo.learn(128)
+    assert np.abs(ppo.predict(obs, deterministic=False)).max() <= 2.0
+    unbounded = gym.make("Pendulum-v1")
+    unbounded.action_space = gym.spaces.Box(-np.inf, np.inf, (1,), np.float32)
+    with pytest.raises(ValueError, match="bounded Box"):
+        SAC(sac_config("sb3"), env=unbounded)
+
+
+@pytest.mark.slow
+def test_sac_learns_pendulum_from_its_id():
+    """rl-zoo3's Pendulum-v1 SAC (SB3's defaults, learning rate 1e-3) learns from the env id:
+    better than -400 over 10 deterministic episodes in 6,000 steps."""
+    agent = SAC(sac_config("sb3", seed=0, learning_rate=1e-3), env="Pendulum-v1")
+    agent.learn(6_000)
+    assert pendulum_return(agent) > -400
