@@ -416,6 +416,7 @@ class PPO(Agent):
         truncated = np.empty((T, N), dtype=bool)
         success = np.empty((T, N), dtype=bool)
         finals: list[tuple[int, np.ndarray, np.ndarray]] = []  # (t, mask, final obs)
+        low, high = (-1.0, 1.0) if self.unit_actions else (self.action_low, self.action_high)
         for t in range(T):
             if sde is not None and cfg.sde_sample_freq > 0 and t % cfg.sde_sample_freq == 0:
                 sde.resample(N, self.generator)
@@ -428,7 +429,6 @@ class PPO(Agent):
                 action = mean + np.matmul(latent[:, None, :], theta)[:, 0]
             # The stored action is the unclipped sample; only the env's copy is clipped.
             actions[t] = action
-            low, high = (-1.0, 1.0) if self.unit_actions else (self.action_low, self.action_high)
             obs, rewards[t], terminated[t], truncated[t], infos = self.env.step(
                 np.minimum(np.maximum(action, low), high)
             )

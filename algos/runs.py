@@ -230,6 +230,7 @@ def train_stacked(jobs: Sequence[RunJob]) -> dict[str, dict[str, Any] | None]:
             save_config(config, Path(job.folder) / "config.json", algo=job.algo, label=job.label,
                         seed=job.seed)  # fmt: skip
             runs.append(OursRun(job, config, points, at_most=at, group=seeds))
+        del found, points  # every point read, with its agent: only the ones going on are kept
         by_agent = {id(run.agent): run for run in runs}
         todo = owned[0].target - runs[0].agent.num_timesteps
         group = None
@@ -244,9 +245,14 @@ def train_stacked(jobs: Sequence[RunJob]) -> dict[str, dict[str, Any] | None]:
                     progress_bar=owned[0].progress_bar,
                     after_callbacks=lambda: [run.evaluate_saved() for run in runs],
                 )
+                # Checkpoints the budget reached between callbacks, saved while the members are
+                # still in the group, so their saved state records the group they trained in.
+                for k in group.active():
+                    group.sync(k)
+                    runs[k].save_remaining()
                 group.release()  # each agent solo again, as it finished
-            for k, run in enumerate(runs):
-                if group is None or k not in group.errors:
+            else:
+                for run in runs:
                     run.save_remaining()
         except BaseException:
             for run in runs:
@@ -380,7 +386,7 @@ class OursRun:
             agent = cls(config, env=kin_panda.ENV_ID)
             self.resumed_from: int | None = None
         else:
-            agent = cls.load(point.path, env=kin_panda.ENV_ID)
+            agent = point.agent
             self.resumed_from = agent.num_timesteps
             same_mode = getattr(agent, "saved_in_group", None) == group
             done = agent.num_timesteps >= job.target  # nothing left to train in this sitting
@@ -515,6 +521,9 @@ class Point:
     path: Path
     checkpoint: int | None
     """The checkpoint this file is (None: the resume point between checkpoints)."""
+    agent: Any = dataclasses.field(default=None, compare=False, repr=False)
+    """The agent as :func:`run_points` read it (with its env): the run goes on from this one
+    instead of reading the file a second time."""
 
 
 def run_points(
@@ -541,7 +550,7 @@ def run_points(
     points = []
     for c, path in files:
         try:
-            step = int(load(path).num_timesteps)
+            agent = load(path)
         except ValueError as error:  # AgentFileError, or SB3's unreadable model or buffer
             for damaged in (path, *companions(path)):
                 if damaged.is_file():
@@ -549,7 +558,7 @@ def run_points(
             print(f"skipped: {error} (set aside as {path.name}.damaged); going on from the "
                   "run's next valid point", file=sys.stderr, flush=True)  # fmt: skip
             continue
-        points.append(Point(step, path, c))
+        points.append(Point(int(agent.num_timesteps), path, c, agent))
     points.sort(key=lambda p: (p.step, p.checkpoint is not None), reverse=True)
     records = {c: read_evaluation(folder, c) for c in job.checkpoints}
     recorded = {c: r for c, r in records.items() if r is not None}
@@ -707,7 +716,7 @@ def _train_sb3_run(job: RunJob, config: Any) -> dict[str, Any]:
         companions=lambda path: [sb3.buffer_path(path)],
     )
     if points:
-        model = sb3.load_sb3(job.algo, config, points[0].path, include_buffer)
+        model = points[0].agent
         resumed_from: int | None = int(model.num_timesteps)
         record_resume(folder, model.num_timesteps, exact=False)  # SB3 does not save its env
     else:

@@ -417,9 +417,7 @@ def plan(
                     )
                     continue
                 source = LIBRARY_ROWS[config]
-            elif config not in presets(algo):
-                raise ValueError(f"{algo} has no preset {config!r}")
-            elif duplicate(algo, config):
+            elif duplicate(algo, config):  # an unknown preset was refused by check_request
                 print(f"{algo}: the sb3 preset is {BASELINE}'s config; its row is left out")
                 continue
             experiments.append(
