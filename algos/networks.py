@@ -108,10 +108,44 @@ class StackedMLP(nn.Module):
         for weight, bias, activate in self._layers:
             if frozen:
                 weight, bias = weight.detach(), bias.detach()
-            x = torch.baddbmm(bias, x, weight)
+            if weight.shape[2] == 1:
+                x = ScalarOutput.apply(bias, x, weight)
+            else:
+                x = torch.baddbmm(bias, x, weight)
             if activate:
                 x = self.activation(x)
         return x
+
+
+class ScalarOutput(torch.autograd.Function):
+    """``baddbmm(bias, x, weight)`` for a layer of one output (a critic's Q or a value head),
+    with the same forward and gradients as autograd's, bit for bit, computed faster.
+
+    Autograd's backward takes the input's gradient as ``grad @ weight^T``, a product with an
+    inner size of 1: each element is one multiplication, which a broadcast multiply gives
+    exactly, while MKL's ``bmm`` of that shape ran 1.4 ms at batch 512 against 0.04 for the
+    multiply (``python -m algos.bench --algo sac``). The weight's and bias's gradients are
+    autograd's own formulas.
+    """
+
+    @staticmethod
+    def forward(bias: torch.Tensor, x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(bias, x, weight)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        bias, x, weight = inputs
+        ctx.save_for_backward(x, weight)
+        ctx.bias_shape = bias.shape
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        x, weight = ctx.saved_tensors
+        need_bias, need_x, need_weight = ctx.needs_input_grad
+        grad_bias = grad.sum_to_size(ctx.bias_shape) if need_bias else None
+        grad_x = grad * weight.transpose(1, 2) if need_x else None
+        grad_weight = x.transpose(1, 2).bmm(grad) if need_weight else None
+        return grad_bias, grad_x, grad_weight
 
 
 NUMPY_ACTIVATIONS = {

@@ -55,3 +55,31 @@ def test_frozen_passes_gradients_to_the_input_only():
     stack(x, frozen=True).sum().backward()
     assert x.grad is not None and x.grad.abs().sum() > 0
     assert all(p.grad is None for p in stack.parameters())
+
+
+@pytest.mark.parametrize("frozen", [False, True])
+@pytest.mark.parametrize(("n", "batch"), [(2, 256), (6, 512), (2, 7)])
+def test_a_one_output_layer_is_autograds_baddbmm_bit_for_bit(monkeypatch, n, batch, frozen):
+    """``ScalarOutput`` (the critic's and value head's last layer) gives the outputs and every
+    gradient that autograd's own ``baddbmm`` gives, exactly: the committed runs stay valid."""
+    import algos.networks as networks
+
+    torch.manual_seed(0)
+    stack = StackedMLP(n, 20, (256, 256), "relu", 1)
+    x = torch.randn(batch, 20, requires_grad=True)
+
+    def run() -> list[torch.Tensor]:
+        for p in [*stack.parameters(), x]:
+            p.grad = None
+        out = stack(x, frozen=frozen)
+        out.square().sum().backward()
+        grads = [p.grad for p in stack.parameters() if p.grad is not None]
+        return [out.detach(), x.grad, *grads]
+
+    ours = run()
+    plain = staticmethod(lambda bias, h, weight: torch.baddbmm(bias, h, weight))
+    monkeypatch.setattr(networks.ScalarOutput, "apply", plain)
+    autograds = run()
+    assert len(ours) == len(autograds) == (2 if frozen else 2 + 2 * 3)
+    for a, b in zip(ours, autograds, strict=True):
+        assert torch.equal(a, b)
