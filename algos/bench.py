@@ -3,6 +3,7 @@
     python -m algos.bench                 # PPO and SAC: ours vs SB3, then our PPO batched
     python -m algos.bench --algo sac      # one of them (ppo, sac, eval: the paper's test)
     python -m algos.bench --quick         # a smoke run
+    python -m algos.bench --algo threshold  # time to 88% (SAC) and 90% (PPO): the figure users feel
 
 Speed: env steps per second of ``learn`` (PPO: whole rollouts, the same number for both
 libraries; SAC: after ``learning_starts``, one gradient step per env step at SB3's defaults, so
@@ -19,6 +20,15 @@ Our agents train with subnormal floats flushed to zero (``algos.agent.denormals_
 SB3 does not, so the SAC table also times SB3 in our mode, and a paper-best SAC's gradient step
 with and without flushing (``--subnormal-steps`` of training first, or
 ``--subnormal-checkpoint`` a checkpoint such as ``algos.train``'s ``step_20000.pt``).
+
+``--algo threshold`` races ours, SB3's and SBX's SAC on one batched preset to 88% success on
+10,000 test targets, and our PPO's ``batched-64`` against SB3's defaults to 90%: training seconds
+(evaluation excluded) and env steps, medians over seeds 0-2, interleaved (``algos.threshold``).
+
+With one torch thread the process is pinned to one CPU (``os.sched_setaffinity``): XLA keeps a
+second thread busy whatever ``XLA_FLAGS`` say, and on a 2-core machine SBX's "one thread" figures
+were otherwise two cores'. Each table is headed by the CPU's model and vector flags (``lscpu``),
+because machines of this project's kind differ there (AVX-512, AVX512-BF16, AMX).
 
 Learning curves and success over seeds are ``python -m algos.train`` (checkpoints, the paper's
 test, bootstrap intervals).
@@ -45,8 +55,10 @@ from algos.buffers import ReplayBuffer
 from algos.evaluate import N_TARGETS, evaluate, evaluation_targets
 from algos.networks import StackedMLP
 from algos.optim import Adam, FlatParameters
-from algos.parsing import command_parser
+from algos.parsing import command_parser, parse_int_list
 from algos.ppo import PPO, ppo_config
+from algos.ppo import PRESETS as PRESETS_PPO
+from algos.sac import PRESETS as PRESETS_SAC
 from algos.sac import SAC, SACConfig, TwinCritics, sac_config
 from algos.sb3 import (
     copy_sac_into_sb3,
@@ -56,6 +68,7 @@ from algos.sb3 import (
     sbx_available,
     sbx_sac,
 )
+from algos.threshold import Contender, race, summarise, table
 from kin_panda import EVAL_MAX_EPISODE_STEPS
 
 
@@ -327,6 +340,101 @@ def cpu_matrix_units() -> str:
     return ", ".join(f"{name} {'yes' if has else 'no'}" for name, has in units.items())
 
 
+VECTOR_FLAGS = ("avx", "avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile",
+                "amx_bf16", "amx_int8")  # fmt: skip
+"""The ``lscpu`` flags that decide how fast these products run (and whether bf16 is native)."""
+
+
+def cpu_flags_line() -> str:
+    """``CPU: <model>; flags: avx avx2 ...; absent: ...`` from /proc/cpuinfo (``lscpu``'s
+    source), printed with every speed figure: figures compare only within one such line."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return f"CPU: {platform.processor() or platform.machine()} (no /proc/cpuinfo)"
+    lines = text.splitlines()
+    model = next((ln.split(":", 1)[1].strip() for ln in lines if ln.startswith("model name")), "?")
+    flags = set(next((ln for ln in lines if ln.startswith("flags")), "").split())
+    has = [f for f in VECTOR_FLAGS if f in flags]
+    lacks = [f for f in VECTOR_FLAGS if f not in flags]
+    return f"CPU: {model}; flags: {' '.join(has) or '-'}; absent: {' '.join(lacks) or '-'}"
+
+
+def pin_to_one_cpu() -> int | None:
+    """Pin this process to the first CPU it may run on (Linux); the CPU, or None if it cannot.
+    :func:`main` gives the process its CPUs back when it returns."""
+    if not hasattr(os, "sched_setaffinity"):
+        return None
+    cpu = min(os.sched_getaffinity(0))
+    os.sched_setaffinity(0, {cpu})
+    return cpu
+
+
+SAC_THRESHOLD, PPO_THRESHOLD = 0.88, 0.90
+"""Success on 10,000 test targets that ``--algo threshold`` times SAC and PPO to."""
+
+
+def sac_contenders(preset: str, with_sb3: bool, with_sbx: bool) -> list[Contender]:
+    """Ours, SB3's and SBX's SAC on the preset ``preset`` (SB3's semantics on a vector env)."""
+    config = sac_config(preset)
+    warmup = config.learning_starts + 4 * config.n_envs  # past learning_starts: updates run
+
+    def seeded(seed: int) -> SACConfig:
+        return sac_config(preset, seed=seed)
+
+    contenders = [Contender(f"ours, {preset}", lambda s: SAC(seeded(s), env=kin_panda.ENV_ID),
+                            warmup_steps=warmup)]  # fmt: skip
+    if with_sb3:
+        contenders.append(Contender(f"SB3, {preset}", lambda s: sb3_sac(seeded(s)), True, warmup))
+    if with_sbx:
+        contenders.append(Contender(f"SBX, {preset}", lambda s: sbx_sac(seeded(s)), True, warmup))
+    return contenders
+
+
+def ppo_contenders(preset: str, with_sb3: bool) -> list[Contender]:
+    """Our PPO on ``preset`` and SB3's PPO on SB3's defaults (its own n_envs=1 rollouts)."""
+    rollout = ppo_config(preset).n_steps * ppo_config(preset).n_envs
+
+    def ours(seed: int) -> PPO:
+        return PPO(ppo_config(preset, seed=seed), env=kin_panda.ENV_ID)
+
+    contenders = [Contender(f"ours, {preset}", ours, warmup_steps=rollout)]
+    if with_sb3:
+        sb3_defaults = ppo_config("sb3")
+        rollout = sb3_defaults.n_steps * sb3_defaults.n_envs
+        contenders.append(
+            Contender(
+                "SB3, its defaults (sb3)",
+                lambda s: sb3_ppo(ppo_config("sb3", seed=s)),
+                True,
+                rollout,
+            )
+        )
+    return contenders
+
+
+def threshold_tables(
+    seeds: list[int], sac_preset: str, ppo_preset: str, with_sb3: bool, with_sbx: bool,
+    chunk: int = 2048, sac_max: int = 60_000, ppo_max: int = 200_000, n_targets: int = 10_000,
+) -> list[str]:  # fmt: skip
+    """The two Markdown tables of ``--algo threshold``: SAC to 88%, PPO to 90%."""
+
+    def progress(result: Any) -> None:
+        reached = "not reached" if result.steps is None else f"{result.steps:,} steps"
+        print(f"  {result.name}, seed {result.seed}: {reached}, {result.seconds:.1f} s", flush=True)
+
+    out = []
+    for title, contenders, threshold, most in (
+        ("SAC", sac_contenders(sac_preset, with_sb3, with_sbx), SAC_THRESHOLD, sac_max),
+        ("PPO", ppo_contenders(ppo_preset, with_sb3), PPO_THRESHOLD, ppo_max),
+    ):
+        results = race(contenders, seeds, threshold, chunk, most, n_targets, on_result=progress)
+        out.append(f"{title}, seeds {seeds}, chunks of {chunk:,} env steps, at most {most:,}\n"
+                   + table(summarise(results), threshold, most))  # fmt: skip
+        print(out[-1] + "\n", flush=True)
+    return out
+
+
 def product_costs(
     repeats: int, steps: int = 200, with_jax: bool = False
 ) -> list[tuple[str, float]]:
@@ -472,6 +580,15 @@ def print_rates(rows: list[tuple[str, float]]) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
+    cpus = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    try:
+        _main(argv)
+    finally:  # a caller (the tests) keeps its CPUs
+        if cpus is not None:
+            os.sched_setaffinity(0, cpus)
+
+
+def _main(argv: list[str] | None) -> None:
     parser = command_parser("python -m algos.bench", __doc__)
     parser.add_argument("--quick", action="store_true", help="fewer steps (a smoke run)")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per figure")
@@ -481,8 +598,23 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--no-sbx", action="store_true", help="skip the SBX (JAX) SAC row")
     parser.add_argument("--naive-targets", type=int, default=2_000,
                         help="--algo eval: targets the naive loop is timed on")  # fmt: skip
-    parser.add_argument("--algo", choices=["ppo", "sac", "eval", "all"], default="all",
-                        help="which speed tables")  # fmt: skip
+    parser.add_argument(
+        "--algo",
+        choices=["ppo", "sac", "eval", "threshold", "all"],
+        default="all",
+        help="which speed tables (all: every one but threshold)",
+    )
+    parser.add_argument("--seeds", default="0-2", help="--algo threshold: training seeds")
+    parser.add_argument(
+        "--sac-preset", default="batched-64", help="--algo threshold: the SAC preset raced"
+    )
+    parser.add_argument(
+        "--ppo-preset",
+        default="batched-64",
+        help="--algo threshold: our PPO preset raced against SB3's defaults",
+    )
+    parser.add_argument("--targets", type=int, default=10_000,
+                        help="--algo threshold: test targets scored after each chunk")  # fmt: skip
     parser.add_argument("--sac-steps", type=int, default=500, help="SAC env steps per run")
     parser.add_argument("--subnormal-steps", type=int, default=1_500,
                         help="paper-best SAC steps to train before timing")  # fmt: skip
@@ -493,12 +625,20 @@ def main(argv: list[str] | None = None) -> None:
         args.repeats, args.steps, args.sac_steps = 1, 2048, 50
         args.subnormal_steps = 20
         args.naive_targets = 200
+    seeds = parse_int_list(args.seeds, "--seeds")
+    if args.sac_preset not in PRESETS_SAC:
+        parser.error(f"--sac-preset {args.sac_preset!r}: presets are {sorted(PRESETS_SAC)}")
+    if args.ppo_preset not in PRESETS_PPO:
+        parser.error(f"--ppo-preset {args.ppo_preset!r}: presets are {sorted(PRESETS_PPO)}")
+    if args.targets < 1:
+        parser.error(f"--targets {args.targets}: must be >= 1")
     torch.set_num_threads(args.torch_threads)
+    pinned = pin_to_one_cpu() if args.torch_threads == 1 else None
     with_sb3 = not args.no_sb3
     if with_sb3 and not sb3_available():
         print("stable-baselines3 is not installed (pip install -e '.[bench]'): no SB3 rows")
         with_sb3 = False
-    with_sbx = with_sb3 and not args.no_sbx and args.algo in ("sac", "all")
+    with_sbx = with_sb3 and not args.no_sbx and args.algo in ("sac", "threshold", "all")
     if with_sbx:
         if args.torch_threads == 1:  # XLA's counterpart of one torch thread, set before jax loads
             os.environ.setdefault("XLA_FLAGS", SBX_ONE_THREAD)
@@ -508,7 +648,19 @@ def main(argv: list[str] | None = None) -> None:
     machine = (
         f"{platform.node()}: {platform.processor() or platform.machine()}, torch "
         f"{torch.__version__} with {torch.get_num_threads()} thread(s)"
+        + ("" if pinned is None else f", pinned to CPU {pinned}")
+        + f"\n{cpu_flags_line()}"
     )
+    if args.algo == "threshold":
+        print(f"# Time to threshold on {kin_panda.ENV_ID}: training s (evaluation excluded)")
+        print(f"{machine}; success on {args.targets:,} test targets after each chunk")
+        if args.quick:
+            threshold_tables([0], args.sac_preset, args.ppo_preset, with_sb3, with_sbx,
+                             chunk=256, sac_max=512, ppo_max=4096, n_targets=200)  # fmt: skip
+        else:
+            threshold_tables(seeds, args.sac_preset, args.ppo_preset, with_sb3, with_sbx,
+                             n_targets=args.targets)  # fmt: skip
+        return
     if args.algo in ("ppo", "all"):
         print(f"# PPO training throughput on {kin_panda.ENV_ID}")
         print(f"{machine}; median of {args.repeats} runs of {args.steps:,} env steps")

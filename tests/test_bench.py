@@ -84,6 +84,29 @@ def test_quick_bench_prints_every_table(capsys: pytest.CaptureFixture[str]) -> N
     assert "naive loop" in out
 
 
+@pytest.mark.slow
+def test_the_threshold_race_prints_both_tables_and_gives_the_cpus_back(capsys) -> None:
+    """``--algo threshold --quick``: SAC (ours, SB3, SBX where installed) and PPO (ours, SB3's
+    defaults) raced, the CPU's flags printed; the process is pinned while it runs, not after."""
+    pytest.importorskip("stable_baselines3")
+    import os
+
+    before = os.sched_getaffinity(0)
+    bench.main(["--algo", "threshold", "--quick"])
+    assert os.sched_getaffinity(0) == before
+    out = capsys.readouterr().out
+    assert re.search(r"CPU: .*; flags: .*avx.*; absent: ", out)
+    assert "pinned to CPU" in out
+    sac = table(out, "SAC, seeds [0]")
+    names = {"ours, batched-64", "SB3, batched-64"} | (
+        {"SBX, batched-64"} if sbx_available() else set()
+    )
+    assert set(sac) == names
+    ppo = table(out, "PPO, seeds [0]")
+    assert set(ppo) == {"ours, batched-64", "SB3, its defaults (sb3)"}
+    assert all(cell == "0/1" for cell in [*sac.values(), *ppo.values()])  # 512 steps: too few
+
+
 def test_subnormal_timing_from_a_checkpoint(tmp_path) -> None:
     from algos.sac import SAC, SACConfig
 
