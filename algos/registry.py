@@ -20,14 +20,31 @@ from algos.config import Param, config_from_dict, load_config
 class Algorithm:
     agent_class: type[Agent]
     presets: dict[str, dict[str, Any]]
-    search_space: tuple[Param, ...]
+    spaces: dict[str, tuple[Param, ...]]
+    """Search spaces by name; ``"paper"`` is the paper's (tables 3 and 4)."""
     fit_sampled: Callable[[Any, dict[str, Any]], dict[str, Any]]
     """Maps a sampled point the config would reject onto a valid one (documented per algo)."""
 
+    def space(self, name: str = "paper") -> tuple[Param, ...]:
+        """The search space ``name``; a clear error naming the spaces for another name."""
+        if name not in self.spaces:
+            raise ValueError(f"unknown search space {name!r}; spaces: {sorted(self.spaces)}")
+        return self.spaces[name]
+
+    def searched_fields(self) -> list[str]:
+        """Every field some space searches, the paper's first, each once."""
+        names = [p.name for p in self.spaces["paper"]]
+        return list(dict.fromkeys(names + [p.name for sp in self.spaces.values() for p in sp]))
+
 
 ALGOS: dict[str, Algorithm] = {
-    "ppo": Algorithm(ppo.PPO, ppo.PRESETS, ppo.SEARCH_SPACE, ppo.fit_sampled),
-    "sac": Algorithm(sac.SAC, sac.PRESETS, sac.SEARCH_SPACE, sac.fit_sampled),
+    "ppo": Algorithm(ppo.PPO, ppo.PRESETS, {"paper": ppo.SEARCH_SPACE}, ppo.fit_sampled),
+    "sac": Algorithm(
+        sac.SAC,
+        sac.PRESETS,
+        {"paper": sac.SEARCH_SPACE, "batched": sac.BATCHED_SPACE},
+        sac.fit_sampled,
+    ),
 }
 
 

@@ -157,6 +157,21 @@ PRESETS: dict[str, dict[str, Any]] = {
         "learn_ent_coef": False, "target_update_interval": 40, "gradient_steps": 10,
         "use_sde": True,
     },
+    # The batched env (SB3's semantics: gradient_steps per vector step, so each preset replays
+    # 16 transitions per env step), picked by time to 88% on 10,000 test targets from a sweep of
+    # 20 configs on one core (docs/agents.md, "Batched SAC"; `python -m algos.bench --algo
+    # threshold`): a fixed small temperature, a short horizon, a large step size and fast
+    # targets; no gSDE, so SBX runs them too.
+    "batched-16": {
+        "n_envs": 16, "batch_size": 256, "gradient_steps": 1, "learning_rate": 3e-3,
+        "learning_starts": 1000, "tau": 0.02, "gamma": 0.9, "ent_coef": 0.003,
+        "learn_ent_coef": False,
+    },
+    "batched-64": {
+        "n_envs": 64, "batch_size": 256, "gradient_steps": 4, "learning_rate": 3e-3,
+        "learning_starts": 1000, "tau": 0.02, "gamma": 0.9, "ent_coef": 0.003,
+        "learn_ent_coef": False,
+    },
 }  # fmt: skip
 
 
@@ -176,9 +191,40 @@ SEARCH_SPACE: tuple[Param, ...] = (
 )
 
 
+# The batched space (``hpo.run --algo sac``'s default since 2026-12-18): the paper's fields and
+# ranges, with batches up to 4,096, the batched env's width and gradient steps counted per
+# vector step (SB3's semantics: each vector step is n_envs transitions).
+BATCHED_SPACE: tuple[Param, ...] = (
+    Param("n_envs", choices=(16, 32, 64, 128)),
+    Param("batch_size", 64, 4096, log=True, integer=True),
+    Param("gradient_steps", 1, 16, integer=True),
+    *(p for p in SEARCH_SPACE if p.name not in ("batch_size", "gradient_steps")),
+)
+
+MAX_REPLAY = 256
+"""The batched space's cap on transitions replayed per env step (``gradient_steps *
+batch_size / (n_envs * train_freq)``), SB3's defaults' own rate (one batch of 256 per env step):
+it bounds what a trial costs (a 20K-step trial stays under about 5 minutes here)."""
+
+
+def replay_per_env_step(config: Any) -> float:
+    """Transitions sampled for gradient steps per env step collected."""
+    return config.gradient_steps * config.batch_size / (config.n_envs * config.train_freq)
+
+
 def fit_sampled(base: SACConfig, params: dict[str, Any]) -> dict[str, Any]:
-    """Every point of SAC's space is a valid config (buffer_size >= 1,000 > any batch_size)."""
-    return params
+    """The paper's space: every point is a valid config (buffer_size >= 1,000 > any batch_size).
+
+    The batched space (points that sample ``n_envs``): ``gradient_steps`` is lowered to the most
+    that keeps :func:`replay_per_env_step` within :data:`MAX_REPLAY` (at least 1, which always
+    does with n_envs >= 16 and batches <= 4,096); the trial records the value it trained.
+    """
+    if "n_envs" not in params:
+        return params
+    batch_size = params.get("batch_size", base.batch_size)
+    steps = params.get("gradient_steps", base.gradient_steps)
+    most = MAX_REPLAY * params["n_envs"] * base.train_freq // batch_size
+    return {**params, "gradient_steps": max(1, min(steps, most))}
 
 
 class Actor(nn.Module):

@@ -23,7 +23,7 @@ from algos.config import (
     save_config,
 )
 from algos.registry import algorithm
-from hpo.study import spent_wall_s, stopped
+from hpo.study import search_space, spent_wall_s, stopped
 from hpo.validate import validation_table
 
 IMPORTANCE = optuna.importance.PedAnovaImportanceEvaluator
@@ -64,10 +64,15 @@ def write_best_config(study: optuna.Study, algo: str, path: Path) -> Path | None
     return path
 
 
+def study_space(study: optuna.Study, algo: str) -> tuple[Any, ...]:
+    """The fields ``study`` searched (its recorded settings' space; the paper's before)."""
+    return search_space(study.user_attrs.get("settings") or {"algo": algo})
+
+
 def write_trials_csv(study: optuna.Study, algo: str, path: Path) -> Path:
     """One row per trial: number, state, score, wall time, every searched field, the reason a
     trial failed or was pruned, and whether it is the baseline."""
-    names = [p.name for p in algorithm(algo).search_space]
+    names = [p.name for p in study_space(study, algo)]
     out = io.StringIO()
     writer = csv.writer(out)
     writer.writerow(["number", "state", "score", "wall_s", *names, "baseline", "known",
@@ -207,7 +212,7 @@ def summary_table(study: optuna.Study, algo: str) -> str:
         value = trial.params[name]
         return f"{value:.4g}" if isinstance(value, float) else str(value)
 
-    for param in algorithm(algo).search_space:
+    for param in study_space(study, algo):
         lines.append(f"| {param.name} | {show(base, param.name)} | {show(best, param.name)} |")
 
     def score(trial: optuna.trial.FrozenTrial | None) -> str:

@@ -204,7 +204,8 @@ def speed_table(rows: Sequence[Row]) -> list[str]:
 
 
 def hyperparameter_table(algo: str, tuned: Path | None) -> list[str]:
-    """Each searched field: the paper's default, the paper's best and our tuned value."""
+    """Each field a search space holds: the paper's default, the paper's best and our tuned
+    value (the paper's fields first; SAC's batched space adds n_envs)."""
     default = resolve_config(algo, "paper-default")
     best = resolve_config(algo, "paper-best")
     ours = resolve_config(algo, str(tuned)) if tuned is not None and tuned.is_file() else None
@@ -216,10 +217,9 @@ def hyperparameter_table(algo: str, tuned: Path | None) -> list[str]:
         value = getattr(config, name)
         return f"{value:.4g}" if isinstance(value, float) else str(value)
 
-    for param in algorithm(algo).search_space:
+    for name in algorithm(algo).searched_fields():
         lines.append(
-            f"| {param.name} | {show(default, param.name)} | {show(best, param.name)} | "
-            f"{show(ours, param.name)} |"
+            f"| {name} | {show(default, name)} | {show(best, name)} | {show(ours, name)} |"
         )
     return lines
 

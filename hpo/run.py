@@ -60,24 +60,28 @@ from hpo.study import (
     open_study,
     run_worker,
     spent_wall_s,
+    study_default,
 )
 from hpo.validate import plan as validate_plan
 from hpo.validate import run_validation
 
 
 def by_algo(field: str, show=str) -> str:
-    """``(default: PPO x, SAC y)`` for a setting whose default depends on ``--algo``."""
+    """``(default: PPO x, SAC y, SAC --space paper z)`` for a setting whose default depends on
+    ``--algo`` (and SAC's ``--space``); the last only where it differs."""
+    tables = {"n_trials": DEFAULT_TRIALS, "time_budget": DEFAULT_BUDGET_H,
+              "resume_every": DEFAULT_RESUME_EVERY}  # fmt: skip
     values = {}
-    for algo in ("ppo", "sac"):
-        if field == "n_trials":
-            values[algo] = DEFAULT_TRIALS[algo]
-        elif field == "time_budget":
-            values[algo] = DEFAULT_BUDGET_H[algo]
-        elif field == "resume_every":
-            values[algo] = DEFAULT_RESUME_EVERY[algo]
+    for name, algo, space in (("PPO", "ppo", None), ("SAC", "sac", None),
+                              ("SAC --space paper", "sac", "paper")):  # fmt: skip
+        settings = StudySettings.for_algo(algo, **({"space": space} if space else {}))
+        if field in tables:
+            values[name] = study_default(tables[field], algo, settings.space)
         else:
-            values[algo] = getattr(StudySettings.for_algo(algo), field)
-    return "(default: " + ", ".join(f"{a.upper()} {show(v)}" for a, v in values.items()) + ")"
+            values[name] = getattr(settings, field)
+    if field == "space" or values["SAC --space paper"] == values["SAC"]:
+        del values["SAC --space paper"]
+    return "(default: " + ", ".join(f"{a} {show(v)}" for a, v in values.items()) + ")"
 
 
 def _progress(done: int, asked: int) -> str:
@@ -150,8 +154,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "slot again) " + by_algo("time_budget", _hours))  # fmt: skip
     p.add_argument("--timesteps", type=str, default=str(d.timesteps),
                    help="env steps per trial (20k, 2e4 and 20000 are the same)")  # fmt: skip
-    p.add_argument("--base", default=d.base,
-                   help="preset or config file the sampled fields go on top of")  # fmt: skip
+    p.add_argument("--space", default=per_algo, metavar="NAME",
+                   help="the search space: paper (the paper's tables 3 and 4) or, for SAC, "
+                        "batched (n_envs, batches up to 4,096, gradient steps per vector step, "
+                        "and the paper's fields) " + by_algo("space"))  # fmt: skip
+    p.add_argument("--base", default=per_algo,
+                   help="preset or config file the sampled fields go on top of "
+                        + by_algo("base"))  # fmt: skip
     p.add_argument("--enqueue", nargs="*", default=per_algo, metavar="CONFIG",
                    help="presets or config files run as known trials after the baseline "
                         + by_algo("enqueue", _sources))  # fmt: skip
@@ -265,10 +274,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             "n_startup_trials": getattr(args, "n_startup_trials", None),
             "score_last": getattr(args, "score_last", None),
             "enqueue": tuple(args.enqueue) if "enqueue" in args else None,
+            "space": getattr(args, "space", None),
+            "base": getattr(args, "base", None),
         }
         settings = StudySettings.for_algo(
             args.algo,
-            base=args.base,
             timesteps=timesteps[0],
             n_evaluations=args.n_evaluations,
             eval_targets=args.eval_targets,
@@ -278,9 +288,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             constant_liar=args.constant_liar,
             **{k: v for k, v in given.items() if v is not None},
         )
-        args.n_trials = getattr(args, "n_trials", DEFAULT_TRIALS[args.algo])
+        space = settings.space
+        args.n_trials = getattr(args, "n_trials", study_default(DEFAULT_TRIALS, args.algo, space))
         budget = getattr(args, "time_budget", None)
-        args.time_budget = DEFAULT_BUDGET_H[args.algo] if budget is None else parse_hours(budget)
+        default_budget = study_default(DEFAULT_BUDGET_H, args.algo, space)
+        args.time_budget = default_budget if budget is None else parse_hours(budget)
         if args.n_trials < 1:
             raise ValueError(f"--n-trials={args.n_trials}: must be >= 1")
         if args.workers < 1:
@@ -292,7 +304,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                              "only (our SAC is the agent that trains stacked)")  # fmt: skip
         every = getattr(args, "resume_every", None)
         args.resume_every = (
-            DEFAULT_RESUME_EVERY[args.algo] if every is None else _steps(every, "--resume-every")
+            study_default(DEFAULT_RESUME_EVERY, args.algo, space)
+            if every is None
+            else _steps(every, "--resume-every")
         )
         check_settings(settings)  # a bad --base or --enqueue is refused before any file
         args.study_name = getattr(args, "study_name", None)

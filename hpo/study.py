@@ -69,9 +69,11 @@ class StudySettings:
     config must have held its level, not reached it at the last step only."""
     enqueue: tuple[str, ...] = ()
     """Presets or config files run as known trials after the baseline (a warm start)."""
+    space: str = "paper"
+    """The search space (``algos.registry``): the paper's, or SAC's ``batched``."""
 
     def __post_init__(self) -> None:
-        algorithm(self.algo)  # unknown algorithm: a clear error
+        algorithm(self.algo).space(self.space)  # unknown algorithm or space: a clear error
         checks = [
             (self.timesteps >= 1, "timesteps", ">= 1"),
             (1 <= self.n_evaluations <= self.timesteps, "n_evaluations", "in 1..timesteps"),
@@ -99,18 +101,32 @@ class StudySettings:
 
     @classmethod
     def for_algo(cls, algo: str, **fields: Any) -> StudySettings:
-        """The study ``python -m hpo.run --algo ALGO`` runs: :data:`ALGO_DEFAULTS` on top of the
-        dataclass defaults, then ``fields``."""
-        return cls(**{"algo": algo, **ALGO_DEFAULTS.get(algo, {}), **fields})
+        """The study ``python -m hpo.run --algo ALGO [--space S]`` runs: the algorithm's
+        :data:`ALGO_DEFAULTS` for its space on top of the dataclass defaults, then ``fields``."""
+        space = fields.get("space") or ALGO_DEFAULTS.get(algo, {}).get("space", "paper")
+        defaults = ALGO_DEFAULTS.get(f"{algo}/{space}", ALGO_DEFAULTS.get(algo, {}))
+        return cls(**{"algo": algo, **defaults, "space": space, **fields})
 
 
 ALGO_DEFAULTS: dict[str, dict[str, Any]] = {
-    # SAC trials cost up to 20 gradient steps per env step (a 20K-step trial can take an hour
-    # on this project's 2-core machine), so the SAC study scores one training seed, prunes with
-    # successive halving (most trials stop at the first rung, 5K steps), scores the mean of the
-    # 15K and 20K evaluations, and starts from the paper's published pick (BENCHMARKS.md,
-    # Tuning: the choices and the data behind them).
+    # SAC's default study searches the batched space from the batched-64 preset (and tries
+    # batched-16 second): a 20K-step trial there takes about a minute on one core. It scores
+    # one training seed, prunes with successive halving (most trials stop at the first rung, 5K
+    # steps) and scores the mean of the 15K and 20K evaluations (docs/tuning.md).
     "sac": {
+        "space": "batched",
+        "base": "batched-64",
+        "seeds": (0,),
+        "pruner": "halving",
+        "score_last": 2,
+        "n_startup_trials": 10,
+        "enqueue": ("batched-16",),
+    },
+    # The paper's space (`--space paper`, the default until 2026-12-18, results/hpo-default-sac):
+    # trials cost up to 20 gradient steps per env step (one could take an hour on this 2-core
+    # machine), so the same pruning and score, and the paper's published pick second.
+    "sac/paper": {
+        "space": "paper",
         "seeds": (0,),
         "pruner": "halving",
         "score_last": 2,
@@ -118,18 +134,32 @@ ALGO_DEFAULTS: dict[str, dict[str, Any]] = {
         "enqueue": ("paper-best",),
     },
 }
-"""Per-algorithm study defaults that differ from the dataclass's (PPO's are the dataclass's)."""
+"""Study defaults that differ from the dataclass's, per algorithm (``"sac"``) or per algorithm
+and space (``"sac/paper"``); PPO's are the dataclass's."""
 
-DEFAULT_TRIALS = {"ppo": 150, "sac": 40}
-"""``--n-trials`` of the default study per algorithm."""
+DEFAULT_TRIALS = {"ppo": 150, "sac": 100, "sac/paper": 40}
+"""``--n-trials`` of the default study per algorithm (and space, where it differs)."""
 DEFAULT_RESUME_EVERY = {"ppo": 0, "sac": 2_000}
 """``--resume-every`` of the default study per algorithm: env steps between a trial's resume
-points (:class:`TrialResume`; 0: none). A SAC trial can take an hour and be stopped by the end
-of a sitting; a PPO trial takes seconds, less than writing its points would save."""
-DEFAULT_BUDGET_H: dict[str, float | None] = {"ppo": None, "sac": 4.0}
-"""``--time-budget`` of the default study per algorithm, in hours of wall time over every
-sitting: a SAC study on this project's 2-core machine stops there whatever its trial count
-(PPO's 150 trials take minutes: no budget)."""
+points (:class:`TrialResume`; 0: none). A SAC trial can be stopped by the end of a sitting; a
+PPO trial takes seconds, less than writing its points would save."""
+DEFAULT_BUDGET_H: dict[str, float | None] = {"ppo": None, "sac": 1.0, "sac/paper": 4.0}
+"""``--time-budget`` of the default study per algorithm (and space), in hours of wall time over
+every sitting: a SAC study on this project's 2-core machine stops there whatever its trial
+count (PPO's 150 trials take minutes: no budget)."""
+
+
+def study_default(table: dict[str, Any], algo: str, space: str) -> Any:
+    """``table``'s entry for ``algo`` in ``space`` (``"sac/paper"``), else for ``algo``."""
+    return table.get(f"{algo}/{space}", table[algo])
+
+
+def search_space(settings: StudySettings | dict[str, Any]) -> tuple[Any, ...]:
+    """The fields a study of ``settings`` (or its stored dict) searches; a stored study that
+    predates ``space`` searched the paper's."""
+    if isinstance(settings, dict):
+        return algorithm(settings["algo"]).space(settings.get("space", "paper"))
+    return algorithm(settings.algo).space(settings.space)
 
 
 def check_settings(settings: StudySettings) -> Any:
@@ -139,7 +169,7 @@ def check_settings(settings: StudySettings) -> Any:
     :class:`StudyError` names the first at fault."""
     algo = algorithm(settings.algo)
     base = resolve_config(settings.algo, settings.base)
-    check_space(algo.agent_class.config_class, algo.search_space, base, algo.fit_sampled)
+    check_space(algo.agent_class.config_class, search_space(settings), base, algo.fit_sampled)
     for source in settings.enqueue:
         known_params(settings, source)
     return base
@@ -241,7 +271,6 @@ def open_study(
     ``record`` (command, versions, ...) is stored once, at creation. Before anything is written,
     the search space is checked against the config dataclass.
     """
-    algo = algorithm(settings.algo)
     base = check_settings(settings)
     existing = {s.study_name: s for s in optuna.get_all_study_summaries(storage)}
     if name in existing:
@@ -277,7 +306,7 @@ def open_study(
         study.set_user_attr("base_config", config_to_dict(base))
         study.set_user_attr("sampler", sampler_record(settings))
         study.set_user_attr("pruner", pruner_record(settings))
-        study.set_user_attr("search_space", {p.name: p.describe() for p in algo.search_space})
+        study.set_user_attr("search_space", {p.name: p.describe() for p in search_space(settings)})
         for key, value in record.items():
             study.set_user_attr(key, value)
         study.set_user_attr("settings", settings.to_dict())
@@ -300,14 +329,14 @@ def _settled_attrs(
 def baseline_params(settings: StudySettings) -> dict[str, Any]:
     """The base config's values of the searched fields: the study's first, known trial."""
     base = resolve_config(settings.algo, settings.base)
-    return {p.name: getattr(base, p.name) for p in algorithm(settings.algo).search_space}
+    return {p.name: getattr(base, p.name) for p in search_space(settings)}
 
 
 def trial_config(settings: StudySettings, trial: optuna.Trial | optuna.trial.FixedTrial) -> Any:
     """The config a trial trains: the base with the sampled fields (mapped if need be)."""
     algo = algorithm(settings.algo)
     base = resolve_config(settings.algo, settings.base)
-    params = {p.name: p.suggest(trial) for p in algo.search_space}
+    params = {p.name: p.suggest(trial) for p in search_space(settings)}
     fitted = algo.fit_sampled(base, params)
     return config_from_dict(algo.agent_class.config_class, fitted, base)
 
@@ -618,7 +647,7 @@ def known_params(settings: StudySettings, source: str) -> dict[str, Any]:
     """The searched fields of a preset or config file, checked to lie in the search space."""
     config = resolve_config(settings.algo, source)
     params = {}
-    for p in algorithm(settings.algo).search_space:
+    for p in search_space(settings):
         value = getattr(config, p.name)
         if not (value in p.choices if p.choices else p.low <= value <= p.high):
             raise StudyError(f"enqueued config {source!r}: {p.name}={value!r} is outside the "

@@ -54,6 +54,7 @@ from hpo.study import (
     run_worker,
     sampler_seed,
     scored_steps,
+    search_space,
     settings_match,
     trial_config,
 )
@@ -94,7 +95,7 @@ def random_point(space, rng):
 
 @pytest.mark.parametrize("algo", ["ppo", "sac"])
 def test_spaces_are_the_papers_and_every_point_is_a_valid_config(algo):
-    space = algorithm(algo).search_space
+    space = algorithm(algo).space("paper")
     described = {p.name: (p.choices if p.choices else (p.low, p.high)) for p in space}
     assert described == {k: tuple(v) for k, v in PAPER_SPACES[algo].items()}
     settings = StudySettings(algo=algo)
@@ -108,11 +109,43 @@ def test_spaces_are_the_papers_and_every_point_is_a_valid_config(algo):
     assert {p.name for p in space if p.log} >= {"learning_rate"}  # decades: log scale
 
 
+def test_the_batched_sac_space_is_the_papers_fields_plus_the_batched_env():
+    """SAC's batched space: the paper's fields and ranges but batches up to 4,096, gradient
+    steps per vector step and n_envs; every point is a valid config within the replay cap,
+    which only lowers gradient_steps, and the default SAC study searches it."""
+    from algos.sac import MAX_REPLAY, replay_per_env_step
+
+    space = algorithm("sac").space("batched")
+    described = {p.name: (p.choices if p.choices else (p.low, p.high)) for p in space}
+    paper = dict(PAPER_SPACES["sac"])
+    assert described == paper | {"batch_size": (64, 4096), "gradient_steps": (1, 16),
+                                 "n_envs": (16, 32, 64, 128)}  # fmt: skip
+    settings = StudySettings.for_algo("sac")
+    assert settings.space == "batched" and search_space(settings) == space
+    rng = np.random.default_rng(0)
+    lowered = 0
+    for _ in range(300):
+        point = random_point(space, rng)
+        config = trial_config(settings, FixedTrial(point))
+        assert replay_per_env_step(config) <= MAX_REPLAY or config.gradient_steps == 1
+        for name, value in point.items():
+            if name != "gradient_steps":
+                assert getattr(config, name) == value
+        assert 1 <= config.gradient_steps <= point["gradient_steps"]
+        lowered += config.gradient_steps < point["gradient_steps"]
+    assert lowered > 0  # the cap binds somewhere in the space
+    assert search_space({"algo": "sac"}) == algorithm("sac").space("paper")  # older studies
+    with pytest.raises(ValueError, match=r"unknown search space 'wide'; spaces: \['batched'"):
+        StudySettings(algo="sac", space="wide")
+    with pytest.raises(ValueError, match="unknown search space 'batched'"):
+        StudySettings(algo="ppo", space="batched")
+
+
 def test_a_minibatch_larger_than_the_rollout_is_cut_to_it():
     base = PPOConfig()
     assert fit_sampled(base, {"n_steps": 64, "batch_size": 256})["batch_size"] == 64
     assert fit_sampled(base, {"n_steps": 512, "batch_size": 256})["batch_size"] == 256
-    point = {p.name: p.low for p in algorithm("ppo").search_space} | {"batch_size": 200}
+    point = {p.name: p.low for p in algorithm("ppo").space()} | {"batch_size": 200}
     assert trial_config(StudySettings(), FixedTrial(point)).batch_size == 64
 
 
@@ -785,7 +818,8 @@ def test_a_trial_resume_point_that_is_not_this_trials_is_ignored(tmp_path, capsy
 
 
 def test_known_configs_are_enqueued_once_and_a_config_outside_the_space_is_refused(tmp_path):
-    settings = StudySettings.for_algo("sac", timesteps=300, n_evaluations=2, eval_targets=100)
+    settings = StudySettings.for_algo("sac", space="paper", timesteps=300, n_evaluations=2,
+                                      eval_targets=100)  # fmt: skip
     storage, _ = open_storage(None, tmp_path)
     study = open_study(storage, "s", settings, {})
     ensure_baseline(study, settings)
