@@ -41,7 +41,7 @@ import platform
 import statistics
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -55,7 +55,7 @@ from algos.buffers import ReplayBuffer
 from algos.evaluate import N_TARGETS, evaluate, evaluation_targets
 from algos.networks import StackedMLP
 from algos.optim import Adam, FlatParameters
-from algos.parsing import command_parser, parse_int_list
+from algos.parsing import command_parser, parse_int_list, parse_value, split_top_level
 from algos.ppo import PPO, ppo_config
 from algos.ppo import PRESETS as PRESETS_PPO
 from algos.sac import PRESETS as PRESETS_SAC
@@ -374,21 +374,47 @@ SAC_THRESHOLD, PPO_THRESHOLD = 0.88, 0.90
 """Success on 10,000 test targets that ``--algo threshold`` times SAC and PPO to."""
 
 
-def sac_contenders(preset: str, with_sb3: bool, with_sbx: bool) -> list[Contender]:
-    """Ours, SB3's and SBX's SAC on the preset ``preset`` (SB3's semantics on a vector env)."""
-    config = sac_config(preset)
-    warmup = config.learning_starts + 4 * config.n_envs  # past learning_starts: updates run
+def sac_contenders(
+    preset: str, with_sb3: bool, with_sbx: bool, variants: Sequence[dict[str, Any]] = ()
+) -> list[Contender]:
+    """Ours, SB3's and SBX's SAC on the preset ``preset`` (SB3's semantics on a vector env);
+    with ``variants`` (field overrides of the preset), ours on the preset and on each instead:
+    the sweep the batched presets were picked from."""
 
-    def seeded(seed: int) -> SACConfig:
-        return sac_config(preset, seed=seed)
+    def ours(overrides: dict[str, Any]) -> Contender:
+        config = sac_config(preset, **overrides)
+        name = ", ".join([f"ours, {preset}"] + [f"{k}={v}" for k, v in overrides.items()])
+        return Contender(
+            name,
+            lambda s: SAC(sac_config(preset, **overrides, seed=s), env=kin_panda.ENV_ID),
+            warmup_steps=config.learning_starts + 4 * config.n_envs,  # past it: updates run
+        )
 
-    contenders = [Contender(f"ours, {preset}", lambda s: SAC(seeded(s), env=kin_panda.ENV_ID),
-                            warmup_steps=warmup)]  # fmt: skip
+    if variants:
+        return [ours({})] + [ours(dict(v)) for v in variants]
+    contenders = [ours({})]
+    warmup = contenders[0].warmup_steps
     if with_sb3:
-        contenders.append(Contender(f"SB3, {preset}", lambda s: sb3_sac(seeded(s)), True, warmup))
+        contenders.append(
+            Contender(f"SB3, {preset}", lambda s: sb3_sac(sac_config(preset, seed=s)), True, warmup)
+        )
     if with_sbx:
-        contenders.append(Contender(f"SBX, {preset}", lambda s: sbx_sac(seeded(s)), True, warmup))
+        contenders.append(
+            Contender(f"SBX, {preset}", lambda s: sbx_sac(sac_config(preset, seed=s)), True, warmup)
+        )
     return contenders
+
+
+def parse_variant(text: str) -> dict[str, Any]:
+    """``"n_envs=16,gradient_steps=1"`` -> field overrides (each checked against SACConfig)."""
+    overrides = {}
+    for item in split_top_level(text):
+        field, equals, value = item.partition("=")
+        if not equals or not field.strip():
+            raise ValueError(f"--sac-variants {text!r}: expected field=value[,field=value...]")
+        overrides[field.strip()] = parse_value(value)
+    sac_config("sb3", **overrides)  # an unknown field or a bad value: named now
+    return overrides
 
 
 def ppo_contenders(preset: str, with_sb3: bool) -> list[Contender]:
@@ -416,18 +442,21 @@ def ppo_contenders(preset: str, with_sb3: bool) -> list[Contender]:
 def threshold_tables(
     seeds: list[int], sac_preset: str, ppo_preset: str, with_sb3: bool, with_sbx: bool,
     chunk: int = 2048, sac_max: int = 60_000, ppo_max: int = 200_000, n_targets: int = 10_000,
+    variants: Sequence[dict[str, Any]] = (),
 ) -> list[str]:  # fmt: skip
-    """The two Markdown tables of ``--algo threshold``: SAC to 88%, PPO to 90%."""
+    """The two Markdown tables of ``--algo threshold``: SAC to 88%, PPO to 90% (with SAC
+    ``variants``, the SAC sweep alone)."""
 
     def progress(result: Any) -> None:
         reached = "not reached" if result.steps is None else f"{result.steps:,} steps"
         print(f"  {result.name}, seed {result.seed}: {reached}, {result.seconds:.1f} s", flush=True)
 
     out = []
-    for title, contenders, threshold, most in (
-        ("SAC", sac_contenders(sac_preset, with_sb3, with_sbx), SAC_THRESHOLD, sac_max),
-        ("PPO", ppo_contenders(ppo_preset, with_sb3), PPO_THRESHOLD, ppo_max),
-    ):
+    races = [("SAC", sac_contenders(sac_preset, with_sb3, with_sbx, variants), SAC_THRESHOLD,
+              sac_max)]  # fmt: skip
+    if not variants:
+        races.append(("PPO", ppo_contenders(ppo_preset, with_sb3), PPO_THRESHOLD, ppo_max))
+    for title, contenders, threshold, most in races:
         results = race(contenders, seeds, threshold, chunk, most, n_targets, on_result=progress)
         out.append(f"{title}, seeds {seeds}, chunks of {chunk:,} env steps, at most {most:,}\n"
                    + table(summarise(results), threshold, most))  # fmt: skip
@@ -609,6 +638,20 @@ def _main(argv: list[str] | None) -> None:
         "--sac-preset", default="batched-64", help="--algo threshold: the SAC preset raced"
     )
     parser.add_argument(
+        "--sac-variants",
+        nargs="+",
+        default=[],
+        metavar="FIELD=VALUE,...",
+        help="--algo threshold: race ours on --sac-preset and on each of these overrides of "
+        "it (the SAC table alone): the presets' sweep",
+    )
+    parser.add_argument(
+        "--chunk",
+        type=int,
+        default=2048,
+        help="--algo threshold: env steps trained between two evaluations",
+    )
+    parser.add_argument(
         "--ppo-preset",
         default="batched-64",
         help="--algo threshold: our PPO preset raced against SB3's defaults",
@@ -632,6 +675,12 @@ def _main(argv: list[str] | None) -> None:
         parser.error(f"--ppo-preset {args.ppo_preset!r}: presets are {sorted(PRESETS_PPO)}")
     if args.targets < 1:
         parser.error(f"--targets {args.targets}: must be >= 1")
+    if args.chunk < 1:
+        parser.error(f"--chunk {args.chunk}: must be >= 1")
+    try:
+        variants = [parse_variant(text) for text in args.sac_variants]
+    except ValueError as error:
+        parser.error(str(error))
     torch.set_num_threads(args.torch_threads)
     pinned = pin_to_one_cpu() if args.torch_threads == 1 else None
     with_sb3 = not args.no_sb3
@@ -656,10 +705,12 @@ def _main(argv: list[str] | None) -> None:
         print(f"{machine}; success on {args.targets:,} test targets after each chunk")
         if args.quick:
             threshold_tables([0], args.sac_preset, args.ppo_preset, with_sb3, with_sbx,
-                             chunk=256, sac_max=512, ppo_max=4096, n_targets=200)  # fmt: skip
+                             chunk=256, sac_max=512, ppo_max=4096, n_targets=200,
+                             variants=variants)  # fmt: skip
         else:
             threshold_tables(seeds, args.sac_preset, args.ppo_preset, with_sb3, with_sbx,
-                             n_targets=args.targets)  # fmt: skip
+                             chunk=args.chunk, n_targets=args.targets,
+                             variants=variants)  # fmt: skip
         return
     if args.algo in ("ppo", "all"):
         print(f"# PPO training throughput on {kin_panda.ENV_ID}")

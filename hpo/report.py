@@ -46,9 +46,11 @@ from hpo.report_rows import (
     CONFIGS,
     LIBRARY_ROWS,
     STUDY_PLOTS,
+    TUNED_ROWS,
     duplicate,
     migrate_row_folders,
     row_name,
+    study_folder,
 )
 
 QUICK = {
@@ -63,17 +65,22 @@ QUICK = {
 
 
 # --- what to run ------------------------------------------------------------------------------
-def parse_tuned(items: Sequence[str]) -> dict[str, Path]:
-    """``["ppo=results/hpo-default-ppo"]`` -> ``{"ppo": Path(...)}`` (a folder or a file)."""
+def parse_tuned(items: Sequence[str]) -> dict[tuple[str, str], Path]:
+    """``["ppo=results/hpo-default-ppo", "sac.batched=results/hpo-batched-sac"]`` ->
+    ``{("ppo", "tuned"): Path(...), ("sac", "tuned-batched"): Path(...)}``: each a study folder
+    or a config file, keyed by algorithm and the tuned row it makes (:data:`TUNED_ROWS`)."""
+    rows = {space: row for row, space in TUNED_ROWS.items()}
     tuned = {}
     for item in items:
-        algo, equals, path = item.partition("=")
+        key, equals, path = item.partition("=")
         if not equals or not path:
-            raise ValueError(f"--tuned {item!r}: expected ALGO=PATH")
-        algorithm(algo)
+            raise ValueError(f"--tuned {item!r}: expected ALGO=PATH or ALGO.SPACE=PATH")
+        algo, _, space = key.partition(".")
+        space = space or "paper"
+        algorithm(algo).space(space)  # an unknown algorithm or space: named
         if find_best_config(Path(path)) is None:
             raise ValueError(f"--tuned {item!r}: no best_config.json there (hpo.run writes one)")
-        tuned[algo] = Path(path)
+        tuned[algo, rows[space]] = Path(path)
     return tuned
 
 
@@ -118,34 +125,37 @@ def run_study(
     return find_best_config(folder / "study")
 
 
-def retire_tuned_row(best: Path, folder: Path) -> Path | None:
-    """Move ``folder``'s tuned row aside when it is another pick than ``best``; returns where.
+def retire_tuned_row(best: Path, folder: Path, row: str = "tuned") -> Path | None:
+    """Move ``folder``'s tuned row ``row`` aside when it is another pick than ``best``; returns
+    where.
 
-    The row (``tuned/``, ``tuned.json`` and the ``study/`` it was drawn from) is another study's
-    pick, or another validation's, when its ``tuned.json`` is not ``best``'s bytes: the report
-    is to show ``best`` now, and the old row's runs are kept, whole, under
-    ``folder/retired/tuned-<UTC time>/`` rather than mixed with the new ones or refused."""
-    tuned = folder / "tuned.json"
+    The row (``tuned/``, ``tuned.json`` and the ``study/`` it was drawn from; for
+    ``tuned-batched``, ``tuned-batched/``, ``tuned-batched.json`` and ``study-batched/``) is
+    another study's pick, or another validation's, when its JSON is not ``best``'s bytes: the
+    report is to show ``best`` now, and the old row's runs are kept, whole, under
+    ``folder/retired/<row>-<UTC time>/`` rather than mixed with the new ones or refused."""
+    tuned = folder / f"{row}.json"
     if not tuned.is_file() or tuned.read_bytes() == best.read_bytes():
         return None
     stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
-    place = folder / "retired" / f"tuned-{stamp}"
+    place = folder / "retired" / f"{row}-{stamp}"
     place.mkdir(parents=True)
-    for name in ("tuned", "study", "tuned.json"):  # tuned.json last: it marks the row as there
+    for name in (row, study_folder(row), f"{row}.json"):  # the JSON last: it marks the row
         if (folder / name).exists():
             (folder / name).rename(place / name)
     return place
 
 
-def adopt_study(best: Path, folder: Path) -> Path:
-    """Copy the study's best config to ``folder/tuned.json`` (the experiment's source) and its
-    plots and summary to ``folder/study/``, so the report's folder holds all it shows."""
+def adopt_study(best: Path, folder: Path, row: str = "tuned") -> Path:
+    """Copy the study's best config to ``folder/<row>.json`` (the experiment's source) and its
+    plots and summary to ``folder/study/`` (``study-batched/``), so the report's folder holds
+    all it shows."""
     folder.mkdir(parents=True, exist_ok=True)
-    tuned = folder / "tuned.json"
+    tuned = folder / f"{row}.json"
     data = best.read_bytes()
     if not tuned.is_file() or tuned.read_bytes() != data:
         atomic_write_bytes(tuned, data)
-    study = folder / "study"
+    study = folder / study_folder(row)
     if best.parent.resolve() != study.resolve():
         study.mkdir(exist_ok=True)
         for name in (*STUDY_PLOTS, "summary.md", "trials.csv", "best_config.json"):
@@ -226,8 +236,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--configs", nargs="+", type=row_name, choices=CONFIGS,
                    default=list(CONFIGS), metavar="ROW",
                    help="rows, of " + ", ".join(CONFIGS) + ": sb3 (SB3's defaults), "
-                        "paper-default and paper-best (the paper's tables 3-4), tuned (a "
-                        "study's best, --tuned), sb3-agent-paper-default and sb3-agent-sb3 "
+                        "paper-default and paper-best (the paper's tables 3-4), tuned and "
+                        "tuned-batched (a study's best, --tuned), sb3-agent-paper-default and "
+                        "sb3-agent-sb3 "
                         "(Stable-Baselines3's own agent on paper-default and on sb3); for PPO "
                         "sb3 is paper-default's config and is not repeated")  # fmt: skip
     p.add_argument("--seeds", default="0-4", help="training seeds of every row (0-4, 0,3,7)")
@@ -242,9 +253,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--tuned",
         action="append",
         default=[],
-        metavar="ALGO=PATH",
-        help="the tuned row's study: its folder or best_config.json (repeat per algorithm; "
-        "without it and --run-study the tuned row is left out)",
+        metavar="ALGO[.SPACE]=PATH",
+        help="a tuned row's study: its folder or best_config.json; ALGO=PATH is the tuned row "
+        "(a study of the paper's space), sac.batched=PATH the tuned-batched row (repeat per "
+        "row; without it and --run-study the tuned row is left out)",
     )
     p.add_argument(
         "--run-study",
@@ -346,15 +358,17 @@ def check_request(args: argparse.Namespace, tuned_paths: dict[str, Path]) -> Non
     for algo in args.algo:
         for config in args.configs:
             source = LIBRARY_ROWS.get(config, config)
-            if config == "tuned":
-                if algo not in tuned_paths:
+            if config in TUNED_ROWS:
+                if (algo, config) not in tuned_paths:
                     continue  # run here (--run-study) or left out, as plan says
-                best = find_best_config(tuned_paths[algo])
+                best = find_best_config(tuned_paths[algo, config])
                 assert best is not None  # parse_tuned checked it is there
                 try:
                     resolve_config(algo, best)
                 except ValueError as error:
-                    raise ValueError(f"--tuned {algo}={tuned_paths[algo]}: {error}") from None
+                    raise ValueError(
+                        f"--tuned {algo}={tuned_paths[algo, config]}: {error}"
+                    ) from None
                 source = str(best)
             elif config in LIBRARY_ROWS and not sb3_available():
                 continue  # left out by plan, saying what to install
@@ -375,29 +389,33 @@ def plan(
         folder = args.out / algo
         for config in args.configs:
             source = config
-            if config == "tuned":  # only a study the command names: never one found lying about
-                given = tuned_paths.get(algo)
+            if config in TUNED_ROWS:  # only a study the command names, never one lying about
+                if duplicate(algo, config):
+                    continue  # no such space for this algorithm
+                given = tuned_paths.get((algo, config))
                 best = find_best_config(given) if given is not None else None
-                if best is None and args.run_study:
+                if best is None and args.run_study and config == "tuned":
                     best = run_study(algo, folder, args.study_trials, args.study_timesteps,
                                      args.jobs, args.eval_targets)  # fmt: skip
                 if best is None:
+                    key = algo if config == "tuned" else f"{algo}.{TUNED_ROWS[config]}"
                     print(
-                        f"{algo}: no tuned config: give --tuned {algo}=STUDY_FOLDER"
-                        f"{describe_study(Path(f'runs/hpo/kin-panda-{algo}'))} or --run-study; "
-                        "its row is left out",
+                        f"{algo}: no {config} config: give --tuned {key}=STUDY_FOLDER"
+                        f"{describe_study(Path(f'runs/hpo/kin-panda-{algo}'))}"
+                        + (" or --run-study" if config == "tuned" else "")
+                        + "; its row is left out",
                         file=sys.stderr,
                     )
                     continue
-                retired = retire_tuned_row(best, folder)
+                retired = retire_tuned_row(best, folder, config)
                 if retired is not None:
-                    print(f"{algo}: the tuned row there was another pick than {best}; it is "
+                    print(f"{algo}: the {config} row there was another pick than {best}; it is "
                           f"kept in {retired}")  # fmt: skip
-                source = str(adopt_study(best, folder))
+                source = str(adopt_study(best, folder, config))
                 runs = validated_runs(given, args)
                 if runs is not None:
                     shown = ", ".join(map(str, runs))
-                    print(f"{algo}: the tuned row is the validation's runs ({shown})")
+                    print(f"{algo}: the {config} row is the validation's runs ({shown})")
                     seeds = ",".join(run.name.removeprefix("seed_") for run in runs)
                     row_args = argparse.Namespace(**{**vars(args), "seeds": seeds})
                     experiment = prepare(train_argv(algo, config, source, row_args))

@@ -35,6 +35,7 @@ from hpo.report_rows import (
     PAPER_ROW,
     PAPER_SOONER,
     STUDY_PLOTS,
+    TUNED_ROWS,
     Row,
     as_aggregate,
     differs,
@@ -43,6 +44,7 @@ from hpo.report_rows import (
     method_changes,
     paper_value,
     reasons,
+    study_folder,
 )
 
 
@@ -203,13 +205,22 @@ def speed_table(rows: Sequence[Row]) -> list[str]:
     return lines
 
 
-def hyperparameter_table(algo: str, tuned: Path | None) -> list[str]:
+def hyperparameter_table(algo: str, tuned: Path | dict[str, Path] | None) -> list[str]:
     """Each field a search space holds: the paper's default, the paper's best and our tuned
-    value (the paper's fields first; SAC's batched space adds n_envs)."""
+    value (the paper's fields first; SAC's batched space adds n_envs); a column per tuned row
+    (``{"tuned": path, "tuned-batched": path}``) whose file is there."""
     default = resolve_config(algo, "paper-default")
     best = resolve_config(algo, "paper-best")
-    ours = resolve_config(algo, str(tuned)) if tuned is not None and tuned.is_file() else None
-    lines = ["| field | paper default | paper best | ours (tuned) |", "|---|---|---|---|"]
+    given = {"tuned": tuned} if not isinstance(tuned, dict) else tuned
+    ours = {row: resolve_config(algo, str(path)) for row, path in given.items()
+            if path is not None and path.is_file()}  # fmt: skip
+    columns = ours or {"tuned": None}
+    lines = [
+        "| field | paper default | paper best | "
+        + " | ".join(f"ours ({row})" for row in columns)
+        + " |",
+        "|---|---|---|" + "---|" * len(columns),
+    ]
 
     def show(config: Any, name: str) -> str:
         if config is None:
@@ -218,21 +229,20 @@ def hyperparameter_table(algo: str, tuned: Path | None) -> list[str]:
         return f"{value:.4g}" if isinstance(value, float) else str(value)
 
     for name in algorithm(algo).searched_fields():
-        lines.append(
-            f"| {name} | {show(default, name)} | {show(best, name)} | {show(ours, name)} |"
-        )
+        cells = " | ".join(show(config, name) for config in columns.values())
+        lines.append(f"| {name} | {show(default, name)} | {show(best, name)} | {cells} |")
     return lines
 
 
-def study_section(algo: str, folder: Path) -> list[str]:
-    """The study the tuned config came from: its settings and its plots."""
-    tuned = folder / "tuned.json"
+def study_section(algo: str, folder: Path, row: str = "tuned") -> list[str]:
+    """The study the tuned row's config came from: its settings and its plots."""
+    tuned = folder / f"{row}.json"
     if not tuned.is_file():
         return ["No study was given for this algorithm (`--tuned`, or `--run-study`)."]
     record = read_json(tuned, "rerun hpo.report with --tuned to copy it again")
     settings = record.get("settings")
     if not settings:  # a config file written by hand, not by hpo.run: no study to describe
-        return [f"The tuned config (`{algo}/tuned.json`) was given as a file that names no study."]
+        return [f"The {row} config (`{algo}/{row}.json`) was given as a file that names no study."]
 
     def count(key: str) -> str:
         value = settings.get(key)
@@ -254,13 +264,14 @@ def study_section(algo: str, folder: Path) -> list[str]:
             f"the horizon on seeds {seeds}, which the study never trained on, by "
             f"{validation['rule']}; the tuned row is those runs."
         )
-    summary = folder / "study" / "summary.md"
+    study = study_folder(row)
+    summary = folder / study / "summary.md"
     if summary.is_file():  # its headings below this section's
         text = summary.read_text().strip().replace("\n## ", "\n#### ")
         lines += ["", text]
     for name in STUDY_PLOTS[:2]:
-        if (folder / "study" / name).is_file():
-            lines += ["", f"![{name[:-4]}]({algo}/study/{name})"]
+        if (folder / study / name).is_file():
+            lines += ["", f"![{name[:-4]}]({algo}/{study}/{name})"]
     return lines
 
 
@@ -375,8 +386,12 @@ def render(out: Path, algos: Sequence[str], history: list[dict]) -> str:
         figure = plot_curves(jobs, out / algo / "curves.png")
         if figure is not None:
             lines += ["", f"![{algo} training curves]({algo}/curves.png)"]
-        tuned = out / algo / "tuned.json"
         lines += ["", "### The study", "", *study_section(algo, out / algo)]
+        extra = [r for r in TUNED_ROWS if r != "tuned" and (out / algo / f"{r}.json").is_file()]
+        for row in extra:
+            lines += ["", f"### The study of the {row} row", "",
+                      *study_section(algo, out / algo, row)]  # fmt: skip
+        tuned = {row: out / algo / f"{row}.json" for row in ["tuned", *extra]}
         lines += ["", "### Hyperparameters", "", *hyperparameter_table(algo, tuned)]
         lines += ["", "### Wall-clock and throughput", "", *speed_table(rows), ""]
     lines += provenance(history, every_row)

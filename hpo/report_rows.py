@@ -18,7 +18,7 @@ from typing import Any
 
 from algos.config import config_to_dict, read_json
 from algos.experiment import Variant
-from algos.registry import resolve_config
+from algos.registry import algorithm, resolve_config
 from algos.runs import RunJob, training_wall_s
 from algos.stats import (
     SUCCESS_BOUNDS,
@@ -34,11 +34,16 @@ CONFIGS = (
     "paper-default",
     "paper-best",
     "tuned",
+    "tuned-batched",
     "sb3-agent-paper-default",
     "sb3-agent-sb3",
 )
-"""The report's rows, in order: two defaults, the paper's pick, ours, SB3's agent on each of
-the two defaults (``sb3-agent-<config>``: Stable-Baselines3's agent on ``<config>``)."""
+"""The report's rows, in order: two defaults, the paper's pick, ours (a study's pick in the
+paper's space, and SAC's in the batched space), SB3's agent on each of the two defaults
+(``sb3-agent-<config>``: Stable-Baselines3's agent on ``<config>``)."""
+TUNED_ROWS = {"tuned": "paper", "tuned-batched": "batched"}
+"""The rows of a study's pick -> the search space such a study searched: ``--tuned ALGO=PATH``
+gives ``tuned``, ``--tuned ALGO.batched=PATH`` gives ``tuned-batched``."""
 RENAMED = {"sb3-library": "sb3-agent-paper-default", "sb3-library-sb3": "sb3-agent-sb3"}
 """Row names before 2026-12-15 -> today's: still accepted by ``--configs``, and a report
 folder that holds a row under its old name has it renamed (:func:`migrate_row_folders`)."""
@@ -64,6 +69,7 @@ PAPER_ROW = {
     "paper-default": "default",
     "paper-best": "tpe",
     "tuned": "tpe",
+    "tuned-batched": "tpe",
     "sb3-agent-paper-default": "default",
     "sb3-agent-sb3": "default",
 }
@@ -94,8 +100,16 @@ def migrate_row_folders(out: Path, algo: str) -> list[str]:
 
 def duplicate(algo: str, config: str) -> bool:
     """Rows that would repeat another where ``sb3`` and ``paper-default`` are one config (PPO):
-    ``sb3`` repeats ``paper-default`` and ``sb3-agent-sb3`` repeats ``sb3-agent-paper-default``."""
+    ``sb3`` repeats ``paper-default`` and ``sb3-agent-sb3`` repeats ``sb3-agent-paper-default``;
+    and rows an algorithm has none of (a ``tuned-batched`` row where there is no batched space)."""
+    if config in TUNED_ROWS:
+        return TUNED_ROWS[config] not in algorithm(algo).spaces
     return config in ("sb3", "sb3-agent-sb3") and same_config(algo, "sb3", BASELINE)
+
+
+def study_folder(config: str) -> str:
+    """The folder beside a tuned row that holds its study's summary and plots."""
+    return "study" if config == "tuned" else f"study-{TUNED_ROWS[config]}"
 
 
 def same_config(algo: str, first: str, second: str) -> bool:
@@ -204,7 +218,7 @@ def differs(ours: Aggregate, paper: float) -> bool:
 
 def study_horizon(row: Row) -> int | None:
     """The env steps after which the study that chose the ``tuned`` config scored its trials."""
-    path = row.root.parent / "tuned.json"
+    path = row.root.parent / f"{row.config}.json"
     if not path.is_file():
         return None
     timesteps = json.loads(path.read_text()).get("settings", {}).get("timesteps")
@@ -259,7 +273,7 @@ def reasons(row: Row, checkpoint: int, paper: float, peer: Row | None = None) ->
             "the paper's value lies within the range of our seeds: one run, as the paper's "
             "is, can land there"
         )
-    elif row.config == "tuned":
+    elif row.config in TUNED_ROWS:
         found.append(
             "our tuned config comes from our own study on the kinematic env (its budget and "
             "trials are below), not from the paper's"

@@ -138,3 +138,19 @@ def test_sbx_peer_gets_our_hyperparameters() -> None:
     assert (model.buffer_size, model.learning_starts) == (config.buffer_size, 100)
     assert model.ent_coef_init == "auto" and model.policy.net_arch_qf == [32, 16]
     assert model.seed == 0 and model.gradient_steps == config.gradient_steps
+
+
+def test_sac_variants_race_ours_alone_on_overrides_of_the_preset() -> None:
+    variants = [bench.parse_variant("n_envs=16,gradient_steps=1"), bench.parse_variant("tau=0.05")]
+    assert variants[0] == {"n_envs": 16, "gradient_steps": 1}
+    contenders = bench.sac_contenders("batched-64", True, True, variants)
+    assert [c.name for c in contenders] == [
+        "ours, batched-64",
+        "ours, batched-64, n_envs=16, gradient_steps=1",
+        "ours, batched-64, tau=0.05",
+    ]
+    assert contenders[1].build(3).config.n_envs == 16 and contenders[1].build(3).config.seed == 3
+    with pytest.raises(ValueError, match=r"tau=5\.0: must be in"):
+        bench.parse_variant("tau=5")
+    with pytest.raises(ValueError, match="expected field=value"):
+        bench.parse_variant("n_envs")

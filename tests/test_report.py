@@ -90,7 +90,46 @@ def test_tuned_must_point_at_a_study(tmp_path):
         parse_tuned(["dqn=results/hpo-default-ppo"])
     with pytest.raises(ValueError, match=r"no best_config\.json"):
         parse_tuned([f"ppo={tmp_path}"])
-    assert parse_tuned([f"ppo={ROOT / 'results' / 'hpo-default-ppo'}"])["ppo"].is_dir()
+    assert parse_tuned([f"ppo={ROOT / 'results' / 'hpo-default-ppo'}"])["ppo", "tuned"].is_dir()
+    sac = ROOT / "results" / "hpo-default-sac"
+    keys = set(parse_tuned([f"sac={sac}", f"sac.batched={sac}"]))
+    assert keys == {("sac", "tuned"), ("sac", "tuned-batched")}
+    with pytest.raises(ValueError, match="unknown search space 'batched'"):
+        parse_tuned([f"ppo.batched={ROOT / 'results' / 'hpo-default-ppo'}"])
+
+
+def test_a_batched_studys_pick_is_a_row_beside_the_paper_spaces(tmp_path):
+    """``--tuned sac.batched=`` adds the tuned-batched row: its own runs, study section and
+    hyperparameter column beside the tuned row's; PPO has no such row and lists none."""
+    picks = {
+        "paper": {"learning_starts": 50, "batch_size": 16},
+        "batched": {"preset": "batched-64", "learning_starts": 64, "batch_size": 32},
+    }
+    for name, config in picks.items():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "best_config.json").write_text(json.dumps({"config": config}))
+        (tmp_path / name / "summary.md").write_text(f"study {name}\n")
+    out = tmp_path / "report"
+    tiny = ["--algo", "sac", "--configs", "tuned", "tuned-batched", "--timesteps", "128",
+            "--checkpoints", "128", "--seeds", "0", "--eval-targets", "50", "--jobs", "1",
+            "--out", str(out)]  # fmt: skip
+    given = [
+        "--tuned",
+        f"sac={tmp_path / 'paper'}",
+        "--tuned",
+        f"sac.batched={tmp_path / 'batched'}",
+    ]
+    assert main([*tiny, *given]) == 0
+    for row, batch, n_envs in (("tuned", 16, 1), ("tuned-batched", 32, 64)):
+        record = json.loads((out / "sac" / row / "experiment.json").read_text())
+        config = record["request"]["configs"][row]
+        assert (config["batch_size"], config["n_envs"]) == (batch, n_envs)
+    assert (out / "sac" / "study-batched" / "summary.md").read_text() == "study batched\n"
+    text = (out / "report.md").read_text()
+    assert "### The study of the tuned-batched row" in text
+    assert "| field | paper default | paper best | ours (tuned) | ours (tuned-batched) |" in text
+    assert "| n_envs | 1 | 1 | 1 | 64 |" in text and "| batch_size | 256 | 104 | 16 | 32 |" in text
+    assert "tuned-batched" not in text.split("## SAC")[0]  # PPO's section: no such row
 
 
 def test_bad_arguments_fail_before_anything_is_written(tmp_path, capsys):
