@@ -635,8 +635,14 @@ def test_open_study_refuses_a_foreign_study(tmp_path):
 
 def test_the_sac_study_defaults_and_older_studies_still_resume():
     sac = StudySettings.for_algo("sac")
-    assert (sac.seeds, sac.pruner, sac.score_last, sac.enqueue) == ((0,), "halving", 2,
-                                                                    ("paper-best",))  # fmt: skip
+    assert (sac.space, sac.base, sac.seeds, sac.pruner, sac.score_last, sac.enqueue) == (
+        "batched", "batched-64", (0,), "halving", 2, ("batched-16",))  # fmt: skip
+    paper = StudySettings.for_algo("sac", space="paper")  # the study committed before 2026-12-18
+    assert (paper.base, paper.enqueue, paper.n_startup_trials) == ("paper-default",
+                                                                   ("paper-best",), 8)  # fmt: skip
+    best = Path(__file__).resolve().parents[1] / "results" / "hpo-default-sac" / "best_config.json"
+    committed = json.loads(best.read_text())
+    assert settings_match(committed["settings"], paper) == []  # it resumes with --space paper
     assert StudySettings.for_algo("ppo") == StudySettings()  # PPO's default study is unchanged
     stored = StudySettings().to_dict()
     for newer in ("score_last", "enqueue"):  # a study made before these settings existed

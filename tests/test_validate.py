@@ -262,9 +262,10 @@ def test_a_validation_killed_in_its_second_stage_resumes_to_the_same_record(
 
 
 def test_the_sac_pipeline_study_validation_report_row(tmp_path, capsys):
-    """What CI runs of issue 17's pipeline, on tiny budgets: the default SAC study's design
-    (successive halving, the paper's pick enqueued, the mean of the last two evaluations), its
-    validation on unseen seeds, and the report's tuned row made of the validated runs."""
+    """What CI runs of the SAC pipeline, on tiny budgets: the default SAC study's design (the
+    batched space from batched-64, batched-16 enqueued, successive halving, the mean of the
+    last two evaluations), its validation on unseen seeds, and the report's tuned-batched row
+    made of the validated runs."""
     from hpo.report import main as report_main
 
     budget = ["--timesteps", "1500", "--eval-targets", "200"]
@@ -273,10 +274,14 @@ def test_the_sac_pipeline_study_validation_report_row(tmp_path, capsys):
     folder = tmp_path / "kin-panda-sac"
     study = load(folder)
     assert study.user_attrs["pruner"]["class"] == "SuccessiveHalvingPruner"
-    assert [t.user_attrs.get("known") for t in study.trials] == [None, "paper-best"]
-    paper_best = study.trials[1]  # learning_starts 7,126: only the score window is evaluated
-    assert sorted(paper_best.intermediate_values) == [1125, 1500]
-    assert paper_best.value == pytest.approx(np.mean(list(paper_best.intermediate_values.values())))
+    assert study.user_attrs["settings"]["space"] == "batched"
+    assert [t.user_attrs.get("known") for t in study.trials] == [None, "batched-16"]
+    assert study.trials[0].user_attrs["config"]["n_envs"] == 64  # the base: batched-64
+    assert study.trials[1].user_attrs["config"]["n_envs"] == 16
+    first = study.trials[0]  # learning_starts 1,000: only the score window is evaluated
+    assert sorted(first.intermediate_values) == [1125, 1500]
+    assert first.value == pytest.approx(np.mean(list(first.intermediate_values.values())))
+    assert set(study.trials[1].intermediate_values) <= {1125, 1500}  # the same, maybe pruned
     # SAC's validation runs keep resume points every 2,000 steps unless told (PPO's 10,000)
     experiment, _ = validation.plan(study, folder, top_k=2, seeds=[5], timesteps=1500,
                                     checkpoints=[1500], eval_targets=200, jobs=1)  # fmt: skip
@@ -287,15 +292,16 @@ def test_the_sac_pipeline_study_validation_report_row(tmp_path, capsys):
     chosen = next(r for r in record["rows"] if r["trial"] == record["chosen"])
     capsys.readouterr()
     report = tmp_path / "report"
-    assert report_main(["--algo", "sac", "--configs", "tuned", "--tuned", f"sac={folder}",
-                        "--seeds", "0-1", *budget, "--checkpoints", "1500", "--jobs", "1",
-                        "--out", str(report)]) == 0  # fmt: skip
-    assert "the tuned row is the validation's runs" in capsys.readouterr().out
-    summary = json.loads((report / "sac" / "tuned" / "summary.json").read_text())
-    row = summary["variants"]["tuned"]
+    assert report_main(["--algo", "sac", "--configs", "tuned-batched", "--tuned",
+                        f"sac.batched={folder}", "--seeds", "0-1", *budget, "--checkpoints",
+                        "1500", "--jobs", "1", "--out", str(report)]) == 0  # fmt: skip
+    assert "the tuned-batched row is the validation's runs" in capsys.readouterr().out
+    summary = json.loads((report / "sac" / "tuned-batched" / "summary.json").read_text())
+    row = summary["variants"]["tuned-batched"]
     assert row["seeds"] == [5]  # the validation's seeds, not the report's 0-1: nothing retrained
     assert row["success"]["1500"]["values"] == chosen["success"]["1500"]["values"]
-    assert "| tuned | 1 |" in (report / "report.md").read_text()
+    text = (report / "report.md").read_text()
+    assert "| tuned-batched | 1 |" in text and "### The study of the tuned-batched row" in text
 
 
 def test_sac_seeds_stacked_in_a_trial_its_validation_and_the_report_say_so(
