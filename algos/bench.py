@@ -51,6 +51,7 @@ from torch import nn
 
 import kin_panda
 from algos.agent import denormals_as_zero
+from algos.bench_step import BATCHES, STEPS_PER_CALL, step_by_batch, step_table
 from algos.buffers import ReplayBuffer
 from algos.evaluate import N_TARGETS, evaluate, evaluation_targets
 from algos.networks import StackedMLP
@@ -752,6 +753,10 @@ def _main(argv: list[str] | None) -> None:
             floor = costs[MATMUL_ROW]
             print(f"\nSB3's {sb3_ms:.2f} ms per env step over our {floor:.2f} ms of matrix "
                   f"products: at most {sb3_ms / floor:.2f}x over SB3 at fp32")  # fmt: skip
+        print(f"\n# SAC gradient step by batch size (batched-64, {STEPS_PER_CALL} a call)")
+        print(cpu_flags_line())
+        batches = (256,) if args.quick else BATCHES
+        print(step_table(step_by_batch(args.repeats, batches, with_sb3, with_sbx)), flush=True)
         source = args.subnormal_checkpoint or (
             f"paper-best SAC after {args.subnormal_steps:,} env steps of training"
         )

@@ -70,6 +70,8 @@ def test_quick_bench_prints_every_table(capsys: pytest.CaptureFixture[str]) -> N
     assert float(step[bench.SB3_STEP_ROW]) > 0
     if sbx_available():
         assert float(step[bench.SBX_STEP_ROW]) > 0
+    by_batch = table(out, "# SAC gradient step by batch size")
+    assert list(by_batch) == ["256"] and float(by_batch["256"]) > 0  # --quick: batch 256 only
     bound = re.search(r"at most ([0-9.]+)x over SB3 at fp32", out)
     assert bound is not None and float(bound.group(1)) > 0
 
@@ -138,6 +140,19 @@ def test_sbx_peer_gets_our_hyperparameters() -> None:
     assert (model.buffer_size, model.learning_starts) == (config.buffer_size, 100)
     assert model.ent_coef_init == "auto" and model.policy.net_arch_qf == [32, 16]
     assert model.seed == 0 and model.gradient_steps == config.gradient_steps
+
+
+def test_the_flops_of_a_sac_step_count_every_product() -> None:
+    """At the batched presets' 256-256 networks, batch 256: 577 MFLOP (counted by hand from the
+    layer shapes in algos.bench_step's docstring); linear in the batch."""
+    from algos.bench_step import sac_step_flops
+
+    config = sac_config("batched-64")
+    actor = 13 * 256 + 256 * 256 + 256 * 14
+    critics = 2 * (20 * 256 + 256 * 256 + 256)
+    macs = 4 * actor - 13 * 256 + 6 * critics - 2 * 20 * 256
+    assert sac_step_flops(config) == 2 * macs * 256 == pytest.approx(577.11e6, rel=1e-6)
+    assert sac_step_flops(sac_config("batched-64", batch_size=512)) == 2 * sac_step_flops(config)
 
 
 def test_sac_variants_race_ours_alone_on_overrides_of_the_preset() -> None:
