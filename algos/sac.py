@@ -201,10 +201,13 @@ BATCHED_SPACE: tuple[Param, ...] = (
     *(p for p in SEARCH_SPACE if p.name not in ("batch_size", "gradient_steps")),
 )
 
-MAX_REPLAY = 256
+MAX_REPLAY = 64
 """The batched space's cap on transitions replayed per env step (``gradient_steps *
-batch_size / (n_envs * train_freq)``), SB3's defaults' own rate (one batch of 256 per env step):
-it bounds what a trial costs (a 20K-step trial stays under about 5 minutes here)."""
+batch_size / (n_envs * train_freq)``; the batched presets replay 16, SB3's defaults 256): it
+bounds what a trial and its pick cost. A 20K-step trial stays under about 90 s of gradient
+steps on one core here, and the pick's 100K-step validation run under about 8 minutes; at 256,
+the first study run's leading trials (batches of 3,000-4,000 at the cap) would have taken half
+an hour per validation seed."""
 
 
 def replay_per_env_step(config: Any) -> float:
@@ -216,15 +219,19 @@ def fit_sampled(base: SACConfig, params: dict[str, Any]) -> dict[str, Any]:
     """The paper's space: every point is a valid config (buffer_size >= 1,000 > any batch_size).
 
     The batched space (points that sample ``n_envs``): ``gradient_steps`` is lowered to the most
-    that keeps :func:`replay_per_env_step` within :data:`MAX_REPLAY` (at least 1, which always
-    does with n_envs >= 16 and batches <= 4,096); the trial records the value it trained.
+    that keeps :func:`replay_per_env_step` within :data:`MAX_REPLAY`, at least 1; where one
+    gradient step of the sampled batch is still above it (a batch over 64 per sub-env), the
+    batch is lowered to the cap. The trial records the values it trained.
     """
     if "n_envs" not in params:
         return params
-    batch_size = params.get("batch_size", base.batch_size)
+    per_step = MAX_REPLAY * params["n_envs"] * base.train_freq
+    batch_size = min(params.get("batch_size", base.batch_size), per_step)
     steps = params.get("gradient_steps", base.gradient_steps)
-    most = MAX_REPLAY * params["n_envs"] * base.train_freq // batch_size
-    return {**params, "gradient_steps": max(1, min(steps, most))}
+    fitted = {"gradient_steps": max(1, min(steps, per_step // batch_size))}
+    if "batch_size" in params:
+        fitted["batch_size"] = batch_size
+    return {**params, **fitted}
 
 
 class Actor(nn.Module):

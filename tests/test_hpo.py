@@ -112,7 +112,8 @@ def test_spaces_are_the_papers_and_every_point_is_a_valid_config(algo):
 def test_the_batched_sac_space_is_the_papers_fields_plus_the_batched_env():
     """SAC's batched space: the paper's fields and ranges but batches up to 4,096, gradient
     steps per vector step and n_envs; every point is a valid config within the replay cap,
-    which only lowers gradient_steps, and the default SAC study searches it."""
+    which lowers gradient_steps (and the batch where one step of it is over the cap), and the
+    default SAC study searches it."""
     from algos.sac import MAX_REPLAY, replay_per_env_step
 
     space = algorithm("sac").space("batched")
@@ -127,11 +128,12 @@ def test_the_batched_sac_space_is_the_papers_fields_plus_the_batched_env():
     for _ in range(300):
         point = random_point(space, rng)
         config = trial_config(settings, FixedTrial(point))
-        assert replay_per_env_step(config) <= MAX_REPLAY or config.gradient_steps == 1
+        assert replay_per_env_step(config) <= MAX_REPLAY
         for name, value in point.items():
-            if name != "gradient_steps":
+            if name not in ("gradient_steps", "batch_size"):
                 assert getattr(config, name) == value
         assert 1 <= config.gradient_steps <= point["gradient_steps"]
+        assert config.batch_size == min(point["batch_size"], MAX_REPLAY * config.n_envs)
         lowered += config.gradient_steps < point["gradient_steps"]
     assert lowered > 0  # the cap binds somewhere in the space
     assert search_space({"algo": "sac"}) == algorithm("sac").space("paper")  # older studies
