@@ -4,6 +4,7 @@
     python -m algos.bench --algo sac      # one of them (ppo, sac, eval: the paper's test)
     python -m algos.bench --quick         # a smoke run
     python -m algos.bench --algo threshold  # time to 88% (SAC) and 90% (PPO): the figure users feel
+    python -m algos.bench --algo sac-step   # SAC's gradient step at batch 256-2048, SB3, SBX
 
 Speed: env steps per second of ``learn`` (PPO: whole rollouts, the same number for both
 libraries; SAC: after ``learning_starts``, one gradient step per env step at SB3's defaults, so
@@ -630,9 +631,10 @@ def _main(argv: list[str] | None) -> None:
                         help="--algo eval: targets the naive loop is timed on")  # fmt: skip
     parser.add_argument(
         "--algo",
-        choices=["ppo", "sac", "eval", "threshold", "all"],
+        choices=["ppo", "sac", "sac-step", "eval", "threshold", "all"],
         default="all",
-        help="which speed tables (all: every one but threshold)",
+        help="which speed tables (all: every one but threshold; sac-step: SAC's gradient step "
+        "by batch size alone, also part of sac)",
     )
     parser.add_argument("--seeds", default="0-2", help="--algo threshold: training seeds")
     parser.add_argument(
@@ -688,7 +690,7 @@ def _main(argv: list[str] | None) -> None:
     if with_sb3 and not sb3_available():
         print("stable-baselines3 is not installed (pip install -e '.[bench]'): no SB3 rows")
         with_sb3 = False
-    with_sbx = with_sb3 and not args.no_sbx and args.algo in ("sac", "threshold", "all")
+    with_sbx = with_sb3 and not args.no_sbx and args.algo in ("sac", "sac-step", "threshold", "all")
     if with_sbx:
         if args.torch_threads == 1:  # XLA's counterpart of one torch thread, set before jax loads
             os.environ.setdefault("XLA_FLAGS", SBX_ONE_THREAD)
@@ -701,6 +703,12 @@ def _main(argv: list[str] | None) -> None:
         + ("" if pinned is None else f", pinned to CPU {pinned}")
         + f"\n{cpu_flags_line()}"
     )
+    if args.algo == "sac-step":
+        print(f"# SAC gradient step by batch size (batched-64, {STEPS_PER_CALL} a call)")
+        print(f"{machine}; median of {args.repeats}")
+        batches = (256,) if args.quick else BATCHES
+        print(step_table(step_by_batch(args.repeats, batches, with_sb3, with_sbx)), flush=True)
+        return
     if args.algo == "threshold":
         print(f"# Time to threshold on {kin_panda.ENV_ID}: training s (evaluation excluded)")
         print(f"{machine}; success on {args.targets:,} test targets after each chunk")
