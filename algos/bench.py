@@ -407,35 +407,42 @@ def sac_contenders(
     return contenders
 
 
-def parse_variant(text: str) -> dict[str, Any]:
-    """``"n_envs=16,gradient_steps=1"`` -> field overrides (each checked against SACConfig)."""
+def parse_variant(text: str, algo: str = "sac", preset: str = "sb3") -> dict[str, Any]:
+    """``"n_envs=16,gradient_steps=1"`` -> field overrides, checked on top of ``preset``."""
     overrides = {}
     for item in split_top_level(text):
         field, equals, value = item.partition("=")
         if not equals or not field.strip():
-            raise ValueError(f"--sac-variants {text!r}: expected field=value[,field=value...]")
+            raise ValueError(f"--{algo}-variants {text!r}: expected field=value[,field=value...]")
         overrides[field.strip()] = parse_value(value)
-    sac_config("sb3", **overrides)  # an unknown field or a bad value: named now
+    (sac_config if algo == "sac" else ppo_config)(preset, **overrides)  # a bad one: named now
     return overrides
 
 
-def ppo_contenders(preset: str, with_sb3: bool) -> list[Contender]:
-    """Our PPO on ``preset`` and SB3's PPO on SB3's defaults (its own n_envs=1 rollouts)."""
-    rollout = ppo_config(preset).n_steps * ppo_config(preset).n_envs
+def ppo_contenders(
+    preset: str, with_sb3: bool, variants: Sequence[dict[str, Any]] = ()
+) -> list[Contender]:
+    """Our PPO on ``preset`` and SB3's PPO on SB3's defaults (its own n_envs=1 rollouts); with
+    ``variants`` (field overrides of the preset), ours on the preset and on each instead."""
 
-    def ours(seed: int) -> PPO:
-        return PPO(ppo_config(preset, seed=seed), env=kin_panda.ENV_ID)
+    def ours(overrides: dict[str, Any]) -> Contender:
+        config = ppo_config(preset, **overrides)
+        name = ", ".join([f"ours, {preset}"] + [f"{k}={v}" for k, v in overrides.items()])
+        return Contender(
+            name,
+            lambda s: PPO(ppo_config(preset, **overrides, seed=s), env=kin_panda.ENV_ID),
+            warmup_steps=config.n_steps * config.n_envs,
+        )
 
-    contenders = [Contender(f"ours, {preset}", ours, warmup_steps=rollout)]
-    if with_sb3:
+    contenders = [ours({})] + [ours(dict(v)) for v in variants]
+    if with_sb3 and not variants:
         sb3_defaults = ppo_config("sb3")
-        rollout = sb3_defaults.n_steps * sb3_defaults.n_envs
         contenders.append(
             Contender(
                 "SB3, its defaults (sb3)",
                 lambda s: sb3_ppo(ppo_config("sb3", seed=s)),
                 True,
-                rollout,
+                sb3_defaults.n_steps * sb3_defaults.n_envs,
             )
         )
     return contenders
@@ -444,20 +451,23 @@ def ppo_contenders(preset: str, with_sb3: bool) -> list[Contender]:
 def threshold_tables(
     seeds: list[int], sac_preset: str, ppo_preset: str, with_sb3: bool, with_sbx: bool,
     chunk: int = 2048, sac_max: int = 60_000, ppo_max: int = 200_000, n_targets: int = 10_000,
-    variants: Sequence[dict[str, Any]] = (),
+    variants: Sequence[dict[str, Any]] = (), ppo_variants: Sequence[dict[str, Any]] = (),
 ) -> list[str]:  # fmt: skip
     """The two Markdown tables of ``--algo threshold``: SAC to 88%, PPO to 90% (with SAC
-    ``variants``, the SAC sweep alone)."""
+    ``variants`` or ``ppo_variants``, that algorithm's sweep alone)."""
 
     def progress(result: Any) -> None:
         reached = "not reached" if result.steps is None else f"{result.steps:,} steps"
         print(f"  {result.name}, seed {result.seed}: {reached}, {result.seconds:.1f} s", flush=True)
 
     out = []
-    races = [("SAC", sac_contenders(sac_preset, with_sb3, with_sbx, variants), SAC_THRESHOLD,
-              sac_max)]  # fmt: skip
-    if not variants:
-        races.append(("PPO", ppo_contenders(ppo_preset, with_sb3), PPO_THRESHOLD, ppo_max))
+    races = []
+    if variants or not ppo_variants:
+        races.append(("SAC", sac_contenders(sac_preset, with_sb3, with_sbx, variants),
+                      SAC_THRESHOLD, sac_max))  # fmt: skip
+    if ppo_variants or not variants:
+        races.append(("PPO", ppo_contenders(ppo_preset, with_sb3, ppo_variants), PPO_THRESHOLD,
+                      ppo_max))  # fmt: skip
     for title, contenders, threshold, most in races:
         results = race(contenders, seeds, threshold, chunk, most, n_targets, on_result=progress)
         out.append(f"{title}, seeds {seeds}, chunks of {chunk:,} env steps, at most {most:,}\n"
@@ -649,6 +659,14 @@ def _main(argv: list[str] | None) -> None:
         "it (the SAC table alone): the presets' sweep",
     )
     parser.add_argument(
+        "--ppo-variants",
+        nargs="+",
+        default=[],
+        metavar="FIELD=VALUE,...",
+        help="--algo threshold: race ours on --ppo-preset and on each of these overrides of "
+        "it (the PPO table alone)",
+    )
+    parser.add_argument(
         "--chunk",
         type=int,
         default=2048,
@@ -681,7 +699,8 @@ def _main(argv: list[str] | None) -> None:
     if args.chunk < 1:
         parser.error(f"--chunk {args.chunk}: must be >= 1")
     try:
-        variants = [parse_variant(text) for text in args.sac_variants]
+        variants = [parse_variant(text, "sac", args.sac_preset) for text in args.sac_variants]
+        ppo_variants = [parse_variant(t, "ppo", args.ppo_preset) for t in args.ppo_variants]
     except ValueError as error:
         parser.error(str(error))
     torch.set_num_threads(args.torch_threads)
@@ -715,11 +734,11 @@ def _main(argv: list[str] | None) -> None:
         if args.quick:
             threshold_tables([0], args.sac_preset, args.ppo_preset, with_sb3, with_sbx,
                              chunk=256, sac_max=512, ppo_max=4096, n_targets=200,
-                             variants=variants)  # fmt: skip
+                             variants=variants, ppo_variants=ppo_variants)  # fmt: skip
         else:
             threshold_tables(seeds, args.sac_preset, args.ppo_preset, with_sb3, with_sbx,
                              chunk=args.chunk, n_targets=args.targets,
-                             variants=variants)  # fmt: skip
+                             variants=variants, ppo_variants=ppo_variants)  # fmt: skip
         return
     if args.algo in ("ppo", "all"):
         print(f"# PPO training throughput on {kin_panda.ENV_ID}")

@@ -169,3 +169,8 @@ def test_sac_variants_race_ours_alone_on_overrides_of_the_preset() -> None:
         bench.parse_variant("tau=5")
     with pytest.raises(ValueError, match="expected field=value"):
         bench.parse_variant("n_envs")
+    ppo = bench.ppo_contenders("batched-64", True, [bench.parse_variant("n_epochs=5", "ppo")])
+    assert [c.name for c in ppo] == ["ours, batched-64", "ours, batched-64, n_epochs=5"]
+    assert ppo[1].build(0).config.n_epochs == 5
+    with pytest.raises(ValueError, match="batch_size"):  # checked on the preset's rollout
+        bench.parse_variant("batch_size=4096", "ppo", "batched-8")
