@@ -66,7 +66,7 @@ def write_best_config(study: optuna.Study, algo: str, path: Path) -> Path | None
 
 def study_space(study: optuna.Study, algo: str) -> tuple[Any, ...]:
     """The fields ``study`` searched (its recorded settings' space; the paper's before)."""
-    return search_space(study.user_attrs.get("settings") or {"algo": algo})
+    return search_space({"algo": algo, **(study.user_attrs.get("settings") or {})})
 
 
 def write_trials_csv(study: optuna.Study, algo: str, path: Path) -> Path:

@@ -379,12 +379,15 @@ def test_rows_not_yet_in_the_report_are_listed_with_their_progress(tmp_path):
         "- `paper-best`: under way (seed 0 evaluated up to 50K; seed 1 started; seed 2 not "
         "started): `cmd`",
         "- `tuned`: not started",
+        "- `tuned-batched`: not started",
         "- `sb3-agent-paper-default`: not started",
         "- `sb3-agent-sb3`: not started",
     ]
-    # PPO's sb3 preset is paper-default: not a gap once paper-default is in.
+    # PPO's sb3 preset is paper-default: not a gap once paper-default is in; nor is a row of a
+    # search space PPO has not (tuned-batched).
     ppo = report_render.missing_rows(tmp_path, "ppo", [_row("ppo", "paper-default", [0.9, 0.91])])
     assert not any("`sb3`" in line or "sb3-agent-sb3" in line for line in ppo)
+    assert not any("tuned-batched" in line for line in ppo)
 
 
 def test_a_tuned_row_that_falls_past_its_studys_horizon_says_so(tmp_path):
