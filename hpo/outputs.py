@@ -69,9 +69,21 @@ def study_space(study: optuna.Study, algo: str) -> tuple[Any, ...]:
     return search_space({"algo": algo, **(study.user_attrs.get("settings") or {})})
 
 
+def trained_value(trial: optuna.trial.FrozenTrial, name: str) -> Any:
+    """The value of field ``name`` the trial trained with: its recorded config's, which the
+    algorithm's ``fit_sampled`` may have lowered from the sampled ``trial.params`` (SAC's
+    replay cap, PPO's minibatch cut to the rollout); the sampled value for a trial with no
+    recorded config; "" where the trial has neither."""
+    config = trial.user_attrs.get("config")
+    if config is not None and name in config:
+        return config[name]
+    return trial.params.get(name, "")
+
+
 def write_trials_csv(study: optuna.Study, algo: str, path: Path) -> Path:
-    """One row per trial: number, state, score, wall time, every searched field, the reason a
-    trial failed or was pruned, and whether it is the baseline."""
+    """One row per trial: number, state, score, wall time, every searched field as trained
+    (:func:`trained_value`), the reason a trial failed or was pruned, and whether it is the
+    baseline."""
     names = [p.name for p in study_space(study, algo)]
     out = io.StringIO()
     writer = csv.writer(out)
@@ -85,7 +97,7 @@ def write_trials_csv(study: optuna.Study, algo: str, path: Path) -> Path:
                 t.state.name,
                 "" if t.value is None else f"{t.value:.6f}",
                 f"{t.user_attrs.get('wall_s', math.nan):.1f}",
-                *(t.params.get(n, "") for n in names),
+                *(trained_value(t, n) for n in names),
                 bool(t.user_attrs.get("baseline")),
                 t.user_attrs.get("known", ""),
                 min(t.user_attrs["resumed"].values()) if t.user_attrs.get("resumed") else "",
@@ -207,9 +219,9 @@ def summary_table(study: optuna.Study, algo: str) -> str:
     ]
 
     def show(trial: optuna.trial.FrozenTrial | None, name: str) -> str:
-        if trial is None or name not in trial.params:
+        value = "" if trial is None else trained_value(trial, name)
+        if value == "":
             return "-"
-        value = trial.params[name]
         return f"{value:.4g}" if isinstance(value, float) else str(value)
 
     for param in study_space(study, algo):
