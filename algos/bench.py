@@ -309,9 +309,10 @@ def sac_step_costs(
     ]  # fmt: skip
 
 
-def peer_step(model: Any) -> None:
-    """One gradient step of an SB3 or SBX SAC model, finished (JAX dispatches asynchronously)."""
-    model.train(gradient_steps=1, batch_size=model.batch_size)
+def peer_step(model: Any, gradient_steps: int = 1) -> None:
+    """``gradient_steps`` of an SB3 or SBX SAC model in one ``train`` call, finished (JAX
+    dispatches asynchronously)."""
+    model.train(gradient_steps=gradient_steps, batch_size=model.batch_size)
     state = getattr(model.policy, "actor_state", None)  # SBX's; SB3's policy has none
     if state is not None:
         import jax
@@ -330,15 +331,24 @@ STACKED_MATMUL_ROW = "its matrix products alone (3 seeds stacked)"
 ADAM_ROW = "Adam step over the twin critics: ours (fused, one flat buffer)"
 
 
+def cpu_info() -> tuple[str, set[str]] | None:
+    """(model name, flags) of this CPU from /proc/cpuinfo (``lscpu``'s source); None without
+    it."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return None
+    model = next((ln.split(":", 1)[1].strip() for ln in lines if ln.startswith("model name")), "?")
+    return model, set(next((ln for ln in lines if ln.startswith("flags")), "").split())
+
+
 def cpu_matrix_units() -> str:
     """Whether this CPU multiplies bf16 in hardware (AVX512-BF16, AMX), from /proc/cpuinfo:
     without either, torch emulates bf16 products and they are slower than fp32."""
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
+    info = cpu_info()
+    if info is None:
         return "unknown (no /proc/cpuinfo)"
-    flags = set(next((ln for ln in text.splitlines() if ln.startswith("flags")), "").split())
-    units = {"AVX512-BF16": "avx512_bf16" in flags, "AMX-BF16": "amx_bf16" in flags}
+    units = {"AVX512-BF16": "avx512_bf16" in info[1], "AMX-BF16": "amx_bf16" in info[1]}
     return ", ".join(f"{name} {'yes' if has else 'no'}" for name, has in units.items())
 
 
@@ -348,15 +358,12 @@ VECTOR_FLAGS = ("avx", "avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "
 
 
 def cpu_flags_line() -> str:
-    """``CPU: <model>; flags: avx avx2 ...; absent: ...`` from /proc/cpuinfo (``lscpu``'s
-    source), printed with every speed figure: figures compare only within one such line."""
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
+    """``CPU: <model>; flags: avx avx2 ...; absent: ...``, printed with every speed figure:
+    figures compare only within one such line."""
+    info = cpu_info()
+    if info is None:
         return f"CPU: {platform.processor() or platform.machine()} (no /proc/cpuinfo)"
-    lines = text.splitlines()
-    model = next((ln.split(":", 1)[1].strip() for ln in lines if ln.startswith("model name")), "?")
-    flags = set(next((ln for ln in lines if ln.startswith("flags")), "").split())
+    model, flags = info
     has = [f for f in VECTOR_FLAGS if f in flags]
     lacks = [f for f in VECTOR_FLAGS if f not in flags]
     return f"CPU: {model}; flags: {' '.join(has) or '-'}; absent: {' '.join(lacks) or '-'}"
@@ -376,34 +383,45 @@ SAC_THRESHOLD, PPO_THRESHOLD = 0.88, 0.90
 """Success on 10,000 test targets that ``--algo threshold`` times SAC and PPO to."""
 
 
+def variant_contender(
+    agent_class: type, config_of: Callable[..., Any], preset: str, overrides: dict[str, Any]
+) -> Contender:
+    """Ours on ``preset`` with field ``overrides``, named by them; warmed up one rollout (PPO)
+    or past ``learning_starts`` (SAC: updates run)."""
+    config = config_of(preset, **overrides)
+    if hasattr(config, "learning_starts"):
+        warmup = config.learning_starts + 4 * config.n_envs
+    else:
+        warmup = config.n_steps * config.n_envs
+    name = ", ".join([f"ours, {preset}"] + [f"{k}={v}" for k, v in overrides.items()])
+    return Contender(
+        name,
+        lambda s: agent_class(config_of(preset, **overrides, seed=s), env=kin_panda.ENV_ID),
+        warmup_steps=warmup,
+    )
+
+
 def sac_contenders(
     preset: str, with_sb3: bool, with_sbx: bool, variants: Sequence[dict[str, Any]] = ()
 ) -> list[Contender]:
     """Ours, SB3's and SBX's SAC on the preset ``preset`` (SB3's semantics on a vector env);
     with ``variants`` (field overrides of the preset), ours on the preset and on each instead:
     the sweep the batched presets were picked from."""
-
-    def ours(overrides: dict[str, Any]) -> Contender:
-        config = sac_config(preset, **overrides)
-        name = ", ".join([f"ours, {preset}"] + [f"{k}={v}" for k, v in overrides.items()])
-        return Contender(
-            name,
-            lambda s: SAC(sac_config(preset, **overrides, seed=s), env=kin_panda.ENV_ID),
-            warmup_steps=config.learning_starts + 4 * config.n_envs,  # past it: updates run
-        )
-
+    contenders = [variant_contender(SAC, sac_config, preset, dict(v)) for v in [{}, *variants]]
     if variants:
-        return [ours({})] + [ours(dict(v)) for v in variants]
-    contenders = [ours({})]
+        return contenders
     warmup = contenders[0].warmup_steps
-    if with_sb3:
-        contenders.append(
-            Contender(f"SB3, {preset}", lambda s: sb3_sac(sac_config(preset, seed=s)), True, warmup)
-        )
-    if with_sbx:
-        contenders.append(
-            Contender(f"SBX, {preset}", lambda s: sbx_sac(sac_config(preset, seed=s)), True, warmup)
-        )
+    peers = {"SB3": (with_sb3, sb3_sac), "SBX": (with_sbx, sbx_sac)}
+    for name, (wanted, build) in peers.items():
+        if wanted:
+            contenders.append(
+                Contender(
+                    f"{name}, {preset}",
+                    lambda s, build=build: build(sac_config(preset, seed=s)),
+                    True,
+                    warmup,
+                )
+            )
     return contenders
 
 
@@ -424,17 +442,7 @@ def ppo_contenders(
 ) -> list[Contender]:
     """Our PPO on ``preset`` and SB3's PPO on SB3's defaults (its own n_envs=1 rollouts); with
     ``variants`` (field overrides of the preset), ours on the preset and on each instead."""
-
-    def ours(overrides: dict[str, Any]) -> Contender:
-        config = ppo_config(preset, **overrides)
-        name = ", ".join([f"ours, {preset}"] + [f"{k}={v}" for k, v in overrides.items()])
-        return Contender(
-            name,
-            lambda s: PPO(ppo_config(preset, **overrides, seed=s), env=kin_panda.ENV_ID),
-            warmup_steps=config.n_steps * config.n_envs,
-        )
-
-    contenders = [ours({})] + [ours(dict(v)) for v in variants]
+    contenders = [variant_contender(PPO, ppo_config, preset, dict(v)) for v in [{}, *variants]]
     if with_sb3 and not variants:
         sb3_defaults = ppo_config("sb3")
         contenders.append(

@@ -86,7 +86,7 @@ def step_by_batch(
 ) -> list[dict[str, Any]]:
     """One row per batch size: ms per gradient step of ours, SB3's and SBX's (None where not
     run), our products' ms, FLOPs, their GFLOP/s and one ``torch.mm``'s."""
-    from algos.bench import matmul_ms
+    from algos.bench import matmul_ms, peer_step
     from algos.sb3 import sb3_sac, sbx_sac
 
     rows = []
@@ -106,7 +106,7 @@ def step_by_batch(
             if wanted:
                 peer = build(config)
                 peer.learn(steps)
-                runs[name] = lambda peer=peer: peer_steps(peer)
+                runs[name] = lambda peer=peer: peer_step(peer, STEPS_PER_CALL)
         for run in runs.values():  # JAX compiles here, outside the timing
             run()
         calls = max(2, 4096 // batch)
@@ -130,16 +130,6 @@ def step_by_batch(
             }
         )
     return rows
-
-
-def peer_steps(model: Any) -> None:
-    """``STEPS_PER_CALL`` gradient steps of an SB3 or SBX model in one ``train`` call."""
-    model.train(gradient_steps=STEPS_PER_CALL, batch_size=model.batch_size)
-    state = getattr(model.policy, "actor_state", None)
-    if state is not None:  # SBX: wait for the asynchronous dispatch to finish
-        import jax
-
-        jax.block_until_ready(state.params)
 
 
 def step_table(rows: Sequence[dict[str, Any]]) -> str:
