@@ -60,6 +60,7 @@ from algos.optim import Adam, FlatParameters
 from algos.parsing import command_parser, parse_int_list, parse_value, split_top_level
 from algos.ppo import PPO, ppo_config
 from algos.ppo import PRESETS as PRESETS_PPO
+from algos.provenance import cpu_info
 from algos.sac import PRESETS as PRESETS_SAC
 from algos.sac import SAC, SACConfig, TwinCritics, sac_config
 from algos.sb3 import (
@@ -329,17 +330,6 @@ STACKED_MATMUL_ROW = "its matrix products alone (3 seeds stacked)"
 
 
 ADAM_ROW = "Adam step over the twin critics: ours (fused, one flat buffer)"
-
-
-def cpu_info() -> tuple[str, set[str]] | None:
-    """(model name, flags) of this CPU from /proc/cpuinfo (``lscpu``'s source); None without
-    it."""
-    try:
-        lines = Path("/proc/cpuinfo").read_text().splitlines()
-    except OSError:
-        return None
-    model = next((ln.split(":", 1)[1].strip() for ln in lines if ln.startswith("model name")), "?")
-    return model, set(next((ln for ln in lines if ln.startswith("flags")), "").split())
 
 
 def cpu_matrix_units() -> str:

@@ -23,7 +23,7 @@ from typing import Any
 from algos.config import CorruptFile, config_to_dict, read_json, without_seed, write_json
 from algos.evaluate import EVAL_SEED, N_TARGETS, evaluation_targets
 from algos.parsing import command_parser, folder_name, parse_int_list, parse_set
-from algos.provenance import machine, versions
+from algos.provenance import cpu_model, machine, versions
 from algos.registry import ALGOS, agent_class, resolve_config
 from algos.runs import DEFAULT_SAVE_EVERY, LIBRARIES, RunJob, run_jobs
 from algos.summary import summarise
@@ -81,8 +81,10 @@ def build_jobs(
     torch_threads: int = 1,
     library: str = "ours",
     save_every: int = DEFAULT_SAVE_EVERY,
+    quiet: bool = False,
 ) -> list[RunJob]:
-    """Resolve and validate every run's config; raises ``ValueError`` before anything trains."""
+    """Resolve and validate every run's config; raises ``ValueError`` before anything trains.
+    ``quiet``: no progress bar or lines (``progress_bar`` is then ignored)."""
     agent_class(algo)
     if library not in LIBRARIES:
         raise ValueError(f"--library={library!r}: choose from {list(LIBRARIES)}")
@@ -122,10 +124,11 @@ def build_jobs(
                     eval_seed=eval_seed,
                     folder=str(root / variant.folder_name / f"seed_{seed}"),
                     tensorboard=tensorboard,
-                    progress_bar=progress_bar,
+                    progress_bar=progress_bar and not quiet,
                     torch_threads=torch_threads,
                     library=library,
                     save_every=save_every,
+                    quiet=quiet,
                 )
             )
     return jobs
@@ -219,6 +222,7 @@ def open_experiment(root: Path, request: dict[str, Any], argv: Sequence[str]) ->
             "command": shlex.join([sys.executable, "-m", "algos.train", *argv]),
             "versions": versions(),
             "machine": machine(),
+            "cpu": cpu_model(),
             "created": datetime.now(UTC).isoformat(timespec="seconds"),
         },
     )
@@ -268,6 +272,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="env steps between resume points, 0 for none")  # fmt: skip
     parser.add_argument("--library", choices=LIBRARIES, default="ours",
                         help="whose agent trains: ours, or SB3's with the same config")  # fmt: skip
+    parser.add_argument("--quiet", action="store_true",
+                        help="no progress bars or lines, as in a notebook: the report and any "
+                        "warning or error still print")  # fmt: skip
     return parser
 
 
@@ -283,6 +290,8 @@ class Experiment:
     ceiling: bool
     stack: int = 1
     """Seeds of one SAC config trained together per process (``--stack-seeds``)."""
+    quiet: bool = False
+    """No progress bars or lines (``--quiet``)."""
 
     def open(self) -> bool:
         """Create or check experiment.json (``ValueError`` on another request); True: resuming."""
@@ -302,7 +311,8 @@ class Experiment:
             for job in self.jobs
         ]
         jobs.sort(key=lambda job: job.stop_at is None)  # stable: the order within each kept
-        done = dict(zip((j.folder for j in jobs), run_jobs(jobs, self.workers, stack=self.stack),
+        done = dict(zip((j.folder for j in jobs), run_jobs(jobs, self.workers, stack=self.stack,
+                                              quiet=self.quiet),
                         strict=True))  # fmt: skip
         results = [done[job.folder] for job in self.jobs]  # in the request's order
         summary = summarise(self.jobs, results, self.root)
@@ -381,10 +391,11 @@ def prepare(argv: Sequence[str]) -> Experiment:
         torch_threads=args.torch_threads,
         library=args.library,
         save_every=args.save_every,
+        quiet=args.quiet,
     )
     request = request_record(
         args.algo, variants, jobs, seeds, timesteps[0], checkpoints, args.eval_targets,
         args.eval_seed, args.library,
     )  # fmt: skip
     return Experiment(tuple(argv), root, tuple(jobs), request, args.jobs, args.ceiling,
-                      args.stack_seeds)  # fmt: skip
+                      args.stack_seeds, args.quiet)  # fmt: skip

@@ -37,12 +37,19 @@ def ignore_sigint() -> None:
 
 
 def map_in_processes(
-    function: Callable[[Any], Any], items: Sequence[Any], workers: int, unit: str, desc: str
+    function: Callable[[Any], Any],
+    items: Sequence[Any],
+    workers: int,
+    unit: str,
+    desc: str,
+    progress: bool = True,
 ) -> list[Any]:
     """``function`` of every item, ``workers`` spawned processes at a time (in this process when
-    ``workers`` is 1), results in completion order, with a progress bar when there are several."""
+    ``workers`` is 1), results in completion order, with a progress bar when there are several
+    (and ``progress``)."""
     results = []
-    with tqdm(total=len(items), unit=unit, desc=desc, disable=len(items) < 2) as bar:
+    with tqdm(total=len(items), unit=unit, desc=desc,
+              disable=len(items) < 2 or not progress) as bar:  # fmt: skip
         if workers <= 1:
             for item in items:
                 results.append(function(item))

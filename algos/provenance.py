@@ -52,6 +52,24 @@ def machine() -> str:
     return f"{platform.node()}: {platform.machine()}, {os.cpu_count()} cores, {platform.system()}"
 
 
+def cpu_info() -> tuple[str, set[str]] | None:
+    """(model name, flags) of this CPU from /proc/cpuinfo (``lscpu``'s source); None without
+    it."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return None
+    model = next((ln.split(":", 1)[1].strip() for ln in lines if ln.startswith("model name")), "?")
+    return model, set(next((ln for ln in lines if ln.startswith("flags")), "").split())
+
+
+def cpu_model() -> str:
+    """This CPU's model name (``platform.processor()`` without /proc/cpuinfo): float results
+    are bit-reproducible only on one CPU generation, so studies and runs record it."""
+    info = cpu_info()
+    return info[0] if info is not None else (platform.processor() or platform.machine())
+
+
 def record_resume(folder: Path, step: int, exact: bool) -> None:
     """Append this resume (from which step, when, with which code, and whether it continues
     the run exactly: from a checkpoint that holds the env's state and every generator) to the

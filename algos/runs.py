@@ -73,6 +73,8 @@ class RunJob:
     """Train no further than this env step in this call (our agents only): a run stopped there
     short of ``timesteps`` is paused, not finished (no ``result.json``; its checkpoints are
     written and a later call resumes it). Not part of the request, like ``save_every``."""
+    quiet: bool = False
+    """No progress lines on stderr (``--quiet``); not part of the request."""
 
     @property
     def target(self) -> int:
@@ -497,7 +499,7 @@ def progress_line(
     """A run's progress as one line on stderr, at its resume points and evaluations, when it
     has no progress bar of its own (``--jobs`` > 1: the parent's bar counts finished runs only,
     and a SAC run can take hours): its steps, speed and time to go, and the success measured."""
-    if job.progress_bar:
+    if job.progress_bar or job.quiet:
         return
     elapsed = time.perf_counter() - start
     rate = (steps - start_steps) / elapsed if elapsed > 0 else 0.0
@@ -807,9 +809,14 @@ def _task(jobs: tuple[RunJob, ...]) -> list[tuple[str, dict[str, Any] | None]]:
 
 
 def run_jobs(
-    jobs: Sequence[RunJob], workers: int, poll_s: float = 2.0, stack: int = 1
+    jobs: Sequence[RunJob],
+    workers: int,
+    poll_s: float = 2.0,
+    stack: int = 1,
+    quiet: bool = False,
 ) -> list[dict[str, Any]]:
-    """Run every job, ``workers`` processes at a time, with a progress bar over tasks; with
+    """Run every job, ``workers`` processes at a time, with a progress bar over tasks (none
+    when ``quiet``); with
     ``stack`` > 1, up to that many seeds of one SAC config train together in one process
     (:func:`train_stacked`).
 
@@ -830,7 +837,9 @@ def run_jobs(
         unit = "run" if stack == 1 else "task"
         outcomes = {
             folder: result
-            for task in map_in_processes(_task, tasks, workers, unit=unit, desc="runs")
+            for task in map_in_processes(
+                _task, tasks, workers, unit=unit, desc="runs", progress=not quiet
+            )
             for folder, result in task
         }
         results.update({folder: r for folder, r in outcomes.items() if r is not None})

@@ -43,7 +43,7 @@ from tqdm import tqdm
 
 from algos.parsing import command_parser, folder_name, parse_int_list
 from algos.processes import stop_on_sigterm
-from algos.provenance import machine, versions
+from algos.provenance import cpu_model, machine, versions
 from hpo.outputs import budget_text, dashboard_hint, write_outputs
 from hpo.storage import STORAGE_ENV, HeartbeatOptions, StudyError, open_storage, redact_argv
 from hpo.study import (
@@ -217,6 +217,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--validate", type=int, nargs="?", const=3, default=0, metavar="K",
                    help="then train the K (3) best trials again to 100K steps on unseen seeds "
                         "(python -m hpo.validate); 0: no validation")  # fmt: skip
+    p.add_argument("--quiet", action="store_true",
+                   help="no progress bar, as in a notebook: the summary and any warning or "
+                        "error still print")  # fmt: skip
     return p
 
 
@@ -320,6 +323,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "command": shlex.join([sys.executable, "-m", "hpo.run", *redact_argv(argv)]),
             "versions": versions(),
             "machine": machine(),
+            "cpu": cpu_model(),  # the values are bit-reproducible on this CPU's generation
             "created": datetime.now(UTC).isoformat(timespec="seconds"),
         }
         study = open_study(storage, name, settings, record)
@@ -424,7 +428,8 @@ def _run_workers(
     ]
     for child in children:
         child.start()
-    bar = tqdm(total=args.n_trials, initial=_finished(study), unit="trial", desc="trials")
+    bar = tqdm(total=args.n_trials, initial=_finished(study), unit="trial", desc="trials",
+               disable=args.quiet)  # fmt: skip
 
     def on_trial(_: optuna.trial.FrozenTrial) -> None:
         bar.n = _finished(study)

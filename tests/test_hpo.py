@@ -498,10 +498,12 @@ def test_a_resumed_sittings_samplers_are_seeded_apart_from_every_earlier_one():
     assert sampler_seed(settings, 1, 6) == sampler_seed(StudySettings(sampler_seed=7), 1, 6)
 
 
-def test_two_workers_reach_the_total_with_no_trial_lost_or_run_twice(tmp_path):
+def test_two_workers_reach_the_total_with_no_trial_lost_or_run_twice(tmp_path, capfd):
     # trials long enough that the spawned worker is up before the first one has taken them all
     assert run(tmp_path, "--n-trials", "6", "--workers", "2", "--pruner", "none",
-               "--timesteps", "4096") == 0  # fmt: skip
+               "--timesteps", "4096", "--quiet") == 0  # fmt: skip
+    printed = capfd.readouterr()  # --quiet: no progress bar, in either worker (a notebook's page)
+    assert printed.err == "" and "| **score (success)** |" in printed.out
     trials = load(tmp_path).get_trials()
     assert len(trials) == 6
     assert all(t.state == TrialState.COMPLETE for t in trials)

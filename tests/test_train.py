@@ -184,6 +184,18 @@ def test_a_tiny_experiment_end_to_end(tiny_config, tmp_path, capsys):
     assert "tiny" in (root / "table.csv").read_text()
 
 
+def test_quiet_prints_no_progress_from_the_workers(tiny_config, tmp_path, capfd):
+    """``--quiet`` (a notebook's page, issue 38): nothing on stderr, from this process or the
+    spawned workers, where ``--jobs 2`` prints a progress bar and a line per evaluation."""
+    assert run_cli(tiny_config, tmp_path / "loud", "--jobs", "2") == 0
+    loud = capfd.readouterr()
+    assert "env steps" in loud.err and "runs:" in loud.err
+    assert run_cli(tiny_config, tmp_path / "quiet", "--jobs", "2", "--quiet") == 0
+    quiet = capfd.readouterr()
+    assert quiet.err == ""
+    assert "success on the 5-step test" in quiet.out
+
+
 def test_same_seed_same_numbers(tiny_config, tmp_path):
     run_cli(tiny_config, tmp_path / "a")
     run_cli(tiny_config, tmp_path / "b")
