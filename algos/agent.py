@@ -18,7 +18,7 @@ from typing import Any, ClassVar
 import gymnasium as gym
 import numpy as np
 import torch
-from gymnasium.vector import AutoresetMode, SyncVectorEnv, VectorEnv
+from gymnasium.vector import AutoresetMode, SyncVectorEnv, VectorEnv, VectorWrapper
 
 import kin_panda  # noqa: F401  (registers KinPandaReach-v0)
 from algos.config import atomic_write_bytes, config_from_dict, config_to_dict
@@ -96,7 +96,8 @@ def denormals_as_zero(enabled: bool = True) -> Iterator[None]:
 
 
 def make_vector_env(env: str | gym.Env | VectorEnv, n_envs: int) -> VectorEnv:
-    """A vector env with same-step autoreset from an env id, a single env, or a vector env.
+    """A vector env with same-step autoreset from an env id, a single env, or a vector env
+    (one in another autoreset mode is wrapped in :class:`SameStepAutoreset`).
 
     An id with a native batched implementation (``KinPandaReach-v0``) gets it; other ids get a
     ``SyncVectorEnv``. Algorithms bootstrap truncated steps from ``infos["final_obs"]``.
@@ -115,12 +116,12 @@ def make_vector_env(env: str | gym.Env | VectorEnv, n_envs: int) -> VectorEnv:
         if env.num_envs != n_envs:
             raise ValueError(f"n_envs={n_envs} but the vector env has {env.num_envs} sub-envs")
         mode = env.metadata.get("autoreset_mode")
+        if mode in (AutoresetMode.NEXT_STEP, AutoresetMode.DISABLED):
+            return SameStepAutoreset(env)
         if mode != AutoresetMode.SAME_STEP:
             raise ValueError(
-                f"the vector env must autoreset in SAME_STEP mode (its final observation in the "
-                f"step's infos), got {mode}: pass the env id, or build it with "
-                "gymnasium.make_vec(id, n, vector_kwargs={'autoreset_mode': "
-                "gymnasium.vector.AutoresetMode.SAME_STEP})"
+                f"the vector env's metadata['autoreset_mode'] is {mode!r}, not a Gymnasium "
+                "AutoresetMode: pass the env id, or build it with gymnasium.make_vec"
             )
         return env
     if isinstance(env, gym.Env):
@@ -128,6 +129,29 @@ def make_vector_env(env: str | gym.Env | VectorEnv, n_envs: int) -> VectorEnv:
             raise ValueError(f"n_envs={n_envs} needs an env id or a vector env, not one env")
         return SyncVectorEnv([lambda: env], autoreset_mode=AutoresetMode.SAME_STEP)
     raise TypeError(f"env must be an id, a gymnasium.Env or a VectorEnv, got {type(env)}")
+
+
+class SameStepAutoreset(VectorWrapper):
+    """A vector env that autoresets in ``NEXT_STEP`` mode (Gymnasium's default) or not at all
+    (``DISABLED``), seen as ``SAME_STEP``: the sub-envs whose episode ends are reset in the same
+    step, through ``reset(options={"reset_mask": ended})``, and their final observations are in
+    ``infos["final_obs"]``. So the agents never step an env into a reset, and every step they
+    store is a real transition (in ``NEXT_STEP`` mode the step after an end is a reset whose
+    action is ignored). Gymnasium's vector envs and ours take ``reset_mask``; the episodes are
+    the same as with ``SAME_STEP`` autoreset, which resets with no seed too."""
+
+    def __init__(self, env: VectorEnv) -> None:
+        super().__init__(env)
+        self.metadata = {**env.metadata, "autoreset_mode": AutoresetMode.SAME_STEP}
+
+    def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
+        obs, rewards, terminated, truncated, infos = self.env.step(actions)
+        ended = np.logical_or(terminated, truncated)
+        if ended.any():
+            final = np.array(obs, copy=True)  # the reset may write into the env's own buffer
+            obs, _ = self.env.reset(options={"reset_mask": ended})
+            infos = {**infos, "final_obs": final, "_final_obs": ended}
+        return obs, rewards, terminated, truncated, infos
 
 
 def final_observations(infos: dict[str, Any], mask: np.ndarray) -> np.ndarray:

@@ -56,15 +56,15 @@ def require_sb3() -> None:
 SB3_ACTIVATIONS = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU, "elu": torch.nn.ELU}
 
 
-def sb3_ppo(config: PPOConfig):
-    """SB3's PPO with the same hyperparameters (the fields both libraries have)."""
+def sb3_ppo(config: PPOConfig, env_id: str = kin_panda.ENV_ID):
+    """SB3's PPO with the same hyperparameters (the fields both libraries have), on ``env_id``."""
     import stable_baselines3 as sb3
     from stable_baselines3.common.env_util import make_vec_env
 
     net = list(config.net_arch)
     return sb3.PPO(
         "MlpPolicy",
-        make_vec_env(kin_panda.ENV_ID, n_envs=config.n_envs, seed=config.seed),
+        make_vec_env(env_id, n_envs=config.n_envs, seed=config.seed),
         learning_rate=config.learning_rate,
         n_steps=config.n_steps,
         batch_size=config.batch_size,
@@ -91,7 +91,7 @@ def sb3_ppo(config: PPOConfig):
     )
 
 
-def _sac_arguments(config: SACConfig) -> dict[str, Any]:
+def _sac_arguments(config: SACConfig, env_id: str = kin_panda.ENV_ID) -> dict[str, Any]:
     """The SAC arguments SB3 and SBX share, from our config (SB3's names are ours)."""
     from stable_baselines3.common.env_util import make_vec_env
 
@@ -99,7 +99,7 @@ def _sac_arguments(config: SACConfig) -> dict[str, Any]:
     if config.learn_ent_coef:
         ent_coef = "auto" if config.ent_coef == 1.0 else f"auto_{config.ent_coef}"
     return {
-        "env": make_vec_env(kin_panda.ENV_ID, n_envs=config.n_envs, seed=config.seed),
+        "env": make_vec_env(env_id, n_envs=config.n_envs, seed=config.seed),
         "learning_rate": config.learning_rate,
         "buffer_size": config.buffer_size,
         "learning_starts": config.learning_starts,
@@ -115,13 +115,13 @@ def _sac_arguments(config: SACConfig) -> dict[str, Any]:
     }
 
 
-def sb3_sac(config: SACConfig):
-    """SB3's SAC with the same hyperparameters (the fields both libraries have)."""
+def sb3_sac(config: SACConfig, env_id: str = kin_panda.ENV_ID):
+    """SB3's SAC with the same hyperparameters (the fields both libraries have), on ``env_id``."""
     import stable_baselines3 as sb3
 
     return sb3.SAC(
         "MlpPolicy",
-        **_sac_arguments(config),
+        **_sac_arguments(config, env_id),
         target_update_interval=config.target_update_interval,
         use_sde=config.use_sde,
         sde_sample_freq=config.sde_sample_freq,

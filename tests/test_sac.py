@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import stable_baselines3 as sb3
 import torch
+from gymnasium.vector import AutoresetMode
 from helpers import NaNRewards, RecordFinalObs
 from scipy.stats import norm
 from stable_baselines3.common.logger import configure
@@ -20,6 +21,8 @@ from algos.buffers import ReplayBuffer
 from algos.distributions import StateDependentNoise, squashed_gaussian_log_prob
 from algos.evaluate import evaluate
 from algos.optim import polyak_update
+from algos.pendulum import main as pendulum_main
+from algos.pendulum import mean_return
 from algos.ppo import PPO, PPOConfig
 from algos.sac import (
     SAC,
@@ -468,21 +471,6 @@ def test_values_at_the_bounds_are_accepted(field, value):
 # --- any bounded Box action space (issue 38.9) ----------------------------------------------------
 
 
-def pendulum_return(agent, episodes: int = 10) -> float:
-    """Mean return of ``episodes`` deterministic episodes of Pendulum-v1, seeds 0.."""
-    env = gym.make("Pendulum-v1")
-    returns = []
-    for episode in range(episodes):
-        obs, _ = env.reset(seed=episode)
-        total, done = 0.0, False
-        while not done:
-            obs, reward, terminated, truncated, _ = env.step(agent.predict(obs))
-            total += float(reward)
-            done = terminated or truncated
-        returns.append(total)
-    return float(np.mean(returns))
-
-
 def test_actions_are_mapped_onto_any_box_as_sb3_maps_them(tmp_path):
     """Pendulum-v1 (actions in [-2, 2]) by its id, as SB3 and CleanRL take it: SAC maps its
     squashed actions as SB3's ``unscale_action`` does, PPO clips to the bounds as SB3's PPO
@@ -516,4 +504,49 @@ def test_sac_learns_pendulum_from_its_id():
     better than -400 over 10 deterministic episodes in 6,000 steps."""
     agent = SAC(sac_config("sb3", seed=0, learning_rate=1e-3), env="Pendulum-v1")
     agent.learn(6_000)
-    assert pendulum_return(agent) > -400
+    assert mean_return(agent.predict) > -400
+
+
+def test_the_pendulum_table_trains_ours_and_sb3s_on_the_same_settings(capsys):
+    """``python -m algos.pendulum``: both agents on rl-zoo3's Pendulum-v1 settings, one row each
+    with its returns per seed (a tiny budget here; the figures in docs/agents.md are its
+    defaults)."""
+    pendulum_main(["--algo", "sac", "--seeds", "0-1", "--timesteps", "300"])
+    out = capsys.readouterr().out
+    assert "| SAC, 300 env steps |" in out and "CPU: " in out
+    rows = {line.split(" | ")[0]: line for line in out.splitlines() if line.startswith("| ")}
+    assert set(rows) >= {"| ours", "| SB3"}
+    assert all(len(rows[name].split(" | ")[1].split(", ")) == 2 for name in ("| ours", "| SB3"))
+    with pytest.raises(SystemExit):
+        pendulum_main(["--timesteps", "0"])
+
+
+@pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.DISABLED])
+def test_a_vector_env_in_any_autoreset_mode_trains_as_in_same_step_mode(mode):
+    """A vector env in Gymnasium's default NEXT_STEP mode, or DISABLED, is reset in the step its
+    episodes end (``algos.agent.SameStepAutoreset``): the agents learn exactly what they learn
+    on the SAME_STEP env, on Gymnasium's ``SyncVectorEnv`` (Pendulum-v1, 200-step episodes)
+    and on our batched env (episodes that end early, on success)."""
+
+    def pendulum(autoreset):
+        return gym.make_vec("Pendulum-v1", 2, vector_kwargs={"autoreset_mode": autoreset})
+
+    def panda(autoreset):
+        return KinPandaReachVectorEnv(num_envs=2, autoreset_mode=autoreset)
+
+    cases = [(SAC, sac_config("sb3", seed=0, n_envs=2, learning_starts=100, batch_size=32),
+              pendulum, 600),
+             (PPO, PPOConfig(seed=0, n_envs=2, n_steps=128, batch_size=64, n_epochs=2),
+              panda, 1024)]  # fmt: skip
+    for agent_class, config, make, steps in cases:
+        learned = []
+        for autoreset in (AutoresetMode.SAME_STEP, mode):
+            agent = agent_class(config, env=make(autoreset))
+            agent.learn(steps)
+            nets = [agent.policy] if agent_class is PPO else [agent.actor, agent.critic]
+            learned.append([p.detach().clone() for net in nets for p in net.parameters()])
+        assert all(torch.equal(a, b) for a, b in zip(*learned, strict=True)), agent_class
+    unknown = pendulum(AutoresetMode.SAME_STEP)
+    unknown.metadata = {**unknown.metadata, "autoreset_mode": None}
+    with pytest.raises(ValueError, match="autoreset_mode"):
+        SAC(sac_config("sb3", n_envs=2), env=unknown)
