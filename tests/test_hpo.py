@@ -2,6 +2,8 @@
 
 import dataclasses
 import json
+import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -25,6 +27,7 @@ from algos.config import (
 )
 from algos.ppo import PPO, PPOConfig, fit_sampled
 from algos.ppo import PRESETS as PPO_PRESETS
+from algos.provenance import cpu_model
 from algos.registry import algorithm, resolve_config
 from algos.sac import SAC, sac_config
 from algos.train import main as train_main
@@ -58,6 +61,8 @@ from hpo.study import (
     settings_match,
     trial_config,
 )
+
+ROOT = Path(__file__).resolve().parents[1]
 
 # PROTOCOL.md tables 3 and 4: (low, high) of every searched field.
 PAPER_SPACES = {
@@ -890,3 +895,41 @@ def test_trials_csv_and_the_summary_give_the_values_a_trial_trained_with(tmp_pat
     header, row = rows[0].split(","), rows[1].split(",")
     assert row[header.index("gradient_steps")] == "4"
     assert "| gradient_steps | 4 | 4 |" in summary_table(study, "sac")
+
+
+# The committed default studies, and the CPU each was made on where its record predates the
+# "cpu" field (a study's float results are bit-reproducible on one CPU generation).
+COMMITTED = {"ppo": ("hpo-default-ppo", 2, None), "sac": ("hpo-batched-sac", 1, "AMD EPYC")}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", sorted(COMMITTED))
+def test_the_first_trials_of_the_default_study_are_the_committed_studys(algo, tmp_path):
+    """What the README cites is what ``python -m hpo.run`` reproduces (issue 38): the first
+    trials of a fresh default study, each found in the committed study by its parameters (two
+    workers take trials in either order), with the same evaluations and score on the CPU the
+    study was made on; elsewhere the parameters alone (TPE's seeded draws)."""
+    folder, n_trials, made_on = COMMITTED[algo]
+    shutil.copytree(ROOT / "results" / folder, tmp_path / "committed",
+                    ignore=shutil.ignore_patterns("validation*"))  # fmt: skip
+    storage, _ = open_storage(None, tmp_path / "committed")
+    committed = optuna.load_study(study_name=f"kin-panda-{algo}", storage=storage)
+    settings = StudySettings.for_algo(algo)
+    assert settings_match(committed.user_attrs["settings"], settings) == []
+    # As the README runs it: OMP_NUM_THREADS unset when torch loads (this suite sets it to 1,
+    # and SAC's numbers differ with it: docs/runner.md, "Same seed, same numbers").
+    env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
+    command = [sys.executable, "-m", "hpo.run", "--algo", algo, "--n-trials", str(n_trials),
+               "--workers", "1", "--out", str(tmp_path / "fresh"), "--quiet"]  # fmt: skip
+    done = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+    done_states = (TrialState.COMPLETE, TrialState.PRUNED)  # SAC's enqueued second waits
+    fresh = load(tmp_path / "fresh", f"kin-panda-{algo}").get_trials(states=done_states)
+    assert len(fresh) == n_trials and fresh[0].user_attrs["baseline"]
+    same_cpu = cpu_model() == committed.user_attrs.get("cpu", made_on)
+    finished = committed.get_trials(states=done_states)
+    for trial in fresh:
+        (twin,) = [t for t in finished if t.params == trial.params]
+        if same_cpu:
+            assert trial.intermediate_values == twin.intermediate_values, trial.number
+            assert trial.value == twin.value, trial.number
