@@ -76,10 +76,17 @@ def test_the_site_builds_strictly_with_the_notebooks_rendered(tmp_path):
     )  # fmt: skip
     assert build.returncode == 0, build.stderr[-3000:]
     assert len(NOTEBOOKS) == 4
-    for name in NOTEBOOKS:
-        page = (site / "notebooks" / name / "index.html").read_text()
+    pages = {name: (site / "notebooks" / name / "index.html").read_text() for name in NOTEBOOKS}
+    for name, page in pages.items():
         assert page.count('src="data:image/png;base64,') >= 1, f"{name}: no figure rendered"
         assert "Traceback" not in page, name
+        # quiet pages (issue 38): no stderr block, no warning, not even tqdm's IProgress one
+        assert not re.search(r'<div[^>]*data-mime-type="application/vnd\.jupyter\.stderr"',
+                             page), f"{name}: stderr on the page"  # fmt: skip
+        assert "TqdmWarning" not in page and "UserWarning" not in page, name
+    # what they teach, on the tiny budgets too: reports as tables, an arm that reaches
+    assert "<table>" in pages["02_ppo_from_the_inside"] and "<table>" in pages["04_tuning_with_tpe"]
+    assert "reached: True" in pages["02_ppo_from_the_inside"]
     assert "Student t interval" in (site / "benchmarks" / "index.html").read_text()
     api = (site / "api" / "index.html").read_text()
     assert "KinPandaReachVectorEnv" in api
