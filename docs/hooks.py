@@ -10,8 +10,14 @@ The notebook pages load MathJax 2 (nbconvert's template, through mkdocs-jupyter'
 offline and from disk. The files are the ones the ``jupyter-server-mathjax`` package ships (the
 docs extra installs it), copied at build time; :data:`LOCAL_CONFIG` picks its STIX web fonts (it
 ships no TeX fonts).
+
+The executed notebooks are cached by mkdocs-jupyter under a key of the notebook's bytes and the
+plugin's options, not the environment: a quick build (``KIN_PANDA_QUICK=1``, tiny budgets) keeps
+its pages in a cache folder of its own, so a full build after it executes the notebooks at their
+real budgets instead of serving the quick pages (:func:`on_config`).
 """
 
+import os
 import re
 import shutil
 from pathlib import Path
@@ -20,6 +26,14 @@ REPO_LINK = re.compile(r"\[([^\]]+)\]\(((?:results|notebooks|algos|hpo|kin_panda
 
 
 ROLE = re.compile(r":(?:py:)?(?:class|func|meth|mod|attr|data|obj|exc):\s*<code>~?([^<]+)</code>")
+
+
+def on_config(config):
+    """Quick and full builds of the notebooks in separate caches (see the module's docstring)."""
+    if os.environ.get("KIN_PANDA_QUICK") == "1":
+        plugin = config["plugins"]["mkdocs-jupyter"]
+        plugin.config["cache_dir"] = plugin.config["cache_dir"].rstrip("/") + "-quick"
+    return config
 
 
 def on_post_page(output: str, page, config) -> str:

@@ -40,6 +40,20 @@ def test_the_readme_quotes_the_env_figures_benchmarks_md_holds():
     assert "{{ env_speedup }}" in (ROOT / "docs" / "index.md").read_text()
 
 
+def test_a_quick_build_caches_its_notebook_pages_apart_from_a_full_one(monkeypatch):
+    """mkdocs-jupyter keys its cache on the notebook's bytes, not on KIN_PANDA_QUICK: without
+    a folder of its own, a full build after a quick one served the quick pages."""
+    config_module = pytest.importorskip("mkdocs.config")
+    monkeypatch.setenv("KIN_PANDA_QUICK", "1")
+    config = config_module.load_config(str(ROOT / "mkdocs.yml"))
+    full = config["plugins"]["mkdocs-jupyter"].config["cache_dir"]
+    quick = hooks().on_config(config)["plugins"]["mkdocs-jupyter"].config["cache_dir"]
+    assert quick == full + "-quick"
+    monkeypatch.delenv("KIN_PANDA_QUICK")
+    config = config_module.load_config(str(ROOT / "mkdocs.yml"))
+    assert hooks().on_config(config)["plugins"]["mkdocs-jupyter"].config["cache_dir"] == full
+
+
 def rendered_dom(site: Path, page: str, chromium: str, tmp_path: Path) -> str:
     """The page's DOM after its scripts ran, in headless Chromium, served over http."""
     handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(site))
