@@ -21,6 +21,7 @@ nav:
   - Tuning: tuning.md
   - The report: report.md
   - Benchmarks: benchmarks.md
+  - Performance notes: performance.md
   - Bad input: bad-input.md
   - Notebooks:
       - The arm and the task: notebooks/01_arm_and_task.ipynb

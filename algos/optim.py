@@ -77,8 +77,9 @@ class Adam:
     buffers once per step, where the same arithmetic as seven in-place ops made seven passes:
     over the 142,850 parameters of SAC's twin 256-256 critics, whose buffers outgrow the L2
     cache, our step takes a quarter of ``torch.optim.Adam``'s over SB3's per-tensor layout
-    (0.14 against 0.61 ms, ``python -m algos.bench --algo sac``, BENCHMARKS.md). SB3 builds its
-    PPO optimiser with ``eps=1e-5`` and its SAC optimisers with PyTorch's default ``1e-8``.
+    (0.14 against 0.61 ms, ``python -m algos.bench --algo sac``, docs/performance.md). SB3
+    builds its PPO optimiser with ``eps=1e-5`` and its SAC optimisers with PyTorch's default
+    ``1e-8``.
     """
 
     def __init__(

@@ -24,7 +24,7 @@ second moment of the actor's last bias, in the scalar tail of its solo buffer) a
 weights some 85 updates later; a paper-best-like gSDE config stayed bitwise equal for 300 env
 steps. ``tests/test_stacked.py``
 checks the agreement on short runs; whether long runs agree in what they learn is a statistical
-question, answered by the parity runs in ``BENCHMARKS.md``, and a stacked run's
+question, answered by the parity runs in ``docs/performance.md``, and a stacked run's
 ``result.json`` names the seeds it trained with (``stacked_with``).
 
 The members are ordinary :class:`algos.sac.SAC` agents: their critics' parameters become

@@ -191,7 +191,8 @@ def _cos_sin(angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """cos and sin of a float64 array, through torch when its kernels are accurate here.
 
     torch's SIMD kernels (Sleef, 1 ulp) ran 10x faster than numpy's scalar float64 ones on the
-    2-core machine (BENCHMARKS.md); torch.from_numpy shares the memory, so nothing is copied in.
+    2-core machine (docs/performance.md, History); torch.from_numpy shares the memory, so
+    nothing is copied in.
     Which kernel torch dispatches to depends on the CPU and the build, so the fast path is
     checked against numpy once per process (:func:`_torch_trig_is_accurate`) and numpy is used
     wherever it is not accurate to 1e-15.

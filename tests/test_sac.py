@@ -22,7 +22,7 @@ from algos.distributions import StateDependentNoise, squashed_gaussian_log_prob
 from algos.evaluate import evaluate
 from algos.optim import polyak_update
 from algos.pendulum import main as pendulum_main
-from algos.pendulum import mean_return
+from algos.pendulum import mean_return, train_both
 from algos.ppo import PPO, PPOConfig
 from algos.sac import (
     SAC,
@@ -550,3 +550,13 @@ def test_a_vector_env_in_any_autoreset_mode_trains_as_in_same_step_mode(mode):
     unknown.metadata = {**unknown.metadata, "autoreset_mode": None}
     with pytest.raises(ValueError, match="autoreset_mode"):
         SAC(sac_config("sb3", n_envs=2), env=unknown)
+
+
+@pytest.mark.slow
+def test_ppo_learns_pendulum_as_sb3s_does_on_rl_zoo3s_settings():
+    """rl-zoo3's Pendulum-v1 PPO (4 envs, gSDE, 100K steps), ours and SB3's on seed 0: ours
+    within 50 of SB3's mean return over 10 deterministic episodes, and past -200 (here: -146
+    against SB3's -164; docs/agents.md has seeds 0-2 of both algorithms)."""
+    result = train_both("ppo", seed=0)
+    ours, theirs = result["ours"][0], result["SB3"][0]
+    assert ours > -200 and ours >= theirs - 50, (ours, theirs)
