@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import os
+import re
 import shutil
 import socket
 import subprocess
@@ -908,7 +909,8 @@ def test_the_first_trials_of_the_default_study_are_the_committed_studys(algo, tm
     """What the README cites is what ``python -m hpo.run`` reproduces (issue 38): the first
     trials of a fresh default study, each found in the committed study by its parameters (two
     workers take trials in either order), with the same evaluations and score on the CPU the
-    study was made on; elsewhere the parameters alone (TPE's seeded draws)."""
+    study was made on, with as many cores; elsewhere the parameters alone (TPE's seeded
+    draws)."""
     folder, n_trials, made_on = COMMITTED[algo]
     shutil.copytree(ROOT / "results" / folder, tmp_path / "committed",
                     ignore=shutil.ignore_patterns("validation*"))  # fmt: skip
@@ -916,9 +918,11 @@ def test_the_first_trials_of_the_default_study_are_the_committed_studys(algo, tm
     committed = optuna.load_study(study_name=f"kin-panda-{algo}", storage=storage)
     settings = StudySettings.for_algo(algo)
     assert settings_match(committed.user_attrs["settings"], settings) == []
-    # As the README runs it: OMP_NUM_THREADS unset when torch loads (this suite sets it to 1,
-    # and SAC's numbers differ with it: docs/runner.md, "Same seed, same numbers").
-    env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
+    # As the README runs it: no thread variables, so NumPy's OpenBLAS takes a thread per core
+    # (this suite sets OMP_NUM_THREADS=1, and batched SAC's numbers differ with the count of
+    # OpenBLAS threads: docs/runner.md, "Same seed, same numbers").
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")}  # fmt: skip
     command = [sys.executable, "-m", "hpo.run", "--algo", algo, "--n-trials", str(n_trials),
                "--workers", "1", "--out", str(tmp_path / "fresh"), "--quiet"]  # fmt: skip
     done = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True)
@@ -926,7 +930,10 @@ def test_the_first_trials_of_the_default_study_are_the_committed_studys(algo, tm
     done_states = (TrialState.COMPLETE, TrialState.PRUNED)  # SAC's enqueued second waits
     fresh = load(tmp_path / "fresh", f"kin-panda-{algo}").get_trials(states=done_states)
     assert len(fresh) == n_trials and fresh[0].user_attrs["baseline"]
-    same_cpu = cpu_model() == committed.user_attrs.get("cpu", made_on)
+    cores = re.search(r"(\d+) cores", committed.user_attrs["machine"])
+    same_cpu = cpu_model() == committed.user_attrs.get("cpu", made_on) and (
+        cores is not None and int(cores.group(1)) == os.cpu_count()
+    )  # the same CPU generation and as many cores (OpenBLAS's threads)
     finished = committed.get_trials(states=done_states)
     for trial in fresh:
         (twin,) = [t for t in finished if t.params == trial.params]
