@@ -290,8 +290,6 @@ class Experiment:
     ceiling: bool
     stack: int = 1
     """Seeds of one SAC config trained together per process (``--stack-seeds``)."""
-    quiet: bool = False
-    """No progress bars or lines (``--quiet``)."""
 
     def open(self) -> bool:
         """Create or check experiment.json (``ValueError`` on another request); True: resuming."""
@@ -311,8 +309,7 @@ class Experiment:
             for job in self.jobs
         ]
         jobs.sort(key=lambda job: job.stop_at is None)  # stable: the order within each kept
-        done = dict(zip((j.folder for j in jobs), run_jobs(jobs, self.workers, stack=self.stack,
-                                              quiet=self.quiet),
+        done = dict(zip((j.folder for j in jobs), run_jobs(jobs, self.workers, stack=self.stack),
                         strict=True))  # fmt: skip
         results = [done[job.folder] for job in self.jobs]  # in the request's order
         summary = summarise(self.jobs, results, self.root)
@@ -398,4 +395,4 @@ def prepare(argv: Sequence[str]) -> Experiment:
         args.eval_seed, args.library,
     )  # fmt: skip
     return Experiment(tuple(argv), root, tuple(jobs), request, args.jobs, args.ceiling,
-                      args.stack_seeds, args.quiet)  # fmt: skip
+                      args.stack_seeds)  # fmt: skip

@@ -809,14 +809,10 @@ def _task(jobs: tuple[RunJob, ...]) -> list[tuple[str, dict[str, Any] | None]]:
 
 
 def run_jobs(
-    jobs: Sequence[RunJob],
-    workers: int,
-    poll_s: float = 2.0,
-    stack: int = 1,
-    quiet: bool = False,
+    jobs: Sequence[RunJob], workers: int, poll_s: float = 2.0, stack: int = 1
 ) -> list[dict[str, Any]]:
     """Run every job, ``workers`` processes at a time, with a progress bar over tasks (none
-    when ``quiet``); with
+    when the jobs are ``quiet``); with
     ``stack`` > 1, up to that many seeds of one SAC config train together in one process
     (:func:`train_stacked`).
 
@@ -832,13 +828,14 @@ def run_jobs(
             todo.append(job)
         else:
             results[job.folder] = paused
+    progress = not all(job.quiet for job in jobs)
     while todo:
         tasks = stack_jobs(todo, stack)
         unit = "run" if stack == 1 else "task"
         outcomes = {
             folder: result
             for task in map_in_processes(
-                _task, tasks, workers, unit=unit, desc="runs", progress=not quiet
+                _task, tasks, workers, unit=unit, desc="runs", progress=progress
             )
             for folder, result in task
         }
