@@ -69,15 +69,20 @@ def train_both(algo: str, seed: int, timesteps: int | None = None) -> Result:
     steps = steps if timesteps is None else timesteps
     config = (ppo_config if algo == "ppo" else sac_config)("sb3", seed=seed, **fields)
     agent = (PPO if algo == "ppo" else SAC)(config, env=ENV_ID)
+    ours_s = timed_learn(agent, steps)
+    ours = (mean_return(agent.predict), ours_s)
+    model = (sb3_ppo if algo == "ppo" else sb3_sac)(config, env_id=ENV_ID)  # seeds globally
+    theirs_s = timed_learn(model, steps)
+    return {"ours": ours,
+            "SB3": (mean_return(lambda obs: model.predict(obs, deterministic=True)[0]),
+                    theirs_s)}  # fmt: skip
+
+
+def timed_learn(learner: Any, steps: int) -> float:
+    """Seconds of ``learner.learn(steps)``: training alone, the evaluation episodes after it."""
     start = time.perf_counter()
-    agent.learn(steps)
-    ours = (mean_return(agent.predict), time.perf_counter() - start)
-    model = (sb3_ppo if algo == "ppo" else sb3_sac)(config, env_id=ENV_ID)
-    start = time.perf_counter()
-    model.learn(steps)
-    theirs = (mean_return(lambda obs: model.predict(obs, deterministic=True)[0]),
-              time.perf_counter() - start)  # fmt: skip
-    return {"ours": ours, "SB3": theirs}
+    learner.learn(steps)
+    return time.perf_counter() - start
 
 
 def table(algo: str, runs: Sequence[Result], steps: int) -> str:
