@@ -72,11 +72,12 @@ def cpu_model() -> str:
 
 def record_resume(folder: Path, step: int, exact: bool) -> None:
     """Append this resume (from which step, when, with which code, and whether it continues
-    the run exactly: from a checkpoint that holds the env's state and every generator) to the
-    run's ``resumes.json``: a run resumed twice, perhaps across a change of code, keeps both."""
+    the run exactly: from a checkpoint that holds the env's state and every generator; bit for
+    bit only on the CPU it names) to the run's ``resumes.json``: a run resumed twice, perhaps
+    across a change of code, keeps both."""
     path = folder / "resumes.json"
     resumes = json.loads(path.read_text()) if path.is_file() else []
     commit = versions().get("git")
     resumes.append({"from": step, "at": datetime.now(UTC).isoformat(timespec="seconds"),
-                    "git": commit, "exact": exact})  # fmt: skip
+                    "git": commit, "exact": exact, "cpu": cpu_model()})  # fmt: skip
     write_json(path, resumes)

@@ -323,7 +323,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "command": shlex.join([sys.executable, "-m", "hpo.run", *redact_argv(argv)]),
             "versions": versions(),
             "machine": machine(),
-            "cpu": cpu_model(),  # the values are bit-reproducible on this CPU's generation
+            "cpu": cpu_model(),  # where the study was created; each sitting records its own
             "created": datetime.now(UTC).isoformat(timespec="seconds"),
         }
         study = open_study(storage, name, settings, record)
@@ -474,7 +474,8 @@ def record_sitting(
     sittings = list(study.user_attrs.get("sittings", []))
     sittings.append({"started": started, "wall_s": round(wall_s, 1), "workers": workers,
                      "interrupted": interrupted, "out_of_time": out_of_time,
-                     "time_budget_h": time_budget_h, "host": platform.node()})  # fmt: skip
+                     "time_budget_h": time_budget_h, "host": platform.node(),
+                     "cpu": cpu_model()})  # fmt: skip
     study.set_user_attr("sittings", sittings)
 
 
