@@ -1,10 +1,11 @@
 """SAC for continuous actions (Haarnoja et al., 2018), behaving as Stable-Baselines3 2.x's SAC.
 
 Read top to bottom: the config (SB3's names and defaults), the presets, the actor and the twin
-critics, the loss terms as pure functions, then the agent: act in the batched env (uniform
-random actions before ``learning_starts``), store transitions in the replay buffer, and every
-``train_freq`` env steps take ``gradient_steps`` updates in SB3's order: temperature, critics,
-actor, then the Polyak-averaged target critics.
+critics, the loss terms as pure functions, then the agent. Its loop is the off-policy agents'
+(:mod:`algos.off_policy`, SB3's ``OffPolicyAlgorithm``): act in the batched env (uniform random
+actions before ``learning_starts``), store transitions in the replay buffer, and every
+``train_freq`` env steps take ``gradient_steps`` updates, here in SB3's order: temperature,
+critics, actor, then the Polyak-averaged target critics.
 
 SB3 behaviours kept on purpose (``../shared/PROTOCOL.md``): 256-256 ReLU actor and twin critics
 with PyTorch's default init, a state-dependent log std clamped to [-20, 2], tanh squashing with
@@ -18,7 +19,6 @@ of ``target_update_interval`` (see ``SACConfig.target_update_per_call``).
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -28,21 +28,11 @@ import torch
 import torch.nn.functional as F
 from gymnasium.vector import VectorEnv
 from torch import nn
-from tqdm.auto import tqdm
 
-from algos.agent import (
-    Agent,
-    Callback,
-    EpisodeStats,
-    NonFiniteError,
-    check_parameters_finite,
-    denormals_as_zero,
-    final_observations,
-)
-from algos.buffers import ReplayBuffer
 from algos.config import Param, check_field_types, config_from_preset, require, require_int
 from algos.distributions import StateDependentNoise, squashed_gaussian_log_prob
 from algos.networks import ACTIVATIONS, StackedMLP, numpy_layers, numpy_mlp
+from algos.off_policy import OffPolicyAgent
 from algos.optim import Adam, FlatParameters, polyak_update
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
@@ -330,37 +320,11 @@ def temperature_loss(
     return -(log_ent_coef * (log_prob.detach() + target_entropy)).mean(dim=-1)
 
 
-LOG_INTERVAL = 1000
-"""Env steps between two calls of ``SAC.learn``'s callback (and metrics rows), by default."""
-
-
-class Window:
-    """Speed over the env steps since the last metrics row: env steps per second of wall time,
-    and gradient steps per second of the time spent in updates."""
-
-    def __init__(self, timesteps: int) -> None:
-        self.restart(timesteps, time.perf_counter())
-
-    def restart(self, timesteps: int, now: float) -> None:
-        self.start, self.timesteps, self.grads, self.grads_time = now, timesteps, 0, 0.0
-
-    def trained(self, steps: int, seconds: float) -> None:
-        self.grads += steps
-        self.grads_time += seconds
-
-    def steps_per_s(self, timesteps: int, now: float) -> float:
-        return (timesteps - self.timesteps) / max(now - self.start, 1e-9)
-
-    def gradient_steps_per_s(self) -> float:
-        return self.grads / self.grads_time if self.grads_time > 0 else float("nan")
-
-
-class SAC(Agent):
+class SAC(OffPolicyAgent):
     """SAC agent: ``SAC(config, env="KinPandaReach-v0").learn(100_000)``."""
 
     algo = "sac"
     config_class = SACConfig
-    resume_options: ClassVar[dict[str, Any]] = {"include_buffer": True, "include_run_state": True}
 
     def __init__(
         self,
@@ -387,12 +351,6 @@ class SAC(Agent):
         self.target_entropy = (
             float(-self.action_dim) if config.target_entropy is None else config.target_entropy
         )
-        self.buffer = ReplayBuffer(config.buffer_size, self.obs_dim, self.action_dim)
-        self.stats = EpisodeStats(config.n_envs)
-        self.num_gradient_steps = 0
-        self._rng = np.random.default_rng(self.seed)  # warm-up actions, rollout noise
-        self._losses: list[torch.Tensor] = []  # per gradient step, since the last metrics
-        self._window_steps = 0  # env steps since the last update (for gradient_steps=-1)
         self._theta: np.ndarray | None = None  # gSDE's matrices for acting, (N, latent, A)
         self.group: Any = None  # the StackedSAC this agent trains in, if any
         # Provenance, kept in the run state: the seeds of the group the saved state was trained
@@ -402,19 +360,10 @@ class SAC(Agent):
         self.stacked_with: tuple[int, ...] | None = None
 
     # --- inference ------------------------------------------------------------------------------
-    @torch.no_grad()
-    def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
-        """Actions for one (obs_dim,) or a batch (B, obs_dim) of observations: the squashed
-        policy's (-1, 1) mapped onto the env's Box (:meth:`to_env_actions`, as SB3 does)."""
-        obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
-        single = obs_t.ndim == 1
-        obs_t = obs_t.unsqueeze(0) if single else obs_t
+    def _policy(self, obs: torch.Tensor, deterministic: bool) -> torch.Tensor:
         if deterministic:
-            action = torch.tanh(self.actor(obs_t)[0])
-        else:
-            action = self.actor.sample(obs_t, self.generator)[0]
-        action = self.to_env_actions(action.cpu().numpy())
-        return action[0] if single else action
+            return torch.tanh(self.actor(obs)[0])
+        return self.actor.sample(obs, self.generator)[0]
 
     def ent_coef(self) -> float:
         """The current temperature alpha."""
@@ -423,96 +372,28 @@ class SAC(Agent):
         return self.config.ent_coef
 
     # --- training -------------------------------------------------------------------------------
-    def learn(
-        self,
-        total_timesteps: int,
-        callback: Callback | None = None,
-        progress_bar: bool = False,
-        log_interval: int = LOG_INTERVAL,
-    ) -> SAC:
-        """Train for at least ``total_timesteps`` more env steps.
-
-        ``callback(agent, metrics)`` runs every ``log_interval`` env steps (and at the end) with
-        the metrics of the steps since the last call; returning ``False`` stops.
-        """
-        require(log_interval >= 1, "log_interval", log_interval, ">= 1")
+    def _start_learning(self) -> None:
         if self.group is not None:
             raise RuntimeError("this agent trains in a StackedSAC: call the group's learn")
-        target = self._learning_target(total_timesteps)
-        obs = self._reset_env()
-        layers = self.actor.numpy_layers()  # views: they follow every optimiser step
         self._theta = None  # gSDE's exploration matrices for acting, drawn at the first act
-        window = Window(self.num_timesteps)
-        next_log = self.num_timesteps + log_interval
-        bar = tqdm(total=total_timesteps, disable=not progress_bar, unit="step")
-        with denormals_as_zero(self.flush_denormals), bar:
-            while self.num_timesteps < target:
-                obs = self._env_step(obs, layers)
-                bar.update(self.config.n_envs)
-                steps = self._due_gradient_steps()
-                if steps:
-                    start = time.perf_counter()
-                    self._train(steps)
-                    window.trained(steps, time.perf_counter() - start)
-                if self.num_timesteps >= next_log or self.num_timesteps >= target:
-                    next_log = self.num_timesteps + log_interval
-                    if callback is not None and callback(self, self._metrics(window)) is False:
-                        break
-        return self
 
-    def _env_step(self, obs: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray]]):
-        """Act in every sub-env, store the transitions and count them; the new observations."""
-        actions = self._act(obs, layers)  # in [-1, 1], as the buffer keeps them (SB3)
-        new_obs, rewards, terminated, truncated, infos = self.env.step(self.to_env_actions(actions))
-        ended = terminated | truncated
-        next_obs = new_obs
-        if ended.any():
-            next_obs = new_obs.copy()
-            next_obs[ended] = final_observations(infos, ended)
-        self.buffer.add(obs, actions, rewards, next_obs, terminated)
-        self.stats.update(rewards, terminated, truncated, infos)
-        self._obs = new_obs
-        self.num_timesteps += self.config.n_envs
-        self._window_steps += 1
-        return new_obs
+    def _actor_layers(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        return self.actor.numpy_layers()
 
-    def _due_gradient_steps(self) -> int:
-        """The gradient steps due after this env step (0 if none), closing the collection
-        window every ``train_freq`` env steps (updates start after ``learning_starts``)."""
+    def _checked_modules(self) -> tuple[nn.Module, ...]:
+        return self.actor, self.critic
+
+    def _extra_metrics(self) -> dict[str, float]:
+        return {"ent_coef": self.ent_coef()}
+
+    def _random_warmup(self) -> bool:
         cfg = self.config
-        if self._window_steps < cfg.train_freq:
-            return 0
-        collected = self._window_steps * cfg.n_envs
-        self._window_steps = 0
-        if self.num_timesteps <= cfg.learning_starts:
-            return 0
-        return cfg.gradient_steps if cfg.gradient_steps > 0 else collected
+        return super()._random_warmup() and not (cfg.use_sde and cfg.use_sde_at_warmup)
 
-    def _metrics(self, window: Window) -> dict[str, float]:
-        """The metrics row of the steps since the last one (checks the weights are finite)."""
-        check_parameters_finite(self.actor, self.num_gradient_steps)
-        check_parameters_finite(self.critic, self.num_gradient_steps)
-        now = time.perf_counter()
-        metrics = {
-            "timesteps": float(self.num_timesteps),
-            "gradient_steps": float(self.num_gradient_steps),
-            **self.stats.summary(),
-            **self._loss_summary(),
-            "ent_coef": self.ent_coef(),
-            "steps_per_s": window.steps_per_s(self.num_timesteps, now),
-            "gradient_steps_per_s": window.gradient_steps_per_s(),
-            "wall_s": now - self._start_time,
-        }
-        window.restart(self.num_timesteps, now)
-        return metrics
-
-    def _act(self, obs: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
-        """(N, A) actions for the env: uniform before ``learning_starts`` (unless gSDE at
-        warm-up), else a tanh-squashed Gaussian sample through the NumPy actor ``layers``."""
+    def _explore(self, obs: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+        """A tanh-squashed Gaussian sample through the NumPy actor ``layers`` (gSDE's noise
+        drawn per collection window, as SB3 draws it)."""
         cfg = self.config
-        if self.num_timesteps < cfg.learning_starts and not (cfg.use_sde and cfg.use_sde_at_warmup):
-            actions = self._rng.uniform(-1.0, 1.0, (cfg.n_envs, self.action_dim))
-            return actions.astype(np.float32)
         sde = self.actor.sde
         k = self._window_steps  # SB3: noise reset per collection window
         if sde is not None and (
@@ -530,10 +411,9 @@ class SAC(Agent):
             mean, log_std = out[:, : self.action_dim], out[:, self.action_dim :]
             std = np.exp(np.clip(log_std, LOG_STD_MIN, LOG_STD_MAX))
             pre = mean + std * self._rng.standard_normal(mean.shape, dtype=np.float32)
-        actions = np.tanh(pre).astype(np.float32)
-        if not np.isfinite(actions).all():
-            raise NonFiniteError("action", self.num_gradient_steps)
-        return actions
+        return np.tanh(pre).astype(np.float32)
+
+    loss_names: ClassVar[tuple[str, ...]] = ("critic_loss", "actor_loss", "ent_coef_loss")
 
     def _train(self, gradient_steps: int) -> None:
         """``gradient_steps`` updates in SB3's order: temperature, critics, actor, targets."""
@@ -571,10 +451,7 @@ class SAC(Agent):
             self.actor_optimizer.step()
 
             losses = torch.stack([q_loss.detach(), pi_loss.detach(), ent_loss.detach()])
-            if not bool(torch.isfinite(losses).all()):
-                names = ("critic loss", "actor loss", "temperature loss")
-                bad = names[int(torch.nonzero(~torch.isfinite(losses))[0, 0])]
-                raise NonFiniteError(bad, self.num_gradient_steps)
+            self._check_losses(losses, ("critic loss", "actor loss", "temperature loss"))
             self._losses.append(losses)
             counter = step if cfg.target_update_per_call else self.num_gradient_steps
             if counter % cfg.target_update_interval == 0:
@@ -582,19 +459,11 @@ class SAC(Agent):
             self.num_gradient_steps += 1
         self.num_updates += 1
 
-    def _loss_summary(self) -> dict[str, float]:
-        if not self._losses:
-            nan = float("nan")
-            return {"critic_loss": nan, "actor_loss": nan, "ent_coef_loss": nan}
-        mean = torch.stack(self._losses).mean(dim=0).tolist()
-        self._losses.clear()
-        return {"critic_loss": mean[0], "actor_loss": mean[1], "ent_coef_loss": mean[2]}
-
     # --- files ----------------------------------------------------------------------------------
-    def _state(self, include_buffer: bool = False) -> dict[str, Any]:
+    def _learner_state(self) -> dict[str, Any]:
         # Copies: in a StackedSAC the weights are views of the group's storage, which
         # torch.save would write whole into every seed's file.
-        state = {
+        return {
             "actor": _copies(self.actor.state_dict()),
             "critic": _copies(self.critic.state_dict()),
             "critic_target": _copies(self.critic_target.state_dict()),
@@ -602,27 +471,21 @@ class SAC(Agent):
             "actor_optimizer": self.actor_optimizer.state_dict(),
             "critic_optimizer": self.critic_optimizer.state_dict(),
             "ent_coef_optimizer": self.ent_coef_optimizer.state_dict(),
-            "num_gradient_steps": self.num_gradient_steps,
         }
-        if include_buffer:
-            state["buffer"] = self.buffer.state_dict()
-        return state
 
     def _extra_run_state(self) -> dict[str, Any]:
-        # The NumPy generator of warm-up actions and rollout noise, and the collection window.
+        # Besides the generator and the window: the group it trains in, and the last it did.
         group = None if self.group is None else [m.seed for m in self.group.members]
         stacked = None if self.stacked_with is None else list(self.stacked_with)
-        return {"rng": self._rng.bit_generator.state, "window_steps": self._window_steps,
-                "group": group, "stacked_with": stacked}  # fmt: skip
+        return {**super()._extra_run_state(), "group": group, "stacked_with": stacked}
 
     def _load_extra_run_state(self, state: dict[str, Any]) -> None:
-        self._rng.bit_generator.state = state["rng"]
-        self._window_steps = int(state["window_steps"])
+        super()._load_extra_run_state(state)
         group, stacked = state.get("group"), state.get("stacked_with")  # absent before 2026-12-18
         self.saved_in_group = None if group is None else tuple(int(s) for s in group)
         self.stacked_with = None if stacked is None else tuple(int(s) for s in stacked)
 
-    def _load_state(self, state: dict[str, Any]) -> None:
+    def _load_learner_state(self, state: dict[str, Any]) -> None:
         self.actor.load_state_dict(state["actor"])
         self.critic.load_state_dict(state["critic"])
         self.critic_target.load_state_dict(state["critic_target"])
@@ -631,9 +494,6 @@ class SAC(Agent):
         self.actor_optimizer.load_state_dict(state["actor_optimizer"])
         self.critic_optimizer.load_state_dict(state["critic_optimizer"])
         self.ent_coef_optimizer.load_state_dict(state["ent_coef_optimizer"])
-        self.num_gradient_steps = int(state["num_gradient_steps"])
-        if "buffer" in state:
-            self.buffer.load_state_dict(state["buffer"])
 
 
 def _copies(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

@@ -23,8 +23,9 @@ import torch
 
 import kin_panda
 from algos.config import atomic_write_bytes
+from algos.off_policy import LOG_INTERVAL
 from algos.ppo import PPOConfig
-from algos.sac import LOG_INTERVAL, SACConfig
+from algos.sac import SACConfig
 
 SAC_METRICS_EVERY = LOG_INTERVAL
 """Env steps between two metrics rows of an SB3 SAC run: our SAC's default ``log_interval``."""

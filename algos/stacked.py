@@ -48,22 +48,20 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm.auto import tqdm
 
-from algos.agent import NonFiniteError, denormals_as_zero
+from algos.agent import Callback, NonFiniteError, denormals_as_zero
 from algos.buffers import Batch
 from algos.config import without_seed
+from algos.distributions import squashed_gaussian_log_prob
 from algos.networks import StackedMLP
+from algos.off_policy import LOG_INTERVAL, Window
 from algos.optim import Adam, FlatParameters, polyak_update
 from algos.sac import (
-    LOG_INTERVAL,
     LOG_STD_MAX,
     LOG_STD_MIN,
     SAC,
-    Callback,
-    Window,
     actor_loss,
     critic_loss,
     soft_target,
-    squashed_gaussian_log_prob,
     temperature_loss,
 )
 
