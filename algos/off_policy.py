@@ -219,9 +219,11 @@ class OffPolicyAgent(Agent):
         return metrics
 
     def _loss_summary(self) -> dict[str, float]:
+        """Each loss's mean over the gradient steps since the last row; a loss a step did not
+        compute is NaN there and left out of its mean (TD3's delayed actor loss)."""
         if not self._losses:
             return dict.fromkeys(self.loss_names, float("nan"))
-        mean = torch.stack(self._losses).mean(dim=0).tolist()
+        mean = torch.stack(self._losses).nanmean(dim=0).tolist()
         self._losses.clear()
         return dict(zip(self.loss_names, mean, strict=True))
 

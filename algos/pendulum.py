@@ -26,10 +26,9 @@ import numpy as np
 import torch
 
 from algos.parsing import command_parser, parse_int_list
-from algos.ppo import PPO, ppo_config
 from algos.provenance import cpu_model
-from algos.sac import SAC, sac_config
-from algos.sb3 import require_sb3, sb3_ppo, sb3_sac
+from algos.registry import algorithm, resolve_config
+from algos.sb3 import require_sb3
 
 ENV_ID = "Pendulum-v1"
 EPISODES = 10
@@ -67,11 +66,13 @@ def train_both(algo: str, seed: int, timesteps: int | None = None) -> Result:
     """Ours, then SB3's, on one seed of rl-zoo3's settings for ``algo``."""
     steps, fields = ZOO[algo]
     steps = steps if timesteps is None else timesteps
-    config = (ppo_config if algo == "ppo" else sac_config)("sb3", seed=seed, **fields)
-    agent = (PPO if algo == "ppo" else SAC)(config, env=ENV_ID)
+    entry = algorithm(algo)
+    config = resolve_config(algo, "sb3", {"seed": seed, **fields})
+    agent = entry.agent_class(config, env=ENV_ID)
     ours_s = timed_learn(agent, steps)
     ours = (mean_return(agent.predict), ours_s)
-    model = (sb3_ppo if algo == "ppo" else sb3_sac)(config, env_id=ENV_ID)  # seeds globally
+    assert entry.sb3_builder is not None  # ZOO holds algorithms with an SB3 peer
+    model = entry.sb3_builder(config, env_id=ENV_ID)  # seeds globally
     theirs_s = timed_learn(model, steps)
     return {"ours": ours,
             "SB3": (mean_return(lambda obs: model.predict(obs, deterministic=True)[0]),

@@ -8,12 +8,40 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
-from algos import ppo, sac
+from algos import ppo, sac, sb3
 from algos.agent import Agent
 from algos.config import Param, config_from_dict, load_config
+
+
+@dataclass(frozen=True)
+class StudyDefaults:
+    """What ``python -m hpo.run --algo ALGO [--space SPACE]`` runs when not told otherwise."""
+
+    settings: dict[str, Any] = field(default_factory=dict)
+    """``hpo.study.StudySettings`` fields that differ from the dataclass's defaults."""
+    n_trials: int = 150
+    """``--n-trials``: total trials of the study."""
+    time_budget_h: float | None = None
+    """``--time-budget``: hours of wall time over every sitting (None: no budget)."""
+    resume_every: int = 0
+    """``--resume-every``: env steps between a trial's resume points (0: none)."""
+
+
+@dataclass(frozen=True)
+class PaperResults:
+    """The paper's published figures for an algorithm (``../shared/PROTOCOL.md``)."""
+
+    default: tuple[float, float, float]
+    """Table 5, default config: success % at 20K, 50K and 100K steps (one run, PyBullet)."""
+    tpe: tuple[float, float, float]
+    """Table 5, TPE's pick, at the same steps."""
+    sooner: float
+    """How much sooner the tuned config reached 95% of its maximum reward than the default."""
+    default_note: str = ""
+    """Why the default column falls short on this env, where both libraries' agents agree."""
 
 
 @dataclass(frozen=True)
@@ -21,9 +49,38 @@ class Algorithm:
     agent_class: type[Agent]
     presets: dict[str, dict[str, Any]]
     spaces: dict[str, tuple[Param, ...]]
-    """Search spaces by name; ``"paper"`` is the paper's (tables 3 and 4)."""
+    """Search spaces by name; ``"paper"`` is the paper's (tables 3 and 4) or the first."""
     fit_sampled: Callable[[Any, dict[str, Any]], dict[str, Any]]
     """Maps a sampled point the config would reject onto a valid one (documented per algo)."""
+    studies: dict[str, StudyDefaults]
+    """The default study per search space; the first is ``hpo.run --algo ALGO``'s."""
+    sb3_builder: Callable[..., Any] | None = None
+    """``builder(config, env_id=...)``: Stable-Baselines3's model of the same hyperparameters
+    (the peer our agent is checked against; ``algos.train --library sb3``)."""
+    sb3_class: str | None = None
+    """The class's name in ``stable_baselines3`` (to load a saved model)."""
+    stack: Callable[[list[Any]], Any] | None = None
+    """Builds the group that trains several seeds' agents in one process (None: no stacking)."""
+    paper: PaperResults | None = None
+    """The paper's figures, for the report's paper columns (None: the paper has no such run)."""
+    save_every: int = 10_000
+    """Env steps between a validation run's resume points (``hpo.validate --save-every``)."""
+
+    @property
+    def replay_buffer(self) -> bool:
+        """Whether the agent learns from a replay buffer, which its resume points must hold."""
+        return bool(self.agent_class.resume_options.get("include_buffer"))
+
+    @property
+    def default_space(self) -> str:
+        return next(iter(self.studies))
+
+    def study(self, space: str | None = None) -> StudyDefaults:
+        """The default study in ``space`` (None: the default space's; a space with none of its
+        own: the default space's, searching ``space``)."""
+        space = self.default_space if space is None else space
+        self.space(space)  # an unknown space: named
+        return self.studies.get(space) or self.studies[self.default_space]
 
     def space(self, name: str = "paper") -> tuple[Param, ...]:
         """The search space ``name``; a clear error naming the spaces for another name."""
@@ -33,19 +90,94 @@ class Algorithm:
 
     def searched_fields(self) -> list[str]:
         """Every field some space searches, the paper's first, each once."""
-        names = [p.name for p in self.spaces["paper"]]
+        names = [p.name for p in self.spaces.get("paper", ())]
         return list(dict.fromkeys(names + [p.name for sp in self.spaces.values() for p in sp]))
 
 
+def _stacked_sac(agents: list[Any]) -> Any:
+    from algos.stacked import StackedSAC  # the group's module imports SAC's
+
+    return StackedSAC(agents)
+
+
 ALGOS: dict[str, Algorithm] = {
-    "ppo": Algorithm(ppo.PPO, ppo.PRESETS, {"paper": ppo.SEARCH_SPACE}, ppo.fit_sampled),
+    "ppo": Algorithm(
+        ppo.PPO,
+        ppo.PRESETS,
+        {"paper": ppo.SEARCH_SPACE},
+        ppo.fit_sampled,
+        # PPO's 150 trials take minutes: no budget, and no resume points (a trial takes
+        # seconds, less than writing its points would save).
+        studies={"paper": StudyDefaults(n_trials=150)},
+        sb3_builder=sb3.sb3_ppo,
+        sb3_class="PPO",
+        paper=PaperResults(default=(8.72, 49.65, 87.29), tpe=(71.69, 83.93, 89.41), sooner=0.7632),
+    ),
     "sac": Algorithm(
         sac.SAC,
         sac.PRESETS,
         {"paper": sac.SEARCH_SPACE, "batched": sac.BATCHED_SPACE},
         sac.fit_sampled,
+        studies={
+            # The batched space from the batched-64 preset (and batched-16 second): a 20K-step
+            # trial there takes about a minute on one core. One training seed, successive
+            # halving (most trials stop at the first rung, 5K steps), the mean of the 15K and
+            # 20K evaluations (docs/tuning.md); 100 trials or an hour, and a resume point every
+            # 2,000 steps, as a SAC trial can be stopped by the end of a sitting.
+            "batched": StudyDefaults(
+                settings={
+                    "space": "batched",
+                    "base": "batched-64",
+                    "seeds": (0,),
+                    "pruner": "halving",
+                    "score_last": 2,
+                    "n_startup_trials": 10,
+                    "enqueue": ("batched-16",),
+                },
+                n_trials=100,
+                time_budget_h=1.0,
+                resume_every=2_000,
+            ),
+            # The paper's space (`--space paper`, the default until 2026-12-18,
+            # results/hpo-default-sac): trials cost up to 20 gradient steps per env step (one
+            # could take an hour on this 2-core machine), so the same pruning and score, the
+            # paper's published pick second, and 40 trials or 4 hours.
+            "paper": StudyDefaults(
+                settings={
+                    "space": "paper",
+                    "seeds": (0,),
+                    "pruner": "halving",
+                    "score_last": 2,
+                    "n_startup_trials": 8,
+                    "enqueue": ("paper-best",),
+                },
+                n_trials=40,
+                time_budget_h=4.0,
+                resume_every=2_000,
+            ),
+        },
+        sb3_builder=sb3.sb3_sac,
+        sb3_class="SAC",
+        stack=_stacked_sac,
+        paper=PaperResults(
+            default=(3.22, 74.64, 86.59),
+            tpe=(79.69, 85.12, 89.75),
+            sooner=0.8039,
+            default_note=(
+                " (a fixed temperature of 0.2, table 4's default column, outweighs rewards of "
+                "minus a distance of about 0.1-0.3 m a step; SB3's own default learns the "
+                "temperature instead: the `sb3` preset)"
+            ),
+        ),
+        # SAC's tuned configs can train 3.5 env steps/s here (the 2026-12-15 study's trial 43,
+        # 17 gradient steps per env step), so 10,000 steps would be 50 minutes lost to a stop.
+        save_every=2_000,
     ),
 }
+
+
+DEFAULT_ALGO = "ppo"
+"""What ``python -m hpo.run`` tunes when not told: PPO, the paper's first algorithm."""
 
 
 def algorithm(algo: str) -> Algorithm:
@@ -56,7 +188,7 @@ def algorithm(algo: str) -> Algorithm:
 
 
 def agent_class(algo: str) -> type[Agent]:
-    """``PPO`` or ``SAC`` from its name; a clear error for any other name."""
+    """The agent class of ``algo`` (``PPO``, ``SAC``); a clear error for an unknown name."""
     return algorithm(algo).agent_class
 
 

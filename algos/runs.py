@@ -35,7 +35,7 @@ from algos.config import (
 from algos.evaluate import evaluate
 from algos.processes import FolderBusy, FolderLock, map_in_processes
 from algos.provenance import record_resume
-from algos.registry import agent_class
+from algos.registry import agent_class, algorithm
 from algos.stats import steps_to_converge
 
 LIBRARIES = ("ours", "sb3")
@@ -178,16 +178,14 @@ def train_run(job: RunJob) -> dict[str, Any]:
 
 
 def train_stacked(jobs: Sequence[RunJob]) -> dict[str, dict[str, Any] | None]:
-    """Train SAC runs of one config (seeds apart) together, as one
-    :class:`algos.stacked.StackedSAC`: each run keeps its own folder, metrics, checkpoints,
-    evaluations and resume points, in a solo run's format (a stacked run resumes alone or
-    stacked). ``result.json`` records the seeds it was stacked with.
+    """Train runs of one config (seeds apart) together, as one group of the algorithm's
+    ``stack`` (``algos.registry``; SAC's :class:`algos.stacked.StackedSAC`): each run keeps its
+    own folder, metrics, checkpoints, evaluations and resume points, in a solo run's format (a
+    stacked run resumes alone or stacked). ``result.json`` records the seeds it was stacked with.
 
     Returns each folder's result, or None for a run another live process is training. Runs
     already complete are read back; the others go on together from the latest step they all
     have a usable point at (:class:`OursRun`)."""
-    from algos.stacked import StackedSAC
-
     results: dict[str, dict[str, Any] | None] = {}
     locks: list[FolderLock] = []
     try:
@@ -238,7 +236,9 @@ def train_stacked(jobs: Sequence[RunJob]) -> dict[str, dict[str, Any] | None]:
         group = None
         try:
             if todo > 0:
-                group = StackedSAC([run.agent for run in runs])  # type: ignore[misc]
+                stack = algorithm(owned[0].algo).stack
+                assert stack is not None  # stack_jobs groups only what stacks
+                group = stack([run.agent for run in runs])
                 # Every member's checkpoints and resume point are saved before any is
                 # evaluated, so a kill during the evaluations leaves the members in step.
                 group.learn(
@@ -296,13 +296,13 @@ def try_train_stacked(jobs: Sequence[RunJob]) -> list[tuple[str, dict[str, Any] 
 
 
 def stack_jobs(jobs: Sequence[RunJob], stack: int) -> list[tuple[RunJob, ...]]:
-    """The jobs in tasks of at most ``stack`` seeds of one config (our SAC only; others and
-    ``stack`` 1: one job per task), in the jobs' order."""
+    """The jobs in tasks of at most ``stack`` seeds of one config (our agents of an algorithm
+    that stacks, ``algos.registry``; others and ``stack`` 1: one job per task), in order."""
     if stack < 1:
         raise ValueError(f"--stack-seeds={stack}: must be >= 1")
     groups: dict[Any, list[RunJob]] = {}
     for job in jobs:
-        if stack > 1 and job.algo == "sac" and job.library == "ours":
+        if stack > 1 and algorithm(job.algo).stack is not None and job.library == "ours":
             key: Any = (job.label, json.dumps(without_seed(job.config), sort_keys=True))
         else:
             key = job.folder
@@ -699,17 +699,18 @@ def sb3_checkpoint_path(folder: Path, checkpoint: int) -> Path:
 
 
 def sb3_resume_path(folder: Path) -> Path:
-    """An SB3 run's latest resume point (with its buffer beside it, for SAC)."""
+    """An SB3 run's latest resume point (with its buffer beside it, off-policy)."""
     return folder / "checkpoints" / "resume.zip"
 
 
 def _train_sb3_run(job: RunJob, config: Any) -> dict[str, Any]:
     """:func:`train_run` for Stable-Baselines3's agent: same folder, metrics, evaluations,
-    checkpoints and resume points (SAC's with its replay buffer, ``algos.sb3.save_sb3``)."""
+    checkpoints and resume points (an off-policy agent's with its replay buffer,
+    ``algos.sb3.save_sb3``)."""
     from algos import sb3
 
     folder = Path(job.folder)
-    include_buffer = job.algo == "sac"
+    include_buffer = algorithm(job.algo).replay_buffer
     points, records = run_points(
         job,
         lambda path: sb3.load_sb3(job.algo, config, path, include_buffer),

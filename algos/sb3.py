@@ -167,14 +167,32 @@ def sbx_sac(config: SACConfig):
     )
 
 
-def _sac_pairs(agent: Any, model: Any) -> dict[str, list[tuple[Any, Any, Callable]]]:
+Pair = tuple[Any, Any, Callable]
+"""(our parameter, SB3's parameter, our layout -> SB3's)."""
+
+
+def mlp_pairs(weights: Sequence[Any], biases: Sequence[Any], member: int, named: dict[str, Any],
+              prefix: str) -> list[Pair]:  # fmt: skip
+    """Member ``member`` of a ``StackedMLP``'s layers against SB3's ``nn.Sequential`` of Linear
+    and activation layers named ``prefix.0``, ``prefix.2``, ...: (n, in, out) weights as
+    ``nn.Linear``'s (out, in), (n, 1, out) biases as (out,)."""
+    pairs: list[Pair] = []
+    for layer, (w, b) in enumerate(zip(weights, biases, strict=True)):
+        name = f"{prefix}.{2 * layer}"
+        pairs += [(w, named[f"{name}.weight"], lambda t, i=member: t[i].T),
+                  (b, named[f"{name}.bias"], lambda t, i=member: t[i, 0])]  # fmt: skip
+    return pairs
+
+
+def critic_pairs(ours: Any, theirs: Any) -> list[Pair]:
+    """Our twin critics (``algos.sac.TwinCritics``) against SB3's ``ContinuousCritic``."""
+    named = dict(theirs.named_parameters())
+    return [pair for i in range(2) for pair in mlp_pairs(ours.q.weights, ours.q.biases, i, named,
+                                                         f"qf{i}")]  # fmt: skip
+
+
+def _sac_pairs(agent: Any, model: Any) -> dict[str, list[Pair]]:
     """Per optimiser: (our parameter, SB3's parameter, our layout -> SB3's) for every tensor."""
-
-    def transpose(member: int) -> Callable:
-        return lambda t: t[member].T  # (n, in, out) -> nn.Linear's (out, in)
-
-    def row(member: int) -> Callable:
-        return lambda t: t[member, 0]
 
     def rows(lo: int, hi: int) -> Callable:
         return lambda t: t[lo:hi]
@@ -182,12 +200,8 @@ def _sac_pairs(agent: Any, model: Any) -> dict[str, list[tuple[Any, Any, Callabl
     same: Callable = lambda t: t  # noqa: E731
     A = agent.action_dim
     actor = dict(model.actor.named_parameters())
-    pairs: list[tuple[Any, Any, Callable]] = []
-    for layer, (w, b) in enumerate(
-        zip(agent.actor.trunk.weights, agent.actor.trunk.biases, strict=True)
-    ):
-        pairs += [(w, actor[f"latent_pi.{2 * layer}.weight"], transpose(0)),
-                  (b, actor[f"latent_pi.{2 * layer}.bias"], row(0))]  # fmt: skip
+    trunk = agent.actor.trunk
+    pairs = mlp_pairs(trunk.weights, trunk.biases, 0, actor, "latent_pi")
     head = agent.actor.head
     if agent.actor.sde is not None:
         pairs += [(head.weight, actor["mu.0.weight"], same), (head.bias, actor["mu.0.bias"], same),
@@ -197,16 +211,6 @@ def _sac_pairs(agent: Any, model: Any) -> dict[str, list[tuple[Any, Any, Callabl
                   (head.bias, actor["mu.bias"], rows(0, A)),
                   (head.weight, actor["log_std.weight"], rows(A, 2 * A)),
                   (head.bias, actor["log_std.bias"], rows(A, 2 * A))]  # fmt: skip
-
-    def critic_pairs(ours: Any, theirs: Any) -> list[tuple[Any, Any, Callable]]:
-        named = dict(theirs.named_parameters())
-        found = []
-        for i in range(2):
-            for layer, (w, b) in enumerate(zip(ours.q.weights, ours.q.biases, strict=True)):
-                found += [(w, named[f"qf{i}.{2 * layer}.weight"], transpose(i)),
-                          (b, named[f"qf{i}.{2 * layer}.bias"], row(i))]  # fmt: skip
-        return found
-
     groups = {"actor": pairs, "critic": critic_pairs(agent.critic, model.critic)}
     groups["critic_target"] = critic_pairs(agent.critic_target, model.critic_target)
     if model.ent_coef_optimizer is not None:
@@ -219,19 +223,32 @@ def copy_sac_into_sb3(agent: Any, model: Any) -> None:
     critics, temperature, every Adam moment and step count, and the replay buffer. SB3's next
     gradient step then starts from where ours is (so the two can be timed from one state, and
     ``tests/test_sac.py`` checks that one step of each agrees). One env only (n_envs=1)."""
+    ours_optimisers = {"actor": agent.actor_optimizer, "critic": agent.critic_optimizer,
+                       "ent_coef": agent.ent_coef_optimizer}  # fmt: skip
+    theirs_optimisers = {"actor": model.actor.optimizer, "critic": model.critic.optimizer,
+                         "ent_coef": model.ent_coef_optimizer}  # fmt: skip
+    copy_into_sb3(agent, model, _sac_pairs(agent, model), ours_optimisers, theirs_optimisers)
+
+
+def copy_into_sb3(
+    agent: Any,
+    model: Any,
+    groups: dict[str, list[Pair]],
+    ours_optimisers: dict[str, Any],
+    theirs_optimisers: dict[str, Any],
+) -> None:
+    """An off-policy agent's training state into SB3's model of the same config: per group,
+    each (our parameter, SB3's parameter, our layout -> SB3's), with the Adam moments and step
+    count of the group's optimiser where it has one; then the replay buffer and the step count.
+    One env only (n_envs=1)."""
     import torch
 
     rb, buffer = model.replay_buffer, agent.buffer
     if rb.buffer_size != buffer.capacity or rb.n_envs != 1:
         raise ValueError(f"buffer sizes differ (or n_envs > 1): SB3 {rb.buffer_size} x "
                          f"{rb.n_envs} envs, ours {buffer.capacity}")  # fmt: skip
-
-    ours_optimisers = {"actor": agent.actor_optimizer, "critic": agent.critic_optimizer,
-                       "ent_coef": agent.ent_coef_optimizer}  # fmt: skip
-    theirs_optimisers = {"actor": model.actor.optimizer, "critic": model.critic.optimizer,
-                         "ent_coef": model.ent_coef_optimizer}  # fmt: skip
     with torch.no_grad():
-        for group, pairs in _sac_pairs(agent, model).items():
+        for group, pairs in groups.items():
             optimiser = ours_optimisers.get(group)
             moments = {}
             if optimiser is not None:  # our moments, as views shaped like each parameter
@@ -266,13 +283,17 @@ def copy_sac_into_sb3(agent: Any, model: Any) -> None:
     model.num_timesteps = agent.num_timesteps
 
 
-def make_sb3(algo: str, config: PPOConfig | SACConfig) -> Any:
-    """SB3's model of ``algo`` ("ppo" or "sac") with ``config``'s hyperparameters."""
-    builders = {"ppo": sb3_ppo, "sac": sb3_sac}
-    if algo not in builders:
-        raise ValueError(f"no SB3 peer for algorithm {algo!r}; peers: {sorted(builders)}")
+def make_sb3(algo: str, config: Any) -> Any:
+    """SB3's model of ``algo`` with ``config``'s hyperparameters (the algorithm's
+    ``sb3_builder`` in ``algos.registry``)."""
+    from algos.registry import ALGOS, algorithm
+
+    builder = algorithm(algo).sb3_builder
+    if builder is None:
+        peers = sorted(a for a, entry in ALGOS.items() if entry.sb3_builder is not None)
+        raise ValueError(f"no SB3 peer for algorithm {algo!r}; peers: {peers}")
     require_sb3()
-    return builders[algo](config)
+    return builder(config)
 
 
 BUFFER_ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
@@ -312,7 +333,7 @@ def save_sb3(model: Any, path: Path, include_buffer: bool = False) -> None:
         raise
 
 
-def load_sb3(algo: str, config: PPOConfig | SACConfig, path: Path, include_buffer: bool = False):
+def load_sb3(algo: str, config: Any, path: Path, include_buffer: bool = False):
     """A model saved by :func:`save_sb3`, in a fresh env built as :func:`make_sb3` builds it,
     ready to train on (``learn(..., reset_num_timesteps=False)``); ``include_buffer`` refills an
     off-policy model's replay buffer from :func:`buffer_path`.
@@ -322,10 +343,12 @@ def load_sb3(algo: str, config: PPOConfig | SACConfig, path: Path, include_buffe
     import stable_baselines3 as sb3
     from stable_baselines3.common.env_util import make_vec_env
 
-    classes = {"ppo": sb3.PPO, "sac": sb3.SAC}
+    from algos.registry import algorithm
+
+    cls = getattr(sb3, str(algorithm(algo).sb3_class))
     env = make_vec_env(kin_panda.ENV_ID, n_envs=config.n_envs, seed=config.seed)
     try:
-        model = classes[algo].load(path, env=env, device="cpu")
+        model = cls.load(path, env=env, device="cpu")
     except Exception as error:  # zipfile, pickle and torch raise many kinds for a bad file
         raise ValueError(f"{path}: not a readable SB3 model ({error})") from None
     if include_buffer and getattr(model, "replay_buffer", None) is not None:
@@ -374,12 +397,12 @@ def learn_sb3(
     any checkpoint there), where a resume point can be saved. A model with steps already (one
     loaded by :func:`load_sb3`) goes on counting from them.
     """
-    from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
     pending = sorted(set(checkpoints))
-    per_steps = SAC_METRICS_EVERY if isinstance(model, SAC) else None
-    grid = per_steps or 1  # SAC: our callback's steps; PPO: every rollout
+    per_steps = SAC_METRICS_EVERY if isinstance(model, OffPolicyAlgorithm) else None
+    grid = per_steps or 1  # off-policy: our callback's steps; on-policy: every rollout
 
     class Hooks(BaseCallback):
         def _on_rollout_start(self) -> None:

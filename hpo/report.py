@@ -39,7 +39,7 @@ from algos.experiment import Experiment, prepare
 from algos.parsing import command_parser, parse_int_list
 from algos.processes import stop_on_sigterm
 from algos.provenance import machine, versions
-from algos.registry import ALGOS, algorithm, presets, resolve_config
+from algos.registry import ALGOS, algorithm, resolve_config
 from hpo.report_render import render
 from hpo.report_rows import (
     BASELINE,
@@ -47,6 +47,7 @@ from hpo.report_rows import (
     LIBRARY_ROWS,
     STUDY_PLOTS,
     TUNED_ROWS,
+    absent,
     duplicate,
     migrate_row_folders,
     row_name,
@@ -223,15 +224,19 @@ def train_argv(algo: str, config: str, source: str, args: argparse.Namespace) ->
     argv = [str(item) for pair in options.items() for item in pair]
     if config in LIBRARY_ROWS:
         argv += ["--library", "sb3"]
-    elif algo == "sac" and args.stack_seeds > 1:  # our SAC only: SB3's agents train alone
+    elif args.stack_seeds > 1 and algorithm(algo).stack is not None:  # SB3's train alone
         argv += ["--stack-seeds", str(args.stack_seeds)]
     return argv
+
+
+PAPER_ALGOS = [algo for algo, entry in sorted(ALGOS.items()) if entry.paper is not None]
+"""``--algo``'s default: the algorithms the paper ran."""
 
 
 # --- the command --------------------------------------------------------------------------------
 def build_parser() -> argparse.ArgumentParser:
     p = command_parser("python -m hpo.report", __doc__)
-    p.add_argument("--algo", nargs="+", choices=sorted(ALGOS), default=["ppo", "sac"],
+    p.add_argument("--algo", nargs="+", choices=sorted(ALGOS), default=PAPER_ALGOS,
                    help="the algorithms' sections")  # fmt: skip
     p.add_argument("--configs", nargs="+", type=row_name, choices=CONFIGS,
                    default=list(CONFIGS), metavar="ROW",
@@ -358,6 +363,8 @@ def check_request(args: argparse.Namespace, tuned_paths: dict[str, Path]) -> Non
     for algo in args.algo:
         for config in args.configs:
             source = LIBRARY_ROWS.get(config, config)
+            if absent(algo, config):
+                continue  # left out by plan, saying so
             if config in TUNED_ROWS:
                 if (algo, config) not in tuned_paths:
                     continue  # run here (--run-study) or left out, as plan says
@@ -372,8 +379,6 @@ def check_request(args: argparse.Namespace, tuned_paths: dict[str, Path]) -> Non
                 source = str(best)
             elif config in LIBRARY_ROWS and not sb3_available():
                 continue  # left out by plan, saying what to install
-            elif config not in LIBRARY_ROWS and config not in presets(algo):
-                raise ValueError(f"{algo} has no preset {config!r}")
             prepare(train_argv(algo, config, source, args))
 
 
@@ -389,6 +394,10 @@ def plan(
         folder = args.out / algo
         for config in args.configs:
             source = config
+            if absent(algo, config):
+                print(f"{algo}: no {LIBRARY_ROWS.get(config, config)} preset; the {config} row "
+                      "is left out")  # fmt: skip
+                continue
             if config in TUNED_ROWS:  # only a study the command names, never one lying about
                 if duplicate(algo, config):
                     continue  # no such space for this algorithm

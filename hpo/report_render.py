@@ -33,10 +33,10 @@ from hpo.report_rows import (
     LIBRARY_ROWS,
     NOT_LEARNED,
     PAPER_ROW,
-    PAPER_SOONER,
     STUDY_PLOTS,
     TUNED_ROWS,
     Row,
+    absent,
     as_aggregate,
     differs,
     duplicate,
@@ -115,7 +115,9 @@ def convergence_table(algo: str, rows: Sequence[Row]) -> list[str]:
         data = row.variant["convergence_steps"]
         sooner = relative_reduction(base_mean, data["mean"]) if row is not base else math.nan
         text = "-" if math.isnan(sooner) else f"{100 * sooner:.1f}%"
-        paper = f"{100 * PAPER_SOONER[algo]:.2f}%" if PAPER_ROW[row.config] == "tpe" else "-"
+        known = algorithm(algo).paper
+        tpe = PAPER_ROW[row.config] == "tpe" and known is not None
+        paper = f"{100 * known.sooner:.2f}%" if tpe else "-"
         lines.append(
             f"| {row.config} | {as_aggregate(data, NONNEGATIVE).format(1, 0)} | {text} | {paper} |"
         )
@@ -209,17 +211,17 @@ def hyperparameter_table(algo: str, tuned: Path | dict[str, Path] | None) -> lis
     """Each field a search space holds: the paper's default, the paper's best and our tuned
     value (the paper's fields first; SAC's batched space adds n_envs); a column per tuned row
     (``{"tuned": path, "tuned-batched": path}``) whose file is there."""
-    default = resolve_config(algo, "paper-default")
-    best = resolve_config(algo, "paper-best")
+    fixed = {"paper default": "paper-default", "paper best": "paper-best"}
+    if any(absent(algo, preset) for preset in fixed.values()):  # not an algorithm of the paper
+        fixed = {"sb3 defaults": "sb3"}
+    presets = {name: resolve_config(algo, preset) for name, preset in fixed.items()}
     given = {"tuned": tuned} if not isinstance(tuned, dict) else tuned
     ours = {row: resolve_config(algo, str(path)) for row, path in given.items()
             if path is not None and path.is_file()}  # fmt: skip
     columns = ours or {"tuned": None}
     lines = [
-        "| field | paper default | paper best | "
-        + " | ".join(f"ours ({row})" for row in columns)
-        + " |",
-        "|---|---|---|" + "---|" * len(columns),
+        "| field | " + " | ".join([*presets, *(f"ours ({row})" for row in columns)]) + " |",
+        "|---|" + "---|" * (len(presets) + len(columns)),
     ]
 
     def show(config: Any, name: str) -> str:
@@ -230,7 +232,8 @@ def hyperparameter_table(algo: str, tuned: Path | dict[str, Path] | None) -> lis
 
     for name in algorithm(algo).searched_fields():
         cells = " | ".join(show(config, name) for config in columns.values())
-        lines.append(f"| {name} | {show(default, name)} | {show(best, name)} | {cells} |")
+        known = " | ".join(show(config, name) for config in presets.values())
+        lines.append(f"| {name} | {known} | {cells} |")
     return lines
 
 
@@ -281,7 +284,7 @@ def missing_rows(out: Path, algo: str, rows: Sequence[Row]) -> list[str]:
     present = {row.config for row in rows}
     lines = []
     for config in CONFIGS:
-        if config in present or duplicate(algo, config):
+        if config in present or duplicate(algo, config) or absent(algo, config):
             continue
         root = out / algo / config
         if not (root / "experiment.json").is_file():

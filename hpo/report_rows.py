@@ -18,7 +18,7 @@ from typing import Any
 
 from algos.config import config_to_dict, read_json
 from algos.experiment import Variant
-from algos.registry import algorithm, resolve_config
+from algos.registry import ALGOS, algorithm, resolve_config
 from algos.runs import RunJob, training_wall_s
 from algos.stats import (
     SUCCESS_BOUNDS,
@@ -54,16 +54,14 @@ LIBRARY_ROWS = {"sb3-agent-paper-default": "paper-default", "sb3-agent-sb3": "sb
 stands beside: the paper's default (which the paper ran through SB3) and SB3's own defaults
 (for SAC they differ: the paper's table 4 fixes the temperature at 0.2, SB3 learns it)."""
 PAPER_TABLE5 = {
-    ("ppo", "default"): (8.72, 49.65, 87.29),
-    ("ppo", "tpe"): (71.69, 83.93, 89.41),
-    ("sac", "default"): (3.22, 74.64, 86.59),
-    ("sac", "tpe"): (79.69, 85.12, 89.75),
+    (algo, column): getattr(entry.paper, column)
+    for algo, entry in ALGOS.items()
+    if entry.paper is not None
+    for column in ("default", "tpe")
 }
 """The paper's table 5 (success %, 5-step test, 100,000 targets) at 20K, 50K, 100K steps: one
-run each, on PyBullet (PROTOCOL.md)."""
+run each, on PyBullet (PROTOCOL.md), for the algorithms the paper ran (``algos.registry``)."""
 PAPER_CHECKPOINTS = (20_000, 50_000, 100_000)
-PAPER_SOONER = {"ppo": 0.7632, "sac": 0.8039}
-"""The paper: the tuned config reached 95% of its maximum reward this much sooner than default."""
 PAPER_ROW = {
     "sb3": "default",
     "paper-default": "default",
@@ -104,7 +102,17 @@ def duplicate(algo: str, config: str) -> bool:
     and rows an algorithm has none of (a ``tuned-batched`` row where there is no batched space)."""
     if config in TUNED_ROWS:
         return TUNED_ROWS[config] not in algorithm(algo).spaces
+    if absent(algo, "sb3") or absent(algo, BASELINE):
+        return False
     return config in ("sb3", "sb3-agent-sb3") and same_config(algo, "sb3", BASELINE)
+
+
+def absent(algo: str, config: str) -> bool:
+    """Rows an algorithm has no config for: a preset row, or SB3's agent on a preset, where the
+    algorithm has no such preset (the paper's presets, for an algorithm the paper did not run)."""
+    if config in TUNED_ROWS:
+        return False
+    return LIBRARY_ROWS.get(config, config) not in algorithm(algo).presets
 
 
 def study_folder(config: str) -> str:
@@ -204,9 +212,15 @@ def load_rows(out: Path, algo: str) -> list[Row]:
 
 
 def paper_value(algo: str, config: str, checkpoint: int) -> float | None:
-    if checkpoint not in PAPER_CHECKPOINTS:
+    if checkpoint not in PAPER_CHECKPOINTS or (algo, PAPER_ROW[config]) not in PAPER_TABLE5:
         return None
     return PAPER_TABLE5[(algo, PAPER_ROW[config])][PAPER_CHECKPOINTS.index(checkpoint)]
+
+
+def paper_note(algo: str) -> str:
+    """Why the paper's default column falls short on this env, where the algorithm says."""
+    paper = algorithm(algo).paper
+    return "" if paper is None else paper.default_note
 
 
 def differs(ours: Aggregate, paper: float) -> bool:
@@ -260,13 +274,7 @@ def reasons(row: Row, checkpoint: int, paper: float, peer: Row | None = None) ->
         found.append(
             "both libraries' agents fall short alike on this config, so the cause is the "
             "config on this env, not our implementation"
-            + (
-                " (a fixed temperature of 0.2, table 4's default column, outweighs rewards of "
-                "minus a distance of about 0.1-0.3 m a step; SB3's own default learns the "
-                "temperature instead: the `sb3` preset)"
-                if row.algo == "sac" and config == "paper-default"
-                else ""
-            )
+            + (paper_note(row.algo) if config == "paper-default" else "")
         )
     if values and min(values) <= paper <= max(values):
         found.append(

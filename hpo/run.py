@@ -1,7 +1,7 @@
 """Tune PPO or SAC with Optuna's TPE sampler: ``python -m hpo.run``.
 
     python -m hpo.run                                # the default study: PPO, ~10 min, 2 workers
-    python -m hpo.run --algo sac                     # SAC's: 40 trials or 4 h, whichever first
+    python -m hpo.run --algo sac                     # SAC's: 100 trials or 1 h, whichever first
     python -m hpo.run --algo sac --n-trials 50 --timesteps 20000 --time-budget none
     python -m hpo.run --storage sqlite:///runs/hpo/studies.db --study-name mine
 
@@ -13,11 +13,11 @@ trains for ``--timesteps`` env steps and is scored by the 5-step success rate on
 The study lives in its storage (by default Optuna's journal file under ``runs/hpo/<study>/``);
 rerunning the same command resumes it until ``--n-trials`` trials exist, counted over all
 workers, or until ``--time-budget`` hours of wall time are spent over all its sittings (SAC's
-default study: 4 h, all of which it takes on a 2-core machine, finishing 32 of its 40 trials,
-measured 2026-12-17; a trial running at the budget stops and is run again by a rerun with a
-larger one). Ctrl-C stops cleanly: finished trials are kept, the interrupted ones run again on the
-rerun. The folder receives best_config.json (``python -m algos.train --config`` loads it),
-trials.csv, summary.md and the plots.
+study of the paper's space, ``--space paper``: 4 h, all of which it takes on a 2-core machine,
+finishing 32 of its 40 trials, measured 2026-12-17; a trial running at the budget stops and
+is run again by a rerun with a larger one). Ctrl-C stops cleanly: finished trials are kept, the
+interrupted ones run again on the rerun. The folder receives best_config.json (``python -m
+algos.train --config`` loads it), trials.csv, summary.md and the plots.
 """
 
 from __future__ import annotations
@@ -44,12 +44,10 @@ from tqdm import tqdm
 from algos.parsing import command_parser, folder_name, parse_int_list
 from algos.processes import stop_on_sigterm
 from algos.provenance import cpu_model, machine, versions
+from algos.registry import ALGOS, algorithm
 from hpo.outputs import budget_text, dashboard_hint, write_outputs
 from hpo.storage import STORAGE_ENV, HeartbeatOptions, StudyError, open_storage, redact_argv
 from hpo.study import (
-    DEFAULT_BUDGET_H,
-    DEFAULT_RESUME_EVERY,
-    DEFAULT_TRIALS,
     METRICS,
     PRUNERS,
     StudySettings,
@@ -60,7 +58,6 @@ from hpo.study import (
     open_study,
     run_worker,
     spent_wall_s,
-    study_default,
 )
 from hpo.validate import plan as validate_plan
 from hpo.validate import run_validation
@@ -68,19 +65,23 @@ from hpo.validate import run_validation
 
 def by_algo(field: str, show=str) -> str:
     """``(default: PPO x, SAC y, SAC --space paper z)`` for a setting whose default depends on
-    ``--algo`` (and SAC's ``--space``); the last only where it differs."""
-    tables = {"n_trials": DEFAULT_TRIALS, "time_budget": DEFAULT_BUDGET_H,
-              "resume_every": DEFAULT_RESUME_EVERY}  # fmt: skip
+    ``--algo`` (and ``--space``): each algorithm's default study, then each other space's where
+    it differs."""
+    studies = {"n_trials": "n_trials", "time_budget": "time_budget_h",
+               "resume_every": "resume_every"}  # fmt: skip
+
+    def value(algo: str, space: str) -> Any:
+        if field in studies:
+            return getattr(algorithm(algo).study(space), studies[field])
+        return getattr(StudySettings.for_algo(algo, space=space), field)
+
     values = {}
-    for name, algo, space in (("PPO", "ppo", None), ("SAC", "sac", None),
-                              ("SAC --space paper", "sac", "paper")):  # fmt: skip
-        settings = StudySettings.for_algo(algo, **({"space": space} if space else {}))
-        if field in tables:
-            values[name] = study_default(tables[field], algo, settings.space)
-        else:
-            values[name] = getattr(settings, field)
-    if field == "space" or values["SAC --space paper"] == values["SAC"]:
-        del values["SAC --space paper"]
+    for algo, entry in ALGOS.items():
+        first = value(algo, entry.default_space)
+        values[algo.upper()] = first
+        for space in entry.spaces:
+            if field != "space" and space != entry.default_space and value(algo, space) != first:
+                values[f"{algo.upper()} --space {space}"] = value(algo, space)
     return "(default: " + ", ".join(f"{a} {show(v)}" for a, v in values.items()) + ")"
 
 
@@ -143,7 +144,7 @@ def build_parser() -> argparse.ArgumentParser:
     d = StudySettings()
     p = command_parser("python -m hpo.run", __doc__)
     per_algo = argparse.SUPPRESS  # resolved after parsing, from --algo (StudySettings.for_algo)
-    p.add_argument("--algo", choices=["ppo", "sac"], default=d.algo, help="what to tune")
+    p.add_argument("--algo", choices=sorted(ALGOS), default=d.algo, help="what to tune")
     p.add_argument("--n-trials", type=int, default=per_algo,
                    help="total trials of the study, over all workers and reruns "
                         + by_algo("n_trials"))  # fmt: skip
@@ -291,26 +292,23 @@ def main(argv: Sequence[str] | None = None) -> int:
             constant_liar=args.constant_liar,
             **{k: v for k, v in given.items() if v is not None},
         )
-        space = settings.space
-        args.n_trials = getattr(args, "n_trials", study_default(DEFAULT_TRIALS, args.algo, space))
+        study = algorithm(args.algo).study(settings.space)
+        args.n_trials = getattr(args, "n_trials", study.n_trials)
         budget = getattr(args, "time_budget", None)
-        default_budget = study_default(DEFAULT_BUDGET_H, args.algo, space)
-        args.time_budget = default_budget if budget is None else parse_hours(budget)
+        args.time_budget = study.time_budget_h if budget is None else parse_hours(budget)
         if args.n_trials < 1:
             raise ValueError(f"--n-trials={args.n_trials}: must be >= 1")
         if args.workers < 1:
             raise ValueError(f"--workers={args.workers}: must be >= 1")
         if args.validate < 0:
             raise ValueError(f"--validate={args.validate}: must be >= 0")
-        if args.stack_seeds < 1 or (args.stack_seeds > 1 and args.algo != "sac"):
-            raise ValueError(f"--stack-seeds={args.stack_seeds}: >= 1, and above 1 for SAC "
-                             "only (our SAC is the agent that trains stacked)")  # fmt: skip
+        if args.stack_seeds < 1 or (args.stack_seeds > 1 and algorithm(args.algo).stack is None):
+            stacking = " or ".join(a.upper() for a, e in ALGOS.items() if e.stack is not None)
+            raise ValueError(f"--stack-seeds={args.stack_seeds}: >= 1, and above 1 for "
+                             f"{stacking} only (our {stacking} is the agent that trains "
+                             "stacked)")  # fmt: skip
         every = getattr(args, "resume_every", None)
-        args.resume_every = (
-            study_default(DEFAULT_RESUME_EVERY, args.algo, space)
-            if every is None
-            else _steps(every, "--resume-every")
-        )
+        args.resume_every = study.resume_every if every is None else _steps(every, "--resume-every")
         check_settings(settings)  # a bad --base or --enqueue is refused before any file
         args.study_name = getattr(args, "study_name", None)
         name = f"kin-panda-{args.algo}" if args.study_name is None else args.study_name

@@ -34,7 +34,7 @@ import kin_panda
 from algos.agent import NonFiniteError
 from algos.config import check_space, config_from_dict, config_to_dict, write_json
 from algos.evaluate import evaluate
-from algos.registry import algorithm, resolve_config
+from algos.registry import DEFAULT_ALGO, algorithm, resolve_config
 from hpo.storage import StudyError
 
 PRUNERS = ("median", "none", "halving")
@@ -45,7 +45,7 @@ METRICS = ("success", "reward")
 class StudySettings:
     """What every trial of a study shares. Stored in the study; a rerun must match it."""
 
-    algo: str = "ppo"
+    algo: str = DEFAULT_ALGO
     base: str = "paper-default"
     """The config the sampled fields go on top of (a preset or a config file)."""
     timesteps: int = 20_000
@@ -102,56 +102,12 @@ class StudySettings:
     @classmethod
     def for_algo(cls, algo: str, **fields: Any) -> StudySettings:
         """The study ``python -m hpo.run --algo ALGO [--space S]`` runs: the algorithm's
-        :data:`ALGO_DEFAULTS` for its space on top of the dataclass defaults, then ``fields``."""
-        space = fields.get("space") or ALGO_DEFAULTS.get(algo, {}).get("space", "paper")
-        defaults = ALGO_DEFAULTS.get(f"{algo}/{space}", ALGO_DEFAULTS.get(algo, {}))
+        default study for its space (``algos.registry``) on top of the dataclass defaults,
+        then ``fields``."""
+        entry = algorithm(algo)
+        space = fields.get("space") or entry.default_space
+        defaults = entry.study(space).settings
         return cls(**{"algo": algo, **defaults, "space": space, **fields})
-
-
-ALGO_DEFAULTS: dict[str, dict[str, Any]] = {
-    # SAC's default study searches the batched space from the batched-64 preset (and tries
-    # batched-16 second): a 20K-step trial there takes about a minute on one core. It scores
-    # one training seed, prunes with successive halving (most trials stop at the first rung, 5K
-    # steps) and scores the mean of the 15K and 20K evaluations (docs/tuning.md).
-    "sac": {
-        "space": "batched",
-        "base": "batched-64",
-        "seeds": (0,),
-        "pruner": "halving",
-        "score_last": 2,
-        "n_startup_trials": 10,
-        "enqueue": ("batched-16",),
-    },
-    # The paper's space (`--space paper`, the default until 2026-12-18, results/hpo-default-sac):
-    # trials cost up to 20 gradient steps per env step (one could take an hour on this 2-core
-    # machine), so the same pruning and score, and the paper's published pick second.
-    "sac/paper": {
-        "space": "paper",
-        "seeds": (0,),
-        "pruner": "halving",
-        "score_last": 2,
-        "n_startup_trials": 8,
-        "enqueue": ("paper-best",),
-    },
-}
-"""Study defaults that differ from the dataclass's, per algorithm (``"sac"``) or per algorithm
-and space (``"sac/paper"``); PPO's are the dataclass's."""
-
-DEFAULT_TRIALS = {"ppo": 150, "sac": 100, "sac/paper": 40}
-"""``--n-trials`` of the default study per algorithm (and space, where it differs)."""
-DEFAULT_RESUME_EVERY = {"ppo": 0, "sac": 2_000}
-"""``--resume-every`` of the default study per algorithm: env steps between a trial's resume
-points (:class:`TrialResume`; 0: none). A SAC trial can be stopped by the end of a sitting; a
-PPO trial takes seconds, less than writing its points would save."""
-DEFAULT_BUDGET_H: dict[str, float | None] = {"ppo": None, "sac": 1.0, "sac/paper": 4.0}
-"""``--time-budget`` of the default study per algorithm (and space), in hours of wall time over
-every sitting: a SAC study on this project's 2-core machine stops there whatever its trial
-count (PPO's 150 trials take minutes: no budget)."""
-
-
-def study_default(table: dict[str, Any], algo: str, space: str) -> Any:
-    """``table``'s entry for ``algo`` in ``space`` (``"sac/paper"``), else for ``algo``."""
-    return table.get(f"{algo}/{space}", table[algo])
 
 
 def search_space(settings: StudySettings | dict[str, Any]) -> tuple[Any, ...]:
@@ -480,20 +436,22 @@ def objective(
 
 
 def stack_groups(settings: StudySettings, stack: int) -> list[list[int]]:
-    """The trial's seeds (their indices) in groups trained together: our SAC's up to ``stack``
-    at a time, any other algorithm's (or ``stack`` 1) one by one."""
+    """The trial's seeds (their indices) in groups trained together: an algorithm that stacks
+    seeds (``algos.registry``: our SAC) up to ``stack`` at a time, any other (or ``stack`` 1)
+    one by one."""
     if stack < 1:
         raise ValueError(f"--stack-seeds={stack}: must be >= 1")
     n = len(settings.seeds)
-    size = stack if settings.algo == "sac" else 1
+    size = stack if algorithm(settings.algo).stack is not None else 1
     return [list(range(i, min(i + size, n))) for i in range(0, n, size)]
 
 
 def _learn_to(
     step: int, agents: list[Any], groups: list[list[int]], resume: TrialResume | None
 ) -> None:
-    """Train every agent to ``step`` env steps: a group of several SAC agents at the same step
-    together (a diverged one's ``NonFiniteError`` raised once they stop), any other alone."""
+    """Train every agent to ``step`` env steps: a group of several agents at the same step
+    together (their algorithm's stacked group; a diverged one's ``NonFiniteError`` raised once
+    they stop), any other alone."""
     position = {id(agent): i for i, agent in enumerate(agents)}
 
     def keep(agent: Any, metrics: dict[str, float]) -> None:
@@ -504,9 +462,9 @@ def _learn_to(
     for group in groups:
         todo = [i for i in group if step > agents[i].num_timesteps]
         if len(todo) > 1 and len({agents[i].num_timesteps for i in todo}) == 1:
-            from algos.stacked import StackedSAC
-
-            stacked = StackedSAC([agents[i] for i in todo])
+            stack = algorithm(agents[todo[0]].algo).stack
+            assert stack is not None  # stack_groups groups only what stacks
+            stacked = stack([agents[i] for i in todo])
             stacked.learn(step - agents[todo[0]].num_timesteps, callback=keep)
             stacked.release()
             if stacked.errors:

@@ -42,7 +42,7 @@ from algos.evaluate import N_TARGETS
 from algos.experiment import Experiment, prepare
 from algos.parsing import command_parser, parse_int_list
 from algos.processes import stop_on_sigterm
-from algos.registry import algorithm
+from algos.registry import ALGOS, algorithm
 from algos.runs import DEFAULT_SAVE_EVERY, process_wall_s, stacked_groups, training_wall_s
 from hpo.storage import STORAGE_ENV, StudyError, open_storage
 
@@ -110,12 +110,6 @@ def save_trial_config(
                 score=trial.value, **metadata)  # fmt: skip
 
 
-SAVE_EVERY = {"ppo": DEFAULT_SAVE_EVERY, "sac": 2_000}
-"""Env steps between a validation run's resume points, per algorithm: SAC's tuned configs can
-train 3.5 env steps/s here (the 2026-12-15 study's trial 43, 17 gradient steps per env step),
-so 10,000 steps would be 50 minutes lost to a stop."""
-
-
 def train_argv(
     algo: str,
     configs: Sequence[Path],
@@ -152,17 +146,18 @@ def plan(
 ) -> tuple[Experiment, list[optuna.trial.FrozenTrial]]:
     """The validation experiment of ``study`` (in ``folder/validation``), its config files
     written; ``ValueError`` names what is wrong before anything is written. ``save_every``:
-    env steps between resume points (default: :data:`SAVE_EVERY` of the study's algorithm);
-    ``stack_seeds``: SAC seeds of a trial trained together (``algos.train --stack-seeds``)."""
+    env steps between resume points (default: the algorithm's ``save_every`` in
+    ``algos.registry``); ``stack_seeds``: seeds of a trial trained together, for an algorithm
+    that stacks them (``algos.train --stack-seeds``)."""
     settings = study.user_attrs.get("settings")
     if settings is None:
         raise ValueError(f"study {study.study_name!r} was not made by hpo.run")
     algo = settings["algo"]
-    save_every = SAVE_EVERY.get(algo, DEFAULT_SAVE_EVERY) if save_every is None else save_every
+    save_every = algorithm(algo).save_every if save_every is None else save_every
     if top_k < 1:
         raise ValueError(f"--top-k={top_k}: must be >= 1")
-    if stack_seeds > 1 and algo != "sac":
-        raise ValueError(f"--stack-seeds={stack_seeds}: only SAC trains stacked, not {algo}")
+    if stack_seeds > 1 and algorithm(algo).stack is None:
+        raise ValueError(f"--stack-seeds={stack_seeds}: {algo} does not train stacked")
     used = set(settings["seeds"]) & set(seeds)
     if used:
         raise ValueError(f"--seeds {sorted(used)}: the study trains on them; validate on others")
@@ -397,7 +392,7 @@ def build_parser():
                    help="SAC: up to N seeds of a trial trained together in one process "
                         "(algos.stacked: each as alone up to float rounding; summary.md names "
                         "them)")  # fmt: skip
-    per_algo = ", ".join(f"{a.upper()} {n}" for a, n in SAVE_EVERY.items())
+    per_algo = ", ".join(f"{a.upper()} {entry.save_every}" for a, entry in ALGOS.items())
     p.add_argument("--save-every", type=int, default=argparse.SUPPRESS,
                    help=f"env steps between resume points; a rerun may change it (default: "
                    f"{per_algo})")  # fmt: skip

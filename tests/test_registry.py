@@ -1,0 +1,74 @@
+"""The algorithm table: each entry declares what the runner and the tuner need, and no module of
+the runner or the tuner names an algorithm (a new algorithm is one file and one entry)."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+import stable_baselines3 as sb3
+
+from algos.registry import ALGOS, algorithm, resolve_config
+from hpo.study import StudySettings, search_space
+
+ROOT = Path(__file__).resolve().parents[1]
+GENERIC = [
+    "algos/agent.py", "algos/off_policy.py", "algos/runs.py", "algos/experiment.py",
+    "algos/summary.py", "algos/train.py", "algos/compare.py", "algos/evaluate.py",
+    "algos/sb3.py", "hpo/study.py", "hpo/run.py", "hpo/validate.py", "hpo/report.py",
+    "hpo/report_rows.py", "hpo/report_render.py", "hpo/outputs.py", "hpo/window.py",
+    "hpo/storage.py",
+]  # fmt: skip
+"""The modules that train, tune, validate and report any algorithm."""
+
+
+def names_in_code(path: Path) -> list[tuple[int, str]]:
+    """(line, name) of every string constant that is an algorithm's name, docstrings aside."""
+    tree = ast.parse(path.read_text())
+    docstrings = {
+        id(node.body[0].value)
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef)
+        and node.body
+        and isinstance(node.body[0], ast.Expr)
+        and isinstance(node.body[0].value, ast.Constant)
+    }
+    return [
+        (node.lineno, node.value)
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Constant) and node.value in ALGOS and id(node) not in docstrings
+    ]
+
+
+@pytest.mark.parametrize("module", GENERIC)
+def test_no_generic_module_names_an_algorithm(module):
+    assert names_in_code(ROOT / module) == [], f"{module} names an algorithm: use algos.registry"
+
+
+def test_the_check_finds_a_name_in_code():
+    probe = ROOT / "algos" / "registry.py"  # the table itself names every algorithm
+    assert {name for _, name in names_in_code(probe)} == set(ALGOS)
+
+
+@pytest.mark.parametrize("algo", sorted(ALGOS))
+def test_each_entry_declares_what_the_runner_and_tuner_need(algo):
+    entry = algorithm(algo)
+    assert entry.agent_class.algo == algo
+    assert resolve_config(algo, "sb3") == entry.agent_class.config_class()  # SB3's defaults
+    for name in entry.presets:
+        resolve_config(algo, name)  # every preset is a valid config
+    assert entry.default_space in entry.spaces
+    for space in entry.spaces:
+        settings = StudySettings.for_algo(algo, space=space)
+        assert settings.space == space and search_space(settings) == entry.space(space)
+        assert entry.study(space).n_trials >= 1
+    assert entry.sb3_class is None or hasattr(sb3, entry.sb3_class)
+    assert entry.replay_buffer == ("include_buffer" in entry.agent_class.resume_options)
+    with pytest.raises(ValueError, match="unknown search space 'nope'"):
+        entry.study("nope")
+
+
+def test_an_unknown_algorithm_is_named():
+    with pytest.raises(ValueError, match="unknown algorithm 'a2c'"):
+        algorithm("a2c")
