@@ -389,7 +389,8 @@ def render(out: Path, algos: Sequence[str], history: list[dict]) -> str:
         figure = plot_curves(jobs, out / algo / "curves.png")
         if figure is not None:
             lines += ["", f"![{algo} training curves]({algo}/curves.png)"]
-        lines += ["", "### The study", "", *study_section(algo, out / algo)]
+        if not duplicate(algo, "tuned"):  # an algorithm with the paper's space
+            lines += ["", "### The study", "", *study_section(algo, out / algo)]
         extra = [r for r in TUNED_ROWS if r != "tuned" and (out / algo / f"{r}.json").is_file()]
         for row in extra:
             lines += ["", f"### The study of the {row} row", "",
