@@ -393,6 +393,7 @@ def objective(
     resume_folder: Path | None = None,
     save_every: int = 0,
     stack: int = 1,
+    deadline: float | None = None,
 ) -> float:
     """Train the trial's config on every seed, evaluate at each scored step, report, score.
 
@@ -400,7 +401,9 @@ def objective(
     every ``save_every`` env steps (0: at the evaluations only) and at each evaluation. With
     ``stack`` > 1, a SAC trial's seeds train together, up to ``stack`` at a time
     (:class:`algos.stacked.StackedSAC`: each as alone up to float rounding); the trial's
-    ``stacked`` user attribute then gives the seed groups."""
+    ``stacked`` user attribute then gives the seed groups. Past ``deadline`` (``time.time()``,
+    the study's time budget) training stops at the agents' next callback with
+    :class:`OutOfTime`: cooperatively, in whatever thread runs the trial."""
     config = trial_config(settings, trial)
     trial.set_user_attr("config", config_to_dict(config))
     groups = stack_groups(settings, stack)
@@ -423,7 +426,8 @@ def objective(
                   for s in settings.seeds]  # fmt: skip
         values = {}
     try:
-        value = _train_and_score(trial, settings, agents, steps, values, resume, groups)
+        value = _train_and_score(trial, settings, agents, steps, values, resume, groups,
+                                 deadline)  # fmt: skip
     except (OutOfTime, KeyboardInterrupt):  # stopped from outside: its config runs again
         raise
     except BaseException:
@@ -447,17 +451,23 @@ def stack_groups(settings: StudySettings, stack: int) -> list[list[int]]:
 
 
 def _learn_to(
-    step: int, agents: list[Any], groups: list[list[int]], resume: TrialResume | None
+    step: int,
+    agents: list[Any],
+    groups: list[list[int]],
+    resume: TrialResume | None,
+    deadline: float | None = None,
 ) -> None:
     """Train every agent to ``step`` env steps: a group of several agents at the same step
     together (their algorithm's stacked group; a diverged one's ``NonFiniteError`` raised once
-    they stop), any other alone."""
+    they stop), any other alone. At each callback (a rollout, or 1,000 env steps off-policy)
+    the agent's resume point is saved when due, then ``deadline`` is checked."""
     position = {id(agent): i for i, agent in enumerate(agents)}
 
     def keep(agent: Any, metrics: dict[str, float]) -> None:
         i = position[id(agent)]
         if resume is not None and resume.due(i, agent):
             resume.save_agent(i, agent)
+        check_deadline(deadline)
 
     for group in groups:
         todo = [i for i in group if step > agents[i].num_timesteps]
@@ -482,13 +492,15 @@ def _train_and_score(
     values: dict[int, float],
     resume: TrialResume | None,
     groups: list[list[int]],
+    deadline: float | None = None,
 ) -> float:
     window = set(settings.evaluation_steps[-settings.score_last :])
     in_window: list[float] = []
     for step in steps:
         stored = step in values  # evaluated before the trial was stopped: the same value again
         if not stored:
-            _learn_to(step, agents, groups, resume)
+            check_deadline(deadline)
+            _learn_to(step, agents, groups, resume, deadline)
             values[step] = _score(settings, agents, step)
         trial.report(values[step], step)
         if step in window:
@@ -619,9 +631,9 @@ class TooManyFailures(RuntimeError):
 
 
 class OutOfTime(BaseException):
-    """The study's time budget ran out while a trial was running (raised by a timer in the
-    worker's main thread; a BaseException, as KeyboardInterrupt, so no ``except Exception`` on
-    the way out of training swallows it)."""
+    """The study's time budget ran out while a trial was running (raised from the agents'
+    training callback, :func:`check_deadline`; a BaseException, as KeyboardInterrupt, so no
+    ``except Exception`` on the way out of training swallows it)."""
 
 
 OUT_OF_TIME = (
@@ -630,25 +642,14 @@ OUT_OF_TIME = (
 """The fail reason of a trial stopped by the time budget."""
 
 
-@contextlib.contextmanager
-def deadline_timer(deadline: float | None) -> Iterator[None]:
-    """Raise :class:`OutOfTime` in this thread at ``deadline`` (``time.time()``), if it is the
-    main thread (signals are delivered there only); elsewhere the deadline only stops new
-    trials (:class:`TrialSlots`)."""
-    if deadline is None or threading.current_thread() is not threading.main_thread():
-        yield
-        return
+def check_deadline(deadline: float | None) -> None:
+    """Raise :class:`OutOfTime` once the clock (``time.time()``) is past ``deadline``.
 
-    def expire(signum: int, frame: object) -> None:
+    The trial's training calls it at every agent callback, so the budget stops a trial at the
+    next rollout or 1,000 off-policy env steps, in any thread: the SIGALRM timer this replaced
+    (2026-12-18) stopped trials in a process's main thread only."""
+    if deadline is not None and time.time() >= deadline:
         raise OutOfTime()
-
-    previous = signal.signal(signal.SIGALRM, expire)
-    signal.setitimer(signal.ITIMER_REAL, max(deadline - time.time(), 1e-3))
-    try:
-        yield
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, previous)
 
 
 INTERRUPTED = "interrupted (Ctrl-C)"
@@ -801,8 +802,7 @@ def run_worker(
         heartbeat = None
         try:
             heartbeat = Heartbeat(study, trial)
-            with deadline_timer(deadline):
-                value = objective(trial, settings, resume_folder, save_every, stack)
+            value = objective(trial, settings, resume_folder, save_every, stack, deadline)
         except (OutOfTime, KeyboardInterrupt) as stop:  # stopped from outside
             # Recorded with SIGINT held back: a second Ctrl-C (the terminal signals every
             # worker, and the first worker passes one on) must not cut the record short and

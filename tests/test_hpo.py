@@ -8,6 +8,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -494,6 +495,29 @@ def test_the_time_budget_stops_the_study_and_a_larger_one_resumes_it(tmp_path, c
     assert again and again[0].number == queue[0].number  # the queue's head ran first
     assert all(t.user_attrs.get("fail_reason") == OUT_OF_TIME for t in again)
     assert len(load(tmp_path).user_attrs["sittings"]) == 2
+
+
+def test_the_time_budget_stops_a_trial_run_outside_the_main_thread(tmp_path):
+    """The budget stops a trial cooperatively, at the agents' next callback, so a worker in a
+    thread (where no signal is delivered) stops at the deadline too, its config queued again."""
+    settings = StudySettings(timesteps=200_000, n_evaluations=1, eval_targets=100)
+    storage, _ = open_storage(None, tmp_path)
+    study = open_study(storage, "s", settings, {})
+    ran: list[int] = []
+    start = time.perf_counter()
+    deadline = time.time() + 2
+
+    def work() -> None:
+        ran.append(run_worker(study, settings, 2, tmp_path / "lock", deadline=deadline))
+
+    worker = threading.Thread(target=work)
+    worker.start()
+    worker.join(timeout=120)
+    assert not worker.is_alive() and ran == [0]  # stopped, not counted as run
+    assert time.perf_counter() - start < 30  # 200K PPO steps take over a minute here
+    (stopped, queued) = study.get_trials()
+    assert stopped.state == TrialState.FAIL and stopped.user_attrs["fail_reason"] == OUT_OF_TIME
+    assert queued.state == TrialState.WAITING and queued.user_attrs["requeued_from"] == 0
 
 
 def test_a_resumed_sittings_samplers_are_seeded_apart_from_every_earlier_one():
