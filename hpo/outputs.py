@@ -23,8 +23,9 @@ from algos.config import (
     save_config,
 )
 from algos.registry import algorithm
-from hpo.study import search_space, spent_wall_s, stopped
+from hpo.study import search_space
 from hpo.validate import validation_table
+from hpo.workers import spent_wall_s, stopped
 
 IMPORTANCE = optuna.importance.PedAnovaImportanceEvaluator
 """PED-ANOVA, Optuna 5's default importance evaluator (the paper's Optuna used fANOVA, which

@@ -56,11 +56,10 @@ from hpo.study import (
     make_pruner,
     make_sampler,
     open_study,
-    run_worker,
-    spent_wall_s,
 )
 from hpo.validate import plan as validate_plan
 from hpo.validate import run_validation
+from hpo.workers import run_worker, spent_wall_s
 
 
 def by_algo(field: str, show=str) -> str:

@@ -371,7 +371,7 @@ def repair_journal(path: Path) -> Path | None:
     Done under the journal's own lock, the one Optuna's writers hold while they append, so no
     record being written is mistaken for a torn one. The lost record is at most the one
     operation that was being written: a trial it belonged to is left running by a dead worker,
-    and is failed and run again as after a kill (:func:`hpo.study.reap_dead_workers`).
+    and is failed and run again as after a kill (:func:`hpo.workers.reap_dead_workers`).
     """
     if not path.is_file() or path.stat().st_size == 0:
         return None

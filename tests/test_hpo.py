@@ -45,24 +45,19 @@ from hpo.storage import (
 )
 from hpo.storage import main as storage_main
 from hpo.study import (
-    OUT_OF_TIME,
     StudySettings,
-    TooManyFailures,
-    TrialResume,
-    TrialSlots,
     baseline_params,
-    counted_trials,
     ensure_baseline,
     known_params,
-    objective,
     open_study,
-    run_worker,
     sampler_seed,
     scored_steps,
     search_space,
     settings_match,
     trial_config,
 )
+from hpo.trial import TrialResume, objective
+from hpo.workers import OUT_OF_TIME, TooManyFailures, TrialSlots, counted_trials, run_worker
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -416,7 +411,7 @@ def test_ctrl_c_of_two_workers_loses_no_trial(tmp_path):
 def test_a_dead_workers_trial_is_failed_with_its_reason_and_its_config_runs_again(tmp_path):
     """A trial left running by a worker that died before it could say so (SIGKILL, or Ctrl-C
     while it was being created) is failed with the reason on its own record and requeued."""
-    from hpo.study import reap_dead_workers
+    from hpo.workers import reap_dead_workers
 
     study = optuna.create_study(storage=open_storage(None, tmp_path)[0], study_name="s")
     trial = study.ask({"x": optuna.distributions.FloatDistribution(0, 1)})
@@ -546,14 +541,14 @@ def test_a_diverging_trial_is_pruned_with_its_reason_and_the_study_completes(tmp
     settings = StudySettings(timesteps=512, n_evaluations=1, eval_targets=100)
     storage, _ = open_storage(None, tmp_path)
     study = open_study(storage, "s", settings, {})
-    real = __import__("hpo.study", fromlist=["objective"]).objective
+    real = __import__("hpo.trial", fromlist=["objective"]).objective
 
     def objective(trial, settings, *resume):
         if trial.number == 1:
             raise NonFiniteError("policy loss", 3)
         return real(trial, settings, *resume)
 
-    monkeypatch.setattr("hpo.study.objective", objective)
+    monkeypatch.setattr("hpo.workers.objective", objective)
     assert run_worker(study, settings, 3, tmp_path / "lock") == 3  # it holds its slot
     states = [t.state for t in study.get_trials()]
     assert states == [TrialState.COMPLETE, TrialState.PRUNED, TrialState.COMPLETE]
@@ -569,7 +564,7 @@ def test_a_study_whose_every_trial_fails_stops(tmp_path, monkeypatch):
     def objective(trial, settings, *resume):
         raise RuntimeError("a bug, not a config")
 
-    monkeypatch.setattr("hpo.study.objective", objective)
+    monkeypatch.setattr("hpo.workers.objective", objective)
     with pytest.raises(TooManyFailures, match="3 trials failed"):
         run_worker(study, settings, 3, tmp_path / "lock")
     assert len(study.trials) == 3 and "a bug" in study.trials[0].user_attrs["fail_reason"]

@@ -16,9 +16,9 @@ ROOT = Path(__file__).resolve().parents[1]
 GENERIC = [
     "algos/agent.py", "algos/off_policy.py", "algos/runs.py", "algos/experiment.py",
     "algos/summary.py", "algos/train.py", "algos/compare.py", "algos/evaluate.py",
-    "algos/sb3.py", "hpo/study.py", "hpo/run.py", "hpo/validate.py", "hpo/report.py",
-    "hpo/report_rows.py", "hpo/report_render.py", "hpo/outputs.py", "hpo/window.py",
-    "hpo/storage.py",
+    "algos/sb3.py", "hpo/study.py", "hpo/trial.py", "hpo/workers.py", "hpo/run.py",
+    "hpo/validate.py", "hpo/report.py", "hpo/report_rows.py", "hpo/report_render.py",
+    "hpo/outputs.py", "hpo/window.py", "hpo/storage.py",
 ]  # fmt: skip
 """The modules that train, tune, validate and report any algorithm."""
 

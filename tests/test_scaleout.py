@@ -20,7 +20,8 @@ import pytest
 from optuna.trial import TrialState
 
 from hpo.storage import HeartbeatOptions, open_storage
-from hpo.study import StudySettings, TrialSlots, open_study
+from hpo.study import StudySettings, open_study
+from hpo.workers import TrialSlots
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--timesteps", "2048", "--n-evaluations", "2", "--eval-targets", "200",

@@ -1,0 +1,288 @@
+"""The worker loop: trials handed out up to the study's total, run, recorded, re-run when stopped.
+
+Several workers (processes on one machine, or machines sharing a database storage) run one
+study: :class:`TrialSlots` hands out trials under a lock until the study holds its total, dead
+workers' trials are failed and run again (:func:`reap_dead_workers`; a database storage's
+heartbeat, :class:`Heartbeat`, finds them across machines), and :func:`run_worker` records each
+trial's outcome: complete, pruned (a diverged one too), failed with its reason, or stopped by
+Ctrl-C or the time budget and queued again (:func:`requeue`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import threading
+import time
+import warnings
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import optuna
+from optuna.storages.journal import JournalFileOpenLock
+from optuna.trial import TrialState
+
+from algos.agent import NonFiniteError
+from hpo.study import COUNTED, StudySettings
+from hpo.trial import OutOfTime, objective
+
+
+def counted_trials(study: optuna.Study) -> int:
+    """Completed, pruned and running trials: what the requested total counts."""
+    return len(study.get_trials(deepcopy=False, states=COUNTED))
+
+
+def worker_id() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def reap_dead_workers(study: optuna.Study) -> list[int]:
+    """Fail the running trials of workers on this machine whose process is gone (a kill);
+    returns their numbers. (Workers on other machines are found by the database storage's
+    heartbeat instead: :func:`fail_stale`.)"""
+    host = socket.gethostname()
+    reaped = []
+    for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        owner = t.user_attrs.get("worker", "")
+        owner_host, _, pid = owner.rpartition(":")
+        if owner_host != host or not pid.isdigit() or _alive(int(pid)):
+            continue
+        reason = f"worker {owner} died"
+        reasons = dict(study.user_attrs.get("dead_worker_trials", {}))
+        reasons[str(t.number)] = reason
+        study.set_user_attr("dead_worker_trials", reasons)
+        # The trial's own record says why, and its config runs again, as a trial stopped from
+        # outside does (a worker killed, or stopped by Ctrl-C before it could say so itself).
+        study._storage.set_trial_user_attr(t._trial_id, "fail_reason", reason)
+        study.tell(t.number, state=TrialState.FAIL, skip_if_finished=True)
+        requeue(study, t)
+        reaped.append(t.number)
+    return reaped
+
+
+def fail_stale(study: optuna.Study) -> None:
+    """With a heartbeat storage (RDB), fail the running trials whose worker stopped beating."""
+    if not _heartbeat_enabled(study._storage):
+        return
+    with warnings.catch_warnings():  # "experimental" in Optuna's terms
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        optuna.storages.fail_stale_trials(study)
+
+
+def _heartbeat_enabled(storage: Any) -> bool:
+    """RDB storages made with a heartbeat interval (Optuna's BaseHeartbeat is not public)."""
+    interval = getattr(storage, "get_heartbeat_interval", None)
+    return callable(interval) and interval() is not None
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+class TooManyFailures(RuntimeError):
+    """More trials failed than the study allows: something other than a config is wrong."""
+
+
+OUT_OF_TIME = (
+    "out of time: the study's time budget ran out (a rerun with a larger budget runs it again)"
+)
+"""The fail reason of a trial stopped by the time budget."""
+
+
+INTERRUPTED = "interrupted (Ctrl-C)"
+"""The fail reason of a trial stopped by Ctrl-C (or SIGTERM)."""
+
+
+def spent_wall_s(study: optuna.Study) -> float:
+    """The study's wall time so far: the sum of its recorded sittings (``hpo.run``)."""
+    return sum(s["wall_s"] for s in study.user_attrs.get("sittings", []))
+
+
+def stopped(trial: optuna.trial.FrozenTrial) -> bool:
+    """Whether a failed trial was stopped from outside (Ctrl-C, the time budget) rather than
+    failing by itself: those do not count towards a study's failure limit."""
+    return trial.user_attrs.get("fail_reason") in (INTERRUPTED, OUT_OF_TIME)
+
+
+class TrialSlots:
+    """Hands out trials until the study holds ``n_trials`` counted ones, across processes.
+
+    Counting and asking happen under a file lock in the study's folder, so two workers on one
+    machine never both take the last slot. Workers on several machines (a database storage)
+    each hold their own lock: two of them can then take the last slot at the same moment, and
+    the study ends one trial over the total at most per extra machine.
+    """
+
+    def __init__(
+        self,
+        study: optuna.Study,
+        n_trials: int,
+        lock_path: Path,
+        max_failed: int | None = None,
+        deadline: float | None = None,
+    ) -> None:
+        self.study = study
+        self.n_trials = n_trials
+        self.max_failed = n_trials if max_failed is None else max_failed
+        self.lock = JournalFileOpenLock(str(lock_path))
+        self.deadline = deadline
+
+    def next(self) -> optuna.Trial | None:
+        if self.deadline is not None and time.time() >= self.deadline:
+            return None  # the time budget is spent: no trial starts
+        while not self.lock.acquire():
+            time.sleep(0.01)
+        try:
+            reap_dead_workers(self.study)
+            fail_stale(self.study)
+            trials = self.study.get_trials(deepcopy=False)  # one read
+            if sum(t.state in COUNTED for t in trials) >= self.n_trials:
+                return None
+            failed = sum(t.state == TrialState.FAIL and not stopped(t) for t in trials)
+            if failed >= self.max_failed:
+                raise TooManyFailures(
+                    f"{failed} trials failed (the limit is {self.max_failed}); "
+                    "see fail_reason in trials.csv"
+                )
+            with warnings.catch_warnings():  # heartbeats are beaten by Heartbeat, below
+                warnings.filterwarnings("ignore", "Heartbeat of storage", UserWarning)
+                trial = self.study.ask()
+            trial.set_user_attr("worker", worker_id())
+            return trial
+        finally:
+            self.lock.release()
+
+
+class Heartbeat:
+    """Records a running trial's heartbeat in a database storage from a background thread, as
+    ``Study.optimize`` does (ask/tell does not)."""
+
+    def __init__(self, study: optuna.Study, trial: optuna.Trial) -> None:
+        storage = study._storage
+        self.thread: threading.Thread | None = None
+        if not _heartbeat_enabled(storage):
+            return
+        interval = storage.get_heartbeat_interval()
+        self.stop = threading.Event()
+
+        def beat() -> None:
+            while True:
+                storage.record_heartbeat(trial._trial_id)
+                if self.stop.wait(interval):
+                    return
+
+        self.thread = threading.Thread(target=beat, daemon=True)
+        self.thread.start()
+
+    def close(self) -> None:
+        if self.thread is not None:
+            self.stop.set()
+            self.thread.join()
+
+
+@contextlib.contextmanager
+def sigint_held() -> Iterator[None]:
+    """SIGINT blocked inside (in the main thread; elsewhere a no-op); one that arrives is
+    delivered, as KeyboardInterrupt, when the block ends."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
+def requeue(study: optuna.Study, trial: optuna.Trial | optuna.trial.FrozenTrial) -> None:
+    """Enqueue the config of a trial stopped from outside (Ctrl-C, the time budget), so the
+    next sitting runs it first instead of a new sample: a sampled config is not lost with its
+    trial (the SAC study's best-looking trial was still running when its sittings ended). The
+    baseline and known configs keep their marks, so :func:`ensure_baseline` finds them waiting
+    and enqueues no second copy."""
+    attrs = trial.user_attrs
+    keep = {k: attrs[k] for k in ("baseline", "known") if k in attrs}  # still what they are
+    study.enqueue_trial(trial.params, user_attrs={**keep, "requeued_from": trial.number})
+
+
+def run_worker(
+    study: optuna.Study,
+    settings: StudySettings,
+    n_trials: int,
+    lock_path: Path,
+    on_trial: Callable[[optuna.trial.FrozenTrial], None] | None = None,
+    max_failed: int | None = None,
+    deadline: float | None = None,
+    resume_folder: Path | None = None,
+    save_every: int = 0,
+    stack: int = 1,
+) -> int:
+    """Run trials until the study holds ``n_trials`` completed, pruned or running ones, or the
+    clock passes ``deadline`` (``time.time()``: the study's time budget); returns how many this
+    worker ran.
+
+    A trial that diverges (``NonFiniteError``) ends PRUNED, reason "diverged: ..." in
+    ``user_attrs["pruned_reason"]``, so the sampler learns from it. One that raises any other
+    error ends FAIL with its reason in ``user_attrs["fail_reason"]`` and the worker goes on (its
+    slot is run again) until ``max_failed`` trials (default ``n_trials``) have failed by
+    themselves. Ctrl-C ends the running trial FAIL (:data:`INTERRUPTED`) and re-raises. At the
+    deadline the running trial ends FAIL (:data:`OUT_OF_TIME`) and no other starts. Either way
+    its config is enqueued again (:func:`requeue`), and with ``resume_folder`` its training
+    goes on from its last resume point (:class:`TrialResume`, every ``save_every`` env steps)
+    when that config runs. ``stack``: SAC seeds of a trial trained together (:func:`objective`).
+    """
+    slots = TrialSlots(study, n_trials, lock_path, max_failed, deadline)
+    ran = 0
+    while (trial := slots.next()) is not None:
+        start = time.perf_counter()
+        value, state = None, TrialState.COMPLETE
+        heartbeat = None
+        try:
+            heartbeat = Heartbeat(study, trial)
+            value = objective(trial, settings, resume_folder, save_every, stack, deadline)
+        except (OutOfTime, KeyboardInterrupt) as stop:  # stopped from outside
+            # Recorded with SIGINT held back: a second Ctrl-C (the terminal signals every
+            # worker, and the first worker passes one on) must not cut the record short and
+            # leave the trial running with no reason and its config not enqueued again.
+            with sigint_held():
+                if heartbeat is not None:
+                    heartbeat.close()
+                trial.set_user_attr(
+                    "fail_reason", OUT_OF_TIME if isinstance(stop, OutOfTime) else INTERRUPTED
+                )
+                trial.set_user_attr("wall_s", time.perf_counter() - start)
+                study.tell(trial, state=TrialState.FAIL)
+                requeue(study, trial)
+            if isinstance(stop, KeyboardInterrupt):
+                raise
+            break
+        except optuna.TrialPruned as pruned:
+            trial.set_user_attr("pruned_reason", str(pruned))
+            state = TrialState.PRUNED
+        except NonFiniteError as error:
+            # The config's fault, and TPE must learn from it: it ignores failed trials, and the
+            # SAC study's TPE drew 16 diverging configs in a row from the region they came from
+            # (learning rate 0.03-0.09, gamma 0.90). Pruned, as rl-zoo3 prunes a NaN trial: TPE
+            # ranks a pruned trial with no evaluation below every other.
+            trial.set_user_attr("pruned_reason", f"diverged: {error}")
+            state = TrialState.PRUNED
+        except Exception as error:  # the study survives a crashed trial, with the reason
+            trial.set_user_attr("fail_reason", f"{type(error).__name__}: {error}")
+            state = TrialState.FAIL
+        if heartbeat is not None:
+            heartbeat.close()
+        trial.set_user_attr("wall_s", time.perf_counter() - start)
+        frozen = study.tell(trial, value, state=state)
+        ran += 1
+        if on_trial is not None:
+            on_trial(frozen)
+    return ran
