@@ -11,7 +11,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from algos import ppo, sac, sb3
+from algos import ppo, sac, sb3, td3
 from algos.agent import Agent
 from algos.config import Param, config_from_dict, load_config
 
@@ -171,6 +171,32 @@ ALGOS: dict[str, Algorithm] = {
         ),
         # SAC's tuned configs can train 3.5 env steps/s here (the 2026-12-15 study's trial 43,
         # 17 gradient steps per env step), so 10,000 steps would be 50 minutes lost to a stop.
+        save_every=2_000,
+    ),
+    "td3": Algorithm(
+        td3.TD3,
+        td3.PRESETS,
+        {"batched": td3.SEARCH_SPACE},
+        td3.fit_sampled,
+        # As SAC's batched study: from the batched-64 preset, one seed, successive halving,
+        # the mean of the last two evaluations, 100 trials or an hour.
+        studies={
+            "batched": StudyDefaults(
+                settings={
+                    "space": "batched",
+                    "base": "batched-64",
+                    "seeds": (0,),
+                    "pruner": "halving",
+                    "score_last": 2,
+                    "n_startup_trials": 10,
+                },
+                n_trials=100,
+                time_budget_h=1.0,
+                resume_every=2_000,
+            ),
+        },
+        sb3_builder=td3.sb3_td3,
+        sb3_class="TD3",
         save_every=2_000,
     ),
 }

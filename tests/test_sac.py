@@ -9,10 +9,9 @@ import pytest
 import stable_baselines3 as sb3
 import torch
 from gymnasium.vector import AutoresetMode
-from helpers import NaNRewards, RecordFinalObs
+from helpers import NaNRewards, RecordFinalObs, same_minibatch
 from scipy.stats import norm
 from stable_baselines3.common.logger import configure
-from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from torch import nn
 
 import kin_panda  # noqa: F401
@@ -408,18 +407,7 @@ def test_one_gradient_step_equals_sb3s(trained):
 
     model = sb3_model()
     copy_sac_into_sb3(agent, model)
-    rng = np.random.default_rng(0)
-    obs = rng.normal(size=(16, 13)).astype(np.float32)
-    actions = rng.uniform(-1, 1, (16, 7)).astype(np.float32)
-    rewards = -rng.uniform(0, 0.3, 16).astype(np.float32)
-    next_obs = rng.normal(size=(16, 13)).astype(np.float32)
-    terminated = np.arange(16) % 5 == 0
-    agent.buffer.add(obs, actions, rewards, next_obs, terminated)
-    batch = agent.buffer.split(agent.buffer.rows[:16])
-    samples = ReplayBufferSamples(batch.obs, batch.actions, batch.next_obs,
-                                  batch.terminated[:, None], batch.rewards[:, None])  # fmt: skip
-    model.replay_buffer.sample = lambda *args, **kwargs: samples
-    agent.buffer.sample = lambda *args, **kwargs: batch  # the same 16 rows, in order
+    same_minibatch(agent, model)  # the same 16 rows for both, in order
     agent.generator.manual_seed(123)
     torch.manual_seed(123)  # SB3 draws its Gaussian noise from the global generator
     model.train(gradient_steps=1, batch_size=16)
