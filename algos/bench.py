@@ -58,19 +58,12 @@ from algos.evaluate import N_TARGETS, evaluate, evaluation_targets
 from algos.networks import StackedMLP
 from algos.optim import Adam, FlatParameters
 from algos.parsing import command_parser, parse_int_list, parse_value, split_top_level
-from algos.ppo import PPO, ppo_config
+from algos.ppo import PPO, ppo_config, sb3_ppo
 from algos.ppo import PRESETS as PRESETS_PPO
 from algos.provenance import cpu_info
 from algos.sac import PRESETS as PRESETS_SAC
-from algos.sac import SAC, SACConfig, TwinCritics, sac_config
-from algos.sb3 import (
-    copy_sac_into_sb3,
-    sb3_available,
-    sb3_ppo,
-    sb3_sac,
-    sbx_available,
-    sbx_sac,
-)
+from algos.sac import SAC, SACConfig, TwinCritics, copy_sac_into_sb3, sac_config, sb3_sac, sbx_sac
+from algos.sb3 import sb3_available, sbx_available
 from algos.threshold import Contender, race, summarise, table
 from kin_panda import EVAL_MAX_EPISODE_STEPS
 
@@ -152,7 +145,7 @@ def subnormal_costs(
     or a SAC ``checkpoint`` saved with its replay buffer; then the share of its critics' Adam
     moments that are subnormal and the median ms of a gradient step from that state with and
     without :func:`denormals_as_zero` (two copies, interleaved), and SB3's SAC given the same
-    state (``algos.sb3.copy_sac_into_sb3``: weights, Adam moments, buffer) in its own
+    state (``algos.sac.copy_sac_into_sb3``: weights, Adam moments, buffer) in its own
     arithmetic, interleaved with them: the two libraries' steps mid-run, not at the start."""
     if checkpoint is not None:
         agent = SAC.load(checkpoint, env=kin_panda.ENV_ID)

@@ -87,7 +87,7 @@ def step_by_batch(
     """One row per batch size: ms per gradient step of ours, SB3's and SBX's (None where not
     run), our products' ms, FLOPs, their GFLOP/s and one ``torch.mm``'s."""
     from algos.bench import matmul_ms, peer_step
-    from algos.sb3 import sb3_sac, sbx_sac
+    from algos.sac import sb3_sac, sbx_sac
 
     rows = []
     for batch in batches:

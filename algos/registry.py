@@ -11,7 +11,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from algos import ppo, sac, sb3, td3
+from algos import ppo, sac, td3
 from algos.agent import Agent
 from algos.config import Param, config_from_dict, load_config
 
@@ -109,7 +109,7 @@ ALGOS: dict[str, Algorithm] = {
         # PPO's 150 trials take minutes: no budget, and no resume points (a trial takes
         # seconds, less than writing its points would save).
         studies={"paper": StudyDefaults(n_trials=150)},
-        sb3_builder=sb3.sb3_ppo,
+        sb3_builder=ppo.sb3_ppo,
         sb3_class="PPO",
         paper=PaperResults(default=(8.72, 49.65, 87.29), tpe=(71.69, 83.93, 89.41), sooner=0.7632),
     ),
@@ -156,7 +156,7 @@ ALGOS: dict[str, Algorithm] = {
                 resume_every=2_000,
             ),
         },
-        sb3_builder=sb3.sb3_sac,
+        sb3_builder=sac.sb3_sac,
         sb3_class="SAC",
         stack=_stacked_sac,
         paper=PaperResults(

@@ -1,9 +1,11 @@
-"""Stable-Baselines3's PPO and SAC built from our configs: the peers our agents are checked against.
+"""Stable-Baselines3's agents as peers: built, saved, loaded and trained as ``algos.train`` needs.
 
-The builders map every field both libraries have (SB3's names are ours), so an SB3 model and our
-agent built from one config do the same work. :func:`learn_sb3` trains such a model with the
-hooks ``algos.train`` needs (a metrics row per rollout, or per 1,000 steps for SAC as ours logs,
-and a function called at each checkpoint); the benchmark and the report use both. SB3 is an
+Each algorithm's file builds SB3's model of it from our config (``sb3_ppo``, ``sb3_sac``,
+``sb3_td3``: every field both libraries have, SB3's names being ours, so an SB3 model and our
+agent built from one config do the same work; ``algos.registry`` names the builder).
+:func:`learn_sb3` trains such a model with the hooks ``algos.train`` needs (a metrics row per
+rollout, or per 1,000 steps off-policy as ours logs, and a function called at each checkpoint);
+the benchmark and the report use both. SB3 is an
 optional dependency (``pip install stable-baselines3``, in the ``dev`` and ``bench`` extras).
 """
 
@@ -24,11 +26,10 @@ import torch
 import kin_panda
 from algos.config import atomic_write_bytes
 from algos.off_policy import LOG_INTERVAL
-from algos.ppo import PPOConfig
-from algos.sac import SACConfig
 
-SAC_METRICS_EVERY = LOG_INTERVAL
-"""Env steps between two metrics rows of an SB3 SAC run: our SAC's default ``log_interval``."""
+OFF_POLICY_METRICS_EVERY = LOG_INTERVAL
+"""Env steps between two metrics rows of an off-policy SB3 run: our off-policy agents' default
+``log_interval``."""
 
 
 def _importable(module: str) -> bool:
@@ -57,114 +58,9 @@ def require_sb3() -> None:
 SB3_ACTIVATIONS = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU, "elu": torch.nn.ELU}
 
 
-def sb3_ppo(config: PPOConfig, env_id: str = kin_panda.ENV_ID):
-    """SB3's PPO with the same hyperparameters (the fields both libraries have), on ``env_id``."""
-    import stable_baselines3 as sb3
-    from stable_baselines3.common.env_util import make_vec_env
-
-    net = list(config.net_arch)
-    return sb3.PPO(
-        "MlpPolicy",
-        make_vec_env(env_id, n_envs=config.n_envs, seed=config.seed),
-        learning_rate=config.learning_rate,
-        n_steps=config.n_steps,
-        batch_size=config.batch_size,
-        n_epochs=config.n_epochs,
-        gamma=config.gamma,
-        gae_lambda=config.gae_lambda,
-        clip_range=config.clip_range,
-        clip_range_vf=config.clip_range_vf,
-        normalize_advantage=config.normalize_advantage,
-        ent_coef=config.ent_coef,
-        vf_coef=config.vf_coef,
-        max_grad_norm=config.max_grad_norm,
-        use_sde=config.use_sde,
-        sde_sample_freq=config.sde_sample_freq,
-        target_kl=config.target_kl,
-        policy_kwargs={
-            "net_arch": {"pi": net, "vf": net},
-            "activation_fn": SB3_ACTIVATIONS[config.activation],
-            "log_std_init": config.log_std_init,
-            "ortho_init": config.ortho_init,
-        },
-        seed=config.seed,
-        device="cpu",
-    )
-
-
-def _sac_arguments(config: SACConfig, env_id: str = kin_panda.ENV_ID) -> dict[str, Any]:
-    """The SAC arguments SB3 and SBX share, from our config (SB3's names are ours)."""
-    from stable_baselines3.common.env_util import make_vec_env
-
-    ent_coef: float | str = config.ent_coef
-    if config.learn_ent_coef:
-        ent_coef = "auto" if config.ent_coef == 1.0 else f"auto_{config.ent_coef}"
-    return {
-        "env": make_vec_env(env_id, n_envs=config.n_envs, seed=config.seed),
-        "learning_rate": config.learning_rate,
-        "buffer_size": config.buffer_size,
-        "learning_starts": config.learning_starts,
-        "batch_size": config.batch_size,
-        "tau": config.tau,
-        "gamma": config.gamma,
-        "train_freq": config.train_freq,
-        "gradient_steps": config.gradient_steps,
-        "ent_coef": ent_coef,
-        "target_entropy": "auto" if config.target_entropy is None else config.target_entropy,
-        "seed": config.seed,
-        "device": "cpu",
-    }
-
-
-def sb3_sac(config: SACConfig, env_id: str = kin_panda.ENV_ID):
-    """SB3's SAC with the same hyperparameters (the fields both libraries have), on ``env_id``."""
-    import stable_baselines3 as sb3
-
-    return sb3.SAC(
-        "MlpPolicy",
-        **_sac_arguments(config, env_id),
-        target_update_interval=config.target_update_interval,
-        use_sde=config.use_sde,
-        sde_sample_freq=config.sde_sample_freq,
-        use_sde_at_warmup=config.use_sde_at_warmup,
-        policy_kwargs={
-            "net_arch": list(config.net_arch),
-            "activation_fn": SB3_ACTIVATIONS[config.activation],
-            "log_std_init": config.log_std_init,
-            "clip_mean": config.clip_mean,
-        },
-    )
-
-
 def sbx_available() -> bool:
     """Whether SBX (``sbx-rl``, SB3's JAX port) can be imported."""
     return _importable("sbx")
-
-
-def sbx_sac(config: SACConfig):
-    """SBX's SAC (``sbx-rl``: SB3's API on JAX) with the same hyperparameters: a second peer for
-    speed. SBX updates the targets after every gradient step and has no gSDE in SAC (its
-    ``use_sde`` keeps one noise sample), so a config that needs either is refused, not
-    approximated."""
-    if config.use_sde:
-        raise ValueError("sbx_sac: SBX's SAC has no gSDE (use_sde=True is not comparable)")
-    if config.target_update_interval != 1:
-        raise ValueError(
-            f"sbx_sac: target_update_interval={config.target_update_interval}: SBX updates the "
-            "targets after every gradient step (1)"
-        )
-    import flax.linen
-    import sbx
-
-    activation = {"tanh": flax.linen.tanh, "relu": flax.linen.relu, "elu": flax.linen.elu}
-    return sbx.SAC(
-        "MlpPolicy",
-        **_sac_arguments(config),
-        policy_kwargs={
-            "net_arch": list(config.net_arch),
-            "activation_fn": activation[config.activation],
-        },
-    )
 
 
 Pair = tuple[Any, Any, Callable]
@@ -189,45 +85,6 @@ def critic_pairs(ours: Any, theirs: Any) -> list[Pair]:
     named = dict(theirs.named_parameters())
     return [pair for i in range(2) for pair in mlp_pairs(ours.q.weights, ours.q.biases, i, named,
                                                          f"qf{i}")]  # fmt: skip
-
-
-def _sac_pairs(agent: Any, model: Any) -> dict[str, list[Pair]]:
-    """Per optimiser: (our parameter, SB3's parameter, our layout -> SB3's) for every tensor."""
-
-    def rows(lo: int, hi: int) -> Callable:
-        return lambda t: t[lo:hi]
-
-    same: Callable = lambda t: t  # noqa: E731
-    A = agent.action_dim
-    actor = dict(model.actor.named_parameters())
-    trunk = agent.actor.trunk
-    pairs = mlp_pairs(trunk.weights, trunk.biases, 0, actor, "latent_pi")
-    head = agent.actor.head
-    if agent.actor.sde is not None:
-        pairs += [(head.weight, actor["mu.0.weight"], same), (head.bias, actor["mu.0.bias"], same),
-                  (agent.actor.sde.log_std, actor["log_std"], same)]  # fmt: skip
-    else:
-        pairs += [(head.weight, actor["mu.weight"], rows(0, A)),
-                  (head.bias, actor["mu.bias"], rows(0, A)),
-                  (head.weight, actor["log_std.weight"], rows(A, 2 * A)),
-                  (head.bias, actor["log_std.bias"], rows(A, 2 * A))]  # fmt: skip
-    groups = {"actor": pairs, "critic": critic_pairs(agent.critic, model.critic)}
-    groups["critic_target"] = critic_pairs(agent.critic_target, model.critic_target)
-    if model.ent_coef_optimizer is not None:
-        groups["ent_coef"] = [(agent.log_ent_coef, model.log_ent_coef, same)]
-    return groups
-
-
-def copy_sac_into_sb3(agent: Any, model: Any) -> None:
-    """Our SAC's whole training state into SB3's SAC of the same config: weights, target
-    critics, temperature, every Adam moment and step count, and the replay buffer. SB3's next
-    gradient step then starts from where ours is (so the two can be timed from one state, and
-    ``tests/test_sac.py`` checks that one step of each agrees). One env only (n_envs=1)."""
-    ours_optimisers = {"actor": agent.actor_optimizer, "critic": agent.critic_optimizer,
-                       "ent_coef": agent.ent_coef_optimizer}  # fmt: skip
-    theirs_optimisers = {"actor": model.actor.optimizer, "critic": model.critic.optimizer,
-                         "ent_coef": model.ent_coef_optimizer}  # fmt: skip
-    copy_into_sb3(agent, model, _sac_pairs(agent, model), ours_optimisers, theirs_optimisers)
 
 
 def copy_into_sb3(
@@ -401,7 +258,7 @@ def learn_sb3(
     from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
     pending = sorted(set(checkpoints))
-    per_steps = SAC_METRICS_EVERY if isinstance(model, OffPolicyAlgorithm) else None
+    per_steps = OFF_POLICY_METRICS_EVERY if isinstance(model, OffPolicyAlgorithm) else None
     grid = per_steps or 1  # off-policy: our callback's steps; on-policy: every rollout
 
     class Hooks(BaseCallback):

@@ -7,8 +7,8 @@ import re
 import pytest
 
 from algos import bench
-from algos.sac import sac_config
-from algos.sb3 import sbx_available, sbx_sac
+from algos.sac import sac_config, sbx_sac
+from algos.sb3 import sbx_available
 
 
 def table(text: str, header: str) -> dict[str, str]:

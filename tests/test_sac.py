@@ -27,12 +27,13 @@ from algos.sac import (
     SAC,
     SACConfig,
     actor_loss,
+    copy_sac_into_sb3,
     critic_loss,
     sac_config,
+    sb3_sac,
     soft_target,
     temperature_loss,
 )
-from algos.sb3 import copy_sac_into_sb3, sb3_sac
 from kin_panda.vector import KinPandaReachVectorEnv
 
 SMALL = {"learning_starts": 50, "batch_size": 32, "net_arch": (32, 32), "seed": 0}
