@@ -24,7 +24,7 @@ from algos.config import CorruptFile, config_to_dict, read_json, without_seed, w
 from algos.evaluate import EVAL_SEED, N_TARGETS, evaluation_targets
 from algos.parsing import command_parser, folder_name, parse_int_list, parse_set
 from algos.provenance import cpu_model, machine, versions
-from algos.registry import ALGOS, agent_class, algorithm, resolve_config
+from algos.registry import ALGOS, agent_class, algorithm, resolve_config, stacking_algos
 from algos.runs import DEFAULT_SAVE_EVERY, LIBRARIES, RunJob, run_jobs
 from algos.summary import summarise
 
@@ -367,7 +367,7 @@ def prepare(argv: Sequence[str]) -> Experiment:
     if args.stack_seeds < 1:
         raise ValueError(f"--stack-seeds={args.stack_seeds}: must be >= 1")
     if args.stack_seeds > 1 and (algorithm(args.algo).stack is None or args.library != "ours"):
-        stacking = [a.upper() for a, entry in ALGOS.items() if entry.stack is not None]
+        stacking = [a.upper() for a in stacking_algos()]
         raise ValueError(f"--stack-seeds: only our {', '.join(stacking)} trains stacked "
                          f"(--algo {' or '.join(stacking).lower()} --library ours)")  # fmt: skip
     variants = make_variants(args.config, sets)

@@ -94,6 +94,19 @@ class Algorithm:
         return list(dict.fromkeys(names + [p.name for sp in self.spaces.values() for p in sp]))
 
 
+def batched_study(**settings: Any) -> StudyDefaults:
+    """The default study of a batched search space (SAC's and TD3's), ``settings`` on top.
+
+    From the ``batched-64`` preset, where a 20K-step trial takes about a minute on one core: one
+    training seed, successive halving (most trials stop at the first rung, 5K steps), the score
+    the mean of the 15K and 20K evaluations (docs/tuning.md); 100 trials or an hour, and a
+    resume point every 2,000 steps, as an off-policy trial can be stopped by the end of a
+    sitting."""
+    base = {"space": "batched", "base": "batched-64", "seeds": (0,), "pruner": "halving",
+            "score_last": 2, "n_startup_trials": 10}  # fmt: skip
+    return StudyDefaults({**base, **settings}, n_trials=100, time_budget_h=1.0, resume_every=2_000)
+
+
 def _stacked_sac(agents: list[Any]) -> Any:
     from algos.stacked import StackedSAC  # the group's module imports SAC's
 
@@ -119,25 +132,8 @@ ALGOS: dict[str, Algorithm] = {
         {"paper": sac.SEARCH_SPACE, "batched": sac.BATCHED_SPACE},
         sac.fit_sampled,
         studies={
-            # The batched space from the batched-64 preset (and batched-16 second): a 20K-step
-            # trial there takes about a minute on one core. One training seed, successive
-            # halving (most trials stop at the first rung, 5K steps), the mean of the 15K and
-            # 20K evaluations (docs/tuning.md); 100 trials or an hour, and a resume point every
-            # 2,000 steps, as a SAC trial can be stopped by the end of a sitting.
-            "batched": StudyDefaults(
-                settings={
-                    "space": "batched",
-                    "base": "batched-64",
-                    "seeds": (0,),
-                    "pruner": "halving",
-                    "score_last": 2,
-                    "n_startup_trials": 10,
-                    "enqueue": ("batched-16",),
-                },
-                n_trials=100,
-                time_budget_h=1.0,
-                resume_every=2_000,
-            ),
+            # The batched study, with batched-16 tried second.
+            "batched": batched_study(enqueue=("batched-16",)),
             # The paper's space (`--space paper`, the default until 2026-12-18,
             # results/hpo-default-sac): trials cost up to 20 gradient steps per env step (one
             # could take an hour on this 2-core machine), so the same pruning and score, the
@@ -178,23 +174,7 @@ ALGOS: dict[str, Algorithm] = {
         td3.PRESETS,
         {"batched": td3.SEARCH_SPACE},
         td3.fit_sampled,
-        # As SAC's batched study: from the batched-64 preset, one seed, successive halving,
-        # the mean of the last two evaluations, 100 trials or an hour.
-        studies={
-            "batched": StudyDefaults(
-                settings={
-                    "space": "batched",
-                    "base": "batched-64",
-                    "seeds": (0,),
-                    "pruner": "halving",
-                    "score_last": 2,
-                    "n_startup_trials": 10,
-                },
-                n_trials=100,
-                time_budget_h=1.0,
-                resume_every=2_000,
-            ),
-        },
+        studies={"batched": batched_study()},
         sb3_builder=td3.sb3_td3,
         sb3_class="TD3",
         save_every=2_000,
@@ -211,6 +191,11 @@ def algorithm(algo: str) -> Algorithm:
     if algo not in ALGOS:
         raise ValueError(f"unknown algorithm {algo!r}; algorithms: {sorted(ALGOS)}")
     return ALGOS[algo]
+
+
+def stacking_algos() -> list[str]:
+    """The algorithms whose seeds can train stacked in one process (``--stack-seeds``)."""
+    return [algo for algo, entry in ALGOS.items() if entry.stack is not None]
 
 
 def agent_class(algo: str) -> type[Agent]:

@@ -268,9 +268,10 @@ class TD3(OffPolicyAgent):
                 self.actor_optimizer.step()
                 polyak_update(self.critic_target_flat.param, self.critic_flat.param, cfg.tau)
                 polyak_update(self.actor_target_flat.param, self.actor_flat.param, cfg.tau)
-                self._check_losses(pi_loss.detach()[None], ("actor loss",))
-            self._check_losses(q_loss.detach()[None], ("critic loss",))
-            self._losses.append(torch.stack([q_loss.detach(), pi_loss.detach()]))
+            losses = torch.stack([q_loss.detach(), pi_loss.detach()])
+            computed = losses if pi_loss is not nan else losses[:1]  # one check, one sync
+            self._check_losses(computed, ("critic loss", "actor loss"))
+            self._losses.append(losses)
         self.num_updates += 1
 
     # --- files ----------------------------------------------------------------------------------

@@ -44,7 +44,7 @@ from tqdm import tqdm
 from algos.parsing import command_parser, folder_name, parse_int_list
 from algos.processes import stop_on_sigterm
 from algos.provenance import cpu_model, machine, versions
-from algos.registry import ALGOS, algorithm
+from algos.registry import ALGOS, algorithm, stacking_algos
 from hpo.outputs import budget_text, dashboard_hint, write_outputs
 from hpo.storage import STORAGE_ENV, HeartbeatOptions, StudyError, open_storage, redact_argv
 from hpo.study import (
@@ -302,7 +302,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.validate < 0:
             raise ValueError(f"--validate={args.validate}: must be >= 0")
         if args.stack_seeds < 1 or (args.stack_seeds > 1 and algorithm(args.algo).stack is None):
-            stacking = " or ".join(a.upper() for a, e in ALGOS.items() if e.stack is not None)
+            stacking = " or ".join(a.upper() for a in stacking_algos())
             raise ValueError(f"--stack-seeds={args.stack_seeds}: >= 1, and above 1 for "
                              f"{stacking} only (our {stacking} is the agent that trains "
                              "stacked)")  # fmt: skip
