@@ -1,4 +1,5 @@
-"""What every agent shares: env plumbing, episode statistics, the non-finite guard, files.
+"""What every agent shares: the interface, the non-finite guard, subnormals, files (the env
+plumbing and episode statistics are :mod:`algos.envs`).
 
 An agent is built as ``Agent(config, env=...)`` and exposes ``learn``, ``predict``, ``save`` and
 ``load``; PPO and SAC differ only in their config, networks and update.
@@ -6,7 +7,6 @@ An agent is built as ``Agent(config, env=...)`` and exposes ``learn``, ``predict
 
 from __future__ import annotations
 
-import collections
 import contextlib
 import io
 import os
@@ -18,10 +18,11 @@ from typing import Any, ClassVar
 import gymnasium as gym
 import numpy as np
 import torch
-from gymnasium.vector import AutoresetMode, SyncVectorEnv, VectorEnv, VectorWrapper
+from gymnasium.vector import VectorEnv
 
 import kin_panda  # noqa: F401  (registers KinPandaReach-v0)
 from algos.config import atomic_write_bytes, config_from_dict, config_to_dict
+from algos.envs import EpisodeStats, make_vector_env
 
 FILE_FORMAT = "kin-panda-agent"
 FILE_VERSION = 1
@@ -93,170 +94,6 @@ def denormals_as_zero(enabled: bool = True) -> Iterator[None]:
     finally:
         if changed:
             torch.set_flush_denormal(before)
-
-
-def make_vector_env(env: str | gym.Env | VectorEnv, n_envs: int) -> VectorEnv:
-    """A vector env with same-step autoreset from an env id, a single env, or a vector env
-    (one in another autoreset mode is wrapped in :class:`SameStepAutoreset`).
-
-    An id with a native batched implementation (``KinPandaReach-v0``) gets it; other ids get a
-    ``SyncVectorEnv``. Algorithms bootstrap truncated steps from ``infos["final_obs"]``.
-    """
-    if isinstance(env, str):
-        spec = gym.spec(env)
-        if spec.vector_entry_point is not None:
-            return gym.make_vec(env, num_envs=n_envs, vectorization_mode="vector_entry_point")
-        return gym.make_vec(
-            env,
-            num_envs=n_envs,
-            vectorization_mode="sync",
-            vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP},
-        )
-    if isinstance(env, VectorEnv):
-        if env.num_envs != n_envs:
-            raise ValueError(f"n_envs={n_envs} but the vector env has {env.num_envs} sub-envs")
-        mode = env.metadata.get("autoreset_mode")
-        if mode in (AutoresetMode.NEXT_STEP, AutoresetMode.DISABLED):
-            return SameStepAutoreset(env)
-        if mode != AutoresetMode.SAME_STEP:
-            raise ValueError(
-                f"the vector env's metadata['autoreset_mode'] is {mode!r}, not a Gymnasium "
-                "AutoresetMode: pass the env id, or build it with gymnasium.make_vec"
-            )
-        return env
-    if isinstance(env, gym.Env):
-        if n_envs != 1:
-            raise ValueError(f"n_envs={n_envs} needs an env id or a vector env, not one env")
-        return SyncVectorEnv([lambda: env], autoreset_mode=AutoresetMode.SAME_STEP)
-    raise TypeError(f"env must be an id, a gymnasium.Env or a VectorEnv, got {type(env)}")
-
-
-class SameStepAutoreset(VectorWrapper):
-    """A vector env that autoresets in ``NEXT_STEP`` mode (Gymnasium's default) or not at all
-    (``DISABLED``), seen as ``SAME_STEP``: the sub-envs whose episode ends are reset in the same
-    step, through ``reset(options={"reset_mask": ended})``, and their final observations are in
-    ``infos["final_obs"]``. So the agents never step an env into a reset, and every step they
-    store is a real transition (in ``NEXT_STEP`` mode the step after an end is a reset whose
-    action is ignored). Gymnasium's vector envs and ours take ``reset_mask``; the episodes are
-    the same as with ``SAME_STEP`` autoreset, which resets with no seed too."""
-
-    def __init__(self, env: VectorEnv) -> None:
-        super().__init__(env)
-        self.metadata = {**env.metadata, "autoreset_mode": AutoresetMode.SAME_STEP}
-
-    def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
-        obs, rewards, terminated, truncated, infos = self.env.step(actions)
-        ended = np.logical_or(terminated, truncated)
-        if ended.any():
-            final = np.array(obs, copy=True)  # the reset may write into the env's own buffer
-            obs, _ = self.env.reset(options={"reset_mask": ended})
-            infos = {**infos, "final_obs": final, "_final_obs": ended}
-        return obs, rewards, terminated, truncated, infos
-
-
-def final_observations(infos: dict[str, Any], mask: np.ndarray) -> np.ndarray:
-    """(M, obs_dim) true final observations of the sub-envs in ``mask`` (SAME_STEP autoreset).
-
-    The native env returns a dense (N, obs_dim) array; ``SyncVectorEnv`` an object array.
-    """
-    final = infos["final_obs"][mask]
-    if final.dtype == object:
-        final = np.stack(final)
-    return final.astype(np.float32)
-
-
-class EpisodeStats:
-    """Running returns and lengths per sub-env; windows of the last ``window`` episodes.
-
-    The window's means stand only once every sub-env has finished an episode. Before that they
-    are nan: the episodes that have ended are the quick ones, successes, so their mean is a
-    survivor's average (64 sub-envs after one 32-step rollout: 10 episodes, all successes, a
-    mean return of -1.37 against -10.15 one rollout later). SB3's ``ep_rew_mean`` reports from
-    the first episode on; with one env and 2,048-step rollouts, the paper's setting, the two
-    agree from the first rollout.
-    """
-
-    def __init__(self, n_envs: int, window: int = 100) -> None:
-        self.returns = np.zeros(n_envs)
-        self.lengths = np.zeros(n_envs, dtype=np.int64)
-        self.finished = np.zeros(n_envs, dtype=bool)  # has each sub-env ended an episode yet
-        self.recent_returns: collections.deque[float] = collections.deque(maxlen=window)
-        self.recent_lengths: collections.deque[int] = collections.deque(maxlen=window)
-        self.recent_success: collections.deque[bool] = collections.deque(maxlen=window)
-        self.episodes = 0
-
-    def update(
-        self, rewards: np.ndarray, terminated: np.ndarray, truncated: np.ndarray, infos: dict
-    ) -> None:
-        """Record one step of every sub-env ((N,) arrays; success from ``infos["is_success"]``)."""
-        success = infos.get("is_success", terminated)
-        self.update_rollout(rewards[None], terminated[None], truncated[None], success[None])
-
-    def update_rollout(
-        self,
-        rewards: np.ndarray,
-        terminated: np.ndarray,
-        truncated: np.ndarray,
-        success: np.ndarray,
-    ) -> None:
-        """Record T steps of every sub-env at once, from (T, N) arrays.
-
-        Episodes are appended in the order they ended; an episode that started in an earlier
-        call carries its return and length over.
-        """
-        T = rewards.shape[0]
-        done = terminated | truncated
-        cumulative = np.cumsum(rewards, axis=0, dtype=np.float64)  # (T, N)
-        before = np.zeros(self.returns.shape)  # cumulative reward when the episode began
-        began = np.full(self.lengths.shape, -1)  # step before the episode's first in this call
-        for t, i in zip(*np.nonzero(done), strict=True):  # row-major: in time order
-            self.recent_returns.append(float(self.returns[i] + cumulative[t, i] - before[i]))
-            self.recent_lengths.append(int(self.lengths[i] + t - began[i]))
-            self.recent_success.append(bool(success[t, i]))
-            self.returns[i], self.lengths[i] = 0.0, 0
-            before[i], began[i] = cumulative[t, i], t
-            self.episodes += 1
-        self.finished |= done.any(axis=0)
-        self.returns += cumulative[-1] - before
-        self.lengths += T - 1 - began
-
-    def state_dict(self) -> dict[str, Any]:
-        """The running episodes and the window, for an exact resume."""
-        return {
-            "returns": self.returns.tolist(),
-            "lengths": self.lengths.tolist(),
-            "finished": self.finished.tolist(),
-            "recent_returns": list(self.recent_returns),
-            "recent_lengths": list(self.recent_lengths),
-            "recent_success": list(self.recent_success),
-            "episodes": self.episodes,
-        }
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        if len(state["returns"]) != self.returns.shape[0]:
-            raise ValueError(f"episode statistics of {len(state['returns'])} sub-envs")
-        self.returns = np.array(state["returns"], dtype=float)
-        self.lengths = np.array(state["lengths"], dtype=np.int64)
-        self.finished = np.array(state["finished"], dtype=bool)
-        for name in ("recent_returns", "recent_lengths", "recent_success"):
-            window = getattr(self, name)
-            window.clear()
-            window.extend(state[name])
-        self.episodes = int(state["episodes"])
-
-    def summary(self) -> dict[str, float]:
-        """SB3's rollout/ep_rew_mean, ep_len_mean and success_rate over the window (nan until
-        every sub-env has finished an episode)."""
-
-        def mean(values: collections.deque) -> float:
-            return float(np.mean(values)) if values and self.finished.all() else float("nan")
-
-        return {
-            "episodes": float(self.episodes),
-            "ep_rew_mean": mean(self.recent_returns),
-            "ep_len_mean": mean(self.recent_lengths),
-            "success_rate": mean(self.recent_success),
-        }
 
 
 class Agent:

@@ -5,11 +5,13 @@ the ``batched-64`` preset (its networks and 4 gradient steps per update call, as
 them) in ours, SB3 and SBX, on their own buffers after the same warm-up, interleaved in one
 process; then ours split into its matrix products (``torch.profiler``) and the rest, the step's
 fp32 FLOPs (:func:`sac_step_flops`) and the rate its products reach, against one ``torch.mm`` of
-the step's main shape, the most these products could run at on this CPU.
+the step's main shape, the most these products could run at on this CPU. Where the CPU has bf16
+units (AVX512-BF16, AMX), ours in bf16 (``compute_dtype="bfloat16"``) too.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import statistics
 import time
 from collections.abc import Callable, Sequence
@@ -20,6 +22,7 @@ import torch
 
 import kin_panda
 from algos.agent import denormals_as_zero
+from algos.provenance import native_bf16
 from algos.sac import SAC, SACConfig, sac_config
 
 BATCHES = (256, 512, 1024, 2048)
@@ -83,24 +86,34 @@ def step_by_batch(
     with_sb3: bool = True,
     with_sbx: bool = False,
     warmup: int = 8,
+    with_bf16: bool | None = None,
 ) -> list[dict[str, Any]]:
-    """One row per batch size: ms per gradient step of ours, SB3's and SBX's (None where not
-    run), our products' ms, FLOPs, their GFLOP/s and one ``torch.mm``'s."""
-    from algos.bench import matmul_ms, peer_step
+    """One row per batch size: ms per gradient step of ours, ours in bf16 (``with_bf16``; None:
+    where this CPU has bf16 units), SB3's and SBX's (None where not run), our fp32 products'
+    ms, FLOPs, their GFLOP/s and one ``torch.mm``'s."""
+    if with_bf16 is None:
+        with_bf16 = bool(native_bf16())
+    from algos.bench_sac import matmul_ms, peer_step
     from algos.sac import sb3_sac, sbx_sac
 
     rows = []
     for batch in batches:
         config = sac_config("batched-64", seed=0, batch_size=batch)
         steps = config.learning_starts + warmup * config.n_envs
-        agent = SAC(config, env=kin_panda.ENV_ID)
-        agent.learn(steps)
+        agents = {"ours": SAC(config, env=kin_panda.ENV_ID)}
+        if with_bf16:
+            bf16 = dataclasses.replace(config, compute_dtype="bfloat16")
+            agents["ours_bf16"] = SAC(bf16, env=kin_panda.ENV_ID)
+        runs: dict[str, Callable[[], None]] = {}
+        for name, agent in agents.items():
+            agent.learn(steps)
 
-        def ours(agent: SAC = agent) -> None:
-            with denormals_as_zero():
-                agent._train(STEPS_PER_CALL)
+            def train(agent: SAC = agent) -> None:
+                with denormals_as_zero():
+                    agent._train(STEPS_PER_CALL)
 
-        runs: dict[str, Callable[[], None]] = {"ours": ours}
+            runs[name] = train
+        ours = runs["ours"]
         builders = {"sb3": (with_sb3, sb3_sac), "sbx": (with_sbx, sbx_sac)}
         for name, (wanted, build) in builders.items():
             if wanted:
@@ -121,7 +134,7 @@ def step_by_batch(
                 "batch": batch,
                 **{
                     name: statistics.median(times[name]) if name in times else None
-                    for name in ("ours", "sb3", "sbx")
+                    for name in ("ours", "ours_bf16", "sb3", "sbx")
                 },
                 "products_ms": products,
                 "gflop": flops / 1e9,
@@ -139,15 +152,21 @@ def step_table(rows: Sequence[dict[str, Any]]) -> str:
         return "-" if value is None else f"{value:.2f}"
 
     lines = [
-        "| batch | ours (ms) | SB3 (ms) | SBX (ms) | ours / SBX | ours' products (ms) | rest (ms) "
-        "| GFLOP a step | products' GFLOP/s | one torch.mm's GFLOP/s |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| batch | ours (ms) | ours bf16 (ms) | SB3 (ms) | SBX (ms) | SBX / ours | SBX / ours "
+        "bf16 | ours' products (ms) | rest (ms) | GFLOP a step | products' GFLOP/s | one "
+        "torch.mm's GFLOP/s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+
+    def over(peer: float | None, us: float | None) -> str:
+        return "-" if peer is None or us is None else f"{peer / us:.2f}x"
+
     for row in rows:
-        ratio = "-" if row["sbx"] is None else f"{row['ours'] / row['sbx']:.2f}x"
         lines.append(
-            f"| {row['batch']} | {ms(row['ours'])} | {ms(row['sb3'])} | {ms(row['sbx'])} | "
-            f"{ratio} | {row['products_ms']:.2f} | {row['ours'] - row['products_ms']:.2f} | "
+            f"| {row['batch']} | {ms(row['ours'])} | {ms(row['ours_bf16'])} | {ms(row['sb3'])} "
+            f"| {ms(row['sbx'])} | {over(row['sbx'], row['ours'])} | "
+            f"{over(row['sbx'], row['ours_bf16'])} | "
+            f"{row['products_ms']:.2f} | {row['ours'] - row['products_ms']:.2f} | "
             f"{row['gflop']:.2f} | {row['products_gflops']:.0f} | {row['mm_gflops']:.0f} |"
         )
     return "\n".join(lines)

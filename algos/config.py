@@ -96,9 +96,20 @@ def _describe(annotation: Any) -> str:
     return names.get(annotation, str(annotation))
 
 
+OMIT_AT_DEFAULT = "omit_at_default"
+"""Field metadata key: a field added after results were committed (``compute_dtype``) is
+written only when it differs from its default, so every earlier config's data, its files and
+the hashes and comparisons made of them stay exactly what they were."""
+
+
 def config_to_dict(config: Any) -> dict[str, Any]:
-    """The config as plain JSON-able data (tuples become lists)."""
-    return json.loads(json.dumps(dataclasses.asdict(config)))
+    """The config as plain JSON-able data (tuples become lists); fields marked
+    :data:`OMIT_AT_DEFAULT` only when set."""
+    data = json.loads(json.dumps(dataclasses.asdict(config)))
+    for field in dataclasses.fields(config):
+        if field.metadata.get(OMIT_AT_DEFAULT) and getattr(config, field.name) == field.default:
+            del data[field.name]
+    return data
 
 
 def without_seed(config: Any) -> dict[str, Any]:

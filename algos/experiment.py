@@ -1,14 +1,14 @@
 """An experiment: configs crossed with ``--set`` overrides, trained on seeds, and its request.
 
-:func:`prepare` turns an ``algos.train`` command line into a validated :class:`Experiment`
-(nothing written); :meth:`Experiment.open` creates or checks ``experiment.json`` (a rerun must
+:func:`build` turns a request (:class:`algos.spec.ExperimentSpec`, which :func:`prepare`
+parses an ``algos.train`` command line into) into a validated :class:`Experiment` (nothing
+written); :meth:`Experiment.open` creates or checks ``experiment.json`` (a rerun must
 ask for the same thing); :meth:`Experiment.run` trains what is not complete and summarises.
-The report (``hpo.report``) builds its rows through :func:`prepare` too.
+``hpo.validate`` and ``hpo.report`` build theirs from specs.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import itertools
 import json
@@ -21,11 +21,13 @@ from pathlib import Path
 from typing import Any
 
 from algos.config import CorruptFile, config_to_dict, read_json, without_seed, write_json
-from algos.evaluate import EVAL_SEED, N_TARGETS, evaluation_targets
-from algos.parsing import command_parser, folder_name, parse_int_list, parse_set
+from algos.evaluate import evaluation_targets
+from algos.parsing import at_least, folder_name
 from algos.provenance import cpu_model, machine, versions
-from algos.registry import ALGOS, agent_class, algorithm, resolve_config, stacking_algos
-from algos.runs import DEFAULT_SAVE_EVERY, LIBRARIES, RunJob, run_jobs
+from algos.registry import agent_class, algorithm, resolve_config, stacking_algos
+from algos.run_many import run_jobs
+from algos.runs import DEFAULT_SAVE_EVERY, LIBRARIES, RunJob
+from algos.spec import ExperimentSpec, parse_spec
 from algos.summary import summarise
 
 EXPERIMENT_FORMAT = "kin-panda-experiment"
@@ -92,16 +94,13 @@ def build_jobs(
         from algos.sb3 import require_sb3
 
         require_sb3()
-    if timesteps < 1:
-        raise ValueError(f"--timesteps={timesteps}: must be >= 1")
+    at_least("--timesteps", timesteps)
     if not checkpoints or min(checkpoints) < 1 or max(checkpoints) > timesteps:
         raise ValueError(f"--checkpoints {list(checkpoints)}: each must be in 1..{timesteps}")
     if not seeds or min(seeds) < 0:
         raise ValueError(f"--seeds {list(seeds)}: need one or more seeds >= 0")
-    if n_targets < 1:
-        raise ValueError(f"--eval-targets={n_targets}: must be >= 1")
-    if save_every < 0:
-        raise ValueError(f"--save-every={save_every}: must be >= 0 (0: checkpoints only)")
+    at_least("--eval-targets", n_targets)
+    at_least("--save-every", save_every, 0, "0: checkpoints only")
     jobs = []
     for variant in variants:
         overrides = dict(variant.overrides)
@@ -237,47 +236,6 @@ def default_name(algo: str, variants: Sequence[Variant], sets: Sequence[tuple[st
     return re.sub(r"[^A-Za-z0-9._=+-]+", "_", name)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = command_parser(
-        "python -m algos.train",
-        "Train configs on seeds, checkpoint, evaluate on the paper's test, compare.",
-    )
-    parser.add_argument("--algo", required=True, choices=sorted(ALGOS), help="the algorithm")
-    parser.add_argument("--config", nargs="+", default=["sb3"],
-                        help="presets or config files (JSON/YAML), one variant each")  # fmt: skip
-    parser.add_argument("--set", action="append", default=[], metavar="FIELD=V1[,V2...]",
-                        help="override a field; several values make an ablation")  # fmt: skip
-    parser.add_argument("--timesteps", type=str, default="100000",
-                        help="env steps per run (20k, 2e4 and 20000 are the same)")  # fmt: skip
-    parser.add_argument("--checkpoints", type=str, default=None,
-                        help="steps to checkpoint and evaluate (default: --timesteps)")  # fmt: skip
-    parser.add_argument("--seeds", type=str, default="0", help="for example 0-4 or 0,3,7")
-    parser.add_argument("--jobs", type=int, default=1, help="runs trained in parallel processes")
-    parser.add_argument("--stack-seeds", type=int, default=1, metavar="N",
-                        help="SAC: train up to N seeds of a config together in one process "
-                        "(algos.stacked; each run as if alone, up to float rounding)")  # fmt: skip
-    parser.add_argument("--eval-targets", type=int, default=N_TARGETS,
-                        help="targets of the paper's 5-step test at each checkpoint")  # fmt: skip
-    parser.add_argument("--eval-seed", type=int, default=EVAL_SEED,
-                        help="seed the test's targets are drawn from")  # fmt: skip
-    parser.add_argument("--ceiling", action="store_true",
-                        help="also the oracle's ceiling for the test's targets (slow)")  # fmt: skip
-    parser.add_argument("--out", type=Path, default=Path("runs"), help="parent folder")
-    parser.add_argument("--name", type=str, default=None,
-                        help="experiment folder (default: from the algo and configs)")  # fmt: skip
-    parser.add_argument("--no-tensorboard", action="store_true",
-                        help="no TensorBoard logs beside metrics.csv")  # fmt: skip
-    parser.add_argument("--torch-threads", type=int, default=1, help="torch threads per run")
-    parser.add_argument("--save-every", type=int, default=DEFAULT_SAVE_EVERY,
-                        help="env steps between resume points, 0 for none")  # fmt: skip
-    parser.add_argument("--library", choices=LIBRARIES, default="ours",
-                        help="whose agent trains: ours, or SB3's with the same config")  # fmt: skip
-    parser.add_argument("--quiet", action="store_true",
-                        help="no progress bars or lines, as in a notebook: the report and any "
-                        "warning or error still print")  # fmt: skip
-    return parser
-
-
 @dataclasses.dataclass(frozen=True)
 class Experiment:
     """A parsed and validated ``algos.train`` request: nothing is written until :meth:`open`."""
@@ -349,52 +307,52 @@ def oracle_ceiling(path: Path, n_targets: int, eval_seed: int) -> float:
 
 
 def prepare(argv: Sequence[str]) -> Experiment:
-    """Parse and validate an ``algos.train`` command line; ``ValueError`` names what is wrong
-    (argparse's own errors exit with status 2, as on the command line)."""
-    args = build_parser().parse_args(list(argv))
-    timesteps = parse_int_list(args.timesteps, "--timesteps")
-    if len(timesteps) != 1:
-        raise ValueError(f"--timesteps {args.timesteps!r}: one number")
-    checkpoints = parse_int_list(args.checkpoints or args.timesteps, "checkpoint")
-    seeds = parse_int_list(args.seeds, "seed")
-    sets = [parse_set(text) for text in args.set]
-    if args.jobs < 1:
-        raise ValueError(f"--jobs={args.jobs}: must be >= 1")
-    if args.torch_threads < 1:
-        raise ValueError(f"--torch-threads={args.torch_threads}: must be >= 1")
-    if args.eval_seed < 0:
-        raise ValueError(f"--eval-seed={args.eval_seed}: must be >= 0 (a NumPy seed)")
-    if args.stack_seeds < 1:
-        raise ValueError(f"--stack-seeds={args.stack_seeds}: must be >= 1")
-    if args.stack_seeds > 1 and (algorithm(args.algo).stack is None or args.library != "ours"):
+    """Parse and validate an ``algos.train`` command line (:func:`algos.spec.parse_spec`, then
+    :func:`build`); ``ValueError`` names what is wrong (argparse's own errors exit with status
+    2, as on the command line)."""
+    return build(parse_spec(argv), argv)
+
+
+def build(spec: ExperimentSpec, argv: Sequence[str] | None = None) -> Experiment:
+    """Validate ``spec`` into an :class:`Experiment` (nothing written); ``ValueError`` names
+    what is wrong by its ``algos.train`` option. ``argv``: the command line it was parsed from,
+    which ``experiment.json`` records (default: :meth:`ExperimentSpec.command`)."""
+    checkpoints = list(spec.checkpoints or (spec.timesteps,))
+    at_least("--jobs", spec.jobs)
+    at_least("--torch-threads", spec.torch_threads)
+    at_least("--eval-seed", spec.eval_seed, 0, "a NumPy seed")
+    at_least("--stack-seeds", spec.stack_seeds)
+    if spec.stack_seeds > 1 and (algorithm(spec.algo).stack is None or spec.library != "ours"):
         stacking = [a.upper() for a in stacking_algos()]
         raise ValueError(f"--stack-seeds: only our {', '.join(stacking)} trains stacked "
                          f"(--algo {' or '.join(stacking).lower()} --library ours)")  # fmt: skip
-    variants = make_variants(args.config, sets)
-    name = default_name(args.algo, variants, sets) if args.name is None else args.name
+    sets = [(field, list(values)) for field, values in spec.sets]
+    variants = make_variants(spec.configs, sets)
+    name = default_name(spec.algo, variants, sets) if spec.name is None else spec.name
     folder_name(name, "--name")
-    if args.library != "ours" and not args.name:
-        name += f"-{args.library}-library"
-    root = args.out / name
+    if spec.library != "ours" and not spec.name:
+        name += f"-{spec.library}-library"
+    root = spec.out / name
     jobs = build_jobs(
-        args.algo,
+        spec.algo,
         variants,
-        seeds,
-        timesteps[0],
+        spec.seeds,
+        spec.timesteps,
         checkpoints,
-        args.eval_targets,
-        args.eval_seed,
+        spec.eval_targets,
+        spec.eval_seed,
         root,
-        tensorboard=not args.no_tensorboard,
-        progress_bar=args.jobs == 1,
-        torch_threads=args.torch_threads,
-        library=args.library,
-        save_every=args.save_every,
-        quiet=args.quiet,
+        tensorboard=spec.tensorboard,
+        progress_bar=spec.jobs == 1,
+        torch_threads=spec.torch_threads,
+        library=spec.library,
+        save_every=spec.save_every,
+        quiet=spec.quiet,
     )
     request = request_record(
-        args.algo, variants, jobs, seeds, timesteps[0], checkpoints, args.eval_targets,
-        args.eval_seed, args.library,
+        spec.algo, variants, jobs, spec.seeds, spec.timesteps, checkpoints, spec.eval_targets,
+        spec.eval_seed, spec.library,
     )  # fmt: skip
-    return Experiment(tuple(argv), root, tuple(jobs), request, args.jobs, args.ceiling,
-                      args.stack_seeds)  # fmt: skip
+    argv = spec.command() if argv is None else argv
+    return Experiment(tuple(argv), root, tuple(jobs), request, spec.jobs, spec.ceiling,
+                      spec.stack_seeds)  # fmt: skip

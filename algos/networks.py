@@ -17,6 +17,11 @@ INPLACE_ACTIVATIONS = {"tanh": torch.tanh_, "relu": torch.relu_, "elu": F.elu_}
 the op, and writing over the layer's output (which its backward does not need; the
 activation's backward reads its own result) saves an allocation and a pass over memory."""
 
+COMPUTE_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+"""A config's ``compute_dtype``: what a :class:`StackedMLP`'s products run in. The weights stay
+float32 (Adam's master copy) either way; bfloat16 casts them, the input and the biases for the
+products and returns float32, so every loss, target and optimiser step stays float32."""
+
 
 def mlp(in_dim: int, hidden: Sequence[int], activation: str) -> tuple[nn.Sequential, int]:
     """Linear + activation for each hidden size; returns the trunk and its output width."""
@@ -56,6 +61,7 @@ class StackedMLP(nn.Module):
         hidden: Sequence[int],
         activation: str,
         out_dim: int | None = None,
+        compute_dtype: str = "float32",
     ) -> None:
         super().__init__()
         sizes = [in_dim, *hidden] + ([out_dim] if out_dim is not None else [])
@@ -67,6 +73,7 @@ class StackedMLP(nn.Module):
         )
         self.activation = INPLACE_ACTIVATIONS[activation]
         self.n, self.out_width = n, sizes[-1]
+        self.dtype = COMPUTE_DTYPES[compute_dtype]
         # (weight, bias, activate) per layer, read once: ParameterList indexing is slow. The
         # Parameter objects stay the same through load_state_dict (it copies in place).
         self._layers = [
@@ -102,19 +109,27 @@ class StackedMLP(nn.Module):
 
         ``frozen``: the parameters as constants (gradients reach ``x`` only), for a loss that
         must not train this network, such as SAC's actor loss through the critics.
+
+        In bfloat16 (``compute_dtype``) the casts are autograd's own: the gradients reach the
+        float32 weights (and ``x``) cast back to float32.
         """
         if x.ndim == 2:
             x = x.expand(self.n, *x.shape)
+        low = self.dtype is not torch.float32
+        if low:
+            x = x.to(self.dtype)
         for weight, bias, activate in self._layers:
             if frozen:
                 weight, bias = weight.detach(), bias.detach()
+            if low:
+                weight, bias = weight.to(self.dtype), bias.to(self.dtype)
             if weight.shape[2] == 1:
                 x = ScalarOutput.apply(bias, x, weight)
             else:
                 x = torch.baddbmm(bias, x, weight)
             if activate:
                 x = self.activation(x)
-        return x
+        return x.float() if low else x
 
 
 class ScalarOutput(torch.autograd.Function):

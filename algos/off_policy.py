@@ -23,14 +23,13 @@ from tqdm.auto import tqdm
 from algos.agent import (
     Agent,
     Callback,
-    EpisodeStats,
     NonFiniteError,
     check_parameters_finite,
     denormals_as_zero,
-    final_observations,
 )
 from algos.buffers import ReplayBuffer
 from algos.config import require
+from algos.envs import EpisodeStats, final_observations
 
 LOG_INTERVAL = 1000
 """Env steps between two calls of ``learn``'s callback (and metrics rows), by default."""

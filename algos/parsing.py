@@ -96,6 +96,13 @@ def split_top_level(text: str) -> list[str]:
     return parts
 
 
+def at_least(option: str, value: int, minimum: int = 1, why: str = "") -> None:
+    """``ValueError("--jobs=0: must be >= 1")`` for an option's value below ``minimum``
+    (``why``, if given, follows in brackets)."""
+    if value < minimum:
+        raise ValueError(f"{option}={value}: must be >= {minimum}" + (f" ({why})" if why else ""))
+
+
 def parse_set(text: str) -> tuple[str, list[Any]]:
     """``"clip_range=0.1,0.2"`` -> ``("clip_range", [0.1, 0.2])``."""
     field, equals, values = text.partition("=")

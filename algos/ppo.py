@@ -32,12 +32,10 @@ import kin_panda
 from algos.agent import (
     Agent,
     Callback,
-    EpisodeStats,
     NonFiniteError,
     check_finite,
     check_parameters_finite,
     denormals_as_zero,
-    final_observations,
 )
 from algos.config import Param, check_field_types, config_from_preset, require, require_int
 from algos.distributions import (
@@ -47,6 +45,7 @@ from algos.distributions import (
     gaussian_entropy,
     gaussian_log_prob,
 )
+from algos.envs import EpisodeStats, final_observations
 from algos.gae import compute_gae
 from algos.networks import (
     ACTIVATIONS,

@@ -63,11 +63,35 @@ def cpu_info() -> tuple[str, set[str]] | None:
     return model, set(next((ln for ln in lines if ln.startswith("flags")), "").split())
 
 
-def cpu_model() -> str:
-    """This CPU's model name (``platform.processor()`` without /proc/cpuinfo): float results
-    are bit-reproducible only on one CPU generation, so studies and runs record it."""
+BF16_FLAGS = ("avx512_bf16", "amx_bf16")
+"""The ``lscpu`` flags of bf16 products in hardware: without one, torch emulates them (3.7-4.9x
+slower than float32 on a Skylake-SP here, 2026-12-17)."""
+
+
+def native_bf16() -> bool | None:
+    """Whether this CPU multiplies bf16 in hardware (None: no /proc/cpuinfo to tell)."""
     info = cpu_info()
-    return info[0] if info is not None else (platform.processor() or platform.machine())
+    return None if info is None else any(flag in info[1] for flag in BF16_FLAGS)
+
+
+VECTOR_FLAGS = ("avx", "avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile",
+                "amx_bf16", "amx_int8")  # fmt: skip
+"""The ``lscpu`` flags that decide which kernels torch, MKL and OpenBLAS run (so the float
+results and the speed of the products), and whether bf16 is native."""
+
+
+def cpu_model() -> str:
+    """This CPU's generation as studies and runs record it: its model name and the
+    :data:`VECTOR_FLAGS` it has, ``AMD EPYC (avx avx2 fma)`` (``platform.processor()`` without
+    /proc/cpuinfo). Float results are bit-reproducible only on one generation, and the model
+    name alone does not tell one apart: on 2026-12-21 an ``AMD EPYC`` with AVX-512 gave another
+    PPO study than the ``AMD EPYC`` without it that made the committed one. Records before then
+    hold the model name alone."""
+    info = cpu_info()
+    if info is None:
+        return platform.processor() or platform.machine()
+    model, flags = info
+    return f"{model} ({' '.join(f for f in VECTOR_FLAGS if f in flags) or '-'})"
 
 
 def record_resume(folder: Path, step: int, exact: bool) -> None:

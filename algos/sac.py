@@ -19,8 +19,9 @@ of ``target_update_interval`` (see ``SACConfig.target_update_per_call``).
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -31,11 +32,19 @@ from gymnasium.vector import VectorEnv
 from torch import nn
 
 import kin_panda
-from algos.config import Param, check_field_types, config_from_preset, require, require_int
+from algos.config import (
+    OMIT_AT_DEFAULT,
+    Param,
+    check_field_types,
+    config_from_preset,
+    require,
+    require_int,
+)
 from algos.distributions import StateDependentNoise, squashed_gaussian_log_prob
-from algos.networks import ACTIVATIONS, StackedMLP, numpy_layers, numpy_mlp
+from algos.networks import ACTIVATIONS, COMPUTE_DTYPES, StackedMLP, numpy_layers, numpy_mlp
 from algos.off_policy import OffPolicyAgent
 from algos.optim import Adam, FlatParameters, polyak_update
+from algos.provenance import BF16_FLAGS, native_bf16
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 """SB3's clamp of the actor's log std (without gSDE)."""
@@ -99,6 +108,10 @@ class SACConfig:
     """Seed of the networks, the sampling, the buffer and the env (None: random)."""
     device: str = "cpu"
     """Torch device."""
+    compute_dtype: str = field(default="float32", metadata={OMIT_AT_DEFAULT: True})
+    """What the actor's trunk and the critics multiply in: float32 (SB3's), or bfloat16, ours
+    only and opt-in, on CPUs with bf16 units (AVX512-BF16, AMX): the weights, losses and Adam
+    stay float32. Its learning against float32's is in docs/performance.md ("bf16")."""
 
     def __post_init__(self) -> None:
         if isinstance(self.ent_coef, str) and self.ent_coef.startswith("auto"):
@@ -134,6 +147,8 @@ class SACConfig:
                 f"one of {sorted(ACTIVATIONS)}")  # fmt: skip
         require(math.isfinite(self.log_std_init), "log_std_init", self.log_std_init, "finite")
         require(self.clip_mean > 0, "clip_mean", self.clip_mean, "> 0")
+        require(self.compute_dtype in COMPUTE_DTYPES, "compute_dtype", self.compute_dtype,
+                f"one of {sorted(COMPUTE_DTYPES)}")  # fmt: skip
 
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -232,7 +247,9 @@ class Actor(nn.Module):
     def __init__(self, obs_dim: int, action_dim: int, config: SACConfig) -> None:
         super().__init__()
         self.action_dim = action_dim
-        self.trunk = StackedMLP(1, obs_dim, config.net_arch, config.activation)
+        self.trunk = StackedMLP(
+            1, obs_dim, config.net_arch, config.activation, compute_dtype=config.compute_dtype
+        )
         width = self.trunk.out_width
         # Without gSDE the mean and log-std heads are one Linear(width, 2A): PyTorch's default
         # init depends on fan_in only, so it is the same distribution as two Linear(width, A).
@@ -276,11 +293,13 @@ class Actor(nn.Module):
 
 
 class TwinCritics(nn.Module):
-    """Two Q(s, a) MLPs evaluated as one ``StackedMLP``: (B, obs), (B, A) -> (2, B)."""
+    """Two Q(s, a) MLPs evaluated as one ``StackedMLP``: (B, obs), (B, A) -> (2, B). TD3's
+    critics too, from its config (which has no ``compute_dtype``: float32)."""
 
-    def __init__(self, obs_dim: int, action_dim: int, config: SACConfig) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, config: Any) -> None:
         super().__init__()
-        self.q = StackedMLP(2, obs_dim + action_dim, config.net_arch, config.activation, 1)
+        dtype = getattr(config, "compute_dtype", "float32")
+        self.q = StackedMLP(2, obs_dim + action_dim, config.net_arch, config.activation, 1, dtype)
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor, frozen: bool = False):
         return self.q(torch.cat([obs, actions], dim=-1), frozen=frozen).squeeze(-1)
@@ -336,6 +355,12 @@ class SAC(OffPolicyAgent):
     ) -> None:
         config = config or SACConfig()
         super().__init__(config, env, spaces)
+        if config.compute_dtype == "bfloat16" and native_bf16() is False:
+            warnings.warn(
+                "compute_dtype='bfloat16' on a CPU without bf16 units (lscpu shows neither "
+                f"{' nor '.join(BF16_FLAGS)}): torch emulates the products, slower than float32",
+                stacklevel=2,
+            )
         self.actor = Actor(self.obs_dim, self.action_dim, config).to(self.device)
         self.critic = TwinCritics(self.obs_dim, self.action_dim, config).to(self.device)
         self.critic_target = TwinCritics(self.obs_dim, self.action_dim, config).to(self.device)
@@ -512,6 +537,11 @@ def sac_arguments(config: SACConfig, env_id: str = kin_panda.ENV_ID) -> dict[str
     """The SAC arguments SB3 and SBX share, from our config (SB3's names are ours)."""
     from stable_baselines3.common.env_util import make_vec_env
 
+    if config.compute_dtype != "float32":
+        raise ValueError(
+            f"compute_dtype={config.compute_dtype!r} is ours only: SB3's and SBX's SAC multiply "
+            "in float32 (compare them with our float32 config)"
+        )
     ent_coef: float | str = config.ent_coef
     if config.learn_ent_coef:
         ent_coef = "auto" if config.ent_coef == 1.0 else f"auto_{config.ent_coef}"

@@ -160,7 +160,9 @@ class StackedSAC:
         K, first = self.n, members[0]
         cfg, obs_dim, action_dim = first.config, first.obs_dim, first.action_dim
         # The actors: trunk, head (kept as nn.Linear's (out, in) per member), gSDE's log std.
-        self.trunk = StackedMLP(K, obs_dim, cfg.net_arch, cfg.activation)
+        self.trunk = StackedMLP(
+            K, obs_dim, cfg.net_arch, cfg.activation, compute_dtype=cfg.compute_dtype
+        )
         head = first.actor.head.weight
         self.head_weight = nn.Parameter(torch.empty(K, *head.shape))
         self.head_bias = nn.Parameter(torch.empty(K, 1, head.shape[0]))
@@ -194,7 +196,9 @@ class StackedSAC:
 
         # The twin critics and their targets: members 2k and 2k + 1 are seed k's two.
         def critic_stack(net: str) -> tuple[StackedMLP, _Stack]:
-            stacked = StackedMLP(2 * K, obs_dim + action_dim, cfg.net_arch, cfg.activation, 1)
+            stacked = StackedMLP(
+                2 * K, obs_dim + action_dim, cfg.net_arch, cfg.activation, 1, cfg.compute_dtype
+            )
             pairs = []
             for k, m in enumerate(members):
                 q = getattr(m, net).q

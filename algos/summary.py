@@ -14,7 +14,8 @@ import numpy as np
 
 import kin_panda
 from algos.config import atomic_write_bytes, atomic_write_png, write_json
-from algos.runs import CURVE_METRIC, PAUSED, RunJob, curve_convergence, read_curve
+from algos.run_folder import CURVE_METRIC, curve_convergence, read_curve
+from algos.runs import PAUSED, RunJob
 from algos.stats import (
     CONVERGENCE_FRACTION,
     INTERVAL,

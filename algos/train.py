@@ -47,8 +47,9 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 
-from algos.experiment import ExperimentClash, build_parser, prepare
+from algos.experiment import ExperimentClash, prepare
 from algos.processes import stop_on_sigterm
+from algos.spec import build_parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -23,8 +23,8 @@ from algos.config import (
     save_config,
 )
 from algos.registry import algorithm
+from hpo.pick import validation_table
 from hpo.study import search_space
-from hpo.validate import validation_table
 from hpo.workers import spent_wall_s, stopped
 
 IMPORTANCE = optuna.importance.PedAnovaImportanceEvaluator

@@ -26,32 +26,40 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
-import shutil
 import sys
 import time
 from collections.abc import Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 
-from algos.config import CorruptFile, atomic_write_bytes, read_json, write_json
+from algos.config import CorruptFile, atomic_write_bytes, write_json
 from algos.evaluate import EVAL_SEED, N_TARGETS
-from algos.experiment import Experiment, prepare
+from algos.experiment import Experiment, build
 from algos.parsing import command_parser, parse_int_list
 from algos.processes import stop_on_sigterm
 from algos.provenance import machine, versions
 from algos.registry import ALGOS, algorithm, resolve_config
+from algos.spec import ExperimentSpec, parse_timesteps
 from hpo.report_render import render
 from hpo.report_rows import (
     BASELINE,
     CONFIGS,
     LIBRARY_ROWS,
-    STUDY_PLOTS,
     TUNED_ROWS,
     absent,
     duplicate,
     migrate_row_folders,
     row_name,
-    study_folder,
+)
+from hpo.report_tuned import (
+    adopt_runs,
+    adopt_study,
+    describe_study,
+    find_best_config,
+    parse_tuned,
+    retire_tuned_row,
+    run_study,
+    validated_runs,
 )
 
 QUICK = {
@@ -65,168 +73,20 @@ QUICK = {
 """``--quick``: budgets that exercise every step of the pipeline in a few minutes (CI)."""
 
 
-# --- what to run ------------------------------------------------------------------------------
-def parse_tuned(items: Sequence[str]) -> dict[tuple[str, str], Path]:
-    """``["ppo=results/hpo-default-ppo", "sac.batched=results/hpo-batched-sac"]`` ->
-    ``{("ppo", "tuned"): Path(...), ("sac", "tuned-batched"): Path(...)}``: each a study folder
-    or a config file, keyed by algorithm and the tuned row it makes (:data:`TUNED_ROWS`)."""
-    rows = {space: row for row, space in TUNED_ROWS.items()}
-    tuned = {}
-    for item in items:
-        key, equals, path = item.partition("=")
-        if not equals or not path:
-            raise ValueError(f"--tuned {item!r}: expected ALGO=PATH or ALGO.SPACE=PATH")
-        algo, _, space = key.partition(".")
-        space = space or "paper"
-        algorithm(algo).space(space)  # an unknown algorithm or space: named
-        if find_best_config(Path(path)) is None:
-            raise ValueError(f"--tuned {item!r}: no best_config.json there (hpo.run writes one)")
-        tuned[algo, rows[space]] = Path(path)
-    return tuned
-
-
-def find_best_config(path: Path) -> Path | None:
-    """A study folder's ``best_config.json``, or the file itself; None if there is none."""
-    candidate = path / "best_config.json" if path.is_dir() else path
-    return candidate if candidate.is_file() else None
-
-
-def describe_study(folder: Path) -> str:
-    """`` (runs/hpo/x holds a study: 150 trials of 20,000 steps)``, or "" where none is."""
-    best = find_best_config(folder)
-    if best is None:
-        return ""
-    settings = json.loads(best.read_text()).get("settings", {})
-    trials = folder / "trials.csv"
-    count = len(trials.read_text().splitlines()) - 1 if trials.is_file() else "?"
-    return f" ({folder} holds a study: {count} trials of {settings.get('timesteps', 0):,} steps)"
-
-
-def run_study(
-    algo: str, folder: Path, trials: int, timesteps: str, workers: int, eval_targets: int
-) -> Path | None:
-    """A study with ``hpo.run`` into ``folder/study``; returns its best config file."""
-    from hpo import run
-
-    options = {
-        "--algo": algo,
-        "--n-trials": trials,
-        "--timesteps": timesteps,
-        "--workers": workers,
-        "--out": folder,
-        "--study-name": "study",
-        "--eval-targets": min(eval_targets, 10_000),
-    }
-    argv = [str(item) for pair in options.items() for item in pair]
-    if trials < 10:
-        argv += ["--n-startup-trials", str(max(1, trials - 1)), "--seeds", "0"]
-    code = run.main(argv)
-    if code != 0:
-        raise KeyboardInterrupt if code == 130 else RuntimeError(f"hpo.run exited with {code}")
-    return find_best_config(folder / "study")
-
-
-def retire_tuned_row(best: Path, folder: Path, row: str = "tuned") -> Path | None:
-    """Move ``folder``'s tuned row ``row`` aside when it is another pick than ``best``; returns
-    where.
-
-    The row (``tuned/``, ``tuned.json`` and the ``study/`` it was drawn from; for
-    ``tuned-batched``, ``tuned-batched/``, ``tuned-batched.json`` and ``study-batched/``) is
-    another study's pick, or another validation's, when its JSON is not ``best``'s bytes: the
-    report is to show ``best`` now, and the old row's runs are kept, whole, under
-    ``folder/retired/<row>-<UTC time>/`` rather than mixed with the new ones or refused."""
-    tuned = folder / f"{row}.json"
-    if not tuned.is_file() or tuned.read_bytes() == best.read_bytes():
-        return None
-    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
-    place = folder / "retired" / f"{row}-{stamp}"
-    place.mkdir(parents=True)
-    for name in (row, study_folder(row), f"{row}.json"):  # the JSON last: it marks the row
-        if (folder / name).exists():
-            (folder / name).rename(place / name)
-    return place
-
-
-def adopt_study(best: Path, folder: Path, row: str = "tuned") -> Path:
-    """Copy the study's best config to ``folder/<row>.json`` (the experiment's source) and its
-    plots and summary to ``folder/study/`` (``study-batched/``), so the report's folder holds
-    all it shows."""
-    folder.mkdir(parents=True, exist_ok=True)
-    tuned = folder / f"{row}.json"
-    data = best.read_bytes()
-    if not tuned.is_file() or tuned.read_bytes() != data:
-        atomic_write_bytes(tuned, data)
-    study = folder / study_folder(row)
-    if best.parent.resolve() != study.resolve():
-        study.mkdir(exist_ok=True)
-        for name in (*STUDY_PLOTS, "summary.md", "trials.csv", "best_config.json"):
-            if (best.parent / name).is_file():
-                shutil.copyfile(best.parent / name, study / name)
-    return tuned
-
-
-def validated_runs(given: Path | None, args: argparse.Namespace) -> list[Path] | None:
-    """The validated pick's run folders, when ``given`` is a study folder whose ``hpo.validate``
-    trained them, every one to its end, on the report's budget, checkpoints and test.
-
-    Those runs are the tuned row (:func:`adopt_runs` copies them where the row's experiment
-    finds them complete): the pick trained on seeds the study never used, which is what the row
-    should show, and a SAC config's three 100K runs are hours on 2 cores."""
-    if given is None or not (given / "validation.json").is_file():
-        return None
-    then = f"rerun python -m hpo.validate {given} to write it again"
-    record = read_json(given / "validation.json", then)
-    request = read_json(given / "validation" / "experiment.json", then)["request"]
-    same = (
-        request["timesteps"] == parse_int_list(args.timesteps, "--timesteps")[0]
-        and request["checkpoints"] == sorted(parse_int_list(args.checkpoints, "checkpoint"))
-        and request["evaluation"]["n_targets"] == args.eval_targets
-        and request["evaluation"]["seed"] == args.eval_seed
-    )
-    runs = [given / "validation" / f"trial_{record['chosen']}" / f"seed_{s}" for s in
-            record["seeds"]]  # fmt: skip
-    if not same or not all((run / "result.json").is_file() for run in runs):
-        return None
-    return runs
-
-
-def adopt_runs(runs: Sequence[Path], experiment: Experiment) -> None:
-    """Copy finished runs (without their checkpoints' weights) into ``experiment``'s folders of
-    the same seeds, once its experiment.json is written."""
-    jobs = {Path(job.folder).name: job for job in experiment.jobs}
-    for run in runs:
-        job = jobs[run.name]
-        target = Path(job.folder)
-        if (target / "result.json").is_file():
-            continue
-        if target.exists():
-            shutil.rmtree(target)
-        skip = shutil.ignore_patterns("*.pt", "owner.lock", "result.json")  # result.json: last
-        shutil.copytree(run, target, ignore=skip)
-        result = read_json(run / "result.json", f"rerun python -m hpo.validate {run.parents[2]}")
-        write_json(target / "result.json", {**result, "label": job.label, "adopted_from": str(run)})
-
-
-def train_argv(algo: str, config: str, source: str, args: argparse.Namespace) -> list[str]:
-    """The ``algos.train`` command line of one row of the report."""
-    options = {
-        "--algo": algo,
-        "--config": source,
-        "--timesteps": args.timesteps,
-        "--checkpoints": args.checkpoints,
-        "--seeds": args.seeds,
-        "--jobs": args.jobs,
-        "--eval-targets": args.eval_targets,
-        "--eval-seed": args.eval_seed,
-        "--out": args.out / algo,
-        "--name": config,
-    }
-    argv = [str(item) for pair in options.items() for item in pair]
-    if config in LIBRARY_ROWS:
-        argv += ["--library", "sb3"]
-    elif args.stack_seeds > 1 and algorithm(algo).stack is not None:  # SB3's train alone
-        argv += ["--stack-seeds", str(args.stack_seeds)]
-    return argv
+def row_spec(
+    algo: str, config: str, source: str, args: argparse.Namespace, seeds: str | None = None
+) -> ExperimentSpec:
+    """The experiment of one row of the report (``seeds``: other than ``--seeds``)."""
+    library_row = config in LIBRARY_ROWS
+    stacks = not library_row and args.stack_seeds > 1 and algorithm(algo).stack is not None
+    return ExperimentSpec(
+        algo=algo, configs=(source,), timesteps=parse_timesteps(args.timesteps),
+        checkpoints=tuple(parse_int_list(args.checkpoints, "checkpoint")),
+        seeds=tuple(parse_int_list(args.seeds if seeds is None else seeds, "seed")),
+        jobs=args.jobs, eval_targets=args.eval_targets, eval_seed=args.eval_seed,
+        out=args.out / algo, name=config, library="sb3" if library_row else "ours",
+        stack_seeds=args.stack_seeds if stacks else 1,  # SB3's train alone
+    )  # fmt: skip
 
 
 PAPER_ALGOS = [algo for algo, entry in sorted(ALGOS.items()) if entry.paper is not None]
@@ -379,7 +239,7 @@ def check_request(args: argparse.Namespace, tuned_paths: dict[str, Path]) -> Non
                 source = str(best)
             elif config in LIBRARY_ROWS and not sb3_available():
                 continue  # left out by plan, saying what to install
-            prepare(train_argv(algo, config, source, args))
+            build(row_spec(algo, config, source, args))
 
 
 def plan(
@@ -426,8 +286,7 @@ def plan(
                     shown = ", ".join(map(str, runs))
                     print(f"{algo}: the {config} row is the validation's runs ({shown})")
                     seeds = ",".join(run.name.removeprefix("seed_") for run in runs)
-                    row_args = argparse.Namespace(**{**vars(args), "seeds": seeds})
-                    experiment = prepare(train_argv(algo, config, source, row_args))
+                    experiment = build(row_spec(algo, config, source, args, seeds))
                     experiments.append((f"{algo} {config}", experiment, runs))
                     continue
             elif config in LIBRARY_ROWS:
@@ -448,7 +307,7 @@ def plan(
                 print(f"{algo}: the sb3 preset is {BASELINE}'s config; its row is left out")
                 continue
             experiments.append(
-                (f"{algo} {config}", prepare(train_argv(algo, config, source, args)), [])
+                (f"{algo} {config}", build(row_spec(algo, config, source, args)), [])
             )
     return experiments
 

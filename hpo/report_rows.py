@@ -19,7 +19,8 @@ from typing import Any
 from algos.config import config_to_dict, read_json
 from algos.experiment import Variant
 from algos.registry import ALGOS, algorithm, resolve_config
-from algos.runs import RunJob, training_wall_s
+from algos.run_folder import training_wall_s
+from algos.runs import RunJob
 from algos.stats import (
     SUCCESS_BOUNDS,
     Aggregate,

@@ -23,13 +23,10 @@ algos.train --config`` loads it), trials.csv, summary.md and the plots.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import math
-import multiprocessing
 import os
 import platform
 import shlex
-import signal
 import sys
 import time
 from collections.abc import Sequence
@@ -39,13 +36,13 @@ from typing import Any
 
 import optuna
 import torch
-from tqdm import tqdm
 
-from algos.parsing import command_parser, folder_name, parse_int_list
+from algos.parsing import at_least, command_parser, folder_name, parse_int_list
 from algos.processes import stop_on_sigterm
 from algos.provenance import cpu_model, machine, versions
 from algos.registry import ALGOS, algorithm, stacking_algos
 from hpo.outputs import budget_text, dashboard_hint, write_outputs
+from hpo.sitting import finished_trials, record_sitting, run_workers
 from hpo.storage import STORAGE_ENV, HeartbeatOptions, StudyError, open_storage, redact_argv
 from hpo.study import (
     METRICS,
@@ -53,13 +50,12 @@ from hpo.study import (
     StudySettings,
     check_settings,
     ensure_baseline,
-    make_pruner,
     make_sampler,
     open_study,
 )
 from hpo.validate import plan as validate_plan
 from hpo.validate import run_validation
-from hpo.workers import run_worker, spent_wall_s
+from hpo.workers import spent_wall_s
 
 
 def by_algo(field: str, show=str) -> str:
@@ -223,42 +219,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _training_args(folder: Path, every: int, stack: int = 1) -> dict[str, Any]:
-    """``run_worker``'s training arguments: trials' resume points under ``folder/resume/`` (or
-    none), and the SAC seeds trained together."""
-    return {"resume_folder": folder / "resume" if every else None, "save_every": every,
-            "stack": stack}  # fmt: skip
-
-
-def _worker_process(
-    storage: str | None,
-    heartbeat: HeartbeatOptions,
-    folder: str,
-    name: str,
-    settings: StudySettings,
-    n_trials: int,
-    index: int,
-    stored: int,
-    deadline: float | None,
-    resume_every: int,
-    stack: int = 1,
-) -> None:
-    """A spawned worker: its own storage connection, a sampler seeded apart from the others
-    (and from earlier sittings': ``stored`` trials were in the study when this one began)."""
-    torch.set_num_threads(1)
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
-    backend, _ = open_storage(storage, Path(folder), heartbeat)
-    study = optuna.load_study(
-        study_name=name,
-        storage=backend,
-        sampler=make_sampler(settings, worker=index, stored=stored),
-        pruner=make_pruner(settings),
-    )
-    with contextlib.suppress(KeyboardInterrupt):  # the trial is recorded as interrupted
-        run_worker(study, settings, n_trials, Path(folder) / "slots.lock", deadline=deadline,
-                   **_training_args(Path(folder), resume_every, stack))  # fmt: skip
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
@@ -295,12 +255,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.n_trials = getattr(args, "n_trials", study.n_trials)
         budget = getattr(args, "time_budget", None)
         args.time_budget = study.time_budget_h if budget is None else parse_hours(budget)
-        if args.n_trials < 1:
-            raise ValueError(f"--n-trials={args.n_trials}: must be >= 1")
-        if args.workers < 1:
-            raise ValueError(f"--workers={args.workers}: must be >= 1")
-        if args.validate < 0:
-            raise ValueError(f"--validate={args.validate}: must be >= 0")
+        at_least("--n-trials", args.n_trials)
+        at_least("--workers", args.workers)
+        at_least("--validate", args.validate, 0)
         if args.stack_seeds < 1 or (args.stack_seeds > 1 and algorithm(args.algo).stack is None):
             stacking = " or ".join(a.upper() for a in stacking_algos())
             raise ValueError(f"--stack-seeds={args.stack_seeds}: >= 1, and above 1 for "
@@ -331,7 +288,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     stored = len(study.get_trials(deepcopy=False))  # 0 for a new study: see sampler_seed
     study.sampler = make_sampler(settings, worker=0, stored=stored)
     ensure_baseline(study, settings)
-    already = _finished(study)
+    already = finished_trials(study)
     spent = spent_wall_s(study)
     budget = "" if args.time_budget is None else (
         f"; {budget_text(spent / 3600)} of its {budget_text(args.time_budget)} budget spent"
@@ -346,7 +303,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     deadline = None if args.time_budget is None else time.time() + args.time_budget * 3600 - spent
     interrupted, out_of_time = False, True  # a spent budget: no sitting
     if deadline is None or time.time() < deadline:
-        interrupted = _run_workers(study, settings, args, folder, name, stored, deadline)
+        interrupted = run_workers(study, settings, args, folder, name, stored, deadline)
         out_of_time = deadline is not None and time.time() >= deadline
         record_sitting(
             study, started, time.perf_counter() - start, interrupted, args.workers,
@@ -373,11 +330,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("interrupted: finished trials are kept; rerun the same command to resume",
               file=sys.stderr)  # fmt: skip
         return 130
-    if out_of_time and _finished(study) < args.n_trials:
+    if out_of_time and finished_trials(study) < args.n_trials:
         print(
             f"the study's time budget ({budget_text(args.time_budget)} over every sitting) is "
             "spent: "
-            f"{_finished(study)} of {args.n_trials} trials finished; rerun with a larger "
+            f"{finished_trials(study)} of {args.n_trials} trials finished; rerun with a larger "
             "--time-budget to go on",
             file=sys.stderr,
         )
@@ -390,96 +347,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 1
         return run_validation(study, folder, experiment, trials)
     return 0
-
-
-def _run_workers(
-    study: optuna.Study,
-    settings: StudySettings,
-    args: argparse.Namespace,
-    folder: Path,
-    name: str,
-    stored: int,
-    deadline: float | None,
-) -> bool:
-    """This process is worker 0 (with the progress bar); ``--workers - 1`` more are spawned.
-    Returns True when interrupted."""
-    context = multiprocessing.get_context("spawn")
-    children = [
-        context.Process(
-            target=_worker_process,
-            args=(
-                args.storage,
-                args.heartbeat,
-                str(folder),
-                name,
-                settings,
-                args.n_trials,
-                index,
-                stored,
-                deadline,
-                args.resume_every,
-                args.stack_seeds,
-            ),
-        )
-        for index in range(1, args.workers)
-    ]
-    for child in children:
-        child.start()
-    bar = tqdm(total=args.n_trials, initial=_finished(study), unit="trial", desc="trials",
-               disable=args.quiet)  # fmt: skip
-
-    def on_trial(_: optuna.trial.FrozenTrial) -> None:
-        bar.n = _finished(study)
-        best = [t.value for t in study.get_trials(deepcopy=False) if t.value is not None]
-        if best:
-            bar.set_postfix(best=f"{max(best):.4f}", refresh=False)
-        bar.refresh()
-
-    interrupted = False
-    try:
-        run_worker(study, settings, args.n_trials, folder / "slots.lock", on_trial=on_trial,
-                   deadline=deadline,
-                   **_training_args(folder, args.resume_every, args.stack_seeds))  # fmt: skip
-        while any(child.is_alive() for child in children):
-            time.sleep(1.0)
-            on_trial(None)  # type: ignore[arg-type]
-    except KeyboardInterrupt:
-        interrupted = True
-        for child in children:
-            if child.is_alive():
-                os.kill(child.pid, signal.SIGINT)  # type: ignore[arg-type]
-    finally:
-        for child in children:
-            child.join(timeout=120)
-        on_trial(None)  # type: ignore[arg-type]
-        bar.close()
-    return interrupted
-
-
-def record_sitting(
-    study: optuna.Study,
-    started: str,
-    wall_s: float,
-    interrupted: bool,
-    workers: int,
-    out_of_time: bool = False,
-    time_budget_h: float | None = None,
-) -> None:
-    """Append this command's wall time to the study's ``sittings``, so a study spread over
-    several sittings has its whole wall time (a sitting killed outright, SIGKILL, is missing),
-    which its time budget is counted against."""
-    sittings = list(study.user_attrs.get("sittings", []))
-    sittings.append({"started": started, "wall_s": round(wall_s, 1), "workers": workers,
-                     "interrupted": interrupted, "out_of_time": out_of_time,
-                     "time_budget_h": time_budget_h, "host": platform.node(),
-                     "cpu": cpu_model()})  # fmt: skip
-    study.set_user_attr("sittings", sittings)
-
-
-def _finished(study: optuna.Study) -> int:
-    """Trials towards the total that have finished (complete or pruned)."""
-    done = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
-    return len(study.get_trials(deepcopy=False, states=done))
 
 
 if __name__ == "__main__":

@@ -2,40 +2,20 @@
 
 :func:`open_storage` opens any of them and hands back a URL safe to print (passwords masked,
 :func:`printable_url`); the storage URL may come from ``$KIN_PANDA_STORAGE`` instead of the
-command line (:data:`STORAGE_ENV`). Optuna's journal writes each operation as one JSON line,
-appended under a lock file; a crash mid-write or a full disk (a SAC checkpoint with its replay
-buffer is 100+ MB, so a long study can fill a disk) leaves the last line cut short. Optuna reads
-past such a last line, but the next append lands right after it, and from then on the journal
-cannot be read at all (``JSONDecodeError`` on every open; Optuna issue #5138). Three guards,
-all in :class:`SealedJournalBackend` and :func:`open_journal`:
-
-- :func:`repair_journal` cuts a torn end back to the last complete record when the study is
-  opened, keeping a copy of the torn file;
-- a writer that finds the file not ending in a newline under the journal's lock (a writer
-  killed mid-append while the study's workers are alive, a disk that filled and freed again)
-  seals the torn line with :data:`SEAL` and starts its own records on a new line, so appends
-  never merge with a torn predecessor; readers skip a sealed line, saying so once;
-- any other line that is not a record (a journal damaged in the middle) is refused with
-  :class:`JournalDamaged`, naming the file and the line, and ``python -m hpo.storage cut``
-  keeps every record before it (docs: Tuning, "A damaged journal").
+command line (:data:`STORAGE_ENV`). The journal file's guards against torn and damaged records
+(what Optuna 5.1 lacks: its issue #5138) are :mod:`hpo.journal`; ``python -m hpo.storage cut
+JOURNAL`` keeps every record before a damaged line.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
-import os
-import shutil
-import sys
 import warnings
-from collections.abc import Callable, Sequence
-from datetime import UTC, datetime
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import optuna
-from optuna.storages import JournalStorage, RDBStorage
-from optuna.storages.journal import JournalFileBackend, JournalFileOpenLock
+from optuna.storages import RDBStorage
 
 
 class StudyError(ValueError):
@@ -163,6 +143,8 @@ def open_storage(
     is created. A storage that cannot be opened raises :class:`StudyError` naming it, with its
     password masked.
     """
+    from hpo.journal import open_journal  # it imports StudyError from here
+
     if storage is None or (storage.endswith(".log") and "://" not in storage):
         path = folder / "journal.log" if storage is None else Path(storage)
         try:
@@ -207,137 +189,12 @@ def open_storage(
         raise StudyError(f"storage {shown!r} cannot be opened: {reason}") from None
 
 
-SEAL = b"\t<a torn record, sealed by the next writer>"
-"""What a writer appends to a torn last line before its own records (then a newline)."""
-
-
-class JournalDamaged(StudyError):
-    """A line in the middle of a journal that is not a record: the study cannot be read past
-    it, and nothing was changed."""
-
-    def __init__(self, path: Path, line: int, reason: str) -> None:
-        self.path, self.line = path, line
-        super().__init__(
-            f"{path} line {line:,} is not a journal record ({reason}); nothing was changed. "
-            f"To go on with the {line - 1:,} lines before it: python -m hpo.storage cut {path}"
-        )
-
-
-class SealedJournalBackend(JournalFileBackend):
-    """Optuna's journal file whose appends cannot merge with a torn predecessor and whose
-    reader skips a sealed torn line (see the module's text) instead of failing on it.
-
-    ``read_logs`` numbers the records it yields, not the lines, so a skipped line does not
-    shift the log numbers ``JournalStorage`` asks for."""
-
-    def __init__(self, file_path: str, lock_obj: JournalFileOpenLock | None = None) -> None:
-        super().__init__(file_path, lock_obj)
-        self._starts: dict[int, tuple[int, int]] = {0: (0, 0)}  # record -> (byte, line) offset
-        self._told: set[int] = set()
-
-    def read_logs(self, log_number_from: int) -> Any:
-        path = Path(self._file_path)
-        start = max(n for n in self._starts if n <= log_number_from)
-        offset, line_number = self._starts[start]
-        number = start
-        with path.open("rb") as handle:
-            size = os.fstat(handle.fileno()).st_size  # what another writer adds later waits
-            handle.seek(offset)
-            while offset < size:
-                line = handle.readline()
-                if not line.endswith(b"\n") or offset + len(line) > size:
-                    break  # being written now, or a torn end (repaired at the next open)
-                offset, line_number = offset + len(line), line_number + 1
-                body = line.rstrip(b"\r\n")
-                if body.endswith(SEAL):
-                    if line_number not in self._told:
-                        self._told.add(line_number)
-                        print(f"{path} line {line_number:,}: a record torn by a writer that "
-                              "died mid-append; skipped", file=sys.stderr, flush=True)  # fmt: skip
-                    continue
-                try:
-                    record = json.loads(body)
-                except ValueError as error:  # JSONDecodeError, or bytes that are not UTF-8
-                    raise JournalDamaged(path, line_number, str(error)) from None
-                number += 1
-                self._starts[number] = (offset, line_number)
-                if number > log_number_from:
-                    yield record
-
-    def append_logs(self, logs: list[dict[str, Any]]) -> None:
-        text = "".join(json.dumps(log, separators=(",", ":")) + "\n" for log in logs)
-        self._lock.acquire()  # the lock Optuna's own writer appends under
-        try:
-            self._append(text)
-        finally:
-            self._lock.release()
-
-    def _append(self, text: str) -> None:
-        with open(self._file_path, "a+b") as handle:
-            handle.seek(0, os.SEEK_END)
-            if handle.tell() > 0:
-                handle.seek(-1, os.SEEK_END)
-                if handle.read(1) != b"\n":  # a torn predecessor: seal it, then a new line
-                    handle.seek(0, os.SEEK_END)
-                    last = _last_line(handle)
-                    handle.write(b"\n" if _is_record(last) else SEAL + b"\n")
-            handle.write(text.encode("utf-8"))
-            handle.flush()
-            os.fsync(handle.fileno())
-
-
-def _last_line(handle: Any) -> bytes:
-    """The bytes after the file's last newline (the handle left at the end)."""
-    end = handle.tell()
-    chunk = 1 << 16
-    position, tail = end, b""
-    while position > 0 and b"\n" not in tail:
-        step = min(chunk, position)
-        position -= step
-        handle.seek(position)
-        tail = handle.read(step) + tail
-    handle.seek(end)
-    return tail[tail.rfind(b"\n") + 1 :]
-
-
-def open_journal(path: Path) -> JournalStorage:
-    """The journal file at ``path`` as an Optuna storage (:class:`SealedJournalBackend`),
-    repaired first if its end is torn. A line in its middle that is not a record raises
-    :class:`JournalDamaged`."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    repair_journal(path)
-    backend = SealedJournalBackend(str(path), lock_obj=JournalFileOpenLock(str(path)))
-    return JournalStorage(backend)
-
-
-def cut_journal(path: Path) -> tuple[int, Path] | None:
-    """Cut the journal at ``path`` before its first damaged line (:class:`JournalDamaged`),
-    keeping the whole file as ``journal.log.damaged-<UTC time>`` beside it; returns (the
-    records kept, the copy), or None when nothing is damaged. Trials the cut leaves running
-    are failed and their configs run again by the next ``hpo.run``, as after a kill."""
-    backend = SealedJournalBackend(str(path), lock_obj=JournalFileOpenLock(str(path)))
-    try:
-        kept = sum(1 for _ in backend.read_logs(0))
-    except JournalDamaged as damaged:
-        line = damaged.line
-    else:
-        return None
-
-    def before_line(data: bytes) -> int:
-        keep = 0
-        for _ in range(line - 1):
-            keep = data.index(b"\n", keep) + 1
-        return keep
-
-    _, backup = _cut(path, before_line, "damaged")
-    assert backup is not None
-    kept = sum(1 for _ in SealedJournalBackend(str(path)).read_logs(0))
-    return kept, backup
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m hpo.storage cut JOURNAL``: :func:`cut_journal`, said in one line."""
+    """``python -m hpo.storage cut JOURNAL``: :func:`hpo.journal.cut_journal`, said in one
+    line."""
     import argparse
+
+    from hpo.journal import cut_journal
 
     parser = argparse.ArgumentParser(
         prog="python -m hpo.storage",
@@ -362,70 +219,3 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
-
-
-def repair_journal(path: Path) -> Path | None:
-    """Cut ``path`` back to its last complete record if its end is torn; returns the copy of
-    the torn file kept beside it (``journal.log.torn-<UTC time>``), or None if it was whole.
-
-    Done under the journal's own lock, the one Optuna's writers hold while they append, so no
-    record being written is mistaken for a torn one. The lost record is at most the one
-    operation that was being written: a trial it belonged to is left running by a dead worker,
-    and is failed and run again as after a kill (:func:`hpo.workers.reap_dead_workers`).
-    """
-    if not path.is_file() or path.stat().st_size == 0:
-        return None
-    data, backup = _cut(path, complete_length, "torn")
-    if backup is None:
-        return None
-    keep = complete_length(data)
-    print(
-        f"{path}: its last record was incomplete ({len(data) - keep:,} bytes, from a crash or a "
-        f"full disk mid-write); cut back to the last complete one, the torn file kept as "
-        f"{backup.name}",
-        file=sys.stderr,
-    )
-    return backup
-
-
-def _cut(path: Path, keep: Callable[[bytes], int], name: str) -> tuple[bytes, Path | None]:
-    """Under the journal's lock: cut ``path`` to its first ``keep(data)`` bytes, keeping the
-    whole file as ``<file name>.<name>-<UTC time>`` first; returns (the data as it was, the copy),
-    the copy None when nothing was to cut."""
-    lock = JournalFileOpenLock(str(path))
-    lock.acquire()
-    try:
-        data = path.read_bytes()
-        length = keep(data)
-        if length == len(data):
-            return data, None
-        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S.%fZ")
-        backup = path.with_name(f"{path.name}.{name}-{stamp}")
-        shutil.copyfile(path, backup)
-        with path.open("r+b") as handle:
-            handle.truncate(length)
-            handle.flush()
-            os.fsync(handle.fileno())
-    finally:
-        lock.release()
-    return data, backup
-
-
-def complete_length(data: bytes) -> int:
-    """The length of ``data`` up to the end of its last complete record: a newline-terminated
-    line holding a JSON object. Lines are checked from the end until one is complete."""
-    keep = len(data)
-    while keep > 0:
-        start = data.rfind(b"\n", 0, keep - 1) + 1  # the first byte of the line ending at keep
-        line = data[start:keep]
-        if line.endswith(b"\n") and _is_record(line):
-            return keep
-        keep = start
-    return 0
-
-
-def _is_record(line: bytes) -> bool:
-    try:
-        return isinstance(json.loads(line), dict)
-    except ValueError:  # JSONDecodeError, or bytes that are not UTF-8
-        return False

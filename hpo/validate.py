@@ -12,20 +12,18 @@ test (100,000 targets). Their configs go to ``<study>/validation_configs/``, and
 ``algos.train`` experiment in ``<study>/validation/``, with its layout, its resume (rerun the
 same command) and its report.
 
-The pick (:func:`choose`): the config whose worst checkpoint has the highest 95% lower bound on
-its mean success, ties broken by the study's score. A config that is good at the budget and
-falls later has a low worst checkpoint, and one that is good on average but unsteady over seeds
-has a low bound. ``best_config.json`` becomes that config; the study's own best stays in
-``study_best_config.json``, and ``summary.md`` shows the study's scores beside the validated
-ones (``validation.json`` holds the same as data). A trial that can no longer be the pick once
-the study's best is validated stops at the first checkpoint (:func:`validate`'s two stages).
+The pick (:func:`hpo.pick.choose`): the config whose worst checkpoint has the highest 95% lower
+bound on its mean success, ties broken by the study's score. A config that is good at the budget and
+falls later has a low worst checkpoint, and one that is good on average but unsteady over seeds has
+a low bound. ``best_config.json`` becomes that config; the study's own best stays in
+``study_best_config.json``, and ``summary.md`` shows the study's scores beside the validated ones
+(``validation.json`` holds the same as data). A trial that can no longer be the pick once the
+study's best is validated stops at the first checkpoint (:func:`validate`'s two stages).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import os
 import sys
 import tempfile
@@ -35,69 +33,32 @@ from typing import Any
 
 import optuna
 import torch
-from optuna.trial import TrialState
 
 from algos.config import atomic_write_bytes, config_from_dict, read_json, save_config, write_json
 from algos.evaluate import N_TARGETS
-from algos.experiment import Experiment, prepare
+from algos.experiment import Experiment, build
 from algos.parsing import command_parser, parse_int_list
 from algos.processes import stop_on_sigterm
 from algos.registry import ALGOS, algorithm
-from algos.runs import DEFAULT_SAVE_EVERY, process_wall_s, stacked_groups, training_wall_s
+from algos.run_folder import process_wall_s, stacked_groups, training_wall_s
+from algos.runs import DEFAULT_SAVE_EVERY
+from algos.spec import ExperimentSpec
+from hpo.pick import (
+    RULE,
+    VALIDATION_HEADING,
+    choose,
+    falls,
+    label,
+    lower_bound,
+    top_trials,
+    validation_table,
+    worst_lower_bound,
+)
 from hpo.storage import STORAGE_ENV, StudyError, open_storage
 
 DEFAULT_SEEDS = (100, 101, 102)
 """Validation seeds: no study's default seeds (0, 1) and no report row's (0-4)."""
 DEFAULT_CHECKPOINTS = (20_000, 50_000, 100_000)
-RULE = (
-    "the highest 95% lower bound at its worst checkpoint (mean success over the validation "
-    "seeds), ties broken by the study's score"
-)
-
-
-def top_trials(study: optuna.Study, k: int) -> list[optuna.trial.FrozenTrial]:
-    """The ``k`` best complete trials by score, one per distinct config (an enqueued config
-    that equals a sampled one counts once)."""
-    complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
-    ranked = sorted(complete, key=lambda t: (-t.value, t.number))
-    chosen, seen = [], set()
-    for trial in ranked:
-        key = json.dumps(trial.user_attrs["config"], sort_keys=True)
-        if key not in seen:
-            seen.add(key)
-            chosen.append(trial)
-        if len(chosen) == k:
-            break
-    return chosen
-
-
-def label(trial: optuna.trial.FrozenTrial) -> str:
-    return f"trial_{trial.number}"
-
-
-def lower_bound(cell: dict[str, float]) -> float:
-    """A checkpoint's 95% lower bound (its mean where one seed gives no bound)."""
-    low = cell.get("ci_low", math.nan)
-    return cell["mean"] if cell.get("n", 0) < 2 or not math.isfinite(low) else low
-
-
-def worst_lower_bound(success: dict[str, dict[str, float]]) -> float:
-    """The lowest 95% lower bound over the checkpoints reached (:func:`lower_bound`)."""
-    reached = [lower_bound(cell) for cell in success.values() if cell.get("n", 1) > 0]
-    return min(reached, default=math.nan)
-
-
-def falls(success: dict[str, dict[str, float]]) -> bool:
-    """The seeds support a decline: a later checkpoint's 95% interval lies wholly below the
-    first checkpoint's (its upper bound under the first's lower bound)."""
-    cells = [success[c] for c in sorted(success, key=int)]
-    first = cells[0]
-    return any(cell["ci_high"] < first["ci_low"] for cell in cells[1:])
-
-
-def choose(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """The validated pick among ``rows`` (each with ``score`` and ``success``): :data:`RULE`."""
-    return max(rows, key=lambda r: (worst_lower_bound(r["success"]), r["score"]))
 
 
 def save_trial_config(
@@ -110,7 +71,7 @@ def save_trial_config(
                 score=trial.value, **metadata)  # fmt: skip
 
 
-def train_argv(
+def validation_spec(
     algo: str,
     configs: Sequence[Path],
     seeds: Sequence[int],
@@ -121,15 +82,14 @@ def train_argv(
     jobs: int,
     save_every: int = DEFAULT_SAVE_EVERY,
     stack_seeds: int = 1,
-) -> list[str]:
-    """The ``algos.train`` command line of the validation runs."""
-    return [
-        "--algo", algo, "--config", *map(str, configs),
-        "--seeds", ",".join(map(str, seeds)), "--timesteps", str(timesteps),
-        "--checkpoints", ",".join(map(str, checkpoints)), "--eval-targets", str(eval_targets),
-        "--out", str(folder), "--name", "validation", "--jobs", str(jobs), "--no-tensorboard",
-        "--save-every", str(save_every), "--stack-seeds", str(stack_seeds),
-    ]  # fmt: skip
+) -> ExperimentSpec:
+    """The validation runs' experiment, ``folder/validation``."""
+    return ExperimentSpec(
+        algo=algo, configs=tuple(map(str, configs)), seeds=tuple(sorted(set(seeds))),
+        timesteps=timesteps, checkpoints=tuple(sorted(set(checkpoints))),
+        eval_targets=eval_targets, out=folder, name="validation", jobs=jobs, tensorboard=False,
+        save_every=save_every, stack_seeds=stack_seeds,
+    )  # fmt: skip
 
 
 def plan(
@@ -182,15 +142,15 @@ def plan(
         drafts = [Path(scratch) / f"{label(t)}.json" for t in trials]
         for trial, path in zip(trials, drafts, strict=True):
             save_trial_config(study, trial, path)
-        prepare(train_argv(algo, drafts, seeds, timesteps, checkpoints, eval_targets, folder,
-                           jobs, save_every, stack_seeds))  # fmt: skip
+        build(validation_spec(algo, drafts, seeds, timesteps, checkpoints, eval_targets, folder,
+                              jobs, save_every, stack_seeds))  # fmt: skip
     paths = [folder / "validation_configs" / f"{label(t)}.json" for t in trials]
     for trial, path in zip(trials, paths, strict=True):
         if not path.is_file():
             save_trial_config(study, trial, path)
-    argv = train_argv(algo, paths, seeds, timesteps, checkpoints, eval_targets, folder, jobs,
-                      save_every, stack_seeds)  # fmt: skip
-    return prepare(argv), trials
+    spec = validation_spec(algo, paths, seeds, timesteps, checkpoints, eval_targets, folder, jobs,
+                           save_every, stack_seeds)  # fmt: skip
+    return build(spec), trials
 
 
 def validate(
@@ -282,77 +242,6 @@ def training_s(experiment: Experiment, results: Sequence[dict[str, Any]]) -> flo
         }
         for job in experiment.jobs
     )
-
-
-VALIDATION_HEADING = "## Validation at the horizon"
-
-
-def validation_table(record: dict[str, Any]) -> str:
-    """Markdown: each validated trial's study score beside its success at every checkpoint."""
-    checkpoints = record["checkpoints"]
-    seeds = record["seeds"]
-    head = " | ".join(f"{c // 1000}K" if c % 1000 == 0 else str(c) for c in checkpoints)
-    lines = [
-        VALIDATION_HEADING,
-        "",
-        f"The {len(record['rows'])} best trials, trained again on seeds "
-        f"{', '.join(map(str, seeds))} (the study never trained on them) to "
-        f"{record['timesteps']:,} env steps, each checkpoint on the paper's test "
-        f"({record['eval_targets']:,} targets): success (%), mean with its 95% Student t "
-        f"interval over the seeds. The study's score is at {record['study_budget']:,} steps "
-        "on its own seeds and targets.",
-        "",
-        f"| trial | study score (%) | {head} | worst lower bound | falls later (intervals apart) |",
-        "|---|---|" + "---|" * len(checkpoints) + "---|---|",
-    ]
-    for row in record["rows"]:
-        cells = []
-        for c in checkpoints:
-            cell = row["success"][str(c)]
-            if row.get("stopped_at") is not None and c > row["stopped_at"]:
-                cells.append("not trained")
-                continue
-            cells.append(
-                f"{100 * cell['mean']:.2f} [{100 * cell['ci_low']:.2f}, "
-                f"{100 * cell['ci_high']:.2f}]"
-            )
-        name = str(row["trial"]) + (f" ({row['known']})" if row["known"] else "")
-        if row["trial"] == record["chosen"]:
-            name = f"**{name}: best_config.json**"
-        if row["trial"] == record["study_best"]:
-            name += " (the study's best)"
-        lines.append(
-            f"| {name} | {100 * row['score']:.2f} | {' | '.join(cells)} | "
-            f"{100 * row['worst_lower_bound']:.2f} | {'yes' if row['falls'] else 'no'} |"
-        )
-    lines += ["", f"best_config.json is the pick by {record['rule']}; the study's own best is "
-              "study_best_config.json."]  # fmt: skip
-    if "training_s" in record:  # validations before 2026-12-17 did not record it
-        lines += ["", f"Training: {record['training_s'] / 3600:.2f} h, the runs' wall times "
-                  "summed, each over all its sittings (time a run was paused or shared its core "
-                  "counts; work a kill lost and redone does not)."]  # fmt: skip
-    stacked = [r for r in record["rows"] if r.get("stacked_with")]
-    if stacked:
-        groups = "; ".join(
-            f"trial {r['trial']}, " + " and ".join(
-                "seeds " + ", ".join(map(str, g)) for g in r["stacked_with"])
-            for r in stacked
-        )  # fmt: skip
-        lines += ["", f"Trained stacked (`--stack-seeds`: several seeds of a trial in one "
-                  f"process, each as alone up to float rounding): {groups}."]  # fmt: skip
-    stopped = [r for r in record["rows"] if r.get("stopped_at") is not None]
-    if stopped:
-        bar = record["stop_bar"]
-        names = ", ".join(
-            f"{r['trial']} ({100 * lower_bound(r['success'][str(r['stopped_at'])]):.2f})"
-            for r in stopped
-        )
-        lines += ["", f"Stopped at {stopped[0]['stopped_at']:,} steps, where their lower bound "
-                  f"lies below trial {bar['trial']}'s worst ({100 * bar['worst_lower_bound']:.2f}"
-                  f"): trials {names}. A trial's worst lower bound is at most that, so no later "
-                  "checkpoint could make one the pick; rerunning hpo.validate keeps them "
-                  "paused there."]  # fmt: skip
-    return "\n".join(lines)
 
 
 def load_study_folder(folder: Path, storage: str | None, name: str | None) -> optuna.Study:

@@ -38,9 +38,10 @@ from algos.compare import evaluation_key
 from algos.config import read_json, without_seed
 from algos.parsing import command_parser
 from algos.summary import steps_label
+from hpo.pick import worst_lower_bound
 from hpo.storage import StudyError
 from hpo.study import StudySettings
-from hpo.validate import load_study_folder, worst_lower_bound
+from hpo.validate import load_study_folder
 
 LABEL = re.compile(r"trial_(\d+)$")
 

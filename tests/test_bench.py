@@ -6,7 +6,8 @@ import re
 
 import pytest
 
-from algos import bench
+from algos import bench, bench_sac, bench_threshold
+from algos.provenance import native_bf16
 from algos.sac import sac_config, sbx_sac
 from algos.sb3 import sbx_available
 
@@ -39,21 +40,21 @@ def test_quick_bench_prints_every_table(capsys: pytest.CaptureFixture[str]) -> N
         "ours, batched-64 preset, n_envs=64",
     }
     sac = table(out, "# SAC training throughput")
-    peers = {"SB3, the same hyperparameters", bench.SB3_FLUSHED_ROW}
+    peers = {"SB3, the same hyperparameters", bench_sac.SB3_FLUSHED_ROW}
     if sbx_available():  # the dev extra installs it: CI times SBX too
-        peers.add(bench.SBX_ROW)
+        peers.add(bench_sac.SBX_ROW)
         assert re.search(r"ours over SBX: [0-9.]+x", out)
-    assert set(sac) == {"ours, sb3 preset, n_envs=1", bench.stacked_row(3), *peers}
+    assert set(sac) == {"ours, sb3 preset, n_envs=1", bench_sac.stacked_row(3), *peers}
     assert re.search(r"3 seeds stacked train [0-9,]+ env steps/s in all: [0-9.]+x one seed", out)
     for rate in [*ppo.values(), *sac.values()]:
         assert float(rate.replace(",", "")) > 0
 
-    assert re.search(r"bf16 matrix units on this CPU: AVX512-BF16 (yes|no), AMX-BF16 (yes|no)", out)
+    assert re.search(r"bf16 matrix units on this CPU: avx512_bf16 (yes|no), amx_bf16 (yes|no)", out)
     products = table(out, "| matrix product")
     assert all(float(ms) > 0 for ms in products.values())
     assert (
         len(products) == 2 + sbx_available()
-        and (bench.JAX_PRODUCT_ROW in products) == sbx_available()
+        and (bench_sac.JAX_PRODUCT_ROW in products) == sbx_available()
     )
 
     step = table(out, "| SAC gradient step")
@@ -64,12 +65,13 @@ def test_quick_bench_prints_every_table(capsys: pytest.CaptureFixture[str]) -> N
     # load the profiled kernels came out at 1.04x and 1.8x the whole step.
     assert matmul > 0 and whole > 0
     assert float(step["the same passes under bf16 autocast"]) > 0
-    assert float(step[bench.ADAM_ROW]) > 0
+    assert float(step[bench_sac.ADAM_ROW]) > 0
     assert float(step["torch.optim.Adam over the same parameters as SB3 lays them out"]) > 0
-    assert float(step[bench.STACKED_MATMUL_ROW]) > 0 and float(step[bench.STACKED_STEP_ROW]) > 0
-    assert float(step[bench.SB3_STEP_ROW]) > 0
+    assert float(step[bench_sac.STACKED_MATMUL_ROW]) > 0
+    assert float(step[bench_sac.STACKED_STEP_ROW]) > 0
+    assert float(step[bench_sac.SB3_STEP_ROW]) > 0
     if sbx_available():
-        assert float(step[bench.SBX_STEP_ROW]) > 0
+        assert float(step[bench_sac.SBX_STEP_ROW]) > 0
     by_batch = table(out, "# SAC gradient step by batch size")
     assert list(by_batch) == ["256"] and float(by_batch["256"]) > 0  # --quick: batch 256 only
     bound = re.search(r"at most ([0-9.]+)x over SB3 at fp32", out)
@@ -103,6 +105,8 @@ def test_the_threshold_race_prints_both_tables_and_gives_the_cpus_back(capsys) -
     names = {"ours, batched-64", "SB3, batched-64"} | (
         {"SBX, batched-64"} if sbx_available() else set()
     )
+    if native_bf16():  # the opt-in bf16 products race where the CPU has the units
+        names.add("ours, batched-64, compute_dtype=bfloat16")
     assert set(sac) == names
     ppo = table(out, "PPO, seeds [0]")
     assert set(ppo) == {"ours, batched-64", "SB3, its defaults (sb3)"}
@@ -118,10 +122,10 @@ def test_subnormal_timing_from_a_checkpoint(tmp_path) -> None:
     agent.learn(40)
     agent.save(tmp_path / "with.pt", include_buffer=True)
     agent.save(tmp_path / "without.pt")
-    rows = dict(bench.subnormal_costs(1, 0, tmp_path / "with.pt", steps=2))
-    assert rows["speed-up from flushing (x)"] > 0 and rows[bench.SB3_SAME_STATE_ROW] > 0
+    rows = dict(bench_sac.subnormal_costs(1, 0, tmp_path / "with.pt", steps=2))
+    assert rows["speed-up from flushing (x)"] > 0 and rows[bench_sac.SB3_SAME_STATE_ROW] > 0
     with pytest.raises(ValueError, match="no replay buffer"):
-        bench.subnormal_costs(1, 0, tmp_path / "without.pt", steps=2)
+        bench_sac.subnormal_costs(1, 0, tmp_path / "without.pt", steps=2)
 
 
 def test_sbx_peer_refuses_what_sbx_cannot_do() -> None:
@@ -155,10 +159,23 @@ def test_the_flops_of_a_sac_step_count_every_product() -> None:
     assert sac_step_flops(sac_config("batched-64", batch_size=512)) == 2 * sac_step_flops(config)
 
 
+@pytest.mark.parametrize("units", [False, True])
+def test_the_sac_race_adds_our_bf16_products_where_the_cpu_has_bf16_units(units, monkeypatch):
+    monkeypatch.setattr(bench_threshold, "native_bf16", lambda: units)
+    names = [c.name for c in bench_threshold.sac_contenders("batched-64", True, False)]
+    assert names == ["ours, batched-64"] + (
+        ["ours, batched-64, compute_dtype=bfloat16"] if units else []
+    ) + ["SB3, batched-64"]  # fmt: skip
+    if units:
+        bf16 = bench_threshold.sac_contenders("batched-64", False, False)[1].build(0)
+        assert bf16.config.compute_dtype == "bfloat16"
+
+
 def test_sac_variants_race_ours_alone_on_overrides_of_the_preset() -> None:
-    variants = [bench.parse_variant("n_envs=16,gradient_steps=1"), bench.parse_variant("tau=0.05")]
+    parse = bench_threshold.parse_variant
+    variants = [parse("n_envs=16,gradient_steps=1"), parse("tau=0.05")]
     assert variants[0] == {"n_envs": 16, "gradient_steps": 1}
-    contenders = bench.sac_contenders("batched-64", True, True, variants)
+    contenders = bench_threshold.sac_contenders("batched-64", True, True, variants)
     assert [c.name for c in contenders] == [
         "ours, batched-64",
         "ours, batched-64, n_envs=16, gradient_steps=1",
@@ -166,11 +183,11 @@ def test_sac_variants_race_ours_alone_on_overrides_of_the_preset() -> None:
     ]
     assert contenders[1].build(3).config.n_envs == 16 and contenders[1].build(3).config.seed == 3
     with pytest.raises(ValueError, match=r"tau=5\.0: must be in"):
-        bench.parse_variant("tau=5")
+        bench_threshold.parse_variant("tau=5")
     with pytest.raises(ValueError, match="expected field=value"):
-        bench.parse_variant("n_envs")
-    ppo = bench.ppo_contenders("batched-64", True, [bench.parse_variant("n_epochs=5", "ppo")])
+        bench_threshold.parse_variant("n_envs")
+    ppo = bench_threshold.ppo_contenders("batched-64", True, [parse("n_epochs=5", "ppo")])
     assert [c.name for c in ppo] == ["ours, batched-64", "ours, batched-64, n_epochs=5"]
     assert ppo[1].build(0).config.n_epochs == 5
     with pytest.raises(ValueError, match="batch_size"):  # checked on the preset's rollout
-        bench.parse_variant("batch_size=4096", "ppo", "batched-8")
+        bench_threshold.parse_variant("batch_size=4096", "ppo", "batched-8")

@@ -33,17 +33,15 @@ from algos.provenance import cpu_model
 from algos.registry import algorithm, resolve_config
 from algos.sac import SAC, sac_config
 from algos.train import main as train_main
+from hpo.journal import SEAL, complete_length
 from hpo.outputs import summary_table
 from hpo.run import main, parse_hours
 from hpo.storage import (
-    SEAL,
     StudyError,
-    complete_length,
     open_storage,
     printable_url,
     redact_argv,
 )
-from hpo.storage import main as storage_main
 from hpo.study import (
     StudySettings,
     baseline_params,
@@ -356,8 +354,12 @@ def test_a_damaged_middle_record_is_refused_by_line_and_cut_keeps_the_trials_bef
     assert f"journal.log line {damaged:,} is not a journal record" in err
     assert "python -m hpo.storage cut" in err
     assert journal.read_bytes() == damaged_bytes  # nothing changed
-    assert storage_main(["cut", str(journal)]) == 0
-    assert f"cut to its {damaged - 1:,} records before the damage" in capsys.readouterr().out
+    # The command the error names, as a user runs it (until 2026-12-21 it stopped with a
+    # NameError run this way: its main ran before the functions below it were defined).
+    cut = subprocess.run([sys.executable, "-m", "hpo.storage", "cut", str(journal)],
+                         capture_output=True, text=True)  # fmt: skip
+    assert cut.returncode == 0, cut.stderr
+    assert f"cut to its {damaged - 1:,} records before the damage" in cut.stdout
     (copy,) = journal.parent.glob("journal.log.damaged-*")
     assert copy.read_bytes() == damaged_bytes
     assert run(tmp_path, "--n-trials", "3", "--workers", "1") == 0
@@ -461,7 +463,9 @@ def test_the_time_budget_stops_the_study_and_a_larger_one_resumes_it(tmp_path, c
     queued = [t for t in study.trials if t.state == TrialState.WAITING]
     assert len(study.trials) == len(stopped) + len(queued)  # no other trial started
     # every stopped config is queued again, the baseline keeping its mark (so the next
-    # sitting's ensure_baseline finds it waiting and queues no second copy)
+    # sitting's ensure_baseline finds it waiting and queues no second copy); in the order the
+    # two workers stopped, which under load need not be the trials' own
+    queued.sort(key=lambda t: t.user_attrs["requeued_from"])
     assert [t.system_attrs["fixed_params"] for t in queued] == [t.params for t in stopped]
     assert [t.user_attrs["requeued_from"] for t in queued] == [t.number for t in stopped]
     baselines = [t.user_attrs.get("baseline", False) for t in stopped]
@@ -808,7 +812,7 @@ def test_the_sac_study_keeps_resume_points_by_default(tmp_path, monkeypatch, arg
         seen.update(resume_folder=resume_folder, save_every=save_every)
         return 0
 
-    monkeypatch.setattr("hpo.run.run_worker", worker)
+    monkeypatch.setattr("hpo.sitting.run_worker", worker)
     assert run(tmp_path, *args, "--workers", "1", "--n-trials", "1") == 0
     study = tmp_path / f"kin-panda-{args[1]}"
     assert seen == {"resume_folder": folder and study / folder, "save_every": every}
@@ -917,9 +921,12 @@ def test_trials_csv_and_the_summary_give_the_values_a_trial_trained_with(tmp_pat
     assert "| gradient_steps | 4 | 4 |" in summary_table(study, "sac")
 
 
-# The committed default studies, and the CPU each was made on where its record predates the
-# "cpu" field (a study's float results are bit-reproducible on one CPU generation).
-COMMITTED = {"ppo": ("hpo-default-ppo", 2, None), "sac": ("hpo-batched-sac", 1, "AMD EPYC")}
+# The committed default studies, and the CPU generation each was made on (a study's float
+# results are bit-reproducible on one): their records predate the flags in ``cpu_model()``
+# and say "AMD EPYC" alone, which an AMD EPYC with AVX-512 also is (2026-12-21); the flags
+# are BENCHMARKS.md's for the machine of 2026-12-18 that made both.
+COMMITTED = {"ppo": ("hpo-default-ppo", 2), "sac": ("hpo-batched-sac", 1)}
+MADE_ON = "AMD EPYC (avx avx2 fma)"
 
 
 @pytest.mark.slow
@@ -930,7 +937,7 @@ def test_the_first_trials_of_the_default_study_are_the_committed_studys(algo, tm
     workers take trials in either order), with the same evaluations and score on the CPU the
     study was made on, with as many cores; elsewhere the parameters alone (TPE's seeded
     draws)."""
-    folder, n_trials, made_on = COMMITTED[algo]
+    folder, n_trials = COMMITTED[algo]
     shutil.copytree(ROOT / "results" / folder, tmp_path / "committed",
                     ignore=shutil.ignore_patterns("validation*"))  # fmt: skip
     storage, _ = open_storage(None, tmp_path / "committed")
@@ -950,7 +957,8 @@ def test_the_first_trials_of_the_default_study_are_the_committed_studys(algo, tm
     fresh = load(tmp_path / "fresh", f"kin-panda-{algo}").get_trials(states=done_states)
     assert len(fresh) == n_trials and fresh[0].user_attrs["baseline"]
     cores = re.search(r"(\d+) cores", committed.user_attrs["machine"])
-    same_cpu = cpu_model() == committed.user_attrs.get("cpu", made_on) and (
+    assert committed.user_attrs.get("cpu", "AMD EPYC") == "AMD EPYC"  # as MADE_ON says
+    same_cpu = cpu_model() == MADE_ON and (
         cores is not None and int(cores.group(1)) == os.cpu_count()
     )  # the same CPU generation and as many cores (OpenBLAS's threads)
     finished = committed.get_trials(states=done_states)

@@ -12,12 +12,12 @@ from torch import nn
 
 from algos.agent import (
     AgentFileError,
-    EpisodeStats,
     NonFiniteError,
     check_parameters_finite,
     flushing_denormals,
 )
 from algos.distributions import diag_gaussian_entropy, diag_gaussian_log_prob
+from algos.envs import EpisodeStats
 from algos.evaluate import evaluate
 from algos.networks import numpy_layers, numpy_mlp
 from algos.optim import Adam, FlatParameters

@@ -14,11 +14,14 @@ from hpo.study import StudySettings, search_space
 
 ROOT = Path(__file__).resolve().parents[1]
 GENERIC = [
-    "algos/agent.py", "algos/off_policy.py", "algos/runs.py", "algos/experiment.py",
-    "algos/summary.py", "algos/train.py", "algos/compare.py", "algos/evaluate.py",
-    "algos/sb3.py", "hpo/study.py", "hpo/trial.py", "hpo/workers.py", "hpo/run.py",
-    "hpo/validate.py", "hpo/report.py", "hpo/report_rows.py", "hpo/report_render.py",
-    "hpo/outputs.py", "hpo/window.py", "hpo/storage.py",
+    "algos/agent.py", "algos/envs.py", "algos/off_policy.py", "algos/runs.py",
+    "algos/run_folder.py", "algos/run_many.py", "algos/run_sb3.py", "algos/spec.py",
+    "algos/experiment.py",
+    "algos/summary.py", "algos/train.py", "algos/compare.py", "algos/evaluate.py", "algos/sb3.py",
+    "hpo/study.py", "hpo/trial.py", "hpo/workers.py", "hpo/run.py", "hpo/sitting.py",
+    "hpo/validate.py", "hpo/pick.py", "hpo/report.py", "hpo/report_rows.py", "hpo/report_render.py",
+    "hpo/report_provenance.py", "hpo/report_tuned.py",
+    "hpo/outputs.py", "hpo/window.py", "hpo/storage.py", "hpo/journal.py",
 ]  # fmt: skip
 """The modules that train, tune, validate and report any algorithm."""
 

@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 from algos.stats import aggregate
-from hpo import report, report_render, report_rows
+from hpo import report, report_provenance, report_render, report_rows
 from hpo.report import main, parse_tuned
 from hpo.report_render import success_table
 from hpo.report_rows import PAPER_TABLE5, Row, differs, paper_value, same_config
@@ -331,7 +331,7 @@ def test_provenance_names_the_runs_that_were_resumed():
                          "training_wall_s": 3600.0},
                         {"seed": 0, "resumed_from": 30_000, "wall_s": 20.0,
                          "training_wall_s": 7200.0}])  # fmt: skip
-    lines = report_render.provenance([], [row])
+    lines = report_provenance.provenance([], [row])
     assert any("runs took 3.00 h in all, their wall times summed over all their sittings" in line
                for line in lines)  # fmt: skip
     (line,) = [line for line in lines if line.startswith("- `sac/sb3`")]
@@ -340,19 +340,19 @@ def test_provenance_names_the_runs_that_were_resumed():
     row.results[1]["resumes"] = [{"from": 20_000, "git": "a" * 40},
                                  {"from": 30_000, "git": "b" * 40}]  # fmt: skip
     (line,) = [
-        line for line in report_render.provenance([], [row]) if line.startswith("- `sac/sb3`")
+        line for line in report_provenance.provenance([], [row]) if line.startswith("- `sac/sb3`")
     ]
     assert line.endswith(f"seed 0 from 20,000 steps and 30,000 steps (git {'b' * 12})")
     row.results[1]["resumes"] = [{"from": 20_000, "git": "a" * 40, "exact": True}]
     (line,) = [
-        line for line in report_render.provenance([], [row]) if line.startswith("- `sac/sb3`")
+        line for line in report_provenance.provenance([], [row]) if line.startswith("- `sac/sb3`")
     ]
     assert "not bit-identical" not in line  # a resume that restored the env and generators
     assert line.endswith("bit-identical to an uninterrupted run on this machine): seed 0 from "
                          "20,000 steps")  # fmt: skip
     clean = _row("sac", "paper-default", [0.01, 0.02])
     clean.results.append({"seed": 0, "resumed_from": None, "wall_s": 5.0, "training_wall_s": 5.0})
-    assert not any("interrupted" in line for line in report_render.provenance([], [clean]))
+    assert not any("interrupted" in line for line in report_provenance.provenance([], [clean]))
 
 
 def test_a_result_older_than_training_wall_s_gets_it_from_its_folder(tmp_path):

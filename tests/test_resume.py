@@ -17,7 +17,7 @@ import torch
 
 from algos.ppo import PPO
 from algos.registry import resolve_config
-from algos.runs import read_metrics, training_wall_s
+from algos.run_folder import read_metrics, training_wall_s
 from algos.sac import SAC
 from kin_panda.vector import KinPandaReachVectorEnv
 
@@ -38,6 +38,7 @@ CASES = {
     "sac": ("sac", "sb3", SMALL_SAC),
     "sac gsde, 2 gradient steps": ("sac", "paper-best", {**SMALL_SAC, "gradient_steps": 2}),
     "sac 4 envs": ("sac", "sb3", {**SMALL_SAC, "n_envs": 4}),
+    "sac bf16": ("sac", "sb3", {**SMALL_SAC, "n_envs": 4, "compute_dtype": "bfloat16"}),
 }  # fmt: skip
 CLASSES = {"ppo": PPO, "sac": SAC}
 
@@ -313,7 +314,8 @@ def test_a_damaged_or_missing_file_never_lets_a_later_agent_write_a_checkpoint(
     one on record is never overwritten by a later agent, and a damaged file is passed over for
     the run's next valid point with one line naming it. Whatever was damaged, the rerun ends
     with the uninterrupted run's numbers."""
-    from algos.runs import checkpoint_path, evaluation_path, resume_path, train_run
+    from algos.run_folder import checkpoint_path, evaluation_path, resume_path
+    from algos.runs import train_run
 
     shape = {"timesteps": 3072, "checkpoints": (1024, 3072), "save_every": 512}
     whole = run_job(tmp_path, "whole", **shape)
@@ -375,7 +377,7 @@ STACK_JOB = {"algo": "sac", "timesteps": 3000, "checkpoints": (1000, 2000, 3000)
 @pytest.fixture(scope="module")
 def stacked_reference(tmp_path_factory):
     """Seeds 0 and 1 of a small SAC config trained stacked, uninterrupted."""
-    from algos.runs import train_stacked
+    from algos.run_many import train_stacked
 
     root = tmp_path_factory.mktemp("stacked")
     train_stacked([run_job(root, "whole", **STACK_JOB, seed=s) for s in (0, 1)])
@@ -394,7 +396,7 @@ def test_stacked_seeds_killed_at_any_checkpoint_resume_in_step_and_exactly(
     """Issue 37.2: stacked members killed at a checkpoint, between two members' saves or
     during the evaluations, go on stacked and in step: every member ends bit for bit as the
     uninterrupted group, its resumes recorded exact and its ``stacked_with`` kept."""
-    from algos.runs import train_stacked
+    from algos.run_many import train_stacked
 
     whole = stacked_reference
     jobs = [run_job(tmp_path, "killed", **STACK_JOB, seed=s) for s in (0, 1)]

@@ -13,11 +13,13 @@ import pytest
 
 from algos.agent import NonFiniteError
 from algos.evaluate import evaluate
-from algos.experiment import build_jobs, make_variants
+from algos.experiment import build, build_jobs, make_variants, prepare
 from algos.parsing import parse_int_list, parse_set
 from algos.ppo import PPO
 from algos.processes import FolderBusy, FolderLock
-from algos.runs import read_metrics, train_run
+from algos.run_folder import read_metrics
+from algos.runs import train_run
+from algos.spec import ExperimentSpec, parse_spec
 from algos.train import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -573,3 +575,24 @@ def test_a_run_without_its_own_bar_prints_a_line_at_each_resume_point_and_evalua
     assert "to go" in lines[0] and "success" not in lines[0]  # a resume point
     success = json.loads((Path(job.folder) / "eval" / "step_4096.json").read_text())
     assert lines[1].endswith(f"; success {success['success_rate']:.2%} on 50 targets")
+
+
+def test_a_spec_and_its_command_line_are_one_request(tmp_path):
+    """hpo.validate and hpo.report build experiments from specs, the command from its argv:
+    each spec's command line parses back to it, and both give the same runs and request."""
+    rich = ExperimentSpec(
+        algo="sac", configs=("sb3", "batched-64"),
+        sets=(("tau", (0.01, 0.02)), ("net_arch", ([64, 64], [32])), ("use_sde", (True,))),
+        timesteps=4000, checkpoints=(2000, 4000), seeds=(0, 3, 7), jobs=2, stack_seeds=2,
+        eval_targets=50, eval_seed=5, ceiling=True, out=tmp_path, name="x",
+        tensorboard=False, torch_threads=2, save_every=0, quiet=True,
+    )  # fmt: skip
+    for spec in (ExperimentSpec("ppo"), rich):
+        argv = spec.command()
+        assert parse_spec(argv) == spec, argv
+        by_spec, by_argv = build(spec), prepare(argv)
+        assert by_spec.jobs == by_argv.jobs and by_spec.request == by_argv.request
+        assert by_spec.argv == tuple(argv) and by_spec.root == by_argv.root
+    assert ExperimentSpec("ppo").command() == ["--algo", "ppo"]
+    with pytest.raises(ValueError, match="--jobs=0: must be >= 1"):
+        build(ExperimentSpec("ppo", jobs=0))

@@ -14,11 +14,12 @@ import pytest
 from algos.config import load_config
 from algos.ppo import PRESETS as PPO_PRESETS
 from algos.ppo import PPOConfig
-from algos.runs import training_wall_s
+from algos.run_folder import training_wall_s
 from hpo import validate as validation
+from hpo.pick import choose, falls, top_trials, worst_lower_bound
 from hpo.run import main as run_main
 from hpo.storage import open_storage
-from hpo.validate import choose, falls, main, top_trials, worst_lower_bound
+from hpo.validate import main
 
 TINY_STUDY = ["--timesteps", "1024", "--n-evaluations", "2", "--eval-targets", "200",
               "--n-startup-trials", "2", "--seeds", "0", "--workers", "1"]  # fmt: skip

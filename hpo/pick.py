@@ -1,0 +1,134 @@
+"""The validated pick (``hpo.validate``): the study's best distinct trials, the rule that picks
+among their runs at the horizon (:func:`choose`), and the table ``summary.md`` shows them in.
+Pure functions of a study and the validation's record: no training, no files."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import optuna
+from optuna.trial import TrialState
+
+RULE = (
+    "the highest 95% lower bound at its worst checkpoint (mean success over the validation "
+    "seeds), ties broken by the study's score"
+)
+
+
+def top_trials(study: optuna.Study, k: int) -> list[optuna.trial.FrozenTrial]:
+    """The ``k`` best complete trials by score, one per distinct config (an enqueued config
+    that equals a sampled one counts once)."""
+    complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+    ranked = sorted(complete, key=lambda t: (-t.value, t.number))
+    chosen, seen = [], set()
+    for trial in ranked:
+        key = json.dumps(trial.user_attrs["config"], sort_keys=True)
+        if key not in seen:
+            seen.add(key)
+            chosen.append(trial)
+        if len(chosen) == k:
+            break
+    return chosen
+
+
+def label(trial: optuna.trial.FrozenTrial) -> str:
+    return f"trial_{trial.number}"
+
+
+def lower_bound(cell: dict[str, float]) -> float:
+    """A checkpoint's 95% lower bound (its mean where one seed gives no bound)."""
+    low = cell.get("ci_low", math.nan)
+    return cell["mean"] if cell.get("n", 0) < 2 or not math.isfinite(low) else low
+
+
+def worst_lower_bound(success: dict[str, dict[str, float]]) -> float:
+    """The lowest 95% lower bound over the checkpoints reached (:func:`lower_bound`)."""
+    reached = [lower_bound(cell) for cell in success.values() if cell.get("n", 1) > 0]
+    return min(reached, default=math.nan)
+
+
+def falls(success: dict[str, dict[str, float]]) -> bool:
+    """The seeds support a decline: a later checkpoint's 95% interval lies wholly below the
+    first checkpoint's (its upper bound under the first's lower bound)."""
+    cells = [success[c] for c in sorted(success, key=int)]
+    first = cells[0]
+    return any(cell["ci_high"] < first["ci_low"] for cell in cells[1:])
+
+
+def choose(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """The validated pick among ``rows`` (each with ``score`` and ``success``): :data:`RULE`."""
+    return max(rows, key=lambda r: (worst_lower_bound(r["success"]), r["score"]))
+
+
+VALIDATION_HEADING = "## Validation at the horizon"
+
+
+def validation_table(record: dict[str, Any]) -> str:
+    """Markdown: each validated trial's study score beside its success at every checkpoint."""
+    checkpoints = record["checkpoints"]
+    seeds = record["seeds"]
+    head = " | ".join(f"{c // 1000}K" if c % 1000 == 0 else str(c) for c in checkpoints)
+    lines = [
+        VALIDATION_HEADING,
+        "",
+        f"The {len(record['rows'])} best trials, trained again on seeds "
+        f"{', '.join(map(str, seeds))} (the study never trained on them) to "
+        f"{record['timesteps']:,} env steps, each checkpoint on the paper's test "
+        f"({record['eval_targets']:,} targets): success (%), mean with its 95% Student t "
+        f"interval over the seeds. The study's score is at {record['study_budget']:,} steps "
+        "on its own seeds and targets.",
+        "",
+        f"| trial | study score (%) | {head} | worst lower bound | falls later (intervals apart) |",
+        "|---|---|" + "---|" * len(checkpoints) + "---|---|",
+    ]
+    for row in record["rows"]:
+        cells = []
+        for c in checkpoints:
+            cell = row["success"][str(c)]
+            if row.get("stopped_at") is not None and c > row["stopped_at"]:
+                cells.append("not trained")
+                continue
+            cells.append(
+                f"{100 * cell['mean']:.2f} [{100 * cell['ci_low']:.2f}, "
+                f"{100 * cell['ci_high']:.2f}]"
+            )
+        name = str(row["trial"]) + (f" ({row['known']})" if row["known"] else "")
+        if row["trial"] == record["chosen"]:
+            name = f"**{name}: best_config.json**"
+        if row["trial"] == record["study_best"]:
+            name += " (the study's best)"
+        lines.append(
+            f"| {name} | {100 * row['score']:.2f} | {' | '.join(cells)} | "
+            f"{100 * row['worst_lower_bound']:.2f} | {'yes' if row['falls'] else 'no'} |"
+        )
+    lines += ["", f"best_config.json is the pick by {record['rule']}; the study's own best is "
+              "study_best_config.json."]  # fmt: skip
+    if "training_s" in record:  # validations before 2026-12-17 did not record it
+        lines += ["", f"Training: {record['training_s'] / 3600:.2f} h, the runs' wall times "
+                  "summed, each over all its sittings (time a run was paused or shared its core "
+                  "counts; work a kill lost and redone does not)."]  # fmt: skip
+    stacked = [r for r in record["rows"] if r.get("stacked_with")]
+    if stacked:
+        groups = "; ".join(
+            f"trial {r['trial']}, " + " and ".join(
+                "seeds " + ", ".join(map(str, g)) for g in r["stacked_with"])
+            for r in stacked
+        )  # fmt: skip
+        lines += ["", f"Trained stacked (`--stack-seeds`: several seeds of a trial in one "
+                  f"process, each as alone up to float rounding): {groups}."]  # fmt: skip
+    stopped = [r for r in record["rows"] if r.get("stopped_at") is not None]
+    if stopped:
+        bar = record["stop_bar"]
+        names = ", ".join(
+            f"{r['trial']} ({100 * lower_bound(r['success'][str(r['stopped_at'])]):.2f})"
+            for r in stopped
+        )
+        lines += ["", f"Stopped at {stopped[0]['stopped_at']:,} steps, where their lower bound "
+                  f"lies below trial {bar['trial']}'s worst ({100 * bar['worst_lower_bound']:.2f}"
+                  f"): trials {names}. A trial's worst lower bound is at most that, so no later "
+                  "checkpoint could make one the pick; rerunning hpo.validate keeps them "
+                  "paused there."]  # fmt: skip
+    return "\n".join(lines)
