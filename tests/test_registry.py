@@ -13,17 +13,21 @@ from algos.registry import ALGOS, algorithm, resolve_config
 from hpo.study import StudySettings, search_space
 
 ROOT = Path(__file__).resolve().parents[1]
-GENERIC = [
-    "algos/agent.py", "algos/envs.py", "algos/off_policy.py", "algos/runs.py",
-    "algos/run_folder.py", "algos/run_many.py", "algos/run_sb3.py", "algos/spec.py",
-    "algos/experiment.py",
-    "algos/summary.py", "algos/train.py", "algos/compare.py", "algos/evaluate.py", "algos/sb3.py",
-    "hpo/study.py", "hpo/trial.py", "hpo/workers.py", "hpo/run.py", "hpo/sitting.py",
-    "hpo/validate.py", "hpo/pick.py", "hpo/report.py", "hpo/report_rows.py", "hpo/report_render.py",
-    "hpo/report_provenance.py", "hpo/report_tuned.py",
-    "hpo/outputs.py", "hpo/window.py", "hpo/storage.py", "hpo/journal.py",
-]  # fmt: skip
-"""The modules that train, tune, validate and report any algorithm."""
+MAY_NAME = {
+    "algos/ppo.py", "algos/sac.py", "algos/td3.py",  # an algorithm's own file
+    "algos/registry.py",  # the table of them
+    "algos/bench.py", "algos/bench_threshold.py", "algos/pendulum.py", "hpo/bench.py",  # benches
+}  # fmt: skip
+"""The modules that may name an algorithm: its own file, the registry, and the benchmarks, which
+measure named algorithms against their peers."""
+GENERIC = sorted(
+    str(path.relative_to(ROOT))
+    for folder in ("kin_panda", "algos", "hpo")
+    for path in (ROOT / folder).glob("*.py")
+    if str(path.relative_to(ROOT)) not in MAY_NAME
+)
+"""Every other module: the env, the shared maths, and what trains, tunes, validates and reports
+any algorithm (a new module is checked as soon as it exists)."""
 
 
 def names_in_code(path: Path) -> list[tuple[int, str]]:
@@ -47,6 +51,11 @@ def names_in_code(path: Path) -> list[tuple[int, str]]:
 @pytest.mark.parametrize("module", GENERIC)
 def test_no_generic_module_names_an_algorithm(module):
     assert names_in_code(ROOT / module) == [], f"{module} names an algorithm: use algos.registry"
+
+
+def test_the_modules_that_may_name_an_algorithm_exist_and_the_rest_are_many():
+    assert all((ROOT / module).is_file() for module in MAY_NAME)
+    assert {"algos/runs.py", "hpo/study.py", "hpo/report.py", "algos/stacked.py"} <= set(GENERIC)
 
 
 def test_the_check_finds_a_name_in_code():
