@@ -293,13 +293,16 @@ class Actor(nn.Module):
 
 
 class TwinCritics(nn.Module):
-    """Two Q(s, a) MLPs evaluated as one ``StackedMLP``: (B, obs), (B, A) -> (2, B). TD3's
-    critics too, from its config (which has no ``compute_dtype``: float32)."""
+    """Two Q(s, a) MLPs evaluated as one ``StackedMLP``: (B, obs), (B, A) -> (2, B); the
+    config's ``net_arch`` and ``activation`` (SAC's or TD3's), products in ``compute_dtype``."""
 
-    def __init__(self, obs_dim: int, action_dim: int, config: Any) -> None:
+    def __init__(
+        self, obs_dim: int, action_dim: int, config: Any, compute_dtype: str = "float32"
+    ) -> None:
         super().__init__()
-        dtype = getattr(config, "compute_dtype", "float32")
-        self.q = StackedMLP(2, obs_dim + action_dim, config.net_arch, config.activation, 1, dtype)
+        self.q = StackedMLP(
+            2, obs_dim + action_dim, config.net_arch, config.activation, 1, compute_dtype
+        )
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor, frozen: bool = False):
         return self.q(torch.cat([obs, actions], dim=-1), frozen=frozen).squeeze(-1)
@@ -362,8 +365,9 @@ class SAC(OffPolicyAgent):
                 stacklevel=2,
             )
         self.actor = Actor(self.obs_dim, self.action_dim, config).to(self.device)
-        self.critic = TwinCritics(self.obs_dim, self.action_dim, config).to(self.device)
-        self.critic_target = TwinCritics(self.obs_dim, self.action_dim, config).to(self.device)
+        dims, dtype = (self.obs_dim, self.action_dim), config.compute_dtype
+        self.critic = TwinCritics(*dims, config, dtype).to(self.device)
+        self.critic_target = TwinCritics(*dims, config, dtype).to(self.device)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
         self.actor_flat = FlatParameters(list(self.actor.parameters()))
