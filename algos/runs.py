@@ -42,6 +42,19 @@ LIBRARIES = ("ours", "sb3")
 """Whose agent trains: ours (algos/) or Stable-Baselines3's with the same config."""
 
 
+class OutOfTime(BaseException):
+    """A run's ``deadline`` passed while it trained (raised from its training callback, so at
+    the next rollout or 1,000 off-policy env steps, in any thread; a BaseException, as
+    KeyboardInterrupt, so no ``except Exception`` on the way out of training swallows it). The
+    run stops as a Ctrl-C stops it: its folder keeps the points it reached, and it resumes."""
+
+
+def check_deadline(deadline: float | None) -> None:
+    """Raise :class:`OutOfTime` once the clock (``time.time()``) is past ``deadline``."""
+    if deadline is not None and time.time() >= deadline:
+        raise OutOfTime()
+
+
 DEFAULT_SAVE_EVERY = 10_000
 """Env steps between a run's resume points: a kill loses at most this much training (a SAC
 run of the paper's best config trains about 20 env steps/s here, so 10,000 steps is ~8 min)."""
@@ -73,6 +86,9 @@ class RunJob:
     written and a later call resumes it). Not part of the request, like ``save_every``."""
     quiet: bool = False
     """No progress lines on stderr (``--quiet``); not part of the request."""
+    deadline: float | None = None
+    """Stop training with :class:`OutOfTime` once ``time.time()`` passes this (a study's time
+    budget; our agents only), at the next callback; not part of the request."""
 
     @property
     def target(self) -> int:
@@ -216,6 +232,7 @@ class OursRun:
             agent.save(resume_path(self.folder), **agent.resume_options)
             self.next_save = agent.num_timesteps + self.job.save_every
             progress_line(self.job, agent.num_timesteps, self.start_steps, self.start)
+        check_deadline(self.job.deadline)
         return True
 
     def callback(self, agent: Agent, metrics: dict[str, float]) -> bool:

@@ -236,9 +236,9 @@ def run_worker(
     slot is run again) until ``max_failed`` trials (default ``n_trials``) have failed by
     themselves. Ctrl-C ends the running trial FAIL (:data:`INTERRUPTED`) and re-raises. At the
     deadline the running trial ends FAIL (:data:`OUT_OF_TIME`) and no other starts. Either way
-    its config is enqueued again (:func:`requeue`), and with ``resume_folder`` its training
-    goes on from its last resume point (:class:`TrialResume`, every ``save_every`` env steps)
-    when that config runs. ``stack``: SAC seeds of a trial trained together (:func:`objective`).
+    its config is enqueued again (:func:`requeue`), and with ``resume_folder`` its runs go on
+    from their last points (:func:`hpo.trial.objective`, every ``save_every`` env steps) when
+    that config runs. ``stack``: SAC seeds of a trial trained together (:func:`objective`).
     """
     slots = TrialSlots(study, n_trials, lock_path, max_failed, deadline)
     ran = 0

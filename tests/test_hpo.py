@@ -31,6 +31,7 @@ from algos.ppo import PPO, PPOConfig, fit_sampled
 from algos.ppo import PRESETS as PPO_PRESETS
 from algos.provenance import cpu_model
 from algos.registry import algorithm, resolve_config
+from algos.runs import OursRun
 from algos.sac import SAC, sac_config
 from algos.train import main as train_main
 from hpo.journal import SEAL, complete_length
@@ -54,7 +55,7 @@ from hpo.study import (
     settings_match,
     trial_config,
 )
-from hpo.trial import TrialResume, objective
+from hpo.trial import objective, trial_folder
 from hpo.workers import OUT_OF_TIME, TooManyFailures, TrialSlots, counted_trials, run_worker
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -744,19 +745,21 @@ def test_a_trial_stopped_mid_training_goes_on_from_its_resume_point_to_the_same_
     settings, point = _sac_trial(tmp_path)
     value, steps, _ = _one_trial(settings, point)  # uninterrupted, no resume points
     folder = tmp_path / "resume"
-    real = TrialResume.save_agent
+    real = OursRun.record
 
-    def stop_at_3000(self, i, agent):  # a Ctrl-C just after the point between 2K and 4K
-        real(self, i, agent)
+    def stop_at_3000(self, agent, metrics):  # a Ctrl-C just after the point between 2K and 4K
+        real(self, agent, metrics)
         if agent.num_timesteps == 3000:
             raise KeyboardInterrupt
 
-    monkeypatch.setattr(TrialResume, "save_agent", stop_at_3000)
+    monkeypatch.setattr(OursRun, "record", stop_at_3000)
     with pytest.raises(KeyboardInterrupt):
         _one_trial(settings, point, folder, 1000)
-    (kept,) = folder.iterdir()
-    assert sorted(p.name for p in kept.iterdir()) == ["seed_0.pt", "values.json"]
-    monkeypatch.setattr(TrialResume, "save_agent", real)
+    (kept,) = folder.iterdir()  # the trial's runs, keyed by its config
+    run = kept / "seed_0"
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["resume.pt", "step_2000.pt"]
+    assert sorted(p.name for p in (run / "eval").iterdir()) == ["step_2000.json"]
+    monkeypatch.setattr(OursRun, "record", real)
     learned = []
     monkeypatch.setattr("algos.sac.SAC._train", _counting(learned, SAC._train))
     again, again_steps, attrs = _one_trial(settings, point, folder, 1000)
@@ -773,18 +776,18 @@ def test_a_stopped_trials_config_runs_again_from_its_points_and_the_summary_says
     storage, _ = open_storage(None, tmp_path / "study")
     study = open_study(storage, "s", settings, {})
     study.enqueue_trial(point)  # a sampled config, as far as requeue is concerned
-    real = TrialResume.save_agent
+    real = OursRun.record
 
-    def ctrl_c_at_3000(self, i, agent):
-        real(self, i, agent)
+    def ctrl_c_at_3000(self, agent, metrics):
+        real(self, agent, metrics)
         if agent.num_timesteps == 3000:
             raise KeyboardInterrupt
 
-    monkeypatch.setattr(TrialResume, "save_agent", ctrl_c_at_3000)
+    monkeypatch.setattr(OursRun, "record", ctrl_c_at_3000)
     resume = {"resume_folder": tmp_path / "study" / "resume", "save_every": 1000}
     with pytest.raises(KeyboardInterrupt):
         run_worker(study, settings, 1, tmp_path / "lock", **resume)
-    monkeypatch.setattr(TrialResume, "save_agent", real)
+    monkeypatch.setattr(OursRun, "record", real)
     assert run_worker(study, settings, 1, tmp_path / "lock", **resume) == 1
     stopped, again = study.trials
     assert stopped.state == TrialState.FAIL and again.state == TrialState.COMPLETE
@@ -824,36 +827,23 @@ def test_a_bad_resume_interval_is_refused(tmp_path, capsys):
     assert "--resume-every" in capsys.readouterr().err
 
 
-def test_a_trial_resume_point_that_is_not_this_trials_is_ignored(tmp_path, capsys):
+def test_a_trial_goes_on_from_its_runs_valid_points_only(tmp_path, capfd):
+    """A damaged point is set aside, and a point past a rung with neither its checkpoint nor
+    its evaluation is passed over: the trial still scores what a fresh one does."""
     settings, point = _sac_trial(tmp_path)
+    value, steps, _ = _one_trial(settings, point)
     config = trial_config(settings, FixedTrial(point))
-    resume = TrialResume(tmp_path / "resume", config, settings.seeds, 1000)
-    resume.folder.mkdir(parents=True)
-    (resume.folder / "seed_0.pt").write_bytes(b"not a checkpoint")
-
-    def load() -> tuple[list[int], dict]:
-        agents, values = resume.load(SAC, config, [2000, 4000])
-        return [a.num_timesteps for a in agents], values
-
-    assert load() == ([0], {})  # new agents
-    assert "ignored" in capsys.readouterr().out
-    # an agent past the first step with no stored value cannot be this trial's
+    run = trial_folder(tmp_path / "resume", config) / "seed_0"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "checkpoints" / "step_2000.pt").write_bytes(b"not a checkpoint")
     agent = SAC(dataclasses.replace(config, seed=0), env="KinPandaReach-v0")
     agent.learn(3000)
-    resume.save_agent(0, agent)
-    assert load() == ([0], {})
-    assert "not this trial's" in capsys.readouterr().out
-    resume.save_values({2000: 0.5})
-    assert load() == ([3000], {2000: 0.5})
-    # a seed with no point yet (stopped while an earlier seed trained) starts new, the rest go on
-    two = TrialResume(tmp_path / "two", config, (0, 1), 1000)
-    two.folder.mkdir(parents=True, exist_ok=True)
-    two.save_agent(0, agent)
-    agents, _ = two.load(SAC, config, [2000, 4000])
-    assert [a.num_timesteps for a in agents] == [0, 0]  # 3000 > 2000, nothing stored: ignored
-    two.save_values({2000: 0.5})
-    agents, _ = two.load(SAC, config, [2000, 4000])
-    assert [(a.num_timesteps, a.config.seed) for a in agents] == [(3000, 0), (0, 1)]
+    agent.save(run / "checkpoints" / "resume.pt", **agent.resume_options)  # past 2K, unevaluated
+    again, again_steps, attrs = _one_trial(settings, point, tmp_path / "resume", 1000)
+    err = capfd.readouterr().err
+    assert "step_2000.pt.damaged" in err and "going on from an earlier point" in err
+    assert "resumed" not in attrs  # from step 0
+    assert again == value and again_steps == steps
 
 
 def test_known_configs_are_enqueued_once_and_a_config_outside_the_space_is_refused(tmp_path):
