@@ -63,8 +63,8 @@ from hpo.report_tuned import (
 )
 
 QUICK = {
-    "timesteps": "1000",
-    "checkpoints": "500,1000",
+    "timesteps": "500",
+    "checkpoints": "250,500",
     "seeds": "0-1",
     "eval_targets": 1000,
     "study_trials": 3,
