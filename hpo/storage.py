@@ -27,8 +27,9 @@ class HeartbeatOptions:
     """How a database storage finds workers that died on another machine (Optuna's heartbeat).
 
     Every ``interval`` s a running trial's worker records a heartbeat; a trial with none for
-    ``grace`` s is failed by the next worker that asks for a trial, and with ``retry`` > 0 its
-    parameters are enqueued again (up to ``retry`` times). The journal file has no heartbeat:
+    ``grace`` s is failed by the next worker that asks for a trial, with why on the study's
+    record, and with ``retry`` > 0 its config is enqueued again (up to ``retry`` times in a
+    row; :class:`hpo.study.StaleTrialRequeue`). The journal file has no heartbeat:
     on one machine, a trial whose worker process is gone is failed at once instead.
     """
 
@@ -167,11 +168,9 @@ def open_storage(
         with warnings.catch_warnings():  # heartbeats are "experimental" in Optuna's terms
             warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
             beat = heartbeat or HeartbeatOptions()
-            retry = (
-                optuna.storages.RetryHeartbeatStaleTrialCallback(max_retry=beat.retry)
-                if beat.retry > 0
-                else None
-            )
+            from hpo.study import StaleTrialRequeue  # the study's rules; it imports this module
+
+            retry = StaleTrialRequeue(max_retry=beat.retry)
             rdb = RDBStorage(
                 storage,
                 engine_kwargs={"pool_pre_ping": True},

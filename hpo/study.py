@@ -275,6 +275,49 @@ config if it was stopped from outside (:func:`requeue`), else a new sample. An e
 (WAITING) trial takes a slot when it starts."""
 
 
+# --- trials run again -----------------------------------------------------------------------
+def requeue(
+    study: optuna.Study, trial: optuna.Trial | optuna.trial.FrozenTrial, **marks: Any
+) -> None:
+    """Enqueue the config of a trial stopped from outside, so the next trial runs it instead of
+    a new sample: a sampled config is not lost with its trial (the SAC study's best-looking
+    trial was still running when its sittings ended). The one way a study runs a trial again,
+    whatever stopped it: Ctrl-C, the time budget (``hpo.workers.run_worker``), a dead worker on
+    this machine (``hpo.workers.reap_dead_workers``), a silent one on another
+    (:class:`StaleTrialRequeue`). The new trial's ``requeued_from`` names the stopped one, and
+    its runs go on from the stopped one's (``hpo.trial``), so its evaluations are reported
+    again rather than copied. The baseline and known configs keep their marks, so
+    :func:`ensure_baseline` finds them waiting and enqueues no second copy; ``marks`` are more
+    user attrs for the new trial."""
+    attrs = trial.user_attrs
+    keep = {k: attrs[k] for k in ("baseline", "known") if k in attrs}  # still what they are
+    study.enqueue_trial(trial.params, user_attrs={**keep, "requeued_from": trial.number, **marks})
+
+
+class StaleTrialRequeue:
+    """A database storage's stale-trial callback (``RDBStorage(heartbeat_stale_trial_callback=
+    ...)``): a trial whose worker stopped beating, failed by Optuna's heartbeat, has why on the
+    study's record (``dead_worker_trials``, as a dead local worker's) and its config enqueued
+    again by :func:`requeue`, up to ``max_retry`` times in a row (``--retry-stale``).
+
+    In place of Optuna's ``RetryHeartbeatStaleTrialCallback``, so that one mechanism re-runs
+    stopped trials: Optuna's copies every user attr of the stopped trial into the new one (its
+    worker, fail reason and wall time among them) and links the two in system attrs, which
+    left a study recording its re-runs two ways (issue 36)."""
+
+    def __init__(self, max_retry: int) -> None:
+        self.max_retry = max_retry
+
+    def __call__(self, study: optuna.Study, trial: optuna.trial.FrozenTrial) -> None:
+        reasons = dict(study.user_attrs.get("dead_worker_trials", {}))
+        worker = trial.user_attrs.get("worker", "unknown")
+        reasons[str(trial.number)] = f"worker {worker} stopped beating (stale heartbeat)"
+        study.set_user_attr("dead_worker_trials", reasons)
+        retries = int(trial.user_attrs.get("stale_retries", 0))
+        if retries < self.max_retry:
+            requeue(study, trial, stale_retries=retries + 1)
+
+
 # --- the baseline and the known configs ----------------------------------------------------
 def baseline_params(settings: StudySettings) -> dict[str, Any]:
     """The base config's values of the searched fields: the study's first, known trial."""

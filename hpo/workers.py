@@ -26,7 +26,7 @@ from optuna.storages.journal import JournalFileOpenLock
 from optuna.trial import TrialState
 
 from algos.agent import NonFiniteError
-from hpo.study import COUNTED, StudySettings
+from hpo.study import COUNTED, StudySettings, requeue
 from hpo.trial import OutOfTime, objective
 
 
@@ -64,7 +64,9 @@ def reap_dead_workers(study: optuna.Study) -> list[int]:
 
 
 def fail_stale(study: optuna.Study) -> None:
-    """With a heartbeat storage (RDB), fail the running trials whose worker stopped beating."""
+    """With a heartbeat storage (RDB), fail the running trials whose worker stopped beating
+    (the storage's stale-trial callback, :class:`hpo.study.StaleTrialRequeue`, records why and
+    queues their configs again)."""
     if not _heartbeat_enabled(study._storage):
         return
     with warnings.catch_warnings():  # "experimental" in Optuna's terms
@@ -201,17 +203,6 @@ def sigint_held() -> Iterator[None]:
         yield
     finally:
         signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
-
-
-def requeue(study: optuna.Study, trial: optuna.Trial | optuna.trial.FrozenTrial) -> None:
-    """Enqueue the config of a trial stopped from outside (Ctrl-C, the time budget), so the
-    next sitting runs it first instead of a new sample: a sampled config is not lost with its
-    trial (the SAC study's best-looking trial was still running when its sittings ended). The
-    baseline and known configs keep their marks, so :func:`ensure_baseline` finds them waiting
-    and enqueues no second copy."""
-    attrs = trial.user_attrs
-    keep = {k: attrs[k] for k in ("baseline", "known") if k in attrs}  # still what they are
-    study.enqueue_trial(trial.params, user_attrs={**keep, "requeued_from": trial.number})
 
 
 def run_worker(

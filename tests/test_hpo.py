@@ -575,6 +575,32 @@ def test_a_study_whose_every_trial_fails_stops(tmp_path, monkeypatch):
     assert len(study.trials) == 3 and "a bug" in study.trials[0].user_attrs["fail_reason"]
 
 
+def test_a_stale_trial_is_run_again_by_requeue_up_to_its_retries():
+    """The database heartbeat's stale-trial callback is the study's one re-run mechanism
+    (``requeue``): the reason on the study's record, the config enqueued again with a link to
+    the stopped trial and none of its attributes, up to ``--retry-stale`` times in a row."""
+    from hpo.study import StaleTrialRequeue
+
+    study = optuna.create_study()
+    first = study.ask({"gamma": optuna.distributions.FloatDistribution(0.9, 0.999)})
+    first.set_user_attr("worker", "elsewhere:1")
+    study.tell(first, state=TrialState.FAIL)
+    retry = StaleTrialRequeue(max_retry=1)
+    retry(study, study.trials[0])
+    waiting = study.get_trials(states=(TrialState.WAITING,))
+    assert len(waiting) == 1
+    assert waiting[0].user_attrs == {"requeued_from": 0, "stale_retries": 1}
+    assert waiting[0].system_attrs["fixed_params"] == study.trials[0].params
+    again = study.ask()
+    assert again.suggest_float("gamma", 0.9, 0.999) == study.trials[0].params["gamma"]
+    study.tell(again, state=TrialState.FAIL)
+    retry(study, study.trials[again.number])  # stale again: its one retry is spent
+    assert not study.get_trials(states=(TrialState.WAITING,))
+    assert sorted(study.user_attrs["dead_worker_trials"]) == ["0", str(again.number)]
+    StaleTrialRequeue(max_retry=0)(study, study.trials[0])
+    assert not study.get_trials(states=(TrialState.WAITING,))
+
+
 def test_a_dead_workers_trial_is_failed_and_its_slot_run_again(tmp_path):
     settings = StudySettings(timesteps=512, n_evaluations=1, eval_targets=100)
     storage, _ = open_storage(None, tmp_path)

@@ -232,7 +232,10 @@ def test_a_silent_worker_on_another_machine_is_failed_by_the_heartbeat(postgres_
     trial = slots.next()
     assert study.trials[orphan.number].state == TrialState.FAIL
     retried = study.get_trials(states=(TrialState.WAITING, TrialState.RUNNING))
-    assert any(t.params.get("gamma") == orphan.params["gamma"] for t in retried)
+    assert any(t.system_attrs.get("fixed_params", {}).get("gamma") == orphan.params["gamma"]
+               and t.user_attrs["requeued_from"] == orphan.number for t in retried)  # fmt: skip
+    reason = study.user_attrs["dead_worker_trials"][str(orphan.number)]
+    assert reason == "worker another-machine:1234 stopped beating (stale heartbeat)"
     assert trial is not None
 
 
