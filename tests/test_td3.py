@@ -200,6 +200,7 @@ def test_td3_trains_resumes_tunes_validates_and_reports(tmp_path, capsys):
     """``algos.train`` (ours and SB3's), ``hpo.run --algo td3`` with its validation, and
     ``hpo.report --algo td3``: the commands know TD3 from its registry entry only."""
     from algos.train import main as train
+    from hpo import report as report_module
     from hpo.report import main as report
     from hpo.run import main as run
     from hpo.validate import main as validate
@@ -223,8 +224,10 @@ def test_td3_trains_resumes_tunes_validates_and_reports(tmp_path, capsys):
     best = json.loads((folder / "best_config.json").read_text())
     assert best["algo"] == "td3" and best["settings"]["space"] == "batched"
     # validated on the report's --quick budget, so the report's tuned row is these runs
-    assert validate([str(folder), "--top-k", "1", "--seeds", "100", "--timesteps", "1000",
-                     "--checkpoints", "500,1000", "--eval-targets", "1000", "--jobs",
+    quick_budget = report_module.QUICK
+    assert validate([str(folder), "--top-k", "1", "--seeds", "100", "--timesteps",
+                     quick_budget["timesteps"], "--checkpoints", quick_budget["checkpoints"],
+                     "--eval-targets", str(quick_budget["eval_targets"]), "--jobs",
                      "1"]) == 0  # fmt: skip
     assert json.loads((folder / "validation.json").read_text())["seeds"] == [100]
 
