@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -344,6 +344,70 @@ def temperature_loss(
     return -(log_ent_coef * (log_prob.detach() + target_entropy)).mean(dim=-1)
 
 
+Sample = Callable[[torch.Tensor, bool], tuple[torch.Tensor, torch.Tensor]]
+"""``(obs, for_target) -> (actions, log pi)``: the actor's reparametrised sample (for the
+target: the next observations', under ``no_grad``)."""
+
+Critics = Callable[[torch.Tensor, torch.Tensor, bool, bool], torch.Tensor]
+"""``(obs, actions, target, frozen) -> (..., 2, B)`` twin q-values: the critics' or, with
+``target``, the target critics'; ``frozen``: the critics as constants (the actor's loss)."""
+
+
+def sac_update(
+    cfg: SACConfig,
+    batch: Any,
+    sample: Sample,
+    critics: Critics,
+    log_ent_coef: torch.Tensor | None,
+    target_entropy: float,
+    optimizers: Sequence[tuple[Any, Any]],
+) -> torch.Tensor:
+    """One SAC gradient step's three updates, in SB3's order: temperature, critics, actor.
+
+    The one step of one seed (:meth:`SAC._train`) and of a stack of seeds
+    (:class:`algos.stacked.StackedSAC`): with a leading axis of seeds, every loss term is reduced
+    per seed and summed only for the backward pass, where each seed's gradient is its own
+    term's. ``optimizers``: the (flat
+    parameters, Adam) of the temperature, the critics and the actor. Returns the (..., 3)
+    losses, critic, actor and temperature, for the caller to check before its Polyak step."""
+    (ent_flat, ent_optimizer), (critic_flat, critic_optimizer), (actor_flat, actor_optimizer) = (
+        optimizers
+    )
+    actions_pi, log_prob = sample(batch.obs, False)
+    if cfg.learn_ent_coef:
+        assert log_ent_coef is not None
+        ent_coef: torch.Tensor | float = log_ent_coef.detach().exp()  # read before its own step
+        ent_loss = temperature_loss(log_ent_coef, log_prob, target_entropy)
+        ent_flat.zero_grad()
+        _backward(ent_loss)
+        ent_optimizer.step()
+    else:
+        ent_coef, ent_loss = cfg.ent_coef, torch.zeros(log_prob.shape[:-1])
+
+    with torch.no_grad():
+        next_actions, next_log_prob = sample(batch.next_obs, True)
+        next_q = critics(batch.next_obs, next_actions, True, False)
+        target = soft_target(batch.rewards, batch.terminated, next_q, next_log_prob, ent_coef,
+                             cfg.gamma)  # fmt: skip
+    q_loss = critic_loss(critics(batch.obs, batch.actions, False, False), target)
+    critic_flat.zero_grad()
+    _backward(q_loss)
+    critic_optimizer.step()
+
+    # The critics as constants: the actor's loss trains the actor only.
+    pi_loss = actor_loss(critics(batch.obs, actions_pi, False, True), log_prob, ent_coef)
+    actor_flat.zero_grad()
+    _backward(pi_loss)
+    actor_optimizer.step()
+    return torch.stack([q_loss.detach(), pi_loss.detach(), ent_loss.detach()], dim=-1)
+
+
+def _backward(loss: torch.Tensor) -> None:
+    """The backward pass of a loss per seed: their sum's (each seed's gradient its own term's),
+    one seed's as it is."""
+    (loss if loss.dim() == 0 else loss.sum()).backward()
+
+
 class SAC(OffPolicyAgent):
     """SAC agent: ``SAC(config, env="KinPandaReach-v0").learn(100_000)``."""
 
@@ -449,39 +513,24 @@ class SAC(OffPolicyAgent):
     def _train(self, gradient_steps: int) -> None:
         """``gradient_steps`` updates in SB3's order: temperature, critics, actor, targets."""
         cfg = self.config
+        optimizers = [(self.ent_coef_flat, self.ent_coef_optimizer),
+                      (self.critic_flat, self.critic_optimizer),
+                      (self.actor_flat, self.actor_optimizer)]  # fmt: skip
+
+        def sample(obs: torch.Tensor, for_target: bool) -> tuple[torch.Tensor, torch.Tensor]:
+            return self.actor.sample(obs, self.generator)
+
+        def critics(
+            obs: torch.Tensor, actions: torch.Tensor, target: bool, frozen: bool
+        ) -> torch.Tensor:
+            return (self.critic_target if target else self.critic)(obs, actions, frozen=frozen)
+
         for step in range(gradient_steps):
             if self.actor.sde is not None:
                 self.actor.sde.resample(1, self.generator)  # one Theta for the batch (SB3)
             batch = self.buffer.sample(cfg.batch_size, self.generator)
-            actions_pi, log_prob = self.actor.sample(batch.obs, self.generator)
-
-            if cfg.learn_ent_coef:
-                ent_coef = self.log_ent_coef.detach().exp()  # read before its own step
-                ent_loss = temperature_loss(self.log_ent_coef, log_prob, self.target_entropy)
-                self.ent_coef_flat.zero_grad()
-                ent_loss.backward()
-                self.ent_coef_optimizer.step()
-            else:
-                ent_coef, ent_loss = cfg.ent_coef, torch.zeros(())
-
-            with torch.no_grad():
-                next_actions, next_log_prob = self.actor.sample(batch.next_obs, self.generator)
-                next_q = self.critic_target(batch.next_obs, next_actions)
-                target = soft_target(batch.rewards, batch.terminated, next_q, next_log_prob,
-                                     ent_coef, cfg.gamma)  # fmt: skip
-            q_loss = critic_loss(self.critic(batch.obs, batch.actions), target)
-            self.critic_flat.zero_grad()
-            q_loss.backward()
-            self.critic_optimizer.step()
-
-            # The critics as constants: the actor's loss trains the actor only.
-            q_pi = self.critic(batch.obs, actions_pi, frozen=True)
-            pi_loss = actor_loss(q_pi, log_prob, ent_coef)
-            self.actor_flat.zero_grad()
-            pi_loss.backward()
-            self.actor_optimizer.step()
-
-            losses = torch.stack([q_loss.detach(), pi_loss.detach(), ent_loss.detach()])
+            losses = sac_update(cfg, batch, sample, critics, self.log_ent_coef,
+                                self.target_entropy, optimizers)  # fmt: skip
             self._check_losses(losses, ("critic loss", "actor loss", "temperature loss"))
             self._losses.append(losses)
             counter = step if cfg.target_update_per_call else self.num_gradient_steps

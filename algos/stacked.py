@@ -27,6 +27,10 @@ checks the agreement on short runs; whether long runs agree in what they learn i
 question, answered by the parity runs in ``docs/performance.md``, and a stacked run's
 ``result.json`` names the seeds it trained with (``stacked_with``).
 
+The gradient step's updates are SAC's own (:func:`algos.sac.sac_update`, which ``SAC._train``
+calls too): only the batch (one gather from every member's buffer) and the per-member checks
+and counters are the group's.
+
 The members are ordinary :class:`algos.sac.SAC` agents: their critics' parameters become
 views of the group's stacked ones, their actors are refreshed from the group after every
 update (they act in their envs between updates), and :meth:`StackedSAC.sync` brings their
@@ -55,15 +59,7 @@ from algos.distributions import squashed_gaussian_log_prob
 from algos.networks import StackedMLP
 from algos.off_policy import LOG_INTERVAL, Window
 from algos.optim import Adam, FlatParameters, polyak_update
-from algos.sac import (
-    LOG_STD_MAX,
-    LOG_STD_MIN,
-    SAC,
-    actor_loss,
-    critic_loss,
-    soft_target,
-    temperature_loss,
-)
+from algos.sac import LOG_STD_MAX, LOG_STD_MIN, SAC, sac_update
 
 Select = Callable[[torch.Tensor], torch.Tensor]
 """Member k's part of a stacked tensor, in the shape of the member's own parameter."""
@@ -388,6 +384,16 @@ class StackedSAC:
     def _train(self, gradient_steps: int) -> None:
         """``SAC._train`` for every member: temperature, critics, actor, targets."""
         cfg, members = self.config, self.members
+        optimizers = [(self.ent.flat, self.ent_coef_optimizer),
+                      (self.critic.flat, self.critic_optimizer),
+                      (self.actor.flat, self.actor_optimizer)]  # fmt: skip
+
+        def critics(
+            obs: torch.Tensor, actions: torch.Tensor, target: bool, frozen: bool
+        ) -> torch.Tensor:
+            net = self.target_net if target else self.critic_net
+            return self._critics(net, obs, actions, frozen)
+
         for step in range(gradient_steps):
             index = []
             for m in members:
@@ -401,35 +407,16 @@ class StackedSAC:
             if self.sde_log_std is not None:
                 draws = torch.cat([m.actor.sde.unit_draws for m in members])  # (K, latent, A)
                 theta = draws * self.sde_log_std.exp()
-            actions_pi, log_prob = self._sample(batch.obs, theta)
 
-            if cfg.learn_ent_coef:
-                ent_coef = self.log_ent_coef.detach().exp()  # (K, 1), read before its own step
-                ent_loss = temperature_loss(self.log_ent_coef, log_prob, members[0].target_entropy)
-                self.ent.flat.zero_grad()
-                ent_loss.sum().backward()
-                self.ent_coef_optimizer.step()
-            else:
-                ent_coef, ent_loss = cfg.ent_coef, torch.zeros(self.n)
+            def sample(
+                obs: torch.Tensor, for_target: bool, theta: torch.Tensor | None = theta
+            ) -> tuple[torch.Tensor, torch.Tensor]:
+                if for_target and theta is not None:
+                    theta = theta.detach()
+                return self._sample(obs, theta)
 
-            with torch.no_grad():
-                next_theta = None if theta is None else theta.detach()
-                next_actions, next_log_prob = self._sample(batch.next_obs, next_theta)
-                next_q = self._critics(self.target_net, batch.next_obs, next_actions)
-                target = soft_target(batch.rewards, batch.terminated, next_q, next_log_prob,
-                                     ent_coef, cfg.gamma)  # fmt: skip
-            q_loss = critic_loss(self._critics(self.critic_net, batch.obs, batch.actions), target)
-            self.critic.flat.zero_grad()
-            q_loss.sum().backward()
-            self.critic_optimizer.step()
-
-            q_pi = self._critics(self.critic_net, batch.obs, actions_pi, frozen=True)
-            pi_loss = actor_loss(q_pi, log_prob, ent_coef)
-            self.actor.flat.zero_grad()
-            pi_loss.sum().backward()
-            self.actor_optimizer.step()
-
-            losses = torch.stack([q_loss.detach(), pi_loss.detach(), ent_loss.detach()], dim=1)
+            losses = sac_update(cfg, batch, sample, critics, self.log_ent_coef,
+                                members[0].target_entropy, optimizers)  # fmt: skip
             finite = torch.isfinite(losses).all(dim=1).tolist()
             for k in self.active():
                 if not finite[k]:  # as SAC._train raises: after the optimisers, before Polyak
