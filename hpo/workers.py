@@ -193,16 +193,27 @@ class Heartbeat:
 
 @contextlib.contextmanager
 def sigint_held() -> Iterator[None]:
-    """SIGINT blocked inside (in the main thread; elsewhere a no-op); one that arrives is
-    delivered, as KeyboardInterrupt, when the block ends."""
+    """SIGINT held back inside (in the main thread; elsewhere a no-op): one that arrives is
+    raised, as KeyboardInterrupt, when the block ends.
+
+    Held by Python's handler, not by blocking the OS signal: Python runs a signal's handler
+    between bytecodes, so a SIGINT that arrived just before the block (the terminal's and the
+    first worker's, one after the other) can still be handled inside it. Blocking the signal
+    (``pthread_sigmask``, until 2026-12-21) did not hold that one back, and it cut a stopped
+    trial's record short between its FAIL and its requeue: its config was lost."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    caught: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+        signal.signal(signal.SIGINT, previous)
+    if caught and callable(previous):
+        previous(signal.SIGINT, None)  # Python's default handler raises KeyboardInterrupt
+    elif caught and previous == signal.SIG_DFL:
+        raise KeyboardInterrupt
 
 
 def run_worker(

@@ -370,6 +370,24 @@ def test_a_damaged_middle_record_is_refused_by_line_and_cut_keeps_the_trials_bef
     assert len(counted) == 3
 
 
+def test_a_sigint_in_the_held_block_is_raised_once_the_block_ends():
+    """What a stopped trial's record is written under: a SIGINT that arrives (or whose handler
+    runs) inside ``sigint_held`` does not cut the block short; it is raised after it."""
+    import os
+    import signal
+
+    from hpo.workers import sigint_held
+
+    written = []
+    with pytest.raises(KeyboardInterrupt), sigint_held():
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)  # Python runs the handler here, between bytecodes
+        written.append("FAIL")
+        written.append("requeued")
+    assert written == ["FAIL", "requeued"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
 def test_ctrl_c_of_two_workers_loses_no_trial(tmp_path):
     """Issue 37.9: Ctrl-C (SIGINT to the whole process group, as a terminal sends it) while
     two workers run trials. Every stopped trial ends FAIL with its reason, its config is
