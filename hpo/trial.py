@@ -67,14 +67,12 @@ def objective(
     folder. Either is removed once the trial ends by itself (complete, pruned, failed). With
     ``stack`` > 1, a trial's seeds of an algorithm that stacks train together, up to ``stack``
     at a time (:func:`algos.run_many.train_stacked`); the trial's ``stacked`` user attribute
-    then gives the seed groups. Past ``deadline`` (``time.time()``, the study's time budget)
-    training stops at the runs' next callback with :class:`OutOfTime`: cooperatively, in
-    whatever thread runs the trial."""
+    then gives the seed groups that did train together. Past ``deadline`` (``time.time()``,
+    the study's time budget) training stops at the runs' next callback with
+    :class:`OutOfTime`: cooperatively, in whatever thread runs the trial."""
     config = trial_config(settings, trial)
     trial.set_user_attr("config", config_to_dict(config))
     groups = stack_groups(settings, stack)
-    if any(len(g) > 1 for g in groups):
-        trial.set_user_attr("stacked", [[settings.seeds[i] for i in g] for g in groups])
     if resume_folder is not None:
         folder = trial_folder(resume_folder, config)
     else:
@@ -124,6 +122,7 @@ def _train_and_score(
     in_window: list[float] = []
     resumed: dict[str, int] = {}
     trained: set[int] = set()  # seeds (indices) this call has trained: later rungs go on
+    stacked_seeds: list[list[int]] = []  # the seed groups that trained together, once each
     for step in steps:
         at_rung = [dataclasses.replace(job, stop_at=step) for job in jobs]
         results = [paused_on_record(job) for job in at_rung]  # evaluated before a stop
@@ -135,6 +134,10 @@ def _train_and_score(
                 stacked = train_stacked([at_rung[i] for i in todo])
                 for i in todo:
                     results[i] = stacked[at_rung[i].folder]
+                together = [settings.seeds[i] for i in todo]  # what trained stacked, as it did
+                if together not in stacked_seeds:
+                    stacked_seeds.append(together)
+                    trial.set_user_attr("stacked", stacked_seeds)
             elif todo:
                 results[todo[0]] = train_run(at_rung[todo[0]])
             for i in todo:
