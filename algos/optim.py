@@ -4,12 +4,13 @@ Small networks on CPU pay per tensor op, not per number: stepping ten parameter 
 ten times the Python and dispatch overhead of stepping one. ``FlatParameters`` moves a module's
 parameters into one contiguous buffer (each stays a view, so modules and ``state_dict`` work as
 before) and ``Adam`` updates that buffer with PyTorch's fused Adam kernel, one pass over memory
-(tested against ``torch.optim.Adam``).
+(tested against ``torch.optim.Adam``). ``StackedParameters`` lays several agents' copies of one
+network out as one stacked buffer and keeps each agent's weights and moments bound to its part.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
@@ -138,3 +139,54 @@ def polyak_update(target: torch.Tensor, source: torch.Tensor, tau: float) -> Non
     ``polyak_update`` (here on whole flat buffers, so one call moves every parameter)."""
     target.mul_(1.0 - tau)
     target.add_(source, alpha=tau)
+
+
+Select = Callable[[torch.Tensor], torch.Tensor]
+"""Member k's part of a stacked tensor, in the shape of the member's own parameter."""
+
+
+class StackedParameters:
+    """One network's parameters for all members of a stack (``algos.stacked``): stacked, flat,
+    and bound to the members.
+
+    ``pairs[k]`` lists member k's parameters with the :data:`Select` that cuts each out of the
+    stacked parameter at the same position in ``params``. With ``bind``, each member parameter
+    becomes a view of its slice; without, the member keeps its own storage and
+    :meth:`store_params` copies the stacked values into it. ``index[k]`` maps the member's own
+    flat layout (its weights, its optimiser's moments) to positions in the stacked flat buffer.
+    """
+
+    def __init__(
+        self,
+        params: Sequence[nn.Parameter],
+        pairs: Sequence[Sequence[tuple[nn.Parameter, Select]]],
+        members_flat: Sequence[FlatParameters],
+        bind: bool = True,
+    ) -> None:
+        self.flat = FlatParameters(list(params))
+        positions = self.flat.views(torch.arange(self.flat.param.numel()))
+        self.index: list[torch.Tensor] = []
+        with torch.no_grad():
+            for member_pairs, member_flat in zip(pairs, members_flat, strict=True):
+                where: dict[int, torch.Tensor] = {}
+                for (member_param, select), stacked, position in zip(
+                    member_pairs, self.flat.params, positions, strict=True
+                ):
+                    select(stacked).copy_(member_param)
+                    if bind:
+                        member_param.data = select(stacked.data)
+                    where[id(member_param)] = select(position).reshape(-1)
+                self.index.append(torch.cat([where[id(p)] for p in member_flat.params]))
+
+    def store_params(self, k: int, member_flat: FlatParameters) -> None:
+        """Member k's weights into its own flat buffer (for a stack made with ``bind=False``)."""
+        member_flat.param.data.copy_(self.flat.param.data[self.index[k]])
+
+    def load_moments(self, k: int, member: Adam, stacked: Adam) -> None:
+        stacked.exp_avg[self.index[k]] = member.exp_avg
+        stacked.exp_avg_sq[self.index[k]] = member.exp_avg_sq
+
+    def store_moments(self, k: int, member: Adam, stacked: Adam) -> None:
+        member.exp_avg.copy_(stacked.exp_avg[self.index[k]])
+        member.exp_avg_sq.copy_(stacked.exp_avg_sq[self.index[k]])
+        member._step.copy_(stacked._step)

@@ -449,7 +449,7 @@ class SAC(OffPolicyAgent):
         self._theta: np.ndarray | None = None  # gSDE's matrices for acting, (N, latent, A)
         self.group: Any = None  # the StackedSAC this agent trains in, if any
         # Provenance, kept in the run state: the seeds of the group the saved state was trained
-        # in (None: alone), and of the last group it ever trained in (``algos.runs`` records an
+        # in (None: alone), and of the last group it ever trained in (``algos.runs.run`` records an
         # exact resume only where the training mode goes on as it was).
         self.saved_in_group: tuple[int, ...] | None = None
         self.stacked_with: tuple[int, ...] | None = None
@@ -695,7 +695,7 @@ def copy_sac_into_sb3(agent: SAC, model: Any) -> None:
     """Our SAC's whole training state into SB3's SAC of the same config: weights, target
     critics, temperature, every Adam moment and step count, and the replay buffer. SB3's next
     gradient step then starts from where ours is (so the two can be timed from one state, and
-    ``tests/test_sac.py`` checks that one step of each agrees). One env only (n_envs=1)."""
+    ``tests/algos/test_sac.py`` checks that one step of each agrees). One env only (n_envs=1)."""
     from algos.sb3 import copy_into_sb3
 
     ours_optimisers = {"actor": agent.actor_optimizer, "critic": agent.critic_optimizer,

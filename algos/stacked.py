@@ -22,7 +22,7 @@ Training then carries such a difference on, as it does any perturbation. On this
 SB3's defaults with a batch of 64, the first differing bit came at the third update (an Adam
 second moment of the actor's last bias, in the scalar tail of its solo buffer) and reached the
 weights some 85 updates later; a paper-best-like gSDE config stayed bitwise equal for 300 env
-steps. ``tests/test_stacked.py``
+steps. ``tests/algos/test_stacked.py``
 checks the agreement on short runs; whether long runs agree in what they learn is a statistical
 question, answered by the parity runs in ``docs/performance.md``, and a stacked run's
 ``result.json`` names the seeds it trained with (``stacked_with``).
@@ -58,57 +58,8 @@ from algos.config import without_seed
 from algos.distributions import squashed_gaussian_log_prob
 from algos.networks import StackedMLP
 from algos.off_policy import LOG_INTERVAL, Window
-from algos.optim import Adam, FlatParameters, polyak_update
+from algos.optim import Adam, Select, StackedParameters, polyak_update
 from algos.sac import LOG_STD_MAX, LOG_STD_MIN, SAC, sac_update
-
-Select = Callable[[torch.Tensor], torch.Tensor]
-"""Member k's part of a stacked tensor, in the shape of the member's own parameter."""
-
-
-class _Stack:
-    """One network's parameters for all members: stacked, flat, and bound to the members.
-
-    ``pairs[k]`` lists member k's parameters with the :data:`Select` that cuts each out of the
-    stacked parameter at the same position in ``params``. With ``bind``, each member parameter
-    becomes a view of its slice; without, the member keeps its own storage and
-    :meth:`store_params` copies the stacked values into it. ``index[k]`` maps the member's own
-    flat layout (its weights, its optimiser's moments) to positions in the stacked flat buffer.
-    """
-
-    def __init__(
-        self,
-        params: Sequence[nn.Parameter],
-        pairs: Sequence[Sequence[tuple[nn.Parameter, Select]]],
-        members_flat: Sequence[FlatParameters],
-        bind: bool = True,
-    ) -> None:
-        self.flat = FlatParameters(list(params))
-        positions = self.flat.views(torch.arange(self.flat.param.numel()))
-        self.index: list[torch.Tensor] = []
-        with torch.no_grad():
-            for member_pairs, member_flat in zip(pairs, members_flat, strict=True):
-                where: dict[int, torch.Tensor] = {}
-                for (member_param, select), stacked, position in zip(
-                    member_pairs, self.flat.params, positions, strict=True
-                ):
-                    select(stacked).copy_(member_param)
-                    if bind:
-                        member_param.data = select(stacked.data)
-                    where[id(member_param)] = select(position).reshape(-1)
-                self.index.append(torch.cat([where[id(p)] for p in member_flat.params]))
-
-    def store_params(self, k: int, member_flat: FlatParameters) -> None:
-        """Member k's weights into its own flat buffer (for a stack made with ``bind=False``)."""
-        member_flat.param.data.copy_(self.flat.param.data[self.index[k]])
-
-    def load_moments(self, k: int, member: Adam, stacked: Adam) -> None:
-        stacked.exp_avg[self.index[k]] = member.exp_avg
-        stacked.exp_avg_sq[self.index[k]] = member.exp_avg_sq
-
-    def store_moments(self, k: int, member: Adam, stacked: Adam) -> None:
-        member.exp_avg.copy_(stacked.exp_avg[self.index[k]])
-        member.exp_avg_sq.copy_(stacked.exp_avg_sq[self.index[k]])
-        member._step.copy_(stacked._step)
 
 
 class StackedSAC:
@@ -183,7 +134,7 @@ class StackedSAC:
         # The members' actors keep their own storage, refreshed after every update: they act in
         # the envs through NumPy views of it, and NumPy's products are not bitwise the same on
         # differently aligned memory (the critics are only used in the stacked update).
-        self.actor = _Stack(
+        self.actor = StackedParameters(
             actor_params,
             [actor_pairs(k, m) for k, m in enumerate(members)],
             [m.actor_flat for m in members],
@@ -191,7 +142,7 @@ class StackedSAC:
         )
 
         # The twin critics and their targets: members 2k and 2k + 1 are seed k's two.
-        def critic_stack(net: str) -> tuple[StackedMLP, _Stack]:
+        def critic_stack(net: str) -> tuple[StackedMLP, StackedParameters]:
             stacked = StackedMLP(
                 2 * K, obs_dim + action_dim, cfg.net_arch, cfg.activation, 1, cfg.compute_dtype
             )
@@ -204,14 +155,14 @@ class StackedSAC:
 
                 pairs.append([(p, pair) for p in (*q.weights, *q.biases)])
             flats = [m.critic_flat if net == "critic" else m.target_flat for m in members]
-            return stacked, _Stack([*stacked.weights, *stacked.biases], pairs, flats)
+            return stacked, StackedParameters([*stacked.weights, *stacked.biases], pairs, flats)
 
         self.critic_net, self.critic = critic_stack("critic")
         self.target_net, self.target = critic_stack("critic_target")
         self.target_net.requires_grad_(False)
 
         self.log_ent_coef = nn.Parameter(torch.empty(K, 1))
-        self.ent = _Stack(
+        self.ent = StackedParameters(
             [self.log_ent_coef],
             [[(m.log_ent_coef, lambda t, k=k: t[k])] for k, m in enumerate(members)],
             [m.ent_coef_flat for m in members],

@@ -6,7 +6,7 @@ interval, and a difference of two means (ours against SB3's agent) a Welch t int
 to 10 seeds, and at those counts a percentile bootstrap of the mean covers far less than it
 claims: it cannot reach past the seeds' own minimum and maximum, and on normal data its 95%
 interval holds the true mean about 76% of the time with 3 values, 84% with 5 and 90% with 10,
-where the t interval holds it 95% of the time at every n (``tests/test_stats.py`` measures
+where the t interval holds it 95% of the time at every n (``tests/algos/test_stats.py`` measures
 both). With four or more seeds there is also the interquartile mean
 (``scipy.stats.trim_mean(x, 0.25)``, rliable's IQM).
 """
@@ -213,8 +213,8 @@ def percentile_bootstrap(
     two means, resampled independently) that every figure here used until 2026-12-15
     (``scipy.stats.bootstrap``, resamples drawn from ``seed``). It never reaches past the
     values' own range, so at 3-5 seeds it covers the mean far less often than it claims
-    (``tests/test_stats.py``). Kept only so the report can say which of its verdicts the change
-    to t intervals moved. Fewer than two values on a side: nan."""
+    (``tests/algos/test_stats.py``). Kept only so the report can say which of its verdicts the
+    change to t intervals moved. Fewer than two values on a side: nan."""
     samples = [np.asarray(first, dtype=float)]
     if second is not None:
         samples.append(np.asarray(second, dtype=float))

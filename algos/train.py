@@ -35,10 +35,10 @@ does not save its env). Two copies of one command share the runs: a run folder i
 process at a time (``owner.lock``). A different request under the same name is refused.
 
 This module is the command only; the runner is in parts, each readable top to bottom:
-:mod:`algos.experiment` (the request, its validation and ``experiment.json``),
-:mod:`algos.runs` (one run: metrics log, checkpoints, evaluations, resume, SB3's agent),
-:mod:`algos.summary` (aggregates, table.csv, report.md, curves.png), :mod:`algos.provenance`
-(versions, commit, machine, resumes), :mod:`algos.processes` (signals, the worker pool) and
+:mod:`algos.runs.experiment` (the request, its validation and ``experiment.json``),
+:mod:`algos.runs.run` (one run: metrics log, checkpoints, evaluations, resume, SB3's agent),
+:mod:`algos.runs.summary` (aggregates, table.csv, report.md, curves.png), :mod:`algos.provenance`
+(versions, commit, machine, resumes), :mod:`algos.runs.processes` (signals, the worker pool) and
 :mod:`algos.parsing` (command-line values).
 """
 
@@ -47,9 +47,9 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 
-from algos.experiment import ExperimentClash, prepare
-from algos.processes import stop_on_sigterm
-from algos.spec import build_parser
+from algos.runs.experiment import ExperimentClash, prepare
+from algos.runs.processes import stop_on_sigterm
+from algos.runs.spec import build_parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:

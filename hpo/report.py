@@ -34,12 +34,12 @@ from pathlib import Path
 
 from algos.config import CorruptFile, atomic_write_bytes, write_json
 from algos.evaluate import EVAL_SEED, N_TARGETS
-from algos.experiment import Experiment, build
 from algos.parsing import command_parser, parse_int_list
-from algos.processes import stop_on_sigterm
 from algos.provenance import machine, versions
 from algos.registry import ALGOS, algorithm, resolve_config
-from algos.spec import ExperimentSpec, parse_timesteps
+from algos.runs.experiment import Experiment, build
+from algos.runs.processes import stop_on_sigterm
+from algos.runs.spec import ExperimentSpec, parse_timesteps
 from hpo.report_render import render
 from hpo.report_rows import (
     BASELINE,

@@ -7,7 +7,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-from algos.run_folder import process_wall_s, stacked_groups
+from algos.runs.folder import process_wall_s, stacked_groups
 from hpo.report_rows import Row
 
 

@@ -12,9 +12,10 @@ from typing import Any
 import numpy as np
 
 from algos.config import read_json
-from algos.experiment import Variant, oracle_ceiling
 from algos.registry import algorithm, resolve_config
-from algos.run_folder import CURVE_METRIC
+from algos.runs.experiment import Variant, oracle_ceiling
+from algos.runs.folder import CURVE_METRIC
+from algos.runs.summary import plot_curves, steps_label
 from algos.sb3 import sb3_available
 from algos.stats import (
     DIFFERENCE_INTERVAL,
@@ -25,7 +26,6 @@ from algos.stats import (
     mean_difference,
     relative_reduction,
 )
-from algos.summary import plot_curves, steps_label
 from hpo.outputs import IMPORTANCE
 from hpo.report_provenance import provenance
 from hpo.report_rows import (

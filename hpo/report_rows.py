@@ -17,10 +17,11 @@ from pathlib import Path
 from typing import Any
 
 from algos.config import config_to_dict, read_json
-from algos.experiment import Variant
 from algos.registry import ALGOS, algorithm, resolve_config
-from algos.run_folder import training_wall_s
-from algos.runs import RunJob
+from algos.runs.experiment import Variant
+from algos.runs.folder import training_wall_s
+from algos.runs.run import RunJob
+from algos.runs.summary import steps_label
 from algos.stats import (
     SUCCESS_BOUNDS,
     Aggregate,
@@ -28,7 +29,6 @@ from algos.stats import (
     mean_difference,
     percentile_bootstrap,
 )
-from algos.summary import steps_label
 
 CONFIGS = (
     "sb3",
@@ -156,7 +156,7 @@ class Row:
         return None if data is None else as_aggregate(data, SUCCESS_BOUNDS)
 
     def jobs(self) -> list[RunJob]:
-        """Enough of each run to draw its curve (:func:`algos.summary.plot_curves`)."""
+        """Enough of each run to draw its curve (:func:`algos.runs.summary.plot_curves`)."""
         request = self.experiment["request"]
         label = request["variants"][0]["label"]
         name = "SB3 " + label if self.config in LIBRARY_ROWS else self.config
@@ -188,7 +188,8 @@ def as_aggregate(data: dict[str, Any], bounds: tuple[float, float] | None = None
 
 def run_result(folder: Path) -> dict[str, Any]:
     """A run's ``result.json``, with its ``training_wall_s`` (all its sittings) worked out from
-    its folder when a run older than that field lacks it (:func:`algos.runs.training_wall_s`)."""
+    its folder when a run older than that field lacks it
+    (:func:`algos.runs.folder.training_wall_s`)."""
     result = read_json(
         folder / "result.json", "rerun hpo.report (without --render-only) to finish the run again"
     )

@@ -12,9 +12,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from algos.config import atomic_write_bytes, read_json, write_json
-from algos.experiment import Experiment
 from algos.parsing import parse_int_list
 from algos.registry import algorithm
+from algos.runs.experiment import Experiment
 from hpo.report_rows import STUDY_PLOTS, TUNED_ROWS, study_folder
 
 

@@ -38,9 +38,9 @@ import optuna
 import torch
 
 from algos.parsing import at_least, command_parser, folder_name, parse_int_list
-from algos.processes import stop_on_sigterm
 from algos.provenance import cpu_model, machine, versions
 from algos.registry import ALGOS, algorithm, stacking_algos
+from algos.runs.processes import stop_on_sigterm
 from hpo.outputs import budget_text, dashboard_hint, write_outputs
 from hpo.sitting import finished_trials, record_sitting, run_workers
 from hpo.storage import STORAGE_ENV, HeartbeatOptions, StudyError, open_storage, redact_argv

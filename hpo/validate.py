@@ -36,13 +36,13 @@ import torch
 
 from algos.config import atomic_write_bytes, config_from_dict, read_json, save_config, write_json
 from algos.evaluate import N_TARGETS
-from algos.experiment import Experiment, build
 from algos.parsing import command_parser, parse_int_list
-from algos.processes import stop_on_sigterm
 from algos.registry import ALGOS, algorithm
-from algos.run_folder import process_wall_s, stacked_groups, training_wall_s
-from algos.runs import DEFAULT_SAVE_EVERY
-from algos.spec import ExperimentSpec
+from algos.runs.experiment import Experiment, build
+from algos.runs.folder import process_wall_s, stacked_groups, training_wall_s
+from algos.runs.processes import stop_on_sigterm
+from algos.runs.run import DEFAULT_SAVE_EVERY
+from algos.runs.spec import ExperimentSpec
 from hpo.pick import (
     RULE,
     VALIDATION_HEADING,
@@ -231,7 +231,7 @@ def validate(
 
 def training_s(experiment: Experiment, results: Sequence[dict[str, Any]]) -> float:
     """The validation's training time: every run over all its sittings, read from its folder
-    (:func:`algos.runs.training_wall_s`), a stacked process's seeds counting it once."""
+    (:func:`algos.runs.run.training_wall_s`), a stacked process's seeds counting it once."""
     stacked = {(r["label"], r["seed"]): r.get("stacked_with") for r in results}
     return process_wall_s(
         {

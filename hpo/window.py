@@ -37,7 +37,7 @@ from optuna.trial import FrozenTrial, TrialState
 from algos.compare import evaluation_key
 from algos.config import read_json, without_seed
 from algos.parsing import command_parser
-from algos.summary import steps_label
+from algos.runs.summary import steps_label
 from hpo.pick import worst_lower_bound
 from hpo.storage import StudyError
 from hpo.study import StudySettings

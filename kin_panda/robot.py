@@ -6,7 +6,7 @@ world, panda-gym's placement, so every position this module returns is in the wo
 
 Pinocchio is the reference: :meth:`PandaKinematics.ee_position` calls it directly. Pinocchio has no
 batched call, so :meth:`PandaKinematics.ee_positions` runs the same chain of joint placements in
-numpy over a batch (``tests/test_robot.py`` checks the two agree to 1e-9 m).
+numpy over a batch (``tests/kin_panda/test_robot.py`` checks the two agree to 1e-9 m).
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@
 builds it. It runs the same pure rules as :class:`kin_panda.reach.KinPandaReachEnv` over (N, ...)
 arrays and gives each sub-env its own random generator seeded like ``SyncVectorEnv`` does
 (``seed + i``), so N arms here equal N single envs with the same seeds and actions, step for step
-(``tests/test_vector.py``).
+(``tests/kin_panda/test_vector.py``).
 
 ## Autoreset
 ``autoreset_mode`` (``metadata["autoreset_mode"]``), Gymnasium's three modes:

@@ -7,7 +7,7 @@ import pytest
 import algos.bench
 import hpo.bench
 import kin_panda.bench
-from algos.spec import build_parser as train_parser
+from algos.runs.spec import build_parser as train_parser
 from hpo.report import build_parser as report_parser
 from hpo.run import build_parser as run_parser
 from hpo.validate import build_parser as validate_parser

@@ -7,7 +7,6 @@ import os
 import numpy as np
 import pytest
 import torch
-from helpers import NaNRewards, RecordFinalObs
 from torch import nn
 
 from algos.agent import (
@@ -31,6 +30,7 @@ from algos.ppo import (
 )
 from algos.registry import resolve_config
 from kin_panda.vector import KinPandaReachVectorEnv
+from tests.helpers import NaNRewards, RecordFinalObs
 
 SMALL = {"n_steps": 128, "batch_size": 32, "n_epochs": 2, "seed": 0}
 

@@ -14,7 +14,7 @@ import pytest
 from algos.config import load_config
 from algos.ppo import PRESETS as PPO_PRESETS
 from algos.ppo import PPOConfig
-from algos.run_folder import training_wall_s
+from algos.runs.folder import training_wall_s
 from hpo import validate as validation
 from hpo.pick import choose, falls, top_trials, worst_lower_bound
 from hpo.run import main as run_main
@@ -226,7 +226,7 @@ def test_a_validation_killed_in_its_second_stage_resumes_to_the_same_record(
 ):
     """Issue 37: the kill/resume matrix's validation row. Killed while the second stage trains
     a trial past its first checkpoint, the rerun gives the uninterrupted validation's record."""
-    from algos.runs import OursRun
+    from algos.runs.run import OursRun
 
     args = ["--top-k", "2", "--seeds", "5,6", "--timesteps", "2048", "--checkpoints",
             "1024,2048", "--eval-targets", "200", "--jobs", "1", "--save-every", "256"]  # fmt: skip
@@ -310,7 +310,7 @@ def test_sac_seeds_stacked_in_a_trial_its_validation_and_the_report_say_so(
 ):
     """--stack-seeds through the pipeline: a SAC trial's two seeds train together, so do the
     validation's, and the study's summary, the validation's and the report's provenance name
-    the groups (that stacked seeds train as alone is tests/test_stacked.py's)."""
+    the groups (that stacked seeds train as alone is tests/algos/test_stacked.py's)."""
     from algos.stacked import StackedSAC
     from hpo.report import main as report_main
 

@@ -1,9 +1,9 @@
 """One training run: a job, its checkpoints, evaluations and resume.
 
 A run is one (config, seed) pair trained into its own folder (``algos.train``'s docstring shows
-the layout; :mod:`algos.run_folder` reads it). :func:`train_run` trains ours, or
-Stable-Baselines3's agent on the same config (:mod:`algos.run_sb3`), and resumes an
-interrupted run from the later of its last checkpoint and its resume point; :mod:`algos.run_many`
+the layout; :mod:`algos.runs.folder` reads it). :func:`train_run` trains ours, or
+Stable-Baselines3's agent on the same config (:mod:`algos.runs.sb3_run`), and resumes an
+interrupted run from the later of its last checkpoint and its resume point; :mod:`algos.runs.many`
 trains many, stacked in one process or over worker processes.
 """
 
@@ -23,10 +23,10 @@ import kin_panda
 from algos.agent import Agent, NonFiniteError
 from algos.config import config_from_dict, save_config, write_json
 from algos.evaluate import evaluate
-from algos.processes import FolderLock
+from algos.runs.processes import FolderLock
 from algos.provenance import record_resume
 from algos.registry import agent_class
-from algos.run_folder import (
+from algos.runs.folder import (
     MetricsLog,
     checkpoint_path,
     evaluation_path,
@@ -105,8 +105,8 @@ def train_run(job: RunJob) -> dict[str, Any]:
 
     Returns the run's result (what ``result.json`` holds). A diverging run (NaN) ends with
     ``status="diverged"`` and the checkpoints it reached; the experiment carries on. The run's
-    folder is owned by this process while it trains (:class:`algos.processes.FolderLock`): a
-    run another live process is training raises :class:`algos.processes.FolderBusy`.
+    folder is owned by this process while it trains (:class:`algos.runs.processes.FolderLock`): a
+    run another live process is training raises :class:`algos.runs.processes.FolderBusy`.
     """
     folder = Path(job.folder)
     result = read_result(folder)
@@ -127,7 +127,7 @@ def _train_owned_run(job: RunJob) -> dict[str, Any]:
     if job.library == "sb3":
         if job.stop_at is not None:
             raise ValueError("stop_at: SB3's runs train to their budget in one call")
-        from algos.run_sb3 import train_sb3_run  # SB3 is an optional extra; it imports us
+        from algos.runs.sb3_run import train_sb3_run  # SB3 is an optional extra; it imports us
 
         return train_sb3_run(job, config)
     return _learn_alone(OursRun(job, config))

@@ -31,7 +31,7 @@ from algos.ppo import PPO, PPOConfig, fit_sampled
 from algos.ppo import PRESETS as PPO_PRESETS
 from algos.provenance import cpu_model
 from algos.registry import algorithm, resolve_config
-from algos.runs import OursRun
+from algos.runs.run import OursRun
 from algos.sac import SAC, sac_config
 from algos.train import main as train_main
 from hpo.journal import SEAL, complete_length
@@ -58,7 +58,7 @@ from hpo.study import (
 from hpo.trial import objective, trial_folder
 from hpo.workers import OUT_OF_TIME, TooManyFailures, TrialSlots, counted_trials, run_worker
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 # PROTOCOL.md tables 3 and 4: (low, high) of every searched field.
 PAPER_SPACES = {
@@ -638,7 +638,7 @@ def test_a_dead_workers_trial_is_failed_and_its_slot_run_again(tmp_path):
 def test_messages_point_the_right_way(tmp_path, capsys):
     """Issue 38.7: a study past --n-trials, a sub-hour budget, a run past its target, and
     --help without a doubled default or a measurement date."""
-    from algos.runs import RunJob, progress_line
+    from algos.runs.run import RunJob, progress_line
     from hpo.outputs import budget_text
     from hpo.run import build_parser
 
@@ -718,7 +718,7 @@ def test_the_sac_study_defaults_and_older_studies_still_resume():
     paper = StudySettings.for_algo("sac", space="paper")  # the study committed before 2026-12-18
     assert (paper.base, paper.enqueue, paper.n_startup_trials) == ("paper-default",
                                                                    ("paper-best",), 8)  # fmt: skip
-    best = Path(__file__).resolve().parents[1] / "results" / "hpo-default-sac" / "best_config.json"
+    best = Path(__file__).resolve().parents[2] / "results" / "hpo-default-sac" / "best_config.json"
     committed = json.loads(best.read_text())
     assert settings_match(committed["settings"], paper) == []  # it resumes with --space paper
     assert StudySettings.for_algo("ppo") == StudySettings()  # PPO's default study is unchanged

@@ -13,16 +13,16 @@ import pytest
 
 from algos.agent import NonFiniteError
 from algos.evaluate import evaluate
-from algos.experiment import build, build_jobs, make_variants, prepare
 from algos.parsing import parse_int_list, parse_set
 from algos.ppo import PPO
-from algos.processes import FolderBusy, FolderLock
-from algos.run_folder import read_metrics
-from algos.runs import train_run
-from algos.spec import ExperimentSpec, parse_spec
+from algos.runs.experiment import build, build_jobs, make_variants, prepare
+from algos.runs.folder import read_metrics
+from algos.runs.processes import FolderBusy, FolderLock
+from algos.runs.run import train_run
+from algos.runs.spec import ExperimentSpec, parse_spec
 from algos.train import main
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 TINY = {"preset": "sb3", "n_steps": 256, "batch_size": 64, "n_epochs": 2}
 TIMING = {"steps_per_s", "wall_s"}  # the only metrics a machine's speed changes
 
@@ -248,7 +248,7 @@ def test_a_diverging_run_is_recorded_and_the_experiment_goes_on(tmp_path, monkey
             super().learn(256, callback=callback)
             raise NonFiniteError("policy loss", self.num_updates)
 
-    monkeypatch.setattr("algos.runs.agent_class", lambda algo: Diverging)
+    monkeypatch.setattr("algos.runs.run.agent_class", lambda algo: Diverging)
     variants = make_variants(["sb3"], [("n_steps", [256]), ("batch_size", [64])])
     (job,) = build_jobs("ppo", variants, [0], 1024, [256, 1024], 100, 0, tmp_path)
     result = train_run(job)
@@ -312,7 +312,7 @@ def test_two_copies_of_one_command_share_the_runs_and_each_run_trains_once(tiny_
 def test_a_run_owned_by_a_live_process_is_refused_and_a_dead_owners_is_taken(tmp_path):
     folder = tmp_path / "run"
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys, time; from algos.processes import FolderLock; "
+        [sys.executable, "-c", "import sys, time; from algos.runs.processes import FolderLock; "
          "lock = FolderLock(sys.argv[1]); lock.acquire(); print('held', flush=True); "
          "time.sleep(60)", str(folder)],
         stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)},
@@ -398,7 +398,7 @@ def test_a_resumed_sac_run_learns_on_with_its_replay_buffer(tmp_path, monkeypatc
                                        ("net_arch", [[16]])])  # fmt: skip
     (job,) = build_jobs("sac", variants, [0], 3000, [1000, 3000], 100, 0, tmp_path,
                         tensorboard=False, save_every=1000)  # fmt: skip
-    monkeypatch.setattr("algos.runs.agent_class", lambda algo: Killed)
+    monkeypatch.setattr("algos.runs.run.agent_class", lambda algo: Killed)
     with pytest.raises(KeyboardInterrupt):
         train_run(job)
     checkpoints = Path(job.folder) / "checkpoints"
@@ -555,7 +555,7 @@ def test_a_run_without_its_own_bar_prints_a_line_at_each_resume_point_and_evalua
     tmp_path, capsys, library
 ):
     # --jobs 2: the parent's bar counts finished runs, so each run says how far it is.
-    from algos.experiment import prepare
+    from algos.runs.experiment import prepare
 
     if library == "sb3":
         pytest.importorskip("stable_baselines3")

@@ -17,11 +17,11 @@ import torch
 
 from algos.ppo import PPO
 from algos.registry import resolve_config
-from algos.run_folder import read_metrics, training_wall_s
+from algos.runs.folder import read_metrics, training_wall_s
 from algos.sac import SAC
 from kin_panda.vector import KinPandaReachVectorEnv
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 TIMING = {"steps_per_s", "wall_s", "gradient_steps_per_s"}  # what a machine's speed changes
 SMALL_SAC = {
     "learning_starts": 64,
@@ -187,8 +187,8 @@ def test_a_run_paused_at_a_checkpoint_goes_on_to_the_uninterrupted_runs_numbers(
     """``stop_at`` (hpo.validate's first stage): paused, not finished, then resumed exactly;
     stacked SAC seeds too."""
     from algos.config import save_config
-    from algos.experiment import prepare
-    from algos.runs import PAUSED
+    from algos.runs.experiment import prepare
+    from algos.runs.run import PAUSED
     from algos.sac import sac_config
 
     small = tmp_path / "small.json"
@@ -240,7 +240,7 @@ class Killed(BaseException):
 
 def run_job(tmp_path, name, algo="ppo", seed=0, n_envs=None, **fields):
     from algos.config import config_to_dict
-    from algos.runs import RunJob
+    from algos.runs.run import RunJob
 
     config = {"ppo": {"n_steps": 64, "n_envs": 8, "batch_size": 64},
               "sac": {k: v for k, v in SMALL_SAC.items() if k != "seed"}}[algo]  # fmt: skip
@@ -281,7 +281,7 @@ def assert_same_files(a: dict, b: dict) -> None:
 def kill_when(monkeypatch, method: str, when) -> None:
     """Raise :class:`Killed` in ``OursRun.<method>`` the first time ``when(run, *args)`` holds,
     after the method has run (what it wrote is on disk, as at a kill just after it)."""
-    from algos.runs import OursRun
+    from algos.runs.run import OursRun
 
     original = getattr(OursRun, method)
     fired = []
@@ -314,8 +314,8 @@ def test_a_damaged_or_missing_file_never_lets_a_later_agent_write_a_checkpoint(
     one on record is never overwritten by a later agent, and a damaged file is passed over for
     the run's next valid point with one line naming it. Whatever was damaged, the rerun ends
     with the uninterrupted run's numbers."""
-    from algos.run_folder import checkpoint_path, evaluation_path, resume_path
-    from algos.runs import train_run
+    from algos.runs.folder import checkpoint_path, evaluation_path, resume_path
+    from algos.runs.run import train_run
 
     shape = {"timesteps": 3072, "checkpoints": (1024, 3072), "save_every": 512}
     whole = run_job(tmp_path, "whole", **shape)
@@ -377,7 +377,7 @@ STACK_JOB = {"algo": "sac", "timesteps": 3000, "checkpoints": (1000, 2000, 3000)
 @pytest.fixture(scope="module")
 def stacked_reference(tmp_path_factory):
     """Seeds 0 and 1 of a small SAC config trained stacked, uninterrupted."""
-    from algos.run_many import train_stacked
+    from algos.runs.many import train_stacked
 
     root = tmp_path_factory.mktemp("stacked")
     train_stacked([run_job(root, "whole", **STACK_JOB, seed=s) for s in (0, 1)])
@@ -396,7 +396,7 @@ def test_stacked_seeds_killed_at_any_checkpoint_resume_in_step_and_exactly(
     """Issue 37.2: stacked members killed at a checkpoint, between two members' saves or
     during the evaluations, go on stacked and in step: every member ends bit for bit as the
     uninterrupted group, its resumes recorded exact and its ``stacked_with`` kept."""
-    from algos.run_many import train_stacked
+    from algos.runs.many import train_stacked
 
     whole = stacked_reference
     jobs = [run_job(tmp_path, "killed", **STACK_JOB, seed=s) for s in (0, 1)]

@@ -8,8 +8,8 @@ import torch
 
 import kin_panda
 from algos import compare, train
-from algos.run_many import stack_jobs
-from algos.runs import RunJob
+from algos.runs.many import stack_jobs
+from algos.runs.run import RunJob
 from algos.sac import SAC, sac_config
 from algos.stacked import StackedSAC
 
@@ -242,8 +242,8 @@ def test_train_stacks_seeds_records_it_and_resumes(tmp_path, capsys):
 def test_runs_at_different_steps_go_on_stacked_from_their_common_step(tmp_path, capsys):
     """Seed 0 trained alone to a checkpoint, seed 1 not at all: they train stacked from step 0
     (seed 0 goes back, with one line), so nothing a stacked run records comes from a solo one."""
-    from algos.run_many import train_stacked
-    from algos.runs import train_run
+    from algos.runs.many import train_stacked
+    from algos.runs.run import train_run
 
     def make(seed, timesteps, checkpoints):
         config = {"seed": seed, "learning_starts": 100, "batch_size": 32, "net_arch": [32, 32]}
@@ -265,7 +265,7 @@ def test_runs_at_different_steps_go_on_stacked_from_their_common_step(tmp_path, 
 
 
 def test_a_stacked_process_counts_its_training_time_once():
-    from algos.run_folder import process_wall_s
+    from algos.runs.folder import process_wall_s
 
     alone = [{"label": "a", "seed": s, "training_wall_s": 10.0} for s in (0, 1)]
     stacked = [{"label": "b", "seed": s, "stacked_with": [0, 1, 2], "training_wall_s": 30.0}

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 import stable_baselines3 as sb3
 import torch
-from helpers import same_minibatch
 from stable_baselines3.common.logger import configure
 from torch import nn
 
@@ -26,6 +25,7 @@ from algos.td3 import (
     smoothed_target_actions,
     td3_config,
 )
+from tests.helpers import same_minibatch
 
 SMALL = {"learning_starts": 50, "batch_size": 32, "net_arch": (32, 32), "seed": 0}
 SB3_ONLY = {"self", "policy", "env", "replay_buffer_class", "replay_buffer_kwargs"}

@@ -1,6 +1,6 @@
 """An experiment: configs crossed with ``--set`` overrides, trained on seeds, and its request.
 
-:func:`build` turns a request (:class:`algos.spec.ExperimentSpec`, which :func:`prepare`
+:func:`build` turns a request (:class:`algos.runs.spec.ExperimentSpec`, which :func:`prepare`
 parses an ``algos.train`` command line into) into a validated :class:`Experiment` (nothing
 written); :meth:`Experiment.open` creates or checks ``experiment.json`` (a rerun must
 ask for the same thing); :meth:`Experiment.run` trains what is not complete and summarises.
@@ -25,10 +25,10 @@ from algos.evaluate import evaluation_targets
 from algos.parsing import at_least, folder_name
 from algos.provenance import cpu_model, machine, versions
 from algos.registry import agent_class, algorithm, resolve_config, stacking_algos
-from algos.run_many import run_jobs
-from algos.runs import DEFAULT_SAVE_EVERY, LIBRARIES, RunJob
-from algos.spec import ExperimentSpec, parse_spec
-from algos.summary import summarise
+from algos.runs.many import run_jobs
+from algos.runs.run import DEFAULT_SAVE_EVERY, LIBRARIES, RunJob
+from algos.runs.spec import ExperimentSpec, parse_spec
+from algos.runs.summary import summarise
 
 EXPERIMENT_FORMAT = "kin-panda-experiment"
 
@@ -307,7 +307,7 @@ def oracle_ceiling(path: Path, n_targets: int, eval_seed: int) -> float:
 
 
 def prepare(argv: Sequence[str]) -> Experiment:
-    """Parse and validate an ``algos.train`` command line (:func:`algos.spec.parse_spec`, then
+    """Parse and validate an ``algos.train`` command line (:func:`algos.runs.spec.parse_spec`, then
     :func:`build`); ``ValueError`` names what is wrong (argparse's own errors exit with status
     2, as on the command line)."""
     return build(parse_spec(argv), argv)

@@ -11,7 +11,7 @@ from hpo.report import main, parse_tuned
 from hpo.report_render import success_table
 from hpo.report_rows import PAPER_TABLE5, Row, differs, paper_value, same_config
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_paper_values_come_from_table_5():

@@ -1,6 +1,6 @@
 """Many runs: seeds of one config trained together in one process (:func:`train_stacked`), and
 an experiment's jobs over worker processes (:func:`run_jobs`), each run trained by one process
-at a time (:class:`algos.processes.FolderLock`).
+at a time (:class:`algos.runs.processes.FolderLock`).
 """
 
 from __future__ import annotations
@@ -15,10 +15,10 @@ from typing import Any
 import torch
 
 from algos.config import config_from_dict, save_config, without_seed
-from algos.processes import FolderBusy, FolderLock, map_in_processes
+from algos.runs.processes import FolderBusy, FolderLock, map_in_processes
 from algos.registry import agent_class, algorithm
-from algos.run_folder import read_result
-from algos.runs import OursRun, RunJob, ours_points, paused_on_record, train_run
+from algos.runs.folder import read_result
+from algos.runs.run import OursRun, RunJob, ours_points, paused_on_record, train_run
 
 
 def train_stacked(jobs: Sequence[RunJob]) -> dict[str, dict[str, Any] | None]:

@@ -10,7 +10,6 @@ import pytest
 import stable_baselines3 as sb3
 import torch
 from gymnasium.vector import AutoresetMode
-from helpers import NaNRewards, RecordFinalObs, same_minibatch
 from scipy.stats import norm
 from stable_baselines3.common.logger import configure
 from torch import nn
@@ -39,6 +38,7 @@ from algos.sac import (
     temperature_loss,
 )
 from kin_panda.vector import KinPandaReachVectorEnv
+from tests.helpers import NaNRewards, RecordFinalObs, same_minibatch
 
 SMALL = {"learning_starts": 50, "batch_size": 32, "net_arch": (32, 32), "seed": 0}
 SB3_ONLY = {"self", "policy", "env", "action_noise", "replay_buffer_class"}

@@ -1,8 +1,8 @@
 """What a run's folder holds, read back: the metrics log, the checkpoint, evaluation and resume
 point paths, ``result.json`` and the record it holds, the training curve and wall time.
 
-:mod:`algos.runs` trains into the folder (``algos.train``'s docstring draws its layout); what
-reports on runs (``algos.summary``, ``hpo.validate``, ``hpo.report``) reads it through here.
+:mod:`algos.runs.run` trains into the folder (``algos.train``'s docstring draws its layout); what
+reports on runs (``algos.runs.summary``, ``hpo.validate``, ``hpo.report``) reads it through here.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from algos.config import CorruptFile, read_json, write_json
 from algos.stats import steps_to_converge
 
 if TYPE_CHECKING:
-    from algos.runs import RunJob
+    from algos.runs.run import RunJob
 
 
 CURVE_METRIC = "ep_rew_mean"

@@ -23,7 +23,7 @@ from hpo.storage import HeartbeatOptions, open_storage
 from hpo.study import StudySettings, open_study
 from hpo.workers import TrialSlots
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 TINY = ["--timesteps", "2048", "--n-evaluations", "2", "--eval-targets", "200",
         "--n-startup-trials", "2", "--seeds", "0", "--pruner", "none"]  # fmt: skip
 

@@ -12,14 +12,14 @@ from typing import Any
 from algos import sb3
 from algos.provenance import record_resume
 from algos.registry import algorithm
-from algos.run_folder import (
+from algos.runs.folder import (
     MetricsLog,
     run_record,
     sb3_checkpoint_path,
     sb3_resume_path,
     write_result,
 )
-from algos.runs import RunJob, evaluation_of, progress_line, run_points
+from algos.runs.run import RunJob, evaluation_of, progress_line, run_points
 
 
 def train_sb3_run(job: RunJob, config: Any) -> dict[str, Any]:

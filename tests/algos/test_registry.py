@@ -12,7 +12,7 @@ import stable_baselines3 as sb3
 from algos.registry import ALGOS, algorithm, resolve_config
 from hpo.study import StudySettings, search_space
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 MAY_NAME = {
     "algos/ppo.py", "algos/sac.py", "algos/td3.py",  # an algorithm's own file
     "algos/registry.py",  # the table of them
@@ -23,7 +23,7 @@ measure named algorithms against their peers."""
 GENERIC = sorted(
     str(path.relative_to(ROOT))
     for folder in ("kin_panda", "algos", "hpo")
-    for path in (ROOT / folder).glob("*.py")
+    for path in (ROOT / folder).rglob("*.py")
     if str(path.relative_to(ROOT)) not in MAY_NAME
 )
 """Every other module: the env, the shared maths, and what trains, tunes, validates and reports
@@ -55,7 +55,8 @@ def test_no_generic_module_names_an_algorithm(module):
 
 def test_the_modules_that_may_name_an_algorithm_exist_and_the_rest_are_many():
     assert all((ROOT / module).is_file() for module in MAY_NAME)
-    assert {"algos/runs.py", "hpo/study.py", "hpo/report.py", "algos/stacked.py"} <= set(GENERIC)
+    many = {"algos/runs/run.py", "algos/runs/many.py", "hpo/study.py", "algos/stacked.py"}
+    assert many <= set(GENERIC)  # the subpackages' modules too
 
 
 def test_the_check_finds_a_name_in_code():

@@ -1,8 +1,8 @@
 """An ``algos.train`` request as data: :class:`ExperimentSpec`.
 
 The command line parses into one (:func:`parse_spec`), and ``hpo.validate`` and ``hpo.report``
-build theirs directly, with no command line in between; :func:`algos.experiment.build`
-validates a spec into an :class:`algos.experiment.Experiment`. :meth:`ExperimentSpec.command`
+build theirs directly, with no command line in between; :func:`algos.runs.experiment.build`
+validates a spec into an :class:`algos.runs.experiment.Experiment`. :meth:`ExperimentSpec.command`
 is the command line that asks for the same, which ``experiment.json`` records.
 """
 
@@ -18,7 +18,7 @@ from typing import Any
 from algos.evaluate import EVAL_SEED, N_TARGETS
 from algos.parsing import command_parser, parse_int_list, parse_set
 from algos.registry import ALGOS
-from algos.runs import DEFAULT_SAVE_EVERY, LIBRARIES
+from algos.runs.run import DEFAULT_SAVE_EVERY, LIBRARIES
 
 
 @dataclasses.dataclass(frozen=True)

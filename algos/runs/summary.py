@@ -1,6 +1,6 @@
 """An experiment's outputs: aggregates over seeds, table.csv, report.md and the curves.
 
-Drawn from the runs' ``result.json`` and ``metrics.csv`` (:mod:`algos.runs`).
+Drawn from the runs' ``result.json`` and ``metrics.csv`` (:mod:`algos.runs.run`).
 """
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ import numpy as np
 
 import kin_panda
 from algos.config import atomic_write_bytes, atomic_write_png, write_json
-from algos.run_folder import CURVE_METRIC, curve_convergence, read_curve
-from algos.runs import PAUSED, RunJob
+from algos.runs.folder import CURVE_METRIC, curve_convergence, read_curve
+from algos.runs.run import PAUSED, RunJob
 from algos.stats import (
     CONVERGENCE_FRACTION,
     INTERVAL,
