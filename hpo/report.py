@@ -59,6 +59,7 @@ from hpo.report_tuned import (
     parse_tuned,
     retire_tuned_row,
     run_study,
+    study_request,
     validated_runs,
 )
 
@@ -227,7 +228,9 @@ def check_request(args: argparse.Namespace, tuned_paths: dict[str, Path]) -> Non
                 continue  # left out by plan, saying so
             if config in TUNED_ROWS:
                 if (algo, config) not in tuned_paths:
-                    continue  # run here (--run-study) or left out, as plan says
+                    if args.run_study and config == "tuned":
+                        study_request(algo, args)  # run here: its options checked now
+                    continue  # or left out, as plan says
                 best = find_best_config(tuned_paths[algo, config])
                 assert best is not None  # parse_tuned checked it is there
                 try:
@@ -264,8 +267,7 @@ def plan(
                 given = tuned_paths.get((algo, config))
                 best = find_best_config(given) if given is not None else None
                 if best is None and args.run_study and config == "tuned":
-                    best = run_study(algo, folder, args.study_trials, args.study_timesteps,
-                                     args.jobs, args.eval_targets)  # fmt: skip
+                    best = run_study(study_request(algo, args))
                 if best is None:
                     key = algo if config == "tuned" else f"{algo}.{TUNED_ROWS[config]}"
                     print(

@@ -16,6 +16,8 @@ from algos.parsing import parse_int_list
 from algos.registry import algorithm
 from algos.runs.experiment import Experiment
 from hpo.report_rows import STUDY_PLOTS, TUNED_ROWS, study_folder
+from hpo.sitting import StudyRequest
+from hpo.study import StudySettings
 
 
 # --- what to run ------------------------------------------------------------------------------
@@ -55,28 +57,34 @@ def describe_study(folder: Path) -> str:
     return f" ({folder} holds a study: {count} trials of {settings.get('timesteps', 0):,} steps)"
 
 
-def run_study(
-    algo: str, folder: Path, trials: int, timesteps: str, workers: int, eval_targets: int
-) -> Path | None:
-    """A study with ``hpo.run`` into ``folder/study``; returns its best config file."""
-    from hpo import run
+def study_request(algo: str, args: argparse.Namespace) -> StudyRequest:
+    """The study ``--run-study`` runs for ``algo``'s tuned row, into ``OUT/ALGO/study``:
+    ``--study-trials`` trials of ``--study-timesteps`` env steps on ``--jobs`` workers, the
+    algorithm's default study otherwise. ``ValueError`` names a bad option."""
+    steps = parse_int_list(args.study_timesteps, "--study-timesteps")
+    if len(steps) != 1:
+        raise ValueError(f"--study-timesteps {args.study_timesteps!r}: one number")
+    trials = args.study_trials
+    small = {"n_startup_trials": max(1, trials - 1), "seeds": (0,)} if trials < 10 else {}
+    settings = StudySettings.for_algo(
+        algo, timesteps=steps[0], eval_targets=min(args.eval_targets, 10_000), **small
+    )
+    try:
+        return StudyRequest.for_algo(settings, n_trials=trials, workers=args.jobs,
+                                     out=args.out / algo, study_name="study")  # fmt: skip
+    except ValueError as error:
+        raise ValueError(str(error).replace("--n-trials", "--study-trials")) from None
 
-    options = {
-        "--algo": algo,
-        "--n-trials": trials,
-        "--timesteps": timesteps,
-        "--workers": workers,
-        "--out": folder,
-        "--study-name": "study",
-        "--eval-targets": min(eval_targets, 10_000),
-    }
-    argv = [str(item) for pair in options.items() for item in pair]
-    if trials < 10:
-        argv += ["--n-startup-trials", str(max(1, trials - 1)), "--seeds", "0"]
-    code = run.main(argv)
+
+def run_study(request: StudyRequest) -> Path | None:
+    """A sitting of ``request``'s study (:func:`hpo.run.run_study`); returns its best config
+    file."""
+    from hpo.run import run_study as sit
+
+    code = sit(request)
     if code != 0:
         raise KeyboardInterrupt if code == 130 else RuntimeError(f"hpo.run exited with {code}")
-    return find_best_config(folder / "study")
+    return find_best_config(request.folder)
 
 
 def retire_tuned_row(best: Path, folder: Path, row: str = "tuned") -> Path | None:

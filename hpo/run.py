@@ -37,12 +37,12 @@ from typing import Any
 import optuna
 import torch
 
-from algos.parsing import at_least, command_parser, folder_name, parse_int_list
+from algos.parsing import command_parser, parse_int_list
 from algos.provenance import cpu_model, machine, versions
-from algos.registry import ALGOS, algorithm, stacking_algos
+from algos.registry import ALGOS, algorithm
 from algos.runs.processes import stop_on_sigterm
 from hpo.outputs import budget_text, dashboard_hint, write_outputs
-from hpo.sitting import finished_trials, record_sitting, run_workers
+from hpo.sitting import StudyRequest, finished_trials, record_sitting, run_workers
 from hpo.storage import STORAGE_ENV, HeartbeatOptions, StudyError, open_storage, redact_argv
 from hpo.study import (
     METRICS,
@@ -219,70 +219,97 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def request_from(args: argparse.Namespace) -> StudyRequest:
+    """The sitting ``hpo.run``'s parsed command line asks for; ``ValueError`` names a bad
+    option."""
+    timesteps = parse_int_list(args.timesteps, "--timesteps")
+    if len(timesteps) != 1:
+        raise ValueError(f"--timesteps {args.timesteps!r}: one number")
+    given = {
+        "seeds": tuple(parse_int_list(args.seeds, "seed")) if "seeds" in args else None,
+        "pruner": getattr(args, "pruner", None),
+        "n_startup_trials": getattr(args, "n_startup_trials", None),
+        "score_last": getattr(args, "score_last", None),
+        "enqueue": tuple(args.enqueue) if "enqueue" in args else None,
+        "space": getattr(args, "space", None),
+        "base": getattr(args, "base", None),
+    }
+    settings = StudySettings.for_algo(
+        args.algo,
+        timesteps=timesteps[0],
+        n_evaluations=args.n_evaluations,
+        eval_targets=args.eval_targets,
+        metric=args.metric,
+        sampler_seed=args.sampler_seed,
+        multivariate=args.multivariate,
+        constant_liar=args.constant_liar,
+        **{k: v for k, v in given.items() if v is not None},
+    )
+    fields: dict[str, Any] = {}
+    if "n_trials" in args:
+        fields["n_trials"] = args.n_trials
+    if "time_budget" in args:
+        fields["time_budget_h"] = parse_hours(args.time_budget)
+    if "resume_every" in args:
+        fields["resume_every"] = _steps(args.resume_every, "--resume-every")
+    return StudyRequest.for_algo(
+        settings,
+        workers=args.workers,
+        storage=args.storage,
+        study_name=getattr(args, "study_name", None),
+        heartbeat=HeartbeatOptions(args.heartbeat_interval, args.grace_period, args.retry_stale),
+        stack_seeds=args.stack_seeds,
+        out=args.out,
+        validate=args.validate,
+        quiet=args.quiet,
+        **fields,
+    )
+
+
+def open_sitting(request: StudyRequest, command: Sequence[str]) -> tuple[optuna.Study, str]:
+    """The request's study, opened (made, or checked against its record) in its storage, the
+    base config and every known config checked first; and where it lives, as it is shown.
+    ``command``: the ``hpo.run`` arguments, as the study records how it was made.
+    ``ValueError`` or ``StudyError`` names what is wrong before anything is written."""
+    torch.set_num_threads(1)
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    check_settings(request.settings)  # a bad --base or --enqueue is refused before any file
+    storage = request.storage or os.environ.get(STORAGE_ENV) or None
+    opened, storage_url = open_storage(storage, request.folder, request.heartbeat)
+    record = {
+        "command": shlex.join([sys.executable, "-m", "hpo.run", *redact_argv(command)]),
+        "versions": versions(),
+        "machine": machine(),
+        "cpu": cpu_model(),  # where the study was created; each sitting records its own
+        "created": datetime.now(UTC).isoformat(timespec="seconds"),
+    }
+    return open_study(opened, request.name, request.settings, record), storage_url
+
+
+def run_study(request: StudyRequest) -> int:
+    """One sitting of ``request``, as ``python -m hpo.run`` with :meth:`StudyRequest.command`'s
+    arguments runs it; returns its exit code. A bad request raises what names its fault."""
+    study, storage_url = open_sitting(request, request.command())
+    return sit(request, study, storage_url)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.storage is None:
-        args.storage = os.environ.get(STORAGE_ENV) or None
-    torch.set_num_threads(1)
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
     try:
-        timesteps = parse_int_list(args.timesteps, "--timesteps")
-        if len(timesteps) != 1:
-            raise ValueError(f"--timesteps {args.timesteps!r}: one number")
-        given = {
-            "seeds": tuple(parse_int_list(args.seeds, "seed")) if "seeds" in args else None,
-            "pruner": getattr(args, "pruner", None),
-            "n_startup_trials": getattr(args, "n_startup_trials", None),
-            "score_last": getattr(args, "score_last", None),
-            "enqueue": tuple(args.enqueue) if "enqueue" in args else None,
-            "space": getattr(args, "space", None),
-            "base": getattr(args, "base", None),
-        }
-        settings = StudySettings.for_algo(
-            args.algo,
-            timesteps=timesteps[0],
-            n_evaluations=args.n_evaluations,
-            eval_targets=args.eval_targets,
-            metric=args.metric,
-            sampler_seed=args.sampler_seed,
-            multivariate=args.multivariate,
-            constant_liar=args.constant_liar,
-            **{k: v for k, v in given.items() if v is not None},
-        )
-        study = algorithm(args.algo).study(settings.space)
-        args.n_trials = getattr(args, "n_trials", study.n_trials)
-        budget = getattr(args, "time_budget", None)
-        args.time_budget = study.time_budget_h if budget is None else parse_hours(budget)
-        at_least("--n-trials", args.n_trials)
-        at_least("--workers", args.workers)
-        at_least("--validate", args.validate, 0)
-        if args.stack_seeds < 1 or (args.stack_seeds > 1 and algorithm(args.algo).stack is None):
-            stacking = " or ".join(a.upper() for a in stacking_algos())
-            raise ValueError(f"--stack-seeds={args.stack_seeds}: >= 1, and above 1 for "
-                             f"{stacking} only (our {stacking} is the agent that trains "
-                             "stacked)")  # fmt: skip
-        every = getattr(args, "resume_every", None)
-        args.resume_every = study.resume_every if every is None else _steps(every, "--resume-every")
-        check_settings(settings)  # a bad --base or --enqueue is refused before any file
-        args.study_name = getattr(args, "study_name", None)
-        name = f"kin-panda-{args.algo}" if args.study_name is None else args.study_name
-        folder_name(name, "--study-name")
-        folder = args.out / name
-        heartbeat = HeartbeatOptions(args.heartbeat_interval, args.grace_period, args.retry_stale)
-        args.heartbeat = heartbeat
-        storage, storage_url = open_storage(args.storage, folder, heartbeat)
-        record = {
-            "command": shlex.join([sys.executable, "-m", "hpo.run", *redact_argv(argv)]),
-            "versions": versions(),
-            "machine": machine(),
-            "cpu": cpu_model(),  # where the study was created; each sitting records its own
-            "created": datetime.now(UTC).isoformat(timespec="seconds"),
-        }
-        study = open_study(storage, name, settings, record)
+        request = request_from(args)
+        study, storage_url = open_sitting(request, argv)
     except (ValueError, StudyError) as error:
         parser.error(str(error))
+    return sit(request, study, storage_url)
+
+
+def sit(request: StudyRequest, study: optuna.Study, storage_url: str) -> int:
+    """The sitting: trials until the study has ``n_trials`` or its budget is spent, its outputs
+    written, then the validation asked for; returns the exit code (130: interrupted)."""
+    settings, folder, name = request.settings, request.folder, request.name
+    storage = request.storage or os.environ.get(STORAGE_ENV) or None
     folder.mkdir(parents=True, exist_ok=True)
     stop_on_sigterm()
     stored = len(study.get_trials(deepcopy=False))  # 0 for a new study: see sampler_seed
@@ -290,26 +317,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     ensure_baseline(study, settings)
     already = finished_trials(study)
     spent = spent_wall_s(study)
-    budget = "" if args.time_budget is None else (
-        f"; {budget_text(spent / 3600)} of its {budget_text(args.time_budget)} budget spent"
+    hours = request.time_budget_h
+    budget = "" if hours is None else (
+        f"; {budget_text(spent / 3600)} of its {budget_text(hours)} budget spent"
     )  # fmt: skip
     print(
-        f"study {name!r} ({args.algo}, {settings.timesteps:,} env steps per trial) in "
-        f"{storage_url}: {_progress(already, args.n_trials)}{budget}; "
-        f"{args.workers} worker(s)",
+        f"study {name!r} ({settings.algo}, {settings.timesteps:,} env steps per trial) in "
+        f"{storage_url}: {_progress(already, request.n_trials)}{budget}; "
+        f"{request.workers} worker(s)",
         flush=True,
     )
     start, started = time.perf_counter(), datetime.now(UTC).isoformat(timespec="seconds")
-    deadline = None if args.time_budget is None else time.time() + args.time_budget * 3600 - spent
+    deadline = None if hours is None else time.time() + hours * 3600 - spent
     interrupted, out_of_time = False, True  # a spent budget: no sitting
     if deadline is None or time.time() < deadline:
-        interrupted = run_workers(study, settings, args, folder, name, stored, deadline)
+        interrupted = run_workers(study, request, storage, stored, deadline)
         out_of_time = deadline is not None and time.time() >= deadline
         record_sitting(
-            study, started, time.perf_counter() - start, interrupted, args.workers,
-            out_of_time=out_of_time, time_budget_h=args.time_budget,
+            study, started, time.perf_counter() - start, interrupted, request.workers,
+            out_of_time=out_of_time, time_budget_h=hours,
         )  # fmt: skip
-    written = write_outputs(study, args.algo, folder)
+    written = write_outputs(study, settings.algo, folder)
     print()
     print((folder / "summary.md").read_text())
     print(f"\nwall time {time.perf_counter() - start:,.0f} s on {platform.node()}")
@@ -317,31 +345,30 @@ def main(argv: Sequence[str] | None = None) -> int:
     for what, where in written.items():
         print(f"  {what}: {where}")
     hint = dashboard_hint(storage_url)
-    if args.storage is not None and storage_url != args.storage:  # a password was masked
-        from_env = os.environ.get(STORAGE_ENV) == args.storage
+    if storage is not None and storage_url != storage:  # a password was masked
+        from_env = request.storage is None or os.environ.get(STORAGE_ENV) == storage
         hint = dashboard_hint(f'"${STORAGE_ENV}"') if from_env else f"{hint} (with your password)"
     print(f"open the study: {hint}")
     if written["best_config"] is not None:
         print(
-            f"train the best config: python -m algos.train --algo {args.algo} --config "
+            f"train the best config: python -m algos.train --algo {settings.algo} --config "
             f"{written['best_config']} --seeds 0-4 --checkpoints 20000,50000,100000"
         )
     if interrupted:
         print("interrupted: finished trials are kept; rerun the same command to resume",
               file=sys.stderr)  # fmt: skip
         return 130
-    if out_of_time and finished_trials(study) < args.n_trials:
+    if out_of_time and finished_trials(study) < request.n_trials:
         print(
-            f"the study's time budget ({budget_text(args.time_budget)} over every sitting) is "
-            "spent: "
-            f"{finished_trials(study)} of {args.n_trials} trials finished; rerun with a larger "
-            "--time-budget to go on",
+            f"the study's time budget ({budget_text(hours)} over every sitting) is spent: "
+            f"{finished_trials(study)} of {request.n_trials} trials finished; rerun with a "
+            "larger --time-budget to go on",
             file=sys.stderr,
         )
-    if args.validate:
+    if request.validate:
         try:
-            experiment, trials = validate_plan(study, folder, top_k=args.validate,
-                                               stack_seeds=args.stack_seeds)  # fmt: skip
+            experiment, trials = validate_plan(study, folder, top_k=request.validate,
+                                               stack_seeds=request.stack_seeds)  # fmt: skip
         except ValueError as error:
             print(f"no validation: {error}", file=sys.stderr)
             return 1

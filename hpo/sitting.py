@@ -1,11 +1,12 @@
-"""One sitting of a study: this process as worker 0 (with the progress bar) and ``--workers -
-1`` spawned ones, each on its own storage connection, and the sitting's record in the study
-(its wall time, against which the time budget counts)."""
+"""One sitting of a study: what it is asked to do (:class:`StudyRequest`, what ``python -m
+hpo.run``'s command line parses into), this process as worker 0 (with the progress bar) and
+``--workers - 1`` spawned ones, each on its own storage connection, and the sitting's record in
+the study (its wall time, against which the time budget counts)."""
 
 from __future__ import annotations
 
-import argparse
 import contextlib
+import dataclasses
 import multiprocessing
 import os
 import platform
@@ -18,10 +19,122 @@ import optuna
 import torch
 from tqdm import tqdm
 
+from algos.parsing import at_least, folder_name
 from algos.provenance import cpu_model
+from algos.registry import algorithm, stacking_algos
 from hpo.storage import HeartbeatOptions, open_storage
 from hpo.study import StudySettings, make_pruner, make_sampler
 from hpo.workers import run_worker
+
+OPTIONS = {
+    "timesteps": "--timesteps", "space": "--space", "base": "--base", "enqueue": "--enqueue",
+    "n_startup_trials": "--n-startup-trials", "pruner": "--pruner",
+    "n_evaluations": "--n-evaluations", "score_last": "--score-last", "metric": "--metric",
+    "eval_targets": "--eval-targets", "seeds": "--seeds", "sampler_seed": "--sampler-seed",
+    "multivariate": "--multivariate", "constant_liar": "--constant-liar",
+}  # fmt: skip
+""":class:`StudySettings`' fields by their ``hpo.run`` option (``eval_seed`` has none)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyRequest:
+    """A sitting of a study, as data: what ``python -m hpo.run``'s command line parses into,
+    and what ``hpo.report --run-study`` builds its study from. :meth:`for_algo` fills what is
+    not given from the algorithm's default study (``algos.registry``); :meth:`command` gives
+    the ``hpo.run`` arguments that ask for it."""
+
+    settings: StudySettings
+    n_trials: int
+    time_budget_h: float | None
+    """Wall time of the whole study, over every sitting; None: no budget."""
+    resume_every: int
+    """Env steps between a trial's resume points (0: none)."""
+    workers: int = 2
+    storage: str | None = None
+    """RDB URL or journal path; None: ``$KIN_PANDA_STORAGE``, else the study folder's journal."""
+    study_name: str | None = None
+    """None: ``kin-panda-ALGO``."""
+    heartbeat: HeartbeatOptions = dataclasses.field(default_factory=HeartbeatOptions)
+    stack_seeds: int = 1
+    out: Path = Path("runs/hpo")
+    validate: int = 0
+    """Then train the this many best trials again to 100K steps on unseen seeds (0: none)."""
+    quiet: bool = False
+
+    def __post_init__(self) -> None:
+        at_least("--n-trials", self.n_trials)
+        at_least("--workers", self.workers)
+        at_least("--validate", self.validate, 0)
+        at_least("--resume-every", self.resume_every, 0)
+        stacks = algorithm(self.settings.algo).stack is not None
+        if self.stack_seeds < 1 or (self.stack_seeds > 1 and not stacks):
+            stacking = " or ".join(a.upper() for a in stacking_algos())
+            raise ValueError(f"--stack-seeds={self.stack_seeds}: >= 1, and above 1 for "
+                             f"{stacking} only (our {stacking} is the agent that trains "
+                             "stacked)")  # fmt: skip
+        folder_name(self.name, "--study-name")
+
+    @classmethod
+    def for_algo(cls, settings: StudySettings, **fields: Any) -> StudyRequest:
+        """A sitting of a study of ``settings``: its algorithm's default study for the space
+        (trials, budget, resume points), then ``fields``."""
+        study = algorithm(settings.algo).study(settings.space)
+        defaults = {"n_trials": study.n_trials, "time_budget_h": study.time_budget_h,
+                    "resume_every": study.resume_every}  # fmt: skip
+        return cls(settings=settings, **{**defaults, **fields})
+
+    @property
+    def name(self) -> str:
+        return f"kin-panda-{self.settings.algo}" if self.study_name is None else self.study_name
+
+    @property
+    def folder(self) -> Path:
+        return self.out / self.name
+
+    def command(self) -> list[str]:
+        """The ``hpo.run`` arguments that ask for this sitting (its fields that are not their
+        defaults), as the study records its command."""
+        settings = self.settings
+        base = StudySettings.for_algo(settings.algo, space=settings.space)
+        default = StudyRequest.for_algo(base)
+        if settings.eval_seed != base.eval_seed:
+            raise ValueError(f"eval_seed={settings.eval_seed}: hpo.run has no option for it")
+        argv = ["--algo", settings.algo]
+        for field, flag in OPTIONS.items():
+            value = getattr(settings, field)
+            if field != "space" and value == getattr(base, field):
+                continue
+            if field == "space" and value == algorithm(settings.algo).default_space:
+                continue
+            if isinstance(value, bool):
+                argv += [flag]
+            elif field == "enqueue":
+                argv += [flag, *value]
+            else:
+                argv += [
+                    flag,
+                    ",".join(map(str, value)) if isinstance(value, tuple) else str(value),
+                ]
+        budget = "none" if self.time_budget_h is None else f"{self.time_budget_h:g}"
+        options = {
+            "--n-trials": (self.n_trials, default.n_trials),
+            "--time-budget": (budget, "none" if default.time_budget_h is None
+                              else f"{default.time_budget_h:g}"),
+            "--resume-every": (self.resume_every, default.resume_every),
+            "--workers": (self.workers, default.workers),
+            "--storage": (self.storage, None),
+            "--study-name": (self.study_name, None),
+            "--heartbeat-interval": (self.heartbeat.interval, default.heartbeat.interval),
+            "--grace-period": (self.heartbeat.grace, default.heartbeat.grace),
+            "--retry-stale": (self.heartbeat.retry, default.heartbeat.retry),
+            "--stack-seeds": (self.stack_seeds, default.stack_seeds),
+            "--out": (self.out, default.out),
+            "--validate": (self.validate, default.validate),
+        }  # fmt: skip
+        for flag, (value, unset) in options.items():
+            if value != unset:
+                argv += [flag, str(value)]
+        return argv + (["--quiet"] if self.quiet else [])
 
 
 def training_args(folder: Path, every: int, stack: int = 1) -> dict[str, Any]:
@@ -62,21 +175,20 @@ def worker_process(
 
 def run_workers(
     study: optuna.Study,
-    settings: StudySettings,
-    args: argparse.Namespace,
-    folder: Path,
-    name: str,
+    args: StudyRequest,
+    storage: str | None,
     stored: int,
     deadline: float | None,
 ) -> bool:
     """This process is worker 0 (with the progress bar); ``--workers - 1`` more are spawned.
-    Returns True when interrupted."""
+    Returns True when interrupted. ``storage``: the request's, or the one it defaults to."""
+    settings, folder, name = args.settings, args.folder, args.name
     context = multiprocessing.get_context("spawn")
     children = [
         context.Process(
             target=worker_process,
             args=(
-                args.storage,
+                storage,
                 args.heartbeat,
                 str(folder),
                 name,

@@ -36,7 +36,8 @@ from algos.sac import SAC, sac_config
 from algos.train import main as train_main
 from hpo.journal import SEAL, complete_length
 from hpo.outputs import summary_table
-from hpo.run import main, parse_hours
+from hpo.run import build_parser, main, parse_hours, request_from
+from hpo.sitting import StudyRequest
 from hpo.storage import (
     StudyError,
     open_storage,
@@ -702,6 +703,36 @@ def test_bad_input_is_refused_before_any_trial(tmp_path, capsys):
     assert (tmp_path / "kin-panda-ppo" / "journal.log").read_bytes() == journal
     with pytest.raises(SystemExit):
         main(["--algo", "dqn"])
+
+
+def test_a_study_request_and_its_command_line_are_one_request(tmp_path):
+    """hpo.report runs its study from a StudyRequest, the command from its argv: a request's
+    command line parses back to it, options at their defaults left out."""
+
+    def parse(argv: list[str]) -> StudyRequest:
+        return request_from(build_parser().parse_args(argv))
+
+    rich = [
+        "--algo", "sac", "--space", "paper", "--n-trials", "7", "--time-budget", "90m",
+        "--timesteps", "4k", "--base", "sb3", "--enqueue", "paper-best", "batched-16",
+        "--n-startup-trials", "3", "--pruner", "none", "--n-evaluations", "2",
+        "--score-last", "1", "--metric", "reward", "--eval-targets", "50", "--seeds", "0,3",
+        "--sampler-seed", "4", "--multivariate", "--constant-liar", "--workers", "1",
+        "--storage", str(tmp_path / "j.log"), "--study-name", "s", "--heartbeat-interval", "5",
+        "--grace-period", "9", "--retry-stale", "2", "--resume-every", "1000",
+        "--stack-seeds", "2", "--out", str(tmp_path), "--validate", "--quiet",
+    ]  # fmt: skip
+    for argv in ([], ["--algo", "td3"], rich):
+        request = parse(argv)
+        assert parse(request.command()) == request, request.command()
+    assert parse([]).command() == ["--algo", "ppo"]
+    request = parse(rich)
+    assert request.folder == tmp_path / "s" and request.time_budget_h == 1.5
+    assert request.settings.enqueue == ("paper-best", "batched-16") and request.validate == 3
+    with pytest.raises(ValueError, match="--n-trials=0: must be >= 1"):
+        StudyRequest.for_algo(StudySettings.for_algo("ppo"), n_trials=0)
+    with pytest.raises(ValueError, match="--stack-seeds=2"):
+        StudyRequest.for_algo(StudySettings.for_algo("ppo"), stack_seeds=2)
 
 
 def test_open_study_refuses_a_foreign_study(tmp_path):
