@@ -40,6 +40,14 @@ def test_the_readme_quotes_the_env_figures_benchmarks_md_holds():
     assert "{{ env_speedup }}" in (ROOT / "docs" / "index.md").read_text()
 
 
+def test_benchmarks_md_holds_todays_figures_not_a_lab_notebook():
+    """Issue 36: at most 12,000 characters, its History at most 2,000: the detail lives in
+    docs/performance.md and the committed results' own reports."""
+    text = (ROOT / "BENCHMARKS.md").read_text()
+    assert len(text) <= 12_000, len(text)
+    assert len(text[text.index("## History") :]) <= 2_000
+
+
 def test_a_quick_build_caches_its_notebook_pages_apart_from_a_full_one(monkeypatch):
     """mkdocs-jupyter keys its cache on the notebook's bytes, not on KIN_PANDA_QUICK: without
     a folder of its own, a full build after a quick one served the quick pages."""
