@@ -68,8 +68,6 @@ QUICK = {
     "checkpoints": "250,500",
     "seeds": "0-1",
     "eval_targets": 1000,
-    "study_trials": 3,
-    "study_timesteps": "500",
 }
 """``--quick``: budgets that exercise every step of the pipeline in a few minutes (CI)."""
 
@@ -127,11 +125,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--run-study",
         action="store_true",
-        help="run a study (hpo.run) for an algorithm with no tuned config",
+        help="run the algorithm's default study (python -m hpo.run --algo ALGO, on --jobs "
+        "workers) for an algorithm with no tuned config",
     )
-    p.add_argument("--study-trials", type=int, default=30, help="with --run-study: its trials")
-    p.add_argument("--study-timesteps", default="20000",
-                   help="with --run-study: env steps per trial")  # fmt: skip
     p.add_argument("--jobs", type=int, default=2, help="training processes")
     p.add_argument("--stack-seeds", type=int, default=1, metavar="N",
                    help="our SAC rows: up to N seeds of a row trained together in one process "

@@ -10,6 +10,7 @@ import shutil
 from collections.abc import Sequence
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 from algos.config import atomic_write_bytes, read_json, write_json
 from algos.parsing import parse_int_list
@@ -57,23 +58,24 @@ def describe_study(folder: Path) -> str:
     return f" ({folder} holds a study: {count} trials of {settings.get('timesteps', 0):,} steps)"
 
 
+QUICK_STUDY = {"n_trials": 3, "timesteps": 500}
+"""``hpo.report --quick``'s study: 3 trials of 500 env steps, on seed 0, 2 of them random."""
+
+
 def study_request(algo: str, args: argparse.Namespace) -> StudyRequest:
-    """The study ``--run-study`` runs for ``algo``'s tuned row, into ``OUT/ALGO/study``:
-    ``--study-trials`` trials of ``--study-timesteps`` env steps on ``--jobs`` workers, the
-    algorithm's default study otherwise. ``ValueError`` names a bad option."""
-    steps = parse_int_list(args.study_timesteps, "--study-timesteps")
-    if len(steps) != 1:
-        raise ValueError(f"--study-timesteps {args.study_timesteps!r}: one number")
-    trials = args.study_trials
-    small = {"n_startup_trials": max(1, trials - 1), "seeds": (0,)} if trials < 10 else {}
-    settings = StudySettings.for_algo(
-        algo, timesteps=steps[0], eval_targets=min(args.eval_targets, 10_000), **small
+    """The study ``--run-study`` runs for ``algo``'s tuned row, into ``OUT/ALGO/study``: the
+    algorithm's default study (``python -m hpo.run --algo ALGO``) on ``--jobs`` workers and
+    ``--eval-targets`` (at most 10,000) targets; with ``--quick``, :data:`QUICK_STUDY`."""
+    small: dict[str, Any] = {}
+    trials: dict[str, Any] = {}
+    if args.quick:
+        n = QUICK_STUDY["n_trials"]
+        small = {"timesteps": QUICK_STUDY["timesteps"], "n_startup_trials": n - 1, "seeds": (0,)}
+        trials = {"n_trials": n}
+    settings = StudySettings.for_algo(algo, eval_targets=min(args.eval_targets, 10_000), **small)
+    return StudyRequest.for_algo(
+        settings, workers=args.jobs, out=args.out / algo, study_name="study", **trials
     )
-    try:
-        return StudyRequest.for_algo(settings, n_trials=trials, workers=args.jobs,
-                                     out=args.out / algo, study_name="study")  # fmt: skip
-    except ValueError as error:
-        raise ValueError(str(error).replace("--n-trials", "--study-trials")) from None
 
 
 def run_study(request: StudyRequest) -> Path | None:
