@@ -1,0 +1,119 @@
+"""The journal file: a torn last record repaired or sealed, a damaged one refused by line."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import optuna
+import pytest
+from optuna.trial import TrialState
+
+from hpo.journal import SEAL, complete_length
+from hpo.storage import (
+    open_storage,
+)
+from tests.hpo.studies import TINY, load, run
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_a_journal_is_read_up_to_its_last_complete_record():
+    records = b'{"op": 1}\n{"op": 2}\n'
+    assert complete_length(records) == len(records)
+    assert complete_length(records + b'{"op": 3, "tr') == len(records)  # cut mid-write
+    assert complete_length(records + b'{"op": 3, "tr\n') == len(records)  # invalid, then \n
+    assert complete_length(records + b"\x00\x00\x00") == len(records)  # a full disk's zeros
+    assert complete_length(b'{"op": 1') == 0 and complete_length(b"") == 0
+
+
+def test_a_torn_journal_is_repaired_and_the_rerun_completes_the_study(tmp_path, capsys):
+    # The study's first sitting in a process of its own, which is gone by the rerun, as after
+    # a crash (this process's own trials would look alive to the rerun).
+    command = [sys.executable, "-m", "hpo.run", "--out", str(tmp_path), *TINY, "--n-trials", "3"]
+    subprocess.run([*command, "--workers", "1"], check=True, capture_output=True)
+    journal = tmp_path / "kin-panda-ppo" / "journal.log"
+    whole = journal.read_bytes()
+    journal.write_bytes(whole[:-25])  # the last record cut short, as a crash mid-write leaves it
+    capsys.readouterr()
+    assert run(tmp_path, "--n-trials", "3", "--workers", "1") == 0
+    err = capsys.readouterr().err
+    assert "last record was incomplete" in err and "torn file kept as journal.log.torn-" in err
+    (torn,) = journal.parent.glob("journal.log.torn-*")
+    assert torn.read_bytes() == whole[:-25]  # the torn file, as it was
+    trials = load(tmp_path).get_trials()
+    counted = [t for t in trials if t.state in (TrialState.COMPLETE, TrialState.PRUNED)]
+    assert len(counted) == 3  # exactly the study's trial count
+    assert all(t.state != TrialState.RUNNING for t in trials)
+    assert run(tmp_path, "--n-trials", "3", "--workers", "1") == 0  # readable from then on
+    assert "incomplete" not in capsys.readouterr().err
+    assert len(list(journal.parent.glob("journal.log.torn-*"))) == 1
+
+
+def test_a_record_torn_while_workers_live_is_sealed_skipped_and_the_study_goes_on(tmp_path, capsys):
+    """Issue 37.3: a third writer dies mid-append under the lock. The live workers' next
+    appends start on a new line (the torn one sealed), their reads skip it saying so once, and
+    every later opening reads the whole study."""
+    path = tmp_path / "journal.log"
+    workers = [open_storage(str(path), tmp_path)[0] for _ in range(2)]
+    studies = [optuna.create_study(study_name="s", storage=workers[0])]
+    studies.append(optuna.load_study(study_name="s", storage=workers[1]))
+    studies[0].optimize(lambda t: t.suggest_float("x", 0, 1), n_trials=2)
+    record = path.read_bytes().splitlines(keepends=True)[-1]
+    torn = len(path.read_bytes().splitlines()) + 1  # the torn line's number
+    with path.open("ab") as handle:  # a writer killed 40 bytes into its record
+        handle.write(record[:40])
+    capsys.readouterr()
+    for study in studies * 2:  # both live workers go on, in turn
+        study.optimize(lambda t: t.suggest_float("x", 0, 1), n_trials=1)
+    err = capsys.readouterr().err
+    said = f"journal.log line {torn}: a record torn by a writer that died mid-append; skipped"
+    assert err.count(said) == 2, err  # once by each worker
+    lines = path.read_bytes().splitlines()
+    assert lines[torn - 1] == record[:40] + SEAL  # sealed on its own line, the next apart
+    assert all(json.loads(line) for i, line in enumerate(lines) if i != torn - 1)
+    fresh = optuna.load_study(study_name="s", storage=open_storage(str(path), tmp_path)[0])
+    values = [t.value for t in fresh.get_trials()]
+    assert len(values) == 6 and all(v is not None for v in values)
+    assert values == [t.value for t in studies[0].get_trials()]
+
+
+def test_a_damaged_middle_record_is_refused_by_line_and_cut_keeps_the_trials_before(
+    tmp_path, capsys
+):
+    """Issue 37.3: a record damaged in a finished journal is one line naming journal.log and
+    its line, nothing changed; ``python -m hpo.storage cut`` keeps every trial before it and
+    the rerun completes the study."""
+    # The first sitting in a process of its own, gone by the rerun: the trial the cut leaves
+    # running is then a dead worker's (this process's own would look alive).
+    command = [sys.executable, "-m", "hpo.run", "--out", str(tmp_path), *TINY, "--n-trials", "3"]
+    subprocess.run([*command, "--workers", "1"], check=True, capture_output=True)
+    journal = tmp_path / "kin-panda-ppo" / "journal.log"
+    lines = journal.read_bytes().splitlines(keepends=True)
+    before = [(t.number, t.value) for t in load(tmp_path).get_trials()]
+    finished = [i for i, line in enumerate(lines) if b'"state":1' in line]  # trials complete
+    damaged = finished[1] + 1  # the second trial's end: its state record, 1-based
+    lines[damaged - 1] = lines[damaged - 1].replace(b'"state":1', b'"state"!1')
+    journal.write_bytes(b"".join(lines))
+    damaged_bytes = journal.read_bytes()
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
+        run(tmp_path, "--n-trials", "3", "--workers", "1")
+    assert exit_info.value.code == 2
+    (err,) = [line for line in capsys.readouterr().err.splitlines() if "error:" in line]
+    assert f"journal.log line {damaged:,} is not a journal record" in err
+    assert "python -m hpo.storage cut" in err
+    assert journal.read_bytes() == damaged_bytes  # nothing changed
+    # The command the error names, as a user runs it (until 2026-12-21 it stopped with a
+    # NameError run this way: its main ran before the functions below it were defined).
+    cut = subprocess.run([sys.executable, "-m", "hpo.storage", "cut", str(journal)],
+                         capture_output=True, text=True)  # fmt: skip
+    assert cut.returncode == 0, cut.stderr
+    assert f"cut to its {damaged - 1:,} records before the damage" in cut.stdout
+    (copy,) = journal.parent.glob("journal.log.damaged-*")
+    assert copy.read_bytes() == damaged_bytes
+    assert run(tmp_path, "--n-trials", "3", "--workers", "1") == 0
+    trials = load(tmp_path).get_trials()
+    assert [(t.number, t.value) for t in trials[:1]] == before[:1]  # the trial before, kept
+    counted = [t for t in trials if t.state in (TrialState.COMPLETE, TrialState.PRUNED)]
+    assert len(counted) == 3
