@@ -4,6 +4,8 @@ and no module but an algorithm's own file grows past about 400 lines."""
 from __future__ import annotations
 
 import ast
+import shutil
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -80,3 +82,21 @@ def test_the_check_sees_each_layer_and_a_violation():
     assert layer_of("algos.train") == "runs" and layer_of("optuna") is None
     imports = dict((m, line) for line, m in imported(ROOT / "algos" / "runs" / "sb3_run.py"))
     assert "algos.sb3" in imports  # `from algos import sb3` is seen as the module it names
+
+
+def test_no_source_file_is_ignored_by_git():
+    """.gitignore's ``runs/`` (the runs' output folders) once kept ``algos/runs/__init__.py`` out
+    of every clone: a new module in an ignored folder never reaches CI."""
+    if not (ROOT / ".git").exists() or shutil.which("git") is None:
+        pytest.skip("not a git checkout")
+    sources = [
+        str(path.relative_to(ROOT))
+        for package in ("kin_panda", "algos", "hpo", "tests")
+        for path in (ROOT / package).rglob("*.py")
+        if "__pycache__" not in path.parts
+    ]
+    ignored = subprocess.run(
+        ["git", "check-ignore", "--no-index", "--stdin"], input="\n".join(sources),
+        capture_output=True, text=True, cwd=ROOT,
+    ).stdout.split()  # fmt: skip
+    assert ignored == []

@@ -15,9 +15,9 @@ from typing import Any
 import torch
 
 from algos.config import config_from_dict, save_config, without_seed
-from algos.runs.processes import FolderBusy, FolderLock, map_in_processes
 from algos.registry import agent_class, algorithm
 from algos.runs.folder import read_result
+from algos.runs.processes import FolderBusy, FolderLock, map_in_processes
 from algos.runs.run import OursRun, RunJob, ours_points, paused_on_record, train_run
 
 

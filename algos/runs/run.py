@@ -23,7 +23,6 @@ import kin_panda
 from algos.agent import Agent, NonFiniteError
 from algos.config import config_from_dict, save_config, write_json
 from algos.evaluate import evaluate
-from algos.runs.processes import FolderLock
 from algos.provenance import record_resume
 from algos.registry import agent_class
 from algos.runs.folder import (
@@ -37,6 +36,7 @@ from algos.runs.folder import (
     sb3_checkpoint_path,
     write_result,
 )
+from algos.runs.processes import FolderLock
 
 LIBRARIES = ("ours", "sb3")
 """Whose agent trains: ours (algos/) or Stable-Baselines3's with the same config."""
