@@ -10,7 +10,6 @@ import shutil
 from collections.abc import Sequence
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
 
 from algos.config import atomic_write_bytes, read_json, write_json
 from algos.parsing import parse_int_list
@@ -58,21 +57,18 @@ def describe_study(folder: Path) -> str:
     return f" ({folder} holds a study: {count} trials of {settings.get('timesteps', 0):,} steps)"
 
 
-QUICK_STUDY = {"n_trials": 3, "timesteps": 500}
-"""``hpo.report --quick``'s study: 3 trials of 500 env steps, on seed 0, 2 of them random."""
+QUICK_TRIALS = 3
+QUICK_SETTINGS = {"timesteps": 500, "n_startup_trials": QUICK_TRIALS - 1, "seeds": (0,)}
+"""``hpo.report --quick``'s study: 3 trials of 500 env steps on seed 0, 2 of them random."""
 
 
 def study_request(algo: str, args: argparse.Namespace) -> StudyRequest:
     """The study ``--run-study`` runs for ``algo``'s tuned row, into ``OUT/ALGO/study``: the
     algorithm's default study (``python -m hpo.run --algo ALGO``) on ``--jobs`` workers and
-    ``--eval-targets`` (at most 10,000) targets; with ``--quick``, :data:`QUICK_STUDY`."""
-    small: dict[str, Any] = {}
-    trials: dict[str, Any] = {}
-    if args.quick:
-        n = QUICK_STUDY["n_trials"]
-        small = {"timesteps": QUICK_STUDY["timesteps"], "n_startup_trials": n - 1, "seeds": (0,)}
-        trials = {"n_trials": n}
-    settings = StudySettings.for_algo(algo, eval_targets=min(args.eval_targets, 10_000), **small)
+    ``--eval-targets`` (at most 10,000) targets; with ``--quick``, :data:`QUICK_SETTINGS`."""
+    quick = QUICK_SETTINGS if args.quick else {}
+    settings = StudySettings.for_algo(algo, eval_targets=min(args.eval_targets, 10_000), **quick)
+    trials = {"n_trials": QUICK_TRIALS} if args.quick else {}
     return StudyRequest.for_algo(
         settings, workers=args.jobs, out=args.out / algo, study_name="study", **trials
     )

@@ -42,7 +42,7 @@ from algos.provenance import cpu_model, machine, versions
 from algos.registry import ALGOS, algorithm
 from algos.runs.processes import stop_on_sigterm
 from hpo.outputs import budget_text, dashboard_hint, write_outputs
-from hpo.sitting import StudyRequest, finished_trials, record_sitting, run_workers
+from hpo.sitting import StudyRequest, finished_trials, hours_text, record_sitting, run_workers
 from hpo.storage import STORAGE_ENV, HeartbeatOptions, StudyError, open_storage, redact_argv
 from hpo.study import (
     METRICS,
@@ -85,10 +85,6 @@ def _progress(done: int, asked: int) -> str:
     if done >= asked:
         return f"{done} trials done, {asked} asked for: nothing to run (raise --n-trials for more)"
     return f"{done} of {asked} trials done"
-
-
-def _hours(hours: float | None) -> str:
-    return "none" if hours is None else f"{hours:g}h"
 
 
 MAX_BUDGET_H = 10_000.0
@@ -147,7 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="wall time of the whole study, over every sitting (4, 4h, 90m; none or "
                         "0: no budget; at most 10,000 h): no trial starts past it and a running "
                         "one stops, failed 'out of time' (a rerun with a larger budget runs its "
-                        "slot again) " + by_algo("time_budget", _hours))  # fmt: skip
+                        "slot again) " + by_algo("time_budget", hours_text))  # fmt: skip
     p.add_argument("--timesteps", type=str, default=str(d.timesteps),
                    help="env steps per trial (20k, 2e4 and 20000 are the same)")  # fmt: skip
     p.add_argument("--space", default=per_algo, metavar="NAME",
@@ -274,8 +270,7 @@ def open_sitting(request: StudyRequest, command: Sequence[str]) -> tuple[optuna.
     torch.set_num_threads(1)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     check_settings(request.settings)  # a bad --base or --enqueue is refused before any file
-    storage = request.storage or os.environ.get(STORAGE_ENV) or None
-    opened, storage_url = open_storage(storage, request.folder, request.heartbeat)
+    opened, storage_url = open_storage(request.storage_used, request.folder, request.heartbeat)
     record = {
         "command": shlex.join([sys.executable, "-m", "hpo.run", *redact_argv(command)]),
         "versions": versions(),
@@ -309,7 +304,7 @@ def sit(request: StudyRequest, study: optuna.Study, storage_url: str) -> int:
     """The sitting: trials until the study has ``n_trials`` or its budget is spent, its outputs
     written, then the validation asked for; returns the exit code (130: interrupted)."""
     settings, folder, name = request.settings, request.folder, request.name
-    storage = request.storage or os.environ.get(STORAGE_ENV) or None
+    storage = request.storage_used
     folder.mkdir(parents=True, exist_ok=True)
     stop_on_sigterm()
     stored = len(study.get_trials(deepcopy=False))  # 0 for a new study: see sampler_seed
@@ -331,7 +326,7 @@ def sit(request: StudyRequest, study: optuna.Study, storage_url: str) -> int:
     deadline = None if hours is None else time.time() + hours * 3600 - spent
     interrupted, out_of_time = False, True  # a spent budget: no sitting
     if deadline is None or time.time() < deadline:
-        interrupted = run_workers(study, request, storage, stored, deadline)
+        interrupted = run_workers(study, request, stored, deadline)
         out_of_time = deadline is not None and time.time() >= deadline
         record_sitting(
             study, started, time.perf_counter() - start, interrupted, request.workers,

@@ -22,7 +22,7 @@ from tqdm import tqdm
 from algos.parsing import at_least, folder_name
 from algos.provenance import cpu_model
 from algos.registry import algorithm, stacking_algos
-from hpo.storage import HeartbeatOptions, open_storage
+from hpo.storage import STORAGE_ENV, HeartbeatOptions, open_storage
 from hpo.study import StudySettings, make_pruner, make_sampler
 from hpo.workers import run_worker
 
@@ -91,6 +91,12 @@ class StudyRequest:
     def folder(self) -> Path:
         return self.out / self.name
 
+    @property
+    def storage_used(self) -> str | None:
+        """The storage the sitting opens: ``storage``, else ``$KIN_PANDA_STORAGE``, else None
+        (the study folder's journal)."""
+        return self.storage or os.environ.get(STORAGE_ENV) or None
+
     def command(self) -> list[str]:
         """The ``hpo.run`` arguments that ask for this sitting (its fields that are not their
         defaults), as the study records its command."""
@@ -115,11 +121,9 @@ class StudyRequest:
                     flag,
                     ",".join(map(str, value)) if isinstance(value, tuple) else str(value),
                 ]
-        budget = "none" if self.time_budget_h is None else f"{self.time_budget_h:g}"
         options = {
             "--n-trials": (self.n_trials, default.n_trials),
-            "--time-budget": (budget, "none" if default.time_budget_h is None
-                              else f"{default.time_budget_h:g}"),
+            "--time-budget": (hours_text(self.time_budget_h), hours_text(default.time_budget_h)),
             "--resume-every": (self.resume_every, default.resume_every),
             "--workers": (self.workers, default.workers),
             "--storage": (self.storage, None),
@@ -174,39 +178,35 @@ def worker_process(
 
 
 def run_workers(
-    study: optuna.Study,
-    args: StudyRequest,
-    storage: str | None,
-    stored: int,
-    deadline: float | None,
+    study: optuna.Study, request: StudyRequest, stored: int, deadline: float | None
 ) -> bool:
     """This process is worker 0 (with the progress bar); ``--workers - 1`` more are spawned.
-    Returns True when interrupted. ``storage``: the request's, or the one it defaults to."""
-    settings, folder, name = args.settings, args.folder, args.name
+    Returns True when interrupted."""
+    settings, folder, name = request.settings, request.folder, request.name
     context = multiprocessing.get_context("spawn")
     children = [
         context.Process(
             target=worker_process,
             args=(
-                storage,
-                args.heartbeat,
+                request.storage_used,
+                request.heartbeat,
                 str(folder),
                 name,
                 settings,
-                args.n_trials,
+                request.n_trials,
                 index,
                 stored,
                 deadline,
-                args.resume_every,
-                args.stack_seeds,
+                request.resume_every,
+                request.stack_seeds,
             ),
         )
-        for index in range(1, args.workers)
+        for index in range(1, request.workers)
     ]
     for child in children:
         child.start()
-    bar = tqdm(total=args.n_trials, initial=finished_trials(study), unit="trial", desc="trials",
-               disable=args.quiet)  # fmt: skip
+    bar = tqdm(total=request.n_trials, initial=finished_trials(study), unit="trial", desc="trials",
+               disable=request.quiet)  # fmt: skip
 
     def on_trial(_: optuna.trial.FrozenTrial) -> None:
         bar.n = finished_trials(study)
@@ -217,9 +217,9 @@ def run_workers(
 
     interrupted = False
     try:
-        run_worker(study, settings, args.n_trials, folder / "slots.lock", on_trial=on_trial,
+        run_worker(study, settings, request.n_trials, folder / "slots.lock", on_trial=on_trial,
                    deadline=deadline,
-                   **training_args(folder, args.resume_every, args.stack_seeds))  # fmt: skip
+                   **training_args(folder, request.resume_every, request.stack_seeds))  # fmt: skip
         while any(child.is_alive() for child in children):
             time.sleep(1.0)
             on_trial(None)  # type: ignore[arg-type]
@@ -260,3 +260,8 @@ def finished_trials(study: optuna.Study) -> int:
     """Trials towards the total that have finished (complete or pruned)."""
     done = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
     return len(study.get_trials(deepcopy=False, states=done))
+
+
+def hours_text(hours: float | None) -> str:
+    """A time budget as ``--time-budget`` reads it back: ``1.5h``, or ``none``."""
+    return "none" if hours is None else f"{hours:g}h"
