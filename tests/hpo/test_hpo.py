@@ -100,7 +100,7 @@ def test_spaces_are_the_papers_and_every_point_is_a_valid_config(algo):
 
 def test_the_batched_sac_space_is_the_papers_fields_plus_the_batched_env():
     """SAC's batched space: the paper's fields and ranges but batches up to 4,096, gradient
-    steps per vector step and n_envs; every point is a valid config within the replay cap,
+    steps per vector step, n_envs and a log-scale temperature from 1e-4; every point is a valid config within the replay cap,
     which lowers gradient_steps (and the batch where one step of it is over the cap), and the
     default SAC study searches it."""
     from algos.sac import MAX_REPLAY, replay_per_env_step
@@ -109,7 +109,8 @@ def test_the_batched_sac_space_is_the_papers_fields_plus_the_batched_env():
     described = {p.name: (p.choices if p.choices else (p.low, p.high)) for p in space}
     paper = dict(PAPER_SPACES["sac"])
     assert described == paper | {"batch_size": (64, 4096), "gradient_steps": (1, 16),
-                                 "n_envs": (16, 32, 64, 128)}  # fmt: skip
+                                 "n_envs": (16, 32, 64, 128), "ent_coef": (1e-4, 0.2)}  # fmt: skip
+    assert {p.name for p in space if p.log} >= {"batch_size", "ent_coef"}
     settings = StudySettings.for_algo("sac")
     assert settings.space == "batched" and search_space(settings) == space
     rng = np.random.default_rng(0)
