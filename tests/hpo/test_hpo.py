@@ -100,9 +100,9 @@ def test_spaces_are_the_papers_and_every_point_is_a_valid_config(algo):
 
 def test_the_batched_sac_space_is_the_papers_fields_plus_the_batched_env():
     """SAC's batched space: the paper's fields and ranges but batches up to 4,096, gradient
-    steps per vector step, n_envs and a log-scale temperature from 1e-4; every point is a valid config within the replay cap,
-    which lowers gradient_steps (and the batch where one step of it is over the cap), and the
-    default SAC study searches it."""
+    steps per vector step, n_envs and a log-scale temperature from 1e-4; every point is a
+    valid config within the replay cap, which lowers gradient_steps (and the batch where one
+    step of it is over the cap), and the default SAC study searches it."""
     from algos.sac import MAX_REPLAY, replay_per_env_step
 
     space = algorithm("sac").space("batched")
@@ -441,11 +441,11 @@ def test_trials_csv_and_the_summary_give_the_values_a_trial_trained_with(tmp_pat
 
 
 # The committed default studies, and the CPU generation each was made on (a study's float
-# results are bit-reproducible on one): their records predate the flags in ``cpu_model()``
-# and say "AMD EPYC" alone, which an AMD EPYC with AVX-512 also is (2026-12-21); the flags
-# are BENCHMARKS.md's for the machine of 2026-12-18 that made both.
+# results are bit-reproducible on one): a study records it as ``cpu_model()`` gives it, model
+# and vector flags; records from before the flags say "AMD EPYC" alone, which an AMD EPYC with
+# AVX-512 also is (2026-12-21), and the PPO study's is BENCHMARKS.md's machine of 2026-12-18.
 COMMITTED = {"ppo": ("hpo-default-ppo", 2), "sac": ("hpo-batched-sac", 1)}
-MADE_ON = "AMD EPYC (avx avx2 fma)"
+MADE_ON = {"AMD EPYC": "AMD EPYC (avx avx2 fma)"}
 
 
 @pytest.mark.slow
@@ -476,8 +476,10 @@ def test_the_first_trials_of_the_default_study_are_the_committed_studys(algo, tm
     fresh = load(tmp_path / "fresh", f"kin-panda-{algo}").get_trials(states=done_states)
     assert len(fresh) == n_trials and fresh[0].user_attrs["baseline"]
     cores = re.search(r"(\d+) cores", committed.user_attrs["machine"])
-    assert committed.user_attrs.get("cpu", "AMD EPYC") == "AMD EPYC"  # as MADE_ON says
-    same_cpu = cpu_model() == MADE_ON and (
+    made_on = committed.user_attrs.get("cpu", "AMD EPYC")
+    made_on = MADE_ON.get(made_on, made_on)
+    assert "(" in made_on, f"{folder} names no CPU generation: {made_on!r}"
+    same_cpu = cpu_model() == made_on and (
         cores is not None and int(cores.group(1)) == os.cpu_count()
     )  # the same CPU generation and as many cores (OpenBLAS's threads)
     finished = committed.get_trials(states=done_states)
