@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -48,6 +49,9 @@ from algos.provenance import BF16_FLAGS, native_bf16
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 """SB3's clamp of the actor's log std (without gSDE)."""
+
+ENGINES = ("torch", "numpy")
+"""``SACConfig.engine``: autograd (the default), or the gradients written out in NumPy."""
 
 
 @dataclass(frozen=True)
@@ -112,6 +116,10 @@ class SACConfig:
     """What the actor's trunk and the critics multiply in: float32 (SB3's), or bfloat16, ours
     only and opt-in, on CPUs with bf16 units (AVX512-BF16, AMX): the weights, losses and Adam
     stay float32. Its learning against float32's is in docs/performance.md ("bf16")."""
+    engine: str = field(default="torch", metadata={OMIT_AT_DEFAULT: True})
+    """How a gradient step's gradients are computed: torch (autograd, SB3's maths op for op),
+    or numpy, ours only and opt-in: the same update with its gradients written out in NumPy
+    (:mod:`algos.sac_numpy`), equal to float tolerance, faster on CPU; no gSDE or bf16."""
 
     def __post_init__(self) -> None:
         if isinstance(self.ent_coef, str) and self.ent_coef.startswith("auto"):
@@ -149,6 +157,11 @@ class SACConfig:
         require(self.clip_mean > 0, "clip_mean", self.clip_mean, "> 0")
         require(self.compute_dtype in COMPUTE_DTYPES, "compute_dtype", self.compute_dtype,
                 f"one of {sorted(COMPUTE_DTYPES)}")  # fmt: skip
+        require(self.engine in ENGINES, "engine", self.engine, f"one of {list(ENGINES)}")
+        if self.engine == "numpy":
+            require(not self.use_sde, "use_sde", self.use_sde, "False with engine='numpy'")
+            require(self.compute_dtype == "float32", "compute_dtype", self.compute_dtype,
+                    "float32 with engine='numpy'")  # fmt: skip
 
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -456,6 +469,7 @@ class SAC(OffPolicyAgent):
             float(-self.action_dim) if config.target_entropy is None else config.target_entropy
         )
         self._theta: np.ndarray | None = None  # gSDE's matrices for acting, (N, latent, A)
+        self._numpy_step: Any = None  # engine="numpy": its views of the parameters, built once
         self.group: Any = None  # the StackedSAC this agent trains in, if any
         # Provenance, kept in the run state: the seeds of the group the saved state was trained
         # in (None: alone), and of the last group it ever trained in (``algos.runs.run`` records an
@@ -534,18 +548,28 @@ class SAC(OffPolicyAgent):
         ) -> torch.Tensor:
             return (self.critic_target if target else self.critic)(obs, actions, frozen=frozen)
 
-        for step in range(gradient_steps):
-            if self.actor.sde is not None:
-                self.actor.sde.resample(1, self.generator)  # one Theta for the batch (SB3)
-            batch = self.buffer.sample(cfg.batch_size, self.generator)
-            losses = sac_update(cfg, batch, sample, critics, self.log_ent_coef,
-                                self.target_entropy, optimizers)  # fmt: skip
-            self._check_losses(losses, ("critic loss", "actor loss", "temperature loss"))
-            self._losses.append(losses)
-            counter = step if cfg.target_update_per_call else self.num_gradient_steps
-            if counter % cfg.target_update_interval == 0:
-                polyak_update(self.target_flat.param, self.critic_flat.param, cfg.tau)
-            self.num_gradient_steps += 1
+        def update(batch: Any) -> torch.Tensor:
+            return sac_update(cfg, batch, sample, critics, self.log_ent_coef,
+                              self.target_entropy, optimizers)  # fmt: skip
+
+        threads: AbstractContextManager = nullcontext()
+        if cfg.engine == "numpy":  # the same update, its gradients written out (opt-in)
+            from algos.sac_numpy import NumpySACStep, blas_threads
+
+            if self._numpy_step is None:
+                self._numpy_step = NumpySACStep(self)
+            update, threads = self._numpy_step, blas_threads()
+        with threads:
+            for step in range(gradient_steps):
+                if self.actor.sde is not None:
+                    self.actor.sde.resample(1, self.generator)  # one Theta for the batch (SB3)
+                losses = update(self.buffer.sample(cfg.batch_size, self.generator))
+                self._check_losses(losses, ("critic loss", "actor loss", "temperature loss"))
+                self._losses.append(losses)
+                counter = step if cfg.target_update_per_call else self.num_gradient_steps
+                if counter % cfg.target_update_interval == 0:
+                    polyak_update(self.target_flat.param, self.critic_flat.param, cfg.tau)
+                self.num_gradient_steps += 1
         self.num_updates += 1
 
     # --- files ----------------------------------------------------------------------------------

@@ -70,6 +70,10 @@ class StackedSAC:
         if not members:
             raise ValueError("StackedSAC needs at least one SAC agent")
         first = members[0]
+        if first.config.engine != "torch":
+            raise ValueError(
+                f"engine={first.config.engine!r}: StackedSAC trains on autograd (engine='torch')"
+            )
         base = without_seed(first.config)
         for m in members:
             if not isinstance(m, SAC):

@@ -282,11 +282,12 @@ def test_target_update_counting_follows_sb3_or_the_global_count():
     assert moves(True) == 4 and moves(False) == 1
 
 
-@pytest.mark.parametrize("compute_dtype", ["float32", "bfloat16"])
-def test_same_seed_same_numbers(compute_dtype):
+@pytest.mark.parametrize("mode", [{}, {"compute_dtype": "bfloat16"}, {"engine": "numpy"}],
+                         ids=["float32", "bfloat16", "numpy engine"])  # fmt: skip
+def test_same_seed_same_numbers(mode):
     def run(seed):
         seen = []
-        config = SACConfig(**{**SMALL, "seed": seed}, compute_dtype=compute_dtype)
+        config = SACConfig(**{**SMALL, "seed": seed}, **mode)
         SAC(config, env="KinPandaReach-v0").learn(
             200, callback=lambda a, m: seen.append(m), log_interval=100
         )

@@ -39,6 +39,7 @@ CASES = {
     "sac gsde, 2 gradient steps": ("sac", "paper-best", {**SMALL_SAC, "gradient_steps": 2}),
     "sac 4 envs": ("sac", "sb3", {**SMALL_SAC, "n_envs": 4}),
     "sac bf16": ("sac", "sb3", {**SMALL_SAC, "n_envs": 4, "compute_dtype": "bfloat16"}),
+    "sac numpy engine": ("sac", "sb3", {**SMALL_SAC, "n_envs": 4, "engine": "numpy"}),
 }  # fmt: skip
 CLASSES = {"ppo": PPO, "sac": SAC}
 
