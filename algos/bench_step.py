@@ -6,7 +6,9 @@ them) in ours, SB3 and SBX, on their own buffers after the same warm-up, interle
 process; then ours split into its matrix products (``torch.profiler``) and the rest, the step's
 fp32 FLOPs (:func:`sac_step_flops`) and the rate its products reach, against one ``torch.mm`` of
 the step's main shape, the most these products could run at on this CPU. Where the CPU has bf16
-units (AVX512-BF16, AMX), ours in bf16 (``compute_dtype="bfloat16"``) too.
+units (AVX512-BF16, AMX), ours in bf16 (``compute_dtype="bfloat16"``) too; and ours on
+``engine="numpy"`` (the gradients written out, products through NumPy's BLAS), with one
+``np.matmul``'s rate beside ``torch.mm``'s: the BLAS that engine multiplies with.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from collections.abc import Callable, Sequence
 from itertools import pairwise
 from typing import Any
 
+import numpy as np
 import torch
 
 import kin_panda
@@ -80,6 +83,26 @@ def mm_gflops(batch: int, width: int = 256, repeats: int = 5) -> float:
     return 2.0 * batch * width * width / statistics.median(times) / 1e9
 
 
+def np_matmul_gflops(batch: int, width: int = 256, repeats: int = 5) -> float:
+    """GFLOP/s of one float32 ``np.matmul`` of (batch, width) by (width, width) here, NumPy's
+    BLAS held to torch's threads (as ``engine="numpy"`` holds it)."""
+    from algos.sac_numpy import blas_threads
+
+    rng = np.random.default_rng(0)
+    x, w = (rng.standard_normal(shape, dtype=np.float32) for shape in ((batch, width),
+                                                                       (width, width)))  # fmt: skip
+    calls = max(20, 20_000 // batch)
+    times = []
+    with blas_threads():
+        np.matmul(x, w)
+        for _ in range(repeats):
+            start = time.perf_counter()
+            for _ in range(calls):
+                np.matmul(x, w)
+            times.append((time.perf_counter() - start) / calls)
+    return 2.0 * batch * width * width / statistics.median(times) / 1e9
+
+
 def step_by_batch(
     repeats: int,
     batches: Sequence[int] = BATCHES,
@@ -88,9 +111,10 @@ def step_by_batch(
     warmup: int = 8,
     with_bf16: bool | None = None,
 ) -> list[dict[str, Any]]:
-    """One row per batch size: ms per gradient step of ours, ours in bf16 (``with_bf16``; None:
-    where this CPU has bf16 units), SB3's and SBX's (None where not run), our fp32 products'
-    ms, FLOPs, their GFLOP/s and one ``torch.mm``'s."""
+    """One row per batch size: ms per gradient step of ours, ours on ``engine="numpy"``, ours in
+    bf16 (``with_bf16``; None: where this CPU has bf16 units), SB3's and SBX's (None where not
+    run), our fp32 products' ms, FLOPs, their GFLOP/s, one ``torch.mm``'s and one
+    ``np.matmul``'s."""
     if with_bf16 is None:
         with_bf16 = bool(native_bf16())
     from algos.bench_sac import matmul_ms, peer_step
@@ -101,6 +125,7 @@ def step_by_batch(
         config = sac_config("batched-64", seed=0, batch_size=batch)
         steps = config.learning_starts + warmup * config.n_envs
         agents = {"ours": SAC(config, env=kin_panda.ENV_ID)}
+        agents["ours_numpy"] = SAC(dataclasses.replace(config, engine="numpy"), kin_panda.ENV_ID)
         if with_bf16:
             bf16 = dataclasses.replace(config, compute_dtype="bfloat16")
             agents["ours_bf16"] = SAC(bf16, env=kin_panda.ENV_ID)
@@ -134,12 +159,13 @@ def step_by_batch(
                 "batch": batch,
                 **{
                     name: statistics.median(times[name]) if name in times else None
-                    for name in ("ours", "ours_bf16", "sb3", "sbx")
+                    for name in ("ours", "ours_numpy", "ours_bf16", "sb3", "sbx")
                 },
                 "products_ms": products,
                 "gflop": flops / 1e9,
                 "products_gflops": flops / products / 1e6,
                 "mm_gflops": mm_gflops(batch),
+                "np_matmul_gflops": np_matmul_gflops(batch),
             }
         )
     return rows
@@ -152,10 +178,10 @@ def step_table(rows: Sequence[dict[str, Any]]) -> str:
         return "-" if value is None else f"{value:.2f}"
 
     lines = [
-        "| batch | ours (ms) | ours bf16 (ms) | SB3 (ms) | SBX (ms) | SBX / ours | SBX / ours "
-        "bf16 | ours' products (ms) | rest (ms) | GFLOP a step | products' GFLOP/s | one "
-        "torch.mm's GFLOP/s |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| batch | ours (ms) | ours numpy (ms) | ours bf16 (ms) | SB3 (ms) | SBX (ms) | SBX / "
+        "ours | SBX / ours numpy | SBX / ours bf16 | ours' products (ms) | rest (ms) | GFLOP a "
+        "step | products' GFLOP/s | one torch.mm's GFLOP/s | one np.matmul's GFLOP/s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def over(peer: float | None, us: float | None) -> str:
@@ -163,10 +189,12 @@ def step_table(rows: Sequence[dict[str, Any]]) -> str:
 
     for row in rows:
         lines.append(
-            f"| {row['batch']} | {ms(row['ours'])} | {ms(row['ours_bf16'])} | {ms(row['sb3'])} "
-            f"| {ms(row['sbx'])} | {over(row['sbx'], row['ours'])} | "
+            f"| {row['batch']} | {ms(row['ours'])} | {ms(row['ours_numpy'])} | "
+            f"{ms(row['ours_bf16'])} | {ms(row['sb3'])} | {ms(row['sbx'])} | "
+            f"{over(row['sbx'], row['ours'])} | {over(row['sbx'], row['ours_numpy'])} | "
             f"{over(row['sbx'], row['ours_bf16'])} | "
             f"{row['products_ms']:.2f} | {row['ours'] - row['products_ms']:.2f} | "
-            f"{row['gflop']:.2f} | {row['products_gflops']:.0f} | {row['mm_gflops']:.0f} |"
+            f"{row['gflop']:.2f} | {row['products_gflops']:.0f} | {row['mm_gflops']:.0f} | "
+            f"{row['np_matmul_gflops']:.0f} |"
         )
     return "\n".join(lines)

@@ -1,5 +1,5 @@
 """``python -m algos.bench --algo threshold``'s contenders: ours, SB3's and SBX's SAC on one
-batched preset (and ours in bf16 where the CPU has bf16 units), our PPO against SB3's defaults,
+batched preset (and ours on ``engine="numpy"``, and in bf16 where the CPU has bf16 units), our PPO against SB3's defaults,
 or a sweep of field overrides of a preset; raced by :func:`algos.threshold.race`."""
 
 from __future__ import annotations
@@ -49,7 +49,10 @@ def sac_contenders(
     contenders = [variant_contender(SAC, sac_config, preset, dict(v)) for v in [{}, *variants]]
     if variants:
         return contenders
-    if native_bf16():  # the opt-in bf16 products, where this CPU has the units
+    # The opt-in modes: the gradients written out in NumPy, and bf16 products where this CPU
+    # has the units.
+    contenders.append(variant_contender(SAC, sac_config, preset, {"engine": "numpy"}))
+    if native_bf16():
         contenders.append(variant_contender(SAC, sac_config, preset, {"compute_dtype": BF16}))
     warmup = contenders[0].warmup_steps
     peers = {"SB3": (with_sb3, sb3_sac), "SBX": (with_sbx, sbx_sac)}

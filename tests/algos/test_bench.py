@@ -102,7 +102,7 @@ def test_the_threshold_race_prints_both_tables_and_gives_the_cpus_back(capsys) -
     assert re.search(r"CPU: .*; flags: .*avx.*; absent: ", out)
     assert "pinned to CPU" in out
     sac = table(out, "SAC, seeds [0]")
-    names = {"ours, batched-64", "SB3, batched-64"} | (
+    names = {"ours, batched-64", "ours, batched-64, engine=numpy", "SB3, batched-64"} | (
         {"SBX, batched-64"} if sbx_available() else set()
     )
     if native_bf16():  # the opt-in bf16 products race where the CPU has the units
@@ -160,15 +160,16 @@ def test_the_flops_of_a_sac_step_count_every_product() -> None:
 
 
 @pytest.mark.parametrize("units", [False, True])
-def test_the_sac_race_adds_our_bf16_products_where_the_cpu_has_bf16_units(units, monkeypatch):
+def test_the_sac_race_adds_our_opt_in_modes_bf16_where_the_cpu_has_bf16_units(units, monkeypatch):
     monkeypatch.setattr(bench_threshold, "native_bf16", lambda: units)
     names = [c.name for c in bench_threshold.sac_contenders("batched-64", True, False)]
-    assert names == ["ours, batched-64"] + (
+    assert names == ["ours, batched-64", "ours, batched-64, engine=numpy"] + (
         ["ours, batched-64, compute_dtype=bfloat16"] if units else []
     ) + ["SB3, batched-64"]  # fmt: skip
+    contenders = bench_threshold.sac_contenders("batched-64", False, False)
+    assert contenders[1].build(0).config.engine == "numpy"
     if units:
-        bf16 = bench_threshold.sac_contenders("batched-64", False, False)[1].build(0)
-        assert bf16.config.compute_dtype == "bfloat16"
+        assert contenders[2].build(0).config.compute_dtype == "bfloat16"
 
 
 def test_sac_variants_race_ours_alone_on_overrides_of_the_preset() -> None:
