@@ -1,6 +1,7 @@
 """``python -m algos.bench --algo threshold``'s contenders: ours, SB3's and SBX's SAC on one
-batched preset (and ours on ``engine="numpy"``, and in bf16 where the CPU has bf16 units), our PPO against SB3's defaults,
-or a sweep of field overrides of a preset; raced by :func:`algos.threshold.race`."""
+batched preset (and ours on ``engine="numpy"``, and in bf16 where the CPU has bf16 units), our
+PPO against SB3's defaults, or a sweep of field overrides of a preset; raced by
+:func:`algos.threshold.race`."""
 
 from __future__ import annotations
 

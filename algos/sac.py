@@ -498,6 +498,16 @@ class SAC(OffPolicyAgent):
     def _actor_layers(self) -> list[tuple[np.ndarray, np.ndarray]]:
         return self.actor.numpy_layers()
 
+    def _learning_threads(self) -> AbstractContextManager:
+        # engine="numpy": NumPy's BLAS at torch's thread count for acting too, not only in the
+        # updates. Two runs side by side each went from 300 to 180 env steps/s when OpenBLAS
+        # kept its 2 threads for acting (the validated pick, 2026-12-23).
+        if self.config.engine != "numpy":
+            return nullcontext()
+        from algos.sac_numpy import blas_threads
+
+        return blas_threads()
+
     def _checked_modules(self) -> tuple[nn.Module, ...]:
         return self.actor, self.critic
 

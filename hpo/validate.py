@@ -24,6 +24,7 @@ study's best is validated stops at the first checkpoint (:func:`validate`'s two 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import tempfile
@@ -34,7 +35,13 @@ from typing import Any
 import optuna
 import torch
 
-from algos.config import atomic_write_bytes, config_from_dict, read_json, save_config, write_json
+from algos.config import (
+    atomic_write_bytes,
+    config_from_dict,
+    read_json,
+    save_config,
+    write_json,
+)
 from algos.evaluate import N_TARGETS
 from algos.parsing import command_parser, parse_int_list
 from algos.registry import ALGOS, algorithm
@@ -43,6 +50,7 @@ from algos.runs.folder import process_wall_s, stacked_groups, training_wall_s
 from algos.runs.processes import stop_on_sigterm
 from algos.runs.run import DEFAULT_SAVE_EVERY
 from algos.runs.spec import ExperimentSpec
+from algos.sac import ENGINES
 from hpo.pick import (
     RULE,
     VALIDATION_HEADING,
@@ -61,14 +69,28 @@ DEFAULT_SEEDS = (100, 101, 102)
 DEFAULT_CHECKPOINTS = (20_000, 50_000, 100_000)
 
 
+def trial_config(trial: optuna.trial.FrozenTrial, algo: str, engine: str | None = None) -> Any:
+    """A trial's config; ``engine``: SAC's gradient engine to train it on instead (``"numpy"``:
+    the same update to float tolerance, faster; :mod:`algos.sac_numpy`)."""
+    config = config_from_dict(algorithm(algo).agent_class.config_class, trial.user_attrs["config"])
+    if engine is None:
+        return config
+    if not hasattr(config, "engine"):
+        raise ValueError(f"--engine {engine}: {algo} has one engine (SAC has torch and numpy)")
+    return dataclasses.replace(config, engine=engine)
+
+
 def save_trial_config(
-    study: optuna.Study, trial: optuna.trial.FrozenTrial, path: Path, **metadata: Any
+    study: optuna.Study,
+    trial: optuna.trial.FrozenTrial,
+    path: Path,
+    engine: str | None = None,
+    **metadata: Any,
 ) -> None:
     """A trial's full config as the JSON ``algos.train --config`` loads, with its provenance."""
     algo = study.user_attrs["settings"]["algo"]
-    config = config_from_dict(algorithm(algo).agent_class.config_class, trial.user_attrs["config"])
-    save_config(config, path, algo=algo, study=study.study_name, trial=trial.number,
-                score=trial.value, **metadata)  # fmt: skip
+    save_config(trial_config(trial, algo, engine), path, algo=algo, study=study.study_name,
+                trial=trial.number, score=trial.value, **metadata)  # fmt: skip
 
 
 def validation_spec(
@@ -103,12 +125,14 @@ def plan(
     jobs: int = 2,
     save_every: int | None = None,
     stack_seeds: int = 1,
+    engine: str | None = None,
 ) -> tuple[Experiment, list[optuna.trial.FrozenTrial]]:
     """The validation experiment of ``study`` (in ``folder/validation``), its config files
     written; ``ValueError`` names what is wrong before anything is written. ``save_every``:
     env steps between resume points (default: the algorithm's ``save_every`` in
     ``algos.registry``); ``stack_seeds``: seeds of a trial trained together, for an algorithm
-    that stacks them (``algos.train --stack-seeds``)."""
+    that stacks them (``algos.train --stack-seeds``); ``engine``: SAC's gradient engine for
+    the runs (:func:`trial_config`; ``best_config.json`` stays the trial's own config)."""
     settings = study.user_attrs.get("settings")
     if settings is None:
         raise ValueError(f"study {study.study_name!r} was not made by hpo.run")
@@ -118,6 +142,8 @@ def plan(
         raise ValueError(f"--top-k={top_k}: must be >= 1")
     if stack_seeds > 1 and algorithm(algo).stack is None:
         raise ValueError(f"--stack-seeds={stack_seeds}: {algo} does not train stacked")
+    if stack_seeds > 1 and engine not in (None, "torch"):
+        raise ValueError(f"--stack-seeds={stack_seeds}: stacked seeds train on --engine torch")
     used = set(settings["seeds"]) & set(seeds)
     if used:
         raise ValueError(f"--seeds {sorted(used)}: the study trains on them; validate on others")
@@ -135,19 +161,22 @@ def plan(
                 f"{root} validated {', '.join(held)}; the study's top {top_k} is now "
                 f"{', '.join(wanted)}: move {root} away to validate again"
             )
+    configs = [trial_config(t, algo, engine) for t in trials]  # all checked before any write
+    paths = [folder / "validation_configs" / f"{label(t)}.json" for t in trials]
     cls = algorithm(algo).agent_class.config_class
-    for trial in trials:  # every config checked before any file is written
-        config_from_dict(cls, trial.user_attrs["config"])
+    again = f"move {folder / 'validation_configs'} and {root} away to validate again"
+    for config, path in zip(configs, paths, strict=True):
+        if path.is_file() and config_from_dict(cls, read_json(path, again)["config"]) != config:
+            raise ValueError(f"{path} holds another config (another --engine?): {again}")
     with tempfile.TemporaryDirectory() as scratch:  # the whole command checked, nothing kept
         drafts = [Path(scratch) / f"{label(t)}.json" for t in trials]
         for trial, path in zip(trials, drafts, strict=True):
-            save_trial_config(study, trial, path)
+            save_trial_config(study, trial, path, engine)
         build(validation_spec(algo, drafts, seeds, timesteps, checkpoints, eval_targets, folder,
                               jobs, save_every, stack_seeds))  # fmt: skip
-    paths = [folder / "validation_configs" / f"{label(t)}.json" for t in trials]
     for trial, path in zip(trials, paths, strict=True):
         if not path.is_file():
-            save_trial_config(study, trial, path)
+            save_trial_config(study, trial, path, engine)
     spec = validation_spec(algo, paths, seeds, timesteps, checkpoints, eval_targets, folder, jobs,
                            save_every, stack_seeds)  # fmt: skip
     return build(spec), trials
@@ -281,6 +310,10 @@ def build_parser():
                    help="SAC: up to N seeds of a trial trained together in one process "
                         "(algos.stacked: each as alone up to float rounding; summary.md names "
                         "them)")  # fmt: skip
+    p.add_argument("--engine", choices=ENGINES, default=None,
+                   help="SAC: the gradient engine of the runs; numpy is the same update to "
+                        "float tolerance, faster on CPU (algos.sac_numpy); default: the "
+                        "trials' own (torch)")  # fmt: skip
     per_algo = ", ".join(f"{a.upper()} {entry.save_every}" for a, entry in ALGOS.items())
     p.add_argument("--save-every", type=int, default=argparse.SUPPRESS,
                    help=f"env steps between resume points; a rerun may change it (default: "
@@ -317,6 +350,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             jobs=args.jobs,
             save_every=getattr(args, "save_every", None),
             stack_seeds=args.stack_seeds,
+            engine=args.engine,
         )
     except (ValueError, StudyError) as error:
         parser.error(str(error))

@@ -2,6 +2,7 @@
 
 import functools
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -134,6 +135,7 @@ def test_bad_validation_requests_are_refused_before_anything_is_written(tiny_stu
         (["--save-every", "-1"], "--save-every=-1: must be >= 0"),
         (["--stack-seeds", "0"], "--stack-seeds=0"),
         (["--seeds", "7-100000000"], "at most 100,000"),
+        (["--engine", "numpy"], "--engine numpy: ppo has one engine"),
     ]:
         with pytest.raises(SystemExit) as exit_info:
             main([str(tiny_study), *args])
@@ -303,6 +305,21 @@ def test_the_sac_pipeline_study_validation_report_row(tmp_path, capsys):
     assert row["success"]["1500"]["values"] == chosen["success"]["1500"]["values"]
     text = (report / "report.md").read_text()
     assert "| tuned-batched | 1 |" in text and "### The study of the tuned-batched row" in text
+
+    # --engine numpy: refused over a validation written for the trials' own engine, and a
+    # fresh one trains on it while best_config.json stays the trial's own config.
+    again = [str(folder), "--top-k", "2", "--seeds", "5", *budget, "--checkpoints", "1500",
+             "--jobs", "1", "--engine", "numpy"]  # fmt: skip
+    with pytest.raises(SystemExit):
+        main(again)
+    assert "holds another config (another --engine?)" in capsys.readouterr().err
+    shutil.rmtree(folder / "validation")
+    shutil.rmtree(folder / "validation_configs")
+    assert main(again) == 0
+    configs = [json.loads(p.read_text())["config"]
+               for p in (folder / "validation_configs").glob("*.json")]  # fmt: skip
+    assert len(configs) == len(record["rows"]) and all(c["engine"] == "numpy" for c in configs)
+    assert "engine" not in json.loads((folder / "best_config.json").read_text())["config"]
 
 
 def test_sac_seeds_stacked_in_a_trial_its_validation_and_the_report_say_so(
