@@ -69,38 +69,34 @@ def _median_ms(run: Callable[[], None], repeats: int, calls: int) -> float:
     return statistics.median(times)
 
 
-def mm_gflops(batch: int, width: int = 256, repeats: int = 5) -> float:
-    """GFLOP/s of one fp32 ``torch.mm`` of (batch, width) by (width, width) here."""
-    x, w = torch.randn(batch, width), torch.randn(width, width)
+def _product_gflops(multiply: Callable[[], Any], batch: int, width: int, repeats: int) -> float:
+    """GFLOP/s of ``multiply()``, a (batch, width) by (width, width) product, median of
+    ``repeats``."""
     calls = max(20, 20_000 // batch)
-    torch.mm(x, w)
+    multiply()
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
         for _ in range(calls):
-            torch.mm(x, w)
+            multiply()
         times.append((time.perf_counter() - start) / calls)
     return 2.0 * batch * width * width / statistics.median(times) / 1e9
 
 
+def mm_gflops(batch: int, width: int = 256, repeats: int = 5) -> float:
+    """GFLOP/s of one fp32 ``torch.mm`` of (batch, width) by (width, width) here."""
+    x, w = torch.randn(batch, width), torch.randn(width, width)
+    return _product_gflops(lambda: torch.mm(x, w), batch, width, repeats)
+
+
 def np_matmul_gflops(batch: int, width: int = 256, repeats: int = 5) -> float:
-    """GFLOP/s of one float32 ``np.matmul`` of (batch, width) by (width, width) here, NumPy's
-    BLAS held to torch's threads (as ``engine="numpy"`` holds it)."""
+    """GFLOP/s of the same product in float32 ``np.matmul``, NumPy's BLAS held to torch's
+    threads (as ``engine="numpy"`` holds it)."""
     from algos.sac_numpy import blas_threads
 
-    rng = np.random.default_rng(0)
-    x, w = (rng.standard_normal(shape, dtype=np.float32) for shape in ((batch, width),
-                                                                       (width, width)))  # fmt: skip
-    calls = max(20, 20_000 // batch)
-    times = []
+    x, w = (t.numpy() for t in (torch.randn(batch, width), torch.randn(width, width)))
     with blas_threads():
-        np.matmul(x, w)
-        for _ in range(repeats):
-            start = time.perf_counter()
-            for _ in range(calls):
-                np.matmul(x, w)
-            times.append((time.perf_counter() - start) / calls)
-    return 2.0 * batch * width * width / statistics.median(times) / 1e9
+        return _product_gflops(lambda: np.matmul(x, w), batch, width, repeats)
 
 
 def step_by_batch(
@@ -134,7 +130,7 @@ def step_by_batch(
             agent.learn(steps)
 
             def train(agent: SAC = agent) -> None:
-                with denormals_as_zero():
+                with denormals_as_zero(), agent._learning_threads():  # as learn holds them
                     agent._train(STEPS_PER_CALL)
 
             runs[name] = train

@@ -12,6 +12,8 @@ import torch
 from torch import nn
 
 LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+SQUASH_EPS = 1e-6
+"""SB3's ``eps`` inside ``log(1 - tanh(u)^2 + eps)`` (:func:`squashed_gaussian_log_prob`)."""
 
 
 def gaussian_log_prob(x: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
@@ -26,7 +28,7 @@ def gaussian_entropy(std: torch.Tensor) -> torch.Tensor:
 
 
 def squashed_gaussian_log_prob(
-    pre_tanh: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, eps: float = 1e-6
+    pre_tanh: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, eps: float = SQUASH_EPS
 ) -> torch.Tensor:
     """log p(a) of ``a = tanh(u)``, ``u ~ N(mean, std^2)``, at ``u = pre_tanh``: (..., A) -> (...).
 

@@ -470,6 +470,10 @@ class SAC(OffPolicyAgent):
         )
         self._theta: np.ndarray | None = None  # gSDE's matrices for acting, (N, latent, A)
         self._numpy_step: Any = None  # engine="numpy": its views of the parameters, built once
+        if config.engine == "numpy":
+            from algos.sac_numpy import NumpySACStep  # it reads this module's constants
+
+            self._numpy_step = NumpySACStep(self)
         self.group: Any = None  # the StackedSAC this agent trains in, if any
         # Provenance, kept in the run state: the seeds of the group the saved state was trained
         # in (None: alone), and of the last group it ever trained in (``algos.runs.run`` records an
@@ -499,10 +503,9 @@ class SAC(OffPolicyAgent):
         return self.actor.numpy_layers()
 
     def _learning_threads(self) -> AbstractContextManager:
-        # engine="numpy": NumPy's BLAS at torch's thread count for acting too, not only in the
-        # updates. Two runs side by side each went from 300 to 180 env steps/s when OpenBLAS
-        # kept its 2 threads for acting (the validated pick, 2026-12-23).
-        if self.config.engine != "numpy":
+        # engine="numpy": NumPy's BLAS at torch's thread count, acting included
+        # (:func:`algos.sac_numpy.blas_threads`).
+        if self._numpy_step is None:
             return nullcontext()
         from algos.sac_numpy import blas_threads
 
@@ -562,24 +565,18 @@ class SAC(OffPolicyAgent):
             return sac_update(cfg, batch, sample, critics, self.log_ent_coef,
                               self.target_entropy, optimizers)  # fmt: skip
 
-        threads: AbstractContextManager = nullcontext()
-        if cfg.engine == "numpy":  # the same update, its gradients written out (opt-in)
-            from algos.sac_numpy import NumpySACStep, blas_threads
-
-            if self._numpy_step is None:
-                self._numpy_step = NumpySACStep(self)
-            update, threads = self._numpy_step, blas_threads()
-        with threads:
-            for step in range(gradient_steps):
-                if self.actor.sde is not None:
-                    self.actor.sde.resample(1, self.generator)  # one Theta for the batch (SB3)
-                losses = update(self.buffer.sample(cfg.batch_size, self.generator))
-                self._check_losses(losses, ("critic loss", "actor loss", "temperature loss"))
-                self._losses.append(losses)
-                counter = step if cfg.target_update_per_call else self.num_gradient_steps
-                if counter % cfg.target_update_interval == 0:
-                    polyak_update(self.target_flat.param, self.critic_flat.param, cfg.tau)
-                self.num_gradient_steps += 1
+        if self._numpy_step is not None:  # the same update, its gradients written out (opt-in)
+            update = self._numpy_step
+        for step in range(gradient_steps):
+            if self.actor.sde is not None:
+                self.actor.sde.resample(1, self.generator)  # one Theta for the batch (SB3)
+            losses = update(self.buffer.sample(cfg.batch_size, self.generator))
+            self._check_losses(losses, ("critic loss", "actor loss", "temperature loss"))
+            self._losses.append(losses)
+            counter = step if cfg.target_update_per_call else self.num_gradient_steps
+            if counter % cfg.target_update_interval == 0:
+                polyak_update(self.target_flat.param, self.critic_flat.param, cfg.tau)
+            self.num_gradient_steps += 1
         self.num_updates += 1
 
     # --- files ----------------------------------------------------------------------------------

@@ -35,10 +35,8 @@ import numpy as np
 import torch
 from threadpoolctl import ThreadpoolController
 
-from algos.distributions import LOG_SQRT_2PI
-
-SQUASH_EPS = 1e-6
-"""SB3's ``1e-6`` inside ``log(1 - tanh(u)^2 + eps)`` (:func:`squashed_gaussian_log_prob`)."""
+from algos.distributions import LOG_SQRT_2PI, SQUASH_EPS
+from algos.sac import LOG_STD_MAX, LOG_STD_MIN
 
 Array = np.ndarray
 
@@ -71,9 +69,10 @@ def _blas() -> ThreadpoolController:
 
 def blas_threads() -> AbstractContextManager:
     """NumPy's BLAS limited to torch's thread count (``torch.get_num_threads()``, 1 in every
-    command here) while the engine's updates run: OpenBLAS otherwise takes every core, and two
-    runs side by side on 2 cores, each with 2 BLAS threads, took 4x as long per step as with
-    one (2026-12-23). The limit costs about 20 us per update call."""
+    command here), held by ``SAC.learn`` on this engine, acting included: OpenBLAS otherwise
+    takes every core, and two runs of the validated pick side by side on 2 cores did 180 env
+    steps/s each with the limit held only in the updates, 370-390 with it held throughout
+    (2026-12-23)."""
     return _blas().limit(limits=torch.get_num_threads(), user_api="blas")
 
 
@@ -85,12 +84,10 @@ def _views(flat: Any, buffer: torch.Tensor) -> list[Array]:
 
 
 class Layers:
-    """An MLP's weights and their gradients as NumPy views, with its forward and backward.
-
-    ``stacked``: the layers of a :class:`~algos.networks.StackedMLP` of ``n`` members, weights
-    (n, in, out) and biases (n, 1, out), a last layer of width 1 (Q) taken as a broadcast
-    product in the backward pass; else the actor's trunk (1, in, out) and its ``nn.Linear`` head
-    (out, in), as 2-D arrays."""
+    """An MLP's weights and their gradients as NumPy views, with its forward and backward: the
+    layers of a :class:`~algos.networks.StackedMLP` of ``n`` members, weights (n, in, out) and
+    biases (n, 1, out), a last layer of width 1 (Q) taken as a broadcast product in the backward
+    pass; or the actor's trunk and its ``nn.Linear`` head as 2-D (in, out) arrays."""
 
     def __init__(
         self,
@@ -147,12 +144,7 @@ class NumpySACStep:
     Polyak step)."""
 
     def __init__(self, agent: Any) -> None:
-        cfg = agent.config
-        if cfg.use_sde or cfg.compute_dtype != "float32":
-            raise ValueError(
-                "engine='numpy' has no gSDE and no bf16 products: use_sde=False and "
-                "compute_dtype='float32'"
-            )
+        cfg = agent.config  # SACConfig refuses gSDE and bf16 with this engine
         self.agent, self.cfg = agent, cfg
         self.obs_dim, self.action_dim = agent.obs_dim, agent.action_dim
         depth = len(cfg.net_arch) + 1
@@ -185,7 +177,7 @@ class NumpySACStep:
         out, inputs = self.actor.forward(obs)
         a = self.action_dim
         mean, log_std = out[:, :a], out[:, a:]
-        clipped = np.clip(log_std, -20.0, 2.0)  # SB3's LOG_STD_MIN, LOG_STD_MAX
+        clipped = np.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
         std = np.exp(clipped)
         pre_tanh = mean + std * noise
         actions = np.tanh(pre_tanh)
@@ -235,10 +227,10 @@ class NumpySACStep:
         # constants; the gradient reaches the actions only.
         q_pi, inputs = self.critic.forward(np.concatenate([obs, actions_pi], axis=1))
         q_pi = q_pi[..., 0]  # (2, B)
-        low = q_pi.argmin(axis=0)  # min's gradient goes to the first smallest, as torch's
-        pi_loss = (ent_coef * log_prob - q_pi[low, np.arange(rows)]).mean()
+        low = (q_pi.argmin(axis=0), np.arange(rows))  # min's gradient: the first smallest's
+        pi_loss = (ent_coef * log_prob - q_pi[low]).mean()
         grad_q = np.zeros_like(q_pi)
-        grad_q[low, np.arange(rows)] = np.float32(-1.0 / rows)
+        grad_q[low] = np.float32(-1.0 / rows)
         grad_input = self.critic.backward(grad_q[..., None], inputs, False, True)
         grad_actions = grad_input[..., self.obs_dim :].sum(axis=0)  # (B, A), both critics
         self._actor_backward(grad_actions, ent_coef / np.float32(rows), saved)
