@@ -12,6 +12,7 @@ import io
 import os
 import time
 from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager, ExitStack
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -23,6 +24,8 @@ from gymnasium.vector import VectorEnv
 import kin_panda  # noqa: F401  (registers KinPandaReach-v0)
 from algos.config import atomic_write_bytes, config_from_dict, config_to_dict
 from algos.envs import EpisodeStats, make_vector_env
+from algos.provenance import cpu_model
+from algos.threads import DEFAULT_THREADS, check_threads, held_threads
 
 FILE_FORMAT = "kin-panda-agent"
 FILE_VERSION = 1
@@ -96,6 +99,14 @@ def denormals_as_zero(enabled: bool = True) -> Iterator[None]:
             torch.set_flush_denormal(before)
 
 
+def numerics(threads: int) -> dict[str, Any]:
+    """What decides a run's floats besides its seed and config: the threads it computes with,
+    the CPU generation (its vector units pick the kernels) and the torch and NumPy builds. A
+    checkpoint records it; a resume is exact only where it is unchanged (docs/runner.md)."""
+    return {"threads": threads, "cpu": cpu_model(), "torch": str(torch.__version__),
+            "numpy": np.__version__}  # fmt: skip
+
+
 class Agent:
     """Base of the agents: config, env, generator, save / load. Subclasses define the rest."""
 
@@ -109,6 +120,15 @@ class Agent:
     flush_denormals: bool = True
     """``learn`` runs under :func:`denormals_as_zero`; set ``agent.flush_denormals = False`` to
     train with subnormal arithmetic, as PyTorch (and SB3) do by default."""
+
+    threads: int = DEFAULT_THREADS
+    """Threads everything the agent computes runs on: torch's and NumPy's BLAS, held there by
+    ``learn`` and :func:`algos.evaluate.evaluate` (:func:`algos.threads.held_threads`), so the
+    same seed gives the same numbers whatever ``OMP_NUM_THREADS``, ``OPENBLAS_NUM_THREADS`` or
+    the core count; a checkpoint keeps it. ``agent.threads = 2`` to train on two."""
+    saved_numerics: dict[str, Any] | None = None
+    """:func:`numerics` as the loaded checkpoint recorded it (None: built, not loaded, or a file
+    from before it was recorded)."""
 
     stats: EpisodeStats
     """The training episodes' running statistics (each algorithm makes its own)."""
@@ -196,6 +216,14 @@ class Agent:
             raise ValueError(f"total_timesteps={total_timesteps!r}: must be >= 1")
         return self.num_timesteps + total_timesteps
 
+    def computing(self) -> AbstractContextManager:
+        """What ``learn`` holds for its whole length: subnormals flushed (:attr:`flush_denormals`)
+        and the threads held at :attr:`threads`."""
+        stack = ExitStack()
+        stack.enter_context(held_threads(check_threads(self.threads, "agent.threads")))
+        stack.enter_context(denormals_as_zero(self.flush_denormals))
+        return stack
+
     # --- what every agent implements ------------------------------------------------------------
     def learn(
         self, total_timesteps: int, callback: Callback | None = None, progress_bar: bool = False
@@ -234,6 +262,7 @@ class Agent:
             "state": self._state(**options),
             "run_state": run_state,
             "spaces": self.spaces_record(),
+            "numerics": numerics(self.threads),
         }
         buffer = io.BytesIO()
         torch.save(payload, buffer)
@@ -266,6 +295,9 @@ class Agent:
         agent.num_updates = int(payload["num_updates"])
         agent.seed = int(payload["seed"])
         agent.generator.set_state(payload["generator"])
+        agent.saved_numerics = payload.get("numerics")
+        if agent.saved_numerics is not None:
+            agent.threads = int(agent.saved_numerics["threads"])
         try:
             agent._load_state(payload["state"])
         except (KeyError, RuntimeError) as error:

@@ -24,9 +24,9 @@ import numpy as np
 import torch
 
 import kin_panda
-from algos.agent import denormals_as_zero
 from algos.provenance import native_bf16
 from algos.sac import SAC, SACConfig, sac_config
+from algos.threads import held_threads
 
 BATCHES = (256, 512, 1024, 2048)
 STEPS_PER_CALL = 4
@@ -91,11 +91,9 @@ def mm_gflops(batch: int, width: int = 256, repeats: int = 5) -> float:
 
 def np_matmul_gflops(batch: int, width: int = 256, repeats: int = 5) -> float:
     """GFLOP/s of the same product in float32 ``np.matmul``, NumPy's BLAS held to torch's
-    threads (as ``engine="numpy"`` holds it)."""
-    from algos.sac_numpy import blas_threads
-
+    threads (as an agent holds it)."""
     x, w = (t.numpy() for t in (torch.randn(batch, width), torch.randn(width, width)))
-    with blas_threads():
+    with held_threads(torch.get_num_threads()):
         return _product_gflops(lambda: np.matmul(x, w), batch, width, repeats)
 
 
@@ -130,7 +128,7 @@ def step_by_batch(
             agent.learn(steps)
 
             def train(agent: SAC = agent) -> None:
-                with denormals_as_zero(), agent._learning_threads():  # as learn holds them
+                with agent.computing():  # as learn holds it
                     agent._train(STEPS_PER_CALL)
 
             runs[name] = train

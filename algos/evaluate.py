@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 from gymnasium.vector import AutoresetMode
 
+from algos.threads import DEFAULT_THREADS, check_threads, held_threads
 from kin_panda import EVAL_MAX_EPISODE_STEPS
 from kin_panda.reach import GOAL_HIGH_M, GOAL_LOW_M
 from kin_panda.vector import KinPandaReachVectorEnv
@@ -80,12 +81,30 @@ def evaluate(
     goals: np.ndarray | None = None,
     with_ceiling: bool = False,
     chunk_size: int = 100_000,
+    threads: int | None = None,
 ) -> EvalResult:
     """Success rate and steps of ``policy`` on ``n_targets`` targets (or ``goals``), K steps each.
 
     The default is the paper's test: 100,000 targets from ``EVAL_SEED``, 5 steps, deterministic.
+    It computes on ``threads`` (default: the agent's own ``threads``, else 1), held as
+    ``learn`` holds them (:func:`algos.threads.held_threads`), so its figure does not depend on
+    the machine's core count or thread variables.
     """
     act = as_policy_fn(policy)
+    threads = getattr(policy, "threads", DEFAULT_THREADS) if threads is None else threads
+    with held_threads(check_threads(threads)):
+        return _evaluate(act, n_targets, max_steps, seed, goals, with_ceiling, chunk_size)
+
+
+def _evaluate(
+    act: PolicyFn,
+    n_targets: int,
+    max_steps: int,
+    seed: int,
+    goals: np.ndarray | None,
+    with_ceiling: bool,
+    chunk_size: int,
+) -> EvalResult:
     goals = evaluation_targets(n_targets, seed) if goals is None else np.asarray(goals, float)
     success = np.zeros(len(goals), dtype=bool)
     steps_needed = np.zeros(len(goals), dtype=np.int64)

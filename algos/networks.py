@@ -11,6 +11,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from algos.threads import held_threads
+
 ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU}
 INPLACE_ACTIVATIONS = {"tanh": torch.tanh_, "relu": torch.relu_, "elu": F.elu_}
 """The same activations as in-place functions: a module call costs about 4 us here, more than
@@ -33,11 +35,18 @@ def mlp(in_dim: int, hidden: Sequence[int], activation: str) -> tuple[nn.Sequent
     return nn.Sequential(*layers), width
 
 
+def orthogonal_(weight: torch.Tensor, gain: float) -> None:
+    """``nn.init.orthogonal_`` on one thread: its QR (LAPACK) rounds differently at another
+    thread count, and an agent's first weights must not depend on the machine's."""
+    with held_threads(1):
+        nn.init.orthogonal_(weight, gain=gain)
+
+
 def orthogonal_init(module: nn.Module, gain: float) -> None:
     """SB3's ``init_weights``: orthogonal weights with ``gain``, zero biases, for every Linear."""
     for layer in module.modules():
         if isinstance(layer, nn.Linear):
-            nn.init.orthogonal_(layer.weight, gain=gain)
+            orthogonal_(layer.weight, gain)
             nn.init.zeros_(layer.bias)
 
 
@@ -99,7 +108,7 @@ class StackedMLP(nn.Module):
         for weight, bias, gain in zip(self.weights, self.biases, gains, strict=True):
             for i in range(self.n):
                 linear_weight = torch.empty(weight.shape[2], weight.shape[1])
-                nn.init.orthogonal_(linear_weight, gain=gain)
+                orthogonal_(linear_weight, gain)
                 with torch.no_grad():
                     weight[i].copy_(linear_weight.T)
             nn.init.zeros_(bias)

@@ -12,7 +12,6 @@ transitions. A subclass defines its networks, how it explores (:meth:`_explore`)
 from __future__ import annotations
 
 import time
-from contextlib import AbstractContextManager, nullcontext
 from typing import Any, ClassVar
 
 import gymnasium as gym
@@ -21,13 +20,7 @@ import torch
 from gymnasium.vector import VectorEnv
 from tqdm.auto import tqdm
 
-from algos.agent import (
-    Agent,
-    Callback,
-    NonFiniteError,
-    check_parameters_finite,
-    denormals_as_zero,
-)
+from algos.agent import Agent, Callback, NonFiniteError, check_parameters_finite
 from algos.buffers import ReplayBuffer
 from algos.config import require
 from algos.envs import EpisodeStats, final_observations
@@ -115,10 +108,6 @@ class OffPolicyAgent(Agent):
     def _start_learning(self) -> None:
         """Called at the start of every ``learn``."""
 
-    def _learning_threads(self) -> AbstractContextManager:
-        """Held for the whole of ``learn``: thread limits an engine needs (none here)."""
-        return nullcontext()
-
     # --- inference ------------------------------------------------------------------------------
     @torch.no_grad()
     def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
@@ -151,7 +140,7 @@ class OffPolicyAgent(Agent):
         window = Window(self.num_timesteps)
         next_log = self.num_timesteps + log_interval
         bar = tqdm(total=total_timesteps, disable=not progress_bar, unit="step")
-        with denormals_as_zero(self.flush_denormals), self._learning_threads(), bar:
+        with self.computing(), bar:
             while self.num_timesteps < target:
                 obs = self._env_step(obs, layers)
                 bar.update(self.config.n_envs)

@@ -35,7 +35,6 @@ from algos.agent import (
     NonFiniteError,
     check_finite,
     check_parameters_finite,
-    denormals_as_zero,
 )
 from algos.config import Param, check_field_types, config_from_preset, require, require_int
 from algos.distributions import (
@@ -369,7 +368,7 @@ class PPO(Agent):
         """
         target = self._learning_target(total_timesteps)
         bar = tqdm(total=total_timesteps, disable=not progress_bar, unit="step")
-        with denormals_as_zero(self.flush_denormals), bar:
+        with self.computing(), bar:
             while self.num_timesteps < target:
                 start = time.perf_counter()
                 rollout = self._collect_rollout()

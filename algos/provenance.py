@@ -11,8 +11,10 @@ import os
 import platform
 import subprocess
 from datetime import UTC, datetime
+from functools import cache
 from importlib import metadata
 from pathlib import Path
+from typing import Any
 
 from algos.config import write_json
 
@@ -52,6 +54,7 @@ def machine() -> str:
     return f"{platform.node()}: {platform.machine()}, {os.cpu_count()} cores, {platform.system()}"
 
 
+@cache
 def cpu_info() -> tuple[str, set[str]] | None:
     """(model name, flags) of this CPU from /proc/cpuinfo (``lscpu``'s source); None without
     it."""
@@ -94,14 +97,16 @@ def cpu_model() -> str:
     return f"{model} ({' '.join(f for f in VECTOR_FLAGS if f in flags) or '-'})"
 
 
-def record_resume(folder: Path, step: int, exact: bool) -> None:
-    """Append this resume (from which step, when, with which code, and whether it continues
-    the run exactly: from a checkpoint that holds the env's state and every generator; bit for
-    bit only on the CPU it names) to the run's ``resumes.json``: a run resumed twice, perhaps
-    across a change of code, keeps both."""
+def record_resume(
+    folder: Path, step: int, exact: bool, threads: dict[str, Any] | None = None
+) -> None:
+    """Append this resume (from which step, when, with which code and threads, and whether it
+    continues the run exactly: :func:`algos.runs.run.exact_resume` is the rule) to the run's
+    ``resumes.json``: a run resumed twice, perhaps across a change of code, keeps both."""
     path = folder / "resumes.json"
     resumes = json.loads(path.read_text()) if path.is_file() else []
     commit = versions().get("git")
     resumes.append({"from": step, "at": datetime.now(UTC).isoformat(timespec="seconds"),
-                    "git": commit, "exact": exact, "cpu": cpu_model()})  # fmt: skip
+                    "git": commit, "exact": exact, "cpu": cpu_model(),
+                    **({} if threads is None else {"threads": threads})})  # fmt: skip
     write_json(path, resumes)

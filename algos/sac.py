@@ -21,7 +21,6 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Callable, Sequence
-from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -501,15 +500,6 @@ class SAC(OffPolicyAgent):
 
     def _actor_layers(self) -> list[tuple[np.ndarray, np.ndarray]]:
         return self.actor.numpy_layers()
-
-    def _learning_threads(self) -> AbstractContextManager:
-        # engine="numpy": NumPy's BLAS at torch's thread count, acting included
-        # (:func:`algos.sac_numpy.blas_threads`).
-        if self._numpy_step is None:
-            return nullcontext()
-        from algos.sac_numpy import blas_threads
-
-        return blas_threads()
 
     def _checked_modules(self) -> tuple[nn.Module, ...]:
         return self.actor, self.critic

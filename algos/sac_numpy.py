@@ -27,13 +27,10 @@ one stack of 2 members, (2, B, H).
 from __future__ import annotations
 
 from collections.abc import Callable
-from contextlib import AbstractContextManager
-from functools import cache
 from typing import Any
 
 import numpy as np
 import torch
-from threadpoolctl import ThreadpoolController
 
 from algos.distributions import LOG_SQRT_2PI, SQUASH_EPS
 from algos.sac import LOG_STD_MAX, LOG_STD_MIN
@@ -59,21 +56,6 @@ def _activate(name: str) -> tuple[Callable[[Array], Array], Callable[[Array, Arr
             lambda g, h: torch.ops.aten.elu_backward(t(g), 1.0, 1.0, 1.0, True, t(h)).numpy()
         )
     raise ValueError(f"activation={name!r}: the numpy engine has relu, tanh and elu")
-
-
-@cache
-def _blas() -> ThreadpoolController:
-    """The process's BLAS thread pools (NumPy's OpenBLAS), found once (0.4 ms)."""
-    return ThreadpoolController()
-
-
-def blas_threads() -> AbstractContextManager:
-    """NumPy's BLAS limited to torch's thread count (``torch.get_num_threads()``, 1 in every
-    command here), held by ``SAC.learn`` on this engine, acting included: OpenBLAS otherwise
-    takes every core, and two runs of the validated pick side by side on 2 cores did 180 env
-    steps/s each with the limit held only in the updates, 370-390 with it held throughout
-    (2026-12-23)."""
-    return _blas().limit(limits=torch.get_num_threads(), user_api="blas")
 
 
 def _views(flat: Any, buffer: torch.Tensor) -> list[Array]:

@@ -255,6 +255,7 @@ def learn_sb3(
     loaded by :func:`load_sb3`) goes on counting from them.
     """
     from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.logger import Logger
     from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
     pending = sorted(set(checkpoints))
@@ -281,6 +282,9 @@ def learn_sb3(
                 on_metrics(self.model, episode_metrics(self.model))
 
     if total_timesteps > 0:
+        # A logger with no outputs: SB3's default makes an empty /tmp/SB3-<time>/ every learn
+        # (issue 50); the metrics reach our folder through on_metrics.
+        model.set_logger(Logger(folder=None, output_formats=[]))
         model.learn(total_timesteps, callback=Hooks(), reset_num_timesteps=model.num_timesteps == 0)
     for c in pending:  # the budget's end, after the last update
         on_checkpoint(model, c)

@@ -52,7 +52,7 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm.auto import tqdm
 
-from algos.agent import Callback, NonFiniteError, denormals_as_zero
+from algos.agent import Callback, NonFiniteError
 from algos.buffers import Batch
 from algos.config import without_seed
 from algos.distributions import squashed_gaussian_log_prob
@@ -224,7 +224,7 @@ class StackedSAC:
         window = Window(self.members[0].num_timesteps)
         next_log = self.members[0].num_timesteps + log_interval
         bar = tqdm(total=total_timesteps, disable=not progress_bar, unit="step")
-        with denormals_as_zero(self.members[0].flush_denormals), bar:
+        with self.members[0].computing(), bar:
             while self.active():
                 live = self.active()
                 lead = self.members[live[0]]

@@ -37,6 +37,43 @@ from hpo.storage import StudyError
 SEAL = b"\t<a torn record, sealed by the next writer>"
 """What a writer appends to a torn last line before its own records (then a newline)."""
 
+RECORD_FIELDS: dict[int, tuple[str, ...]] = {
+    0: ("study_name", "directions"),  # CREATE_STUDY
+    1: ("study_id",),  # DELETE_STUDY
+    2: ("study_id", "user_attr"),  # SET_STUDY_USER_ATTR
+    3: ("study_id", "system_attr"),  # SET_STUDY_SYSTEM_ATTR
+    4: ("study_id",),  # CREATE_TRIAL
+    5: ("trial_id", "param_name", "param_value_internal", "distribution"),  # SET_TRIAL_PARAM
+    6: ("trial_id", "state", "values"),  # SET_TRIAL_STATE_VALUES
+    7: ("trial_id", "step", "intermediate_value"),  # SET_TRIAL_INTERMEDIATE_VALUE
+    8: ("trial_id", "user_attr"),  # SET_TRIAL_USER_ATTR
+    9: ("trial_id", "system_attr"),  # SET_TRIAL_SYSTEM_ATTR
+    10: (),  # DISCARD_TRIALS (written by Rustuna; Optuna skips it)
+}
+"""Optuna 5's journal operations (``optuna.storages.journal._storage.JournalOperation``) and the
+fields its reader takes from each without a default: a line that lacks one is not a record it
+can apply (a KeyError or an AssertionError deep in Optuna otherwise)."""
+
+
+def record_fault(record: Any) -> str | None:
+    """Why a parsed journal line is not a record Optuna writes (None: it is one): an object with
+    a ``worker_id``, a known ``op_code`` and that operation's fields; an attribute record sets
+    exactly one attribute."""
+    if not isinstance(record, dict):
+        return f"a JSON {type(record).__name__}, not an object"
+    op = record.get("op_code")
+    if isinstance(op, bool) or not isinstance(op, int) or op not in RECORD_FIELDS:
+        return f"op_code {op!r} is no operation Optuna writes"
+    if not isinstance(record.get("worker_id"), str):
+        return "no worker_id"
+    missing = [name for name in RECORD_FIELDS[op] if name not in record]
+    if missing:
+        return f"op_code {op} without {', '.join(missing)}"
+    for name in ("user_attr", "system_attr"):
+        if name in record and not (isinstance(record[name], dict) and len(record[name]) == 1):
+            return f"{name} must set one attribute"
+    return None
+
 
 class JournalDamaged(StudyError):
     """A line in the middle of a journal that is not a record: the study cannot be read past
@@ -86,6 +123,9 @@ class SealedJournalBackend(JournalFileBackend):
                     record = json.loads(body)
                 except ValueError as error:  # JSONDecodeError, or bytes that are not UTF-8
                     raise JournalDamaged(path, line_number, str(error)) from None
+                fault = record_fault(record)
+                if fault is not None:
+                    raise JournalDamaged(path, line_number, fault)
                 number += 1
                 self._starts[number] = (offset, line_number)
                 if number > log_number_from:
@@ -224,6 +264,6 @@ def complete_length(data: bytes) -> int:
 
 def _is_record(line: bytes) -> bool:
     try:
-        return isinstance(json.loads(line), dict)
+        return record_fault(json.loads(line)) is None
     except ValueError:  # JSONDecodeError, or bytes that are not UTF-8
         return False

@@ -25,7 +25,7 @@ from algos.config import (
 from algos.registry import algorithm
 from hpo.pick import validation_table
 from hpo.study import search_space
-from hpo.workers import spent_wall_s, stopped
+from hpo.workers import sittings, spent_wall_s, stopped
 
 IMPORTANCE = optuna.importance.PedAnovaImportanceEvaluator
 """PED-ANOVA, Optuna 5's default importance evaluator (the paper's Optuna used fANOVA, which
@@ -256,14 +256,15 @@ def summary_table(study: optuna.Study, algo: str) -> str:
         lines += ["", f"{len(stacked)} trial(s) trained their seeds stacked (`--stack-seeds`: "
                   "together in one process, each as alone up to float rounding; the groups are "
                   "each trial's `stacked` attribute)."]  # fmt: skip
-    sittings = study.user_attrs.get("sittings", [])
-    if sittings:
+    held = sittings(study)
+    if held:
         total = spent_wall_s(study)
-        text = (f"Wall time: {total:,.0f} s ({total / 3600:.2f} h) over {len(sittings)} "
-                "sitting(s) of `hpo.run` (each rerun resumes the study).")  # fmt: skip
-        budget = sittings[-1].get("time_budget_h")
+        text = (f"Wall time: {total:,.0f} s ({total / 3600:.2f} h) over {len(held)} "
+                "sitting(s) of `hpo.run` (each rerun resumes the study; sittings at the same "
+                "time count their overlap once).")  # fmt: skip
+        budget = held[-1].get("time_budget_h")
         if budget is not None:
-            spent = sittings[-1].get("out_of_time")
+            spent = held[-1].get("out_of_time")
             text += f" Time budget {budget_text(budget)}" + (
                 ": spent, the study stopped there." if spent else "."
             )

@@ -50,12 +50,19 @@ def worst_lower_bound(success: dict[str, dict[str, float]]) -> float:
     return min(reached, default=math.nan)
 
 
-def falls(success: dict[str, dict[str, float]]) -> bool:
+def falls(success: dict[str, dict[str, float]]) -> bool | None:
     """The seeds support a decline: a later checkpoint's 95% interval lies wholly below the
-    first checkpoint's (its upper bound under the first's lower bound)."""
-    cells = [success[c] for c in sorted(success, key=int)]
+    first checkpoint's (its upper bound under the first's lower bound). None where a checkpoint
+    trained has fewer than two seeds: one seed gives no interval, so no claim either way."""
+    cells = [success[c] for c in sorted(success, key=int) if success[c].get("n", 1) > 0]
+    if any(cell.get("n", 2) < 2 for cell in cells):
+        return None
     first = cells[0]
     return any(cell["ci_high"] < first["ci_low"] for cell in cells[1:])
+
+
+FALLS_TEXT = {True: "yes", False: "no", None: "needs 2 seeds"}
+"""The table's "falls later" cell for :func:`falls`' answer."""
 
 
 def choose(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
@@ -92,9 +99,10 @@ def validation_table(record: dict[str, Any]) -> str:
                 cells.append("not trained")
                 continue
             cells.append(
+                f"{100 * cell['mean']:.2f}" if cell.get("n", 2) < 2 else
                 f"{100 * cell['mean']:.2f} [{100 * cell['ci_low']:.2f}, "
                 f"{100 * cell['ci_high']:.2f}]"
-            )
+            )  # fmt: skip
         name = str(row["trial"]) + (f" ({row['known']})" if row["known"] else "")
         if row["trial"] == record["chosen"]:
             name = f"**{name}: best_config.json**"
@@ -102,10 +110,14 @@ def validation_table(record: dict[str, Any]) -> str:
             name += " (the study's best)"
         lines.append(
             f"| {name} | {100 * row['score']:.2f} | {' | '.join(cells)} | "
-            f"{100 * row['worst_lower_bound']:.2f} | {'yes' if row['falls'] else 'no'} |"
+            f"{100 * row['worst_lower_bound']:.2f} | {FALLS_TEXT[row['falls']]} |"
         )
     lines += ["", f"best_config.json is the pick by {record['rule']}; the study's own best is "
               "study_best_config.json."]  # fmt: skip
+    if len(seeds) < 2:
+        lines += ["", "One seed: no interval, so the worst lower bound is the worst mean and no "
+                  "decline can be told from noise; validate on two or more seeds (--seeds) for "
+                  "intervals."]  # fmt: skip
     if "training_s" in record:  # validations before 2026-12-17 did not record it
         lines += ["", f"Training: {record['training_s'] / 3600:.2f} h, the runs' wall times "
                   "summed, each over all its sittings (time a run was paused or shared its core "

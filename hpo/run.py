@@ -41,8 +41,9 @@ from algos.parsing import command_parser, parse_int_list
 from algos.provenance import cpu_model, machine, versions
 from algos.registry import ALGOS, algorithm
 from algos.runs.processes import stop_on_sigterm
+from algos.threads import DEFAULT_THREADS, thread_settings
 from hpo.outputs import budget_text, dashboard_hint, write_outputs
-from hpo.sitting import StudyRequest, finished_trials, hours_text, record_sitting, run_workers
+from hpo.sitting import SittingRecord, StudyRequest, finished_trials, hours_text, run_workers
 from hpo.storage import STORAGE_ENV, HeartbeatOptions, StudyError, open_storage, redact_argv
 from hpo.study import (
     METRICS,
@@ -276,6 +277,7 @@ def open_sitting(request: StudyRequest, command: Sequence[str]) -> tuple[optuna.
         "versions": versions(),
         "machine": machine(),
         "cpu": cpu_model(),  # where the study was created; each sitting records its own
+        "threads": thread_settings(DEFAULT_THREADS),  # each trial's runs hold this count
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
     }
     return open_study(opened, request.name, request.settings, record), storage_url
@@ -322,16 +324,19 @@ def sit(request: StudyRequest, study: optuna.Study, storage_url: str) -> int:
         f"{request.workers} worker(s)",
         flush=True,
     )
-    start, started = time.perf_counter(), datetime.now(UTC).isoformat(timespec="seconds")
+    start = time.perf_counter()
     deadline = None if hours is None else time.time() + hours * 3600 - spent
     interrupted, out_of_time = False, True  # a spent budget: no sitting
     if deadline is None or time.time() < deadline:
-        interrupted = run_workers(study, request, stored, deadline)
+        record = SittingRecord(study, request.workers, hours)
+        try:
+            interrupted = run_workers(study, request, stored, deadline)
+        except StudyError as error:  # the storage went bad under the sitting (a damaged line)
+            record.close(interrupted=True, out_of_time=False)
+            print(f"error: {error}", file=sys.stderr)
+            return 1
         out_of_time = deadline is not None and time.time() >= deadline
-        record_sitting(
-            study, started, time.perf_counter() - start, interrupted, request.workers,
-            out_of_time=out_of_time, time_budget_h=hours,
-        )  # fmt: skip
+        record.close(interrupted, out_of_time)
     written = write_outputs(study, settings.algo, folder)
     print()
     print((folder / "summary.md").read_text())

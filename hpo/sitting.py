@@ -11,7 +11,10 @@ import multiprocessing
 import os
 import platform
 import signal
+import sys
+import threading
 import time
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -22,9 +25,10 @@ from tqdm import tqdm
 from algos.parsing import at_least, folder_name
 from algos.provenance import cpu_model
 from algos.registry import algorithm, stacking_algos
-from hpo.storage import STORAGE_ENV, HeartbeatOptions, open_storage
+from algos.threads import DEFAULT_THREADS, thread_settings
+from hpo.storage import STORAGE_ENV, HeartbeatOptions, StudyError, open_storage
 from hpo.study import StudySettings, make_pruner, make_sampler
-from hpo.workers import run_worker
+from hpo.workers import SITTING_KEY, run_worker
 
 OPTIONS = {
     "timesteps": "--timesteps", "space": "--space", "base": "--base", "enqueue": "--enqueue",
@@ -172,9 +176,14 @@ def worker_process(
         sampler=make_sampler(settings, worker=index, stored=stored),
         pruner=make_pruner(settings),
     )
-    with contextlib.suppress(KeyboardInterrupt):  # the trial is recorded as interrupted
+    try:
         run_worker(study, settings, n_trials, Path(folder) / "slots.lock", deadline=deadline,
                    **training_args(Path(folder), resume_every, stack))  # fmt: skip
+    except KeyboardInterrupt:  # the trial is recorded as interrupted
+        pass
+    except StudyError as error:  # the storage went bad under it (a damaged line): one line
+        print(f"worker {index}: {error}", file=sys.stderr, flush=True)
+        sys.exit(1)
 
 
 def run_workers(
@@ -236,24 +245,48 @@ def run_workers(
     return interrupted
 
 
-def record_sitting(
-    study: optuna.Study,
-    started: str,
-    wall_s: float,
-    interrupted: bool,
-    workers: int,
-    out_of_time: bool = False,
-    time_budget_h: float | None = None,
-) -> None:
-    """Append this command's wall time to the study's ``sittings``, so a study spread over
-    several sittings has its whole wall time (a sitting killed outright, SIGKILL, is missing),
-    which its time budget is counted against."""
-    sittings = list(study.user_attrs.get("sittings", []))
-    sittings.append({"started": started, "wall_s": round(wall_s, 1), "workers": workers,
-                     "interrupted": interrupted, "out_of_time": out_of_time,
-                     "time_budget_h": time_budget_h, "host": platform.node(),
-                     "cpu": cpu_model()})  # fmt: skip
-    study.set_user_attr("sittings", sittings)
+class SittingRecord:
+    """This sitting's record in the study (its own attribute, :data:`hpo.workers.SITTING_KEY`):
+    written when it begins, again every :data:`HEARTBEAT_S` while it runs (from a thread of its
+    own) and when it ends. A sitting killed outright (SIGKILL) keeps its time up to its last
+    heartbeat, so the study's time budget, over every sitting, counts it."""
+
+    def __init__(self, study: optuna.Study, workers: int, time_budget_h: float | None) -> None:
+        self.study, self.start = study, time.time()
+        started = datetime.fromtimestamp(self.start, UTC).isoformat(timespec="milliseconds")
+        self.key = f"{SITTING_KEY}{started}:{platform.node()}:{os.getpid()}"
+        self.record: dict[str, Any] = {
+            "started": started, "wall_s": 0.0, "workers": workers, "interrupted": False,
+            "out_of_time": False, "ended": False, "time_budget_h": time_budget_h,
+            "host": platform.node(), "cpu": cpu_model(),
+            "threads": thread_settings(DEFAULT_THREADS),
+        }  # fmt: skip
+        self._lock = threading.Lock()
+        self._write()
+        self._stop = threading.Event()
+        self._beat = threading.Thread(target=self._heartbeat, daemon=True, name="sitting")
+        self._beat.start()
+
+    def _write(self, **final: Any) -> None:
+        with self._lock:
+            self.record.update(wall_s=round(time.time() - self.start, 1), **final)
+            self.study.set_user_attr(self.key, dict(self.record))
+
+    def _heartbeat(self) -> None:
+        while not self._stop.wait(HEARTBEAT_S):
+            with contextlib.suppress(Exception):  # a storage hiccup: the next beat, or close
+                self._write()
+
+    def close(self, interrupted: bool, out_of_time: bool) -> None:
+        """The sitting's last record: its whole wall time and how it ended."""
+        self._stop.set()
+        self._beat.join()
+        self._write(interrupted=interrupted, out_of_time=out_of_time, ended=True)
+
+
+HEARTBEAT_S = 10.0
+"""Seconds between a sitting's records while it runs: a kill loses at most this much of its
+time from the study's budget."""
 
 
 def finished_trials(study: optuna.Study) -> int:

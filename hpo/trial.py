@@ -23,7 +23,6 @@ from typing import Any
 
 import numpy as np
 import optuna
-import torch
 
 from algos.agent import NonFiniteError
 from algos.config import config_to_dict
@@ -31,6 +30,7 @@ from algos.registry import algorithm
 from algos.runs.folder import read_metrics
 from algos.runs.many import train_stacked
 from algos.runs.run import OutOfTime, RunJob, check_deadline, paused_on_record, train_run
+from algos.threads import DEFAULT_THREADS
 from hpo.study import StudySettings, scored_steps, trial_config
 
 __all__ = ["OutOfTime", "RunDiverged", "check_deadline", "objective", "stack_groups",
@@ -83,7 +83,7 @@ def objective(
                config=config_to_dict(dataclasses.replace(config, seed=seed)),
                timesteps=steps[-1], checkpoints=tuple(steps), n_targets=settings.eval_targets,
                eval_seed=settings.eval_seed, folder=str(folder / f"seed_{seed}"),
-               tensorboard=False, progress_bar=False, torch_threads=torch.get_num_threads(),
+               tensorboard=False, progress_bar=False, torch_threads=DEFAULT_THREADS,
                save_every=save_every, quiet=True, deadline=deadline)
         for seed in settings.seeds
     ]  # fmt: skip

@@ -11,6 +11,7 @@ Ctrl-C or the time budget and queued again (:func:`requeue`).
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import signal
 import socket
@@ -18,6 +19,7 @@ import threading
 import time
 import warnings
 from collections.abc import Callable, Iterator
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -104,9 +106,37 @@ INTERRUPTED = "interrupted (Ctrl-C)"
 """The fail reason of a trial stopped by Ctrl-C (or SIGTERM)."""
 
 
+SITTING_KEY = "sitting:"
+"""The prefix of a sitting's own study attribute (:class:`hpo.sitting.SittingRecord`): one key
+per sitting, so two sittings at once never write over each other's record."""
+
+
+def sittings(study: optuna.Study) -> list[dict[str, Any]]:
+    """Every sitting of ``hpo.run`` on record, in the order they began: those kept in the list
+    ``sittings`` (studies before 2026-12-23) and each sitting's own attribute, including one
+    killed outright, whose record holds its time up to its last heartbeat."""
+    attrs = study.user_attrs
+    found = [
+        *attrs.get("sittings", []),
+        *(v for k, v in attrs.items() if k.startswith(SITTING_KEY)),
+    ]
+    return sorted(found, key=lambda s: s["started"])
+
+
 def spent_wall_s(study: optuna.Study) -> float:
-    """The study's wall time so far: the sum of its recorded sittings (``hpo.run``)."""
-    return sum(s["wall_s"] for s in study.user_attrs.get("sittings", []))
+    """The study's wall time so far: the union of its sittings' spans (two sittings at once
+    count their overlap once), so a time budget and the summary's "Wall time" are real time."""
+    spans = sorted(
+        (start, start + s["wall_s"])
+        for s in sittings(study)
+        for start in [datetime.fromisoformat(s["started"]).timestamp()]
+    )
+    total, end = 0.0, -math.inf
+    for start, stop in spans:
+        if stop > end:
+            total += stop - max(start, end)
+            end = stop
+    return total
 
 
 def stopped(trial: optuna.trial.FrozenTrial) -> bool:

@@ -29,6 +29,7 @@ from algos.runs.many import run_jobs
 from algos.runs.run import DEFAULT_SAVE_EVERY, LIBRARIES, RunJob
 from algos.runs.spec import ExperimentSpec, parse_spec
 from algos.runs.summary import summarise
+from algos.threads import DEFAULT_THREADS, thread_settings
 
 EXPERIMENT_FORMAT = "kin-panda-experiment"
 
@@ -184,7 +185,9 @@ class ExperimentClash(ValueError):
     """The folder holds another experiment's request: nothing was written."""
 
 
-def open_experiment(root: Path, request: dict[str, Any], argv: Sequence[str]) -> bool:
+def open_experiment(
+    root: Path, request: dict[str, Any], argv: Sequence[str], threads: int = DEFAULT_THREADS
+) -> bool:
     """Create ``root/experiment.json``, or check that it holds the same request.
 
     Returns True when resuming. A different request raises ``ValueError`` naming what differs.
@@ -222,6 +225,7 @@ def open_experiment(root: Path, request: dict[str, Any], argv: Sequence[str]) ->
             "versions": versions(),
             "machine": machine(),
             "cpu": cpu_model(),
+            "threads": thread_settings(threads),
             "created": datetime.now(UTC).isoformat(timespec="seconds"),
         },
     )
@@ -251,7 +255,7 @@ class Experiment:
 
     def open(self) -> bool:
         """Create or check experiment.json (``ValueError`` on another request); True: resuming."""
-        return open_experiment(self.root, self.request, self.argv)
+        return open_experiment(self.root, self.request, self.argv, self.jobs[0].torch_threads)
 
     def run(
         self, stop_at: dict[str, int] | None = None

@@ -20,7 +20,7 @@ import torch
 from tqdm.auto import tqdm
 
 import kin_panda
-from algos.agent import Agent, NonFiniteError
+from algos.agent import Agent, NonFiniteError, numerics
 from algos.config import config_from_dict, save_config, write_json
 from algos.evaluate import evaluate
 from algos.provenance import record_resume
@@ -37,6 +37,7 @@ from algos.runs.folder import (
     write_result,
 )
 from algos.runs.processes import FolderLock
+from algos.threads import thread_settings
 
 LIBRARIES = ("ours", "sb3")
 """Whose agent trains: ours (algos/) or Stable-Baselines3's with the same config."""
@@ -186,14 +187,19 @@ class OursRun:
         point = next((p for p in points if at_most is None or p.step <= at_most), None)
         if point is None:
             agent = cls(config, env=kin_panda.ENV_ID)
+            agent.threads = job.torch_threads
             self.resumed_from: int | None = None
         else:
             agent = point.agent
             self.resumed_from = agent.num_timesteps
+            saved = agent.saved_numerics
+            agent.threads = job.torch_threads
             same_mode = getattr(agent, "saved_in_group", None) == group
             done = agent.num_timesteps >= job.target  # nothing left to train in this sitting
-            exact = agent.run_state_restored and (same_mode or done)
-            record_resume(folder, agent.num_timesteps, exact=exact)
+            exact = exact_resume(agent.run_state_restored, saved, job.torch_threads)
+            exact = exact and (same_mode or done)
+            record_resume(folder, agent.num_timesteps, exact=exact,
+                          threads=thread_settings(job.torch_threads))  # fmt: skip
         self.agent: Agent = agent
         step = agent.num_timesteps
         due = [c for c in job.checkpoints if c <= step]
@@ -284,10 +290,22 @@ class OursRun:
                            {**self._provenance(), **(extra or {})})  # fmt: skip
 
     def _provenance(self) -> dict[str, Any]:
-        """``stacked_with``: the seeds the run trained stacked with, in this or an earlier
-        sitting (our SAC agents keep it in their saved state)."""
+        """The threads this sitting held (:func:`algos.threads.thread_settings`), and
+        ``stacked_with``: the seeds the run trained stacked with, in this or an earlier sitting
+        (our SAC agents keep it in their saved state)."""
         stacked = getattr(self.agent, "stacked_with", None)
-        return {} if stacked is None else {"stacked_with": list(stacked)}
+        record: dict[str, Any] = {"threads": thread_settings(self.job.torch_threads)}
+        return record if stacked is None else {**record, "stacked_with": list(stacked)}
+
+
+def exact_resume(restored: bool, saved: dict[str, Any] | None, threads: int) -> bool:
+    """The rule for ``resumes.json``'s ``exact``: the resumed run is the uninterrupted one bit
+    for bit only where its checkpoint restored the run's state (the env mid-episode, every
+    generator) and what decides its floats is unchanged: the same held thread count, CPU
+    generation and torch and NumPy builds (:func:`algos.agent.numerics`, as the checkpoint
+    recorded it; a file from before that record is not exact). The environment's thread
+    variables and the core count are not among them: an agent holds its own threads."""
+    return restored and saved is not None and saved == numerics(threads)
 
 
 def progress_line(
@@ -390,7 +408,7 @@ def evaluation_of(folder: Path, c: int, job: RunJob, agent: Agent | None = None)
         agent = sb3.load_sb3(job.algo, config, sb3_checkpoint_path(folder, c))
     elif agent is None:
         agent = agent_class(job.algo).load(checkpoint_path(folder, c))
-    result = evaluate(agent, n_targets=job.n_targets, seed=job.eval_seed)
+    result = evaluate(agent, n_targets=job.n_targets, seed=job.eval_seed, threads=job.torch_threads)
     record = {"checkpoint": c, "timesteps": agent.num_timesteps, **result.to_dict()}
     write_json(path, record)
     return record

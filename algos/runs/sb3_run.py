@@ -20,6 +20,7 @@ from algos.runs.folder import (
     write_result,
 )
 from algos.runs.run import RunJob, evaluation_of, progress_line, run_points
+from algos.threads import held_threads
 
 
 def train_sb3_run(job: RunJob, config: Any) -> dict[str, Any]:
@@ -70,8 +71,9 @@ def train_sb3_run(job: RunJob, config: Any) -> dict[str, Any]:
     status, error = "complete", None
     try:
         if pending:
-            sb3.learn_sb3(model, job.timesteps - model.num_timesteps, pending, on_checkpoint,
-                          on_metrics, on_point)  # fmt: skip
+            with held_threads(job.torch_threads):  # as our agents hold theirs
+                sb3.learn_sb3(model, job.timesteps - model.num_timesteps, pending,
+                              on_checkpoint, on_metrics, on_point)  # fmt: skip
     except ValueError as diverged:  # torch.distributions rejects NaN parameters
         if "invalid values" not in str(diverged):
             raise

@@ -1,18 +1,15 @@
 """SAC's ``engine="numpy"``: one update's losses and gradients against autograd's, the configs it
-refuses, its BLAS threads, and that it learns as the default engine does."""
+refuses, and that it learns as the default engine does."""
 
 import dataclasses
 
-import numpy as np
 import pytest
 import torch
-from threadpoolctl import threadpool_info, threadpool_limits
 
 import kin_panda  # noqa: F401
 from algos.config import config_to_dict, load_config, save_config
 from algos.evaluate import evaluate
 from algos.sac import PRESETS, SAC, SACConfig, sac_config
-from algos.sac_numpy import blas_threads
 from algos.stacked import StackedSAC
 
 # learning_rate: Adam's first step moves each weight by about the step size whatever its
@@ -90,33 +87,6 @@ def test_the_engine_is_written_only_when_set(tmp_path):
     assert config_to_dict(config)["engine"] == "numpy"
     save_config(config, tmp_path / "config.json")
     assert load_config(SACConfig, tmp_path / "config.json", PRESETS) == config
-
-
-def blas_thread_counts() -> list[int]:
-    return [pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"]
-
-
-def test_numpys_blas_takes_torchs_thread_count_while_the_engine_learns():
-    np.ones((2, 2)) @ np.ones((2, 2))  # NumPy's BLAS is loaded
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    seen = {}
-
-    def record(engine):
-        return lambda agent, metrics: seen.setdefault(engine, blas_thread_counts())
-
-    try:  # OpenBLAS at 2 threads, as on 2 cores without OMP_NUM_THREADS (this suite sets it)
-        with threadpool_limits(limits=2, user_api="blas"):
-            assert set(blas_thread_counts()) == {2}
-            with blas_threads():
-                assert set(blas_thread_counts()) == {1}
-            for engine in ("torch", "numpy"):  # acting too: OpenBLAS's idle threads cost
-                agent = SAC(SACConfig(**TINY_STEP, engine=engine), env="KinPandaReach-v0")
-                agent.learn(96, callback=record(engine), log_interval=32)
-            assert set(blas_thread_counts()) == {2}
-    finally:
-        torch.set_num_threads(threads)
-    assert set(seen["numpy"]) == {1} and set(seen["torch"]) == {2}
 
 
 def test_sac_learns_to_reach_on_the_numpy_engine():

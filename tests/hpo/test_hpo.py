@@ -482,9 +482,13 @@ def test_the_first_trials_of_the_default_study_are_the_committed_studys(algo, tm
     same_cpu = cpu_model() == made_on and (
         cores is not None and int(cores.group(1)) == os.cpu_count()
     )  # the same CPU generation and as many cores (OpenBLAS's threads)
+    # A study made before the agents held their threads (issue 49: no "threads" on record) has
+    # floats from OpenBLAS at one thread per core, which today's code never runs: its
+    # parameters still hold, its values only once it is made again (issue 49 item 5).
+    held = "threads" in committed.user_attrs
     finished = committed.get_trials(states=done_states)
     for trial in fresh:
         (twin,) = [t for t in finished if t.params == trial.params]
-        if same_cpu:
+        if same_cpu and held:
             assert trial.intermediate_values == twin.intermediate_values, trial.number
             assert trial.value == twin.value, trial.number

@@ -9,7 +9,7 @@ import optuna
 import pytest
 from optuna.trial import TrialState
 
-from hpo.journal import SEAL, complete_length
+from hpo.journal import SEAL, JournalDamaged, complete_length, cut_journal
 from hpo.storage import (
     open_storage,
 )
@@ -18,13 +18,42 @@ from tests.hpo.studies import TINY, load, run
 ROOT = Path(__file__).resolve().parents[2]
 
 
+RECORD = b'{"op_code":1,"worker_id":"w","study_id":0}'
+
+
 def test_a_journal_is_read_up_to_its_last_complete_record():
-    records = b'{"op": 1}\n{"op": 2}\n'
+    records = RECORD + b"\n" + RECORD + b"\n"
     assert complete_length(records) == len(records)
-    assert complete_length(records + b'{"op": 3, "tr') == len(records)  # cut mid-write
-    assert complete_length(records + b'{"op": 3, "tr\n') == len(records)  # invalid, then \n
+    assert complete_length(records + RECORD[:20]) == len(records)  # cut mid-write
+    assert complete_length(records + RECORD[:20] + b"\n") == len(records)  # invalid, then \n
     assert complete_length(records + b"\x00\x00\x00") == len(records)  # a full disk's zeros
-    assert complete_length(b'{"op": 1') == 0 and complete_length(b"") == 0
+    assert complete_length(records + b"{}\n") == len(records)  # JSON, but no record
+    assert complete_length(RECORD[:20]) == 0 and complete_length(b"") == 0
+
+
+@pytest.mark.parametrize(
+    ("line", "reason"),
+    [(b"42", "a JSON int, not an object"), (b"{}", "op_code None is no operation"),
+     (b'{"op_code": 99}', "op_code 99 is no operation"),
+     (b'{"op_code": 8, "worker_id": "w"}', "op_code 8 without trial_id, user_attr"),
+     (b'{"op_code": 2, "worker_id": "w", "study_id": 0, "user_attr": {}}', "one attribute")],
+)  # fmt: skip
+def test_a_middle_line_that_is_json_but_no_record_is_named_and_can_be_cut(line, reason, tmp_path):
+    """Issue 50 item 5: ``42``, ``{}`` and ``{"op_code": 99}`` in a journal's middle were a
+    TypeError, KeyError or AssertionError in Optuna, and ``cut`` found nothing to cut."""
+    path = tmp_path / "journal.log"
+    study = optuna.create_study(study_name="s", storage=open_storage(str(path), tmp_path)[0])
+    study.optimize(lambda t: t.suggest_float("x", 0, 1), n_trials=3)
+    lines = path.read_bytes().splitlines(keepends=True)
+    damaged = len(lines) // 2 + 1  # 1-based
+    lines[damaged - 1] = line + b"\n"
+    path.write_bytes(b"".join(lines))
+    with pytest.raises(JournalDamaged, match=f"line {damaged} is not a journal record") as error:
+        optuna.load_study(study_name="s", storage=open_storage(str(path), tmp_path)[0])
+    assert reason in str(error.value) and "python -m hpo.storage cut" in str(error.value)
+    kept, _ = cut_journal(path)
+    assert kept == damaged - 1
+    optuna.load_study(study_name="s", storage=open_storage(str(path), tmp_path)[0])
 
 
 def test_a_torn_journal_is_repaired_and_the_rerun_completes_the_study(tmp_path, capsys):

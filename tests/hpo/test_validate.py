@@ -17,7 +17,7 @@ from algos.ppo import PRESETS as PPO_PRESETS
 from algos.ppo import PPOConfig
 from algos.runs.folder import training_wall_s
 from hpo import validate as validation
-from hpo.pick import choose, falls, top_trials, worst_lower_bound
+from hpo.pick import RULE, choose, falls, top_trials, validation_table, worst_lower_bound
 from hpo.run import main as run_main
 from hpo.storage import open_storage
 from hpo.validate import main
@@ -53,6 +53,21 @@ def test_the_pick_is_the_best_worst_checkpoint_not_the_best_study_score():
     assert worst_lower_bound(one) == 0.5
     tied = [{"trial": 1, "score": 0.2, "success": one}, {"trial": 2, "score": 0.3, "success": one}]
     assert choose(tied)["trial"] == 2
+
+
+def test_one_seed_makes_no_interval_and_no_claim_that_a_trial_falls():
+    """Issue 50 item 9: one seed printed "5.60 [5.60, 5.60]" and "falls later: yes"."""
+    one_seed = {"1500": cell(0.06, 0.06, 0.06, n=1), "3000": cell(0.02, 0.02, 0.02, n=1)}
+    assert falls(one_seed) is None
+    record = {"checkpoints": [1500, 3000], "seeds": [100], "timesteps": 3000,
+              "eval_targets": 500, "study_budget": 3000, "chosen": 4, "study_best": 4,
+              "rule": RULE, "rows": [{"trial": 4, "known": None, "score": 0.05,
+                                      "success": one_seed, "worst_lower_bound": 0.02,
+                                      "falls": falls(one_seed)}]}  # fmt: skip
+    table = validation_table(record)
+    (row,) = [line for line in table.splitlines() if line.startswith("| **4")]
+    assert "| 6.00 | 2.00 |" in row and "[" not in row and row.endswith("| needs 2 seeds |")
+    assert "One seed: no interval" in table
 
 
 def load(folder):

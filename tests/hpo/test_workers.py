@@ -3,6 +3,8 @@ and what a diverged or failing trial leaves."""
 
 import json
 import os
+import re
+import signal
 import socket
 import subprocess
 import sys
@@ -14,8 +16,10 @@ import optuna
 import pytest
 from optuna.trial import TrialState
 
+import hpo.sitting
 from algos.agent import NonFiniteError
 from hpo.run import parse_hours
+from hpo.sitting import SittingRecord
 from hpo.storage import (
     open_storage,
 )
@@ -24,8 +28,17 @@ from hpo.study import (
     open_study,
     sampler_seed,
 )
-from hpo.workers import OUT_OF_TIME, TooManyFailures, TrialSlots, counted_trials, run_worker
-from tests.hpo.studies import load, run
+from hpo.workers import (
+    OUT_OF_TIME,
+    SITTING_KEY,
+    TooManyFailures,
+    TrialSlots,
+    counted_trials,
+    run_worker,
+    sittings,
+    spent_wall_s,
+)
+from tests.hpo.studies import TINY, load, run
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -108,8 +121,9 @@ def test_rerun_resumes_to_the_new_total_and_same_seed_same_study(tmp_path):
     run(tmp_path / "a", "--n-trials", "3", "--workers", "1", *RANDOM)
     first = [(t.params, t.value) for t in load(tmp_path / "a").get_trials()]
     run(tmp_path / "a", "--n-trials", "5", "--workers", "1", *RANDOM)
-    sittings = load(tmp_path / "a").user_attrs["sittings"]  # each command's wall time
-    assert len(sittings) == 2 and all(s["wall_s"] > 0 and not s["interrupted"] for s in sittings)
+    held = sittings(load(tmp_path / "a"))  # each command's wall time
+    assert len(held) == 2 and all(s["wall_s"] > 0 and not s["interrupted"] for s in held)
+    assert all(s["ended"] for s in held)
     assert "over 2 sitting(s)" in (tmp_path / "a" / "kin-panda-ppo" / "summary.md").read_text()
     after = load(tmp_path / "a").get_trials()
     assert len(after) == 5 and [(t.params, t.value) for t in after[:3]] == first
@@ -147,7 +161,7 @@ def test_the_time_budget_stops_the_study_and_a_larger_one_resumes_it(tmp_path, c
     assert [t.user_attrs["requeued_from"] for t in queued] == [t.number for t in stopped]
     baselines = [t.user_attrs.get("baseline", False) for t in stopped]
     assert [t.user_attrs.get("baseline", False) for t in queued] == baselines
-    (sitting,) = study.user_attrs["sittings"]
+    (sitting,) = sittings(study)
     assert sitting["out_of_time"] and sitting["wall_s"] < 60
     assert "time budget (3.6 s over every sitting) is spent" in capsys.readouterr().err
     summary = (tmp_path / "kin-panda-ppo" / "summary.md").read_text()
@@ -170,7 +184,55 @@ def test_the_time_budget_stops_the_study_and_a_larger_one_resumes_it(tmp_path, c
     again = [t for t in trials if t.number >= len(stopped) and t.state != TrialState.WAITING]
     assert again and again[0].number == queue[0].number  # the queue's head ran first
     assert all(t.user_attrs.get("fail_reason") == OUT_OF_TIME for t in again)
-    assert len(load(tmp_path).user_attrs["sittings"]) == 2
+    assert len(sittings(load(tmp_path))) == 2
+
+
+def sitting(started: str, wall_s: float) -> dict:
+    return {"started": started, "wall_s": wall_s}
+
+
+def test_the_studys_wall_time_is_the_union_of_its_sittings():
+    """Issue 50 item 2: two sittings at once were summed (65 s for 42 s of real time)."""
+    study = optuna.create_study()
+    study.set_user_attr("sittings", [sitting("2026-12-23T10:00:00+00:00", 30.0)])  # a legacy list
+    study.set_user_attr(f"{SITTING_KEY}a", sitting("2026-12-23T10:00:10.000+00:00", 30.0))
+    study.set_user_attr(f"{SITTING_KEY}b", sitting("2026-12-23T11:00:00.000+00:00", 5.0))
+    assert [s["wall_s"] for s in sittings(study)] == [30.0, 30.0, 5.0]
+    assert spent_wall_s(study) == pytest.approx(40.0 + 5.0)
+
+
+def test_a_sitting_is_on_record_from_its_start_and_a_killed_one_keeps_its_time(monkeypatch):
+    monkeypatch.setattr(hpo.sitting, "HEARTBEAT_S", 0.05)
+    study = optuna.create_study()
+    record = SittingRecord(study, workers=1, time_budget_h=0.01)
+    (on_record,) = sittings(study)
+    assert on_record["wall_s"] < 1 and not on_record["ended"]
+    time.sleep(0.3)
+    record._stop.set()  # killed: no last record, only the heartbeats
+    record._beat.join()
+    (killed,) = sittings(study)
+    assert 0.2 <= killed["wall_s"] < 1 and not killed["ended"]
+    assert spent_wall_s(study) == pytest.approx(killed["wall_s"], abs=0.01)
+
+
+def test_a_sigkilled_sitting_counts_towards_the_time_budget(tmp_path):
+    """Issue 50 item 2: ``--time-budget 1m``, SIGKILL at 45 s, and the rerun said "0 s of its 1
+    min budget spent" and trained 60 s more."""
+    command = [sys.executable, "-m", "hpo.run", "--out", str(tmp_path), *TINY, "--timesteps",
+               "60000", "--n-trials", "3", "--workers", "1", "--time-budget", "1m"]  # fmt: skip
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    time.sleep(hpo.sitting.HEARTBEAT_S + 8)  # past a heartbeat
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    (killed,) = sittings(load(tmp_path))
+    assert killed["wall_s"] >= hpo.sitting.HEARTBEAT_S and not killed["ended"]
+    rerun = subprocess.run([*command, "--time-budget", "0.1m"], capture_output=True, text=True,
+                           timeout=120)  # fmt: skip
+    assert rerun.returncode == 0, rerun.stderr
+    spent = re.search(r"; ([\d.]+) s of its 6 s budget spent", rerun.stdout)
+    assert spent and float(spent.group(1)) >= hpo.sitting.HEARTBEAT_S, rerun.stdout
+    assert "time budget (6 s over every sitting) is spent" in rerun.stderr
+    assert len(sittings(load(tmp_path))) == 1  # spent: no second sitting ran
 
 
 def test_the_time_budget_stops_a_trial_run_outside_the_main_thread(tmp_path):

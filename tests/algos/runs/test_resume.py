@@ -124,14 +124,24 @@ def train_command(config, out, name):
             "--no-tensorboard"]  # fmt: skip
 
 
+def thread_env(threads: str | None) -> dict[str, str]:
+    """The environment with the thread variables at ``threads`` (None: unset)."""
+    names = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+    env = {k: v for k, v in os.environ.items() if k not in names}
+    return {**env, "PYTHONPATH": str(ROOT), **dict.fromkeys(names if threads else (), threads)}
+
+
 def test_a_run_killed_between_resume_points_resumes_bit_identical(batched_config, tmp_path):
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    reference = subprocess.run(train_command(batched_config, tmp_path, "whole"), env=env,
-                               capture_output=True, text=True, timeout=600)  # fmt: skip
+    """Killed under one set of thread variables, resumed under none, against a run under
+    another (issue 50 item 1): the agent holds its own threads, so all three agree and the
+    resume is exact."""
+    reference = subprocess.run(train_command(batched_config, tmp_path, "whole"),
+                               env=thread_env("2"), capture_output=True, text=True,
+                               timeout=600)  # fmt: skip
     assert reference.returncode == 0, reference.stderr
 
     command = train_command(batched_config, tmp_path, "killed")
-    process = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL,
+    process = subprocess.Popen(command, env=thread_env("1"), stdout=subprocess.DEVNULL,
                                stderr=subprocess.DEVNULL)  # fmt: skip
     run = tmp_path / "killed" / "batched" / "seed_0"
     deadline = time.monotonic() + 300
@@ -143,7 +153,8 @@ def test_a_run_killed_between_resume_points_resumes_bit_identical(batched_config
     process.send_signal(signal.SIGKILL)  # no handler runs: what a power cut or OOM kill does
     process.wait()
     assert not (run / "result.json").exists(), "the run finished before it could be killed"
-    rerun = subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
+    rerun = subprocess.run(command, env=thread_env(None), capture_output=True, text=True,
+                           timeout=600)  # fmt: skip
     assert rerun.returncode == 0, rerun.stderr
 
     whole = tmp_path / "whole" / "batched" / "seed_0"

@@ -5,6 +5,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -348,13 +349,19 @@ def test_summary_numbers_match_the_runs(tiny_config, tmp_path):
     assert summary["variants"]["tiny"]["success"]["512"]["mean"] == pytest.approx(np.mean(rates))
 
 
-def test_sb3_library_runs_through_the_same_pipeline(tiny_config, tmp_path):
+def test_sb3_library_runs_through_the_same_pipeline(tiny_config, tmp_path, monkeypatch):
     """--library sb3: SB3's PPO on the same config, logged, checkpointed and evaluated alike;
-    the same seed gives the same numbers."""
+    the same seed gives the same numbers; nothing is written outside --out (SB3's default
+    logger made an empty /tmp/SB3-<time>/ per run: issue 50)."""
     pytest.importorskip("stable_baselines3")
+    temp = tmp_path / "tmp"
+    temp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(temp))
+    monkeypatch.delenv("SB3_LOGDIR", raising=False)
     outs = [tmp_path / "a", tmp_path / "b"]
     for out in outs:
         assert run_cli(tiny_config, out, "--library", "sb3", "--seeds", "0") == 0
+    assert list(temp.glob("SB3-*")) == []
     run = outs[0] / "exp" / "tiny" / "seed_0"
     assert {p.name for p in (run / "checkpoints").iterdir()} == {"step_512.zip", "step_1024.zip"}
     result = json.loads((run / "result.json").read_text())
