@@ -184,6 +184,13 @@ class Agent:
             raise ValueError(
                 f"actions must be a bounded Box (finite low and high), got {act_space}"
             )
+        with np.errstate(over="ignore"):
+            span = act_space.high.astype(np.float32) - act_space.low.astype(np.float32)
+        if not np.isfinite(span).all():
+            raise ValueError(
+                f"the action range of {act_space} (high - low) overflows float32, the agents' "
+                "precision: rescale the env's actions (gymnasium.wrappers.RescaleAction)"
+            )
         return obs_space.shape[0], act_space.shape[0]
 
     def to_env_actions(self, actions: np.ndarray) -> np.ndarray:

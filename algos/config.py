@@ -9,6 +9,7 @@ before anything runs, naming the field.
 from __future__ import annotations
 
 import dataclasses
+import errno
 import io
 import json
 import numbers
@@ -203,6 +204,19 @@ def load_config(
         raise ValueError(f"config file {text!r} names unknown preset {preset!r}")
     base = config_from_dict(cls, presets[preset]) if preset is not None else None
     return config_from_dict(cls, data, base)
+
+
+def disk_full(error: BaseException) -> bool:
+    """Whether ``error`` is the disk (or the user's quota) running out of space: a stop from
+    outside, like Ctrl-C, after which a rerun with space goes on (nothing written is lost: every
+    file is written atomically)."""
+    return isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT)
+
+
+def disk_full_text(error: OSError) -> str:
+    """``the disk is full (No space left on device: PATH)``, the path where the error has one."""
+    where = f": {error.filename}" if error.filename else ""
+    return f"the disk is full ({error.strerror}{where})"
 
 
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:

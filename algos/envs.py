@@ -76,6 +76,41 @@ class SameStepAutoreset(VectorWrapper):
         return obs, rewards, terminated, truncated, infos
 
 
+class EnvOutputError(ValueError):
+    """The env returned NaN or inf: the env's fault, named where it enters training (the
+    rollout, the replay buffer), not a divergence found later in a loss."""
+
+
+def env_name(env: Any) -> str:
+    """An env's id where it (or the first sub-env of a vector env) has a spec, else its class's
+    name."""
+    inner = getattr(env, "unwrapped", env)
+    for candidate in (env, inner, *getattr(inner, "envs", ())[:1]):
+        spec = getattr(candidate, "spec", None)
+        if spec is not None:
+            return spec.id
+    return type(inner).__name__
+
+
+def check_env_output(
+    env: Any, step: int, steps_axis: int | None = None, **fields: np.ndarray
+) -> None:
+    """Raise :class:`EnvOutputError` naming the env, the env step and the field (``obs``,
+    ``reward``) whose value is not finite; nothing when all are (one pass per field).
+    ``steps_axis``: the fields are a rollout, (T, N, ...) from env step ``step`` on, N env steps
+    a vector step, and the step named is the bad row's."""
+    for name, value in fields.items():
+        if not np.isfinite(value).all():
+            where = tuple(int(i) for i in np.argwhere(~np.isfinite(value))[0])
+            if steps_axis is not None and value.ndim >= 2:
+                step += (where[0] + 1) * steps_axis
+            raise EnvOutputError(
+                f"the env {env_name(env)} returned a non-finite {name} ({value[where]} at index "
+                f"{where}) by env step {step:,}: its output is checked as it enters training, "
+                "so this is the env's, not a divergence"
+            )
+
+
 def final_observations(infos: dict[str, Any], mask: np.ndarray) -> np.ndarray:
     """(M, obs_dim) true final observations of the sub-envs in ``mask`` (SAME_STEP autoreset).
 

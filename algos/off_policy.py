@@ -23,7 +23,7 @@ from tqdm.auto import tqdm
 from algos.agent import Agent, Callback, NonFiniteError, check_parameters_finite
 from algos.buffers import ReplayBuffer
 from algos.config import require
-from algos.envs import EpisodeStats, final_observations
+from algos.envs import EpisodeStats, check_env_output, final_observations
 
 LOG_INTERVAL = 1000
 """Env steps between two calls of ``learn``'s callback (and metrics rows), by default."""
@@ -164,6 +164,8 @@ class OffPolicyAgent(Agent):
         if ended.any():
             next_obs = new_obs.copy()
             next_obs[ended] = final_observations(infos, ended)
+        check_env_output(self.env, self.num_timesteps + self.config.n_envs, observation=new_obs,
+                         reward=rewards, final_observation=next_obs)  # fmt: skip
         self.buffer.add(obs, actions, rewards, next_obs, terminated)
         self.stats.update(rewards, terminated, truncated, infos)
         self._obs = new_obs

@@ -44,7 +44,7 @@ from algos.distributions import (
     gaussian_entropy,
     gaussian_log_prob,
 )
-from algos.envs import EpisodeStats, final_observations
+from algos.envs import EpisodeStats, check_env_output, final_observations
 from algos.gae import compute_gae
 from algos.networks import (
     ACTIVATIONS,
@@ -437,6 +437,12 @@ class PPO(Agent):
                 finals.append((t, bootstrap, final_observations(infos, bootstrap)))
         self._obs = obs
         self.num_timesteps += T * N
+        start = self.num_timesteps - T * N  # obs_buf[t] came with env step start + t * N,
+        check_env_output(self.env, start - N, N, observation=obs_buf)  # rewards[t] with t + 1
+        check_env_output(self.env, start, N, reward=rewards)
+        finals_obs = np.concatenate([f for *_, f in finals] or [obs])
+        check_env_output(self.env, self.num_timesteps, final_observation=finals_obs,
+                         last_observation=obs)  # fmt: skip
         self.stats.update_rollout(rewards, terminated, truncated, success)
         if not np.isfinite(actions).all():
             raise NonFiniteError("action in the rollout", self.num_updates)

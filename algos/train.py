@@ -47,6 +47,8 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 
+from algos.config import disk_full, disk_full_text
+from algos.envs import EnvOutputError
 from algos.runs.experiment import ExperimentClash, prepare
 from algos.runs.processes import stop_on_sigterm
 from algos.runs.spec import build_parser
@@ -89,6 +91,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     try:
         results, _ = experiment.run()
+    except EnvOutputError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    except OSError as error:
+        if not disk_full(error):
+            raise
+        done = f"{experiment.complete_runs()} of {len(experiment.jobs)} runs complete"
+        print(f"stopped: {disk_full_text(error)}; {done}, nothing written is lost; free some "
+              "space and rerun the same command to resume", file=sys.stderr)  # fmt: skip
+        return 1
     except KeyboardInterrupt:
         print(
             f"\ninterrupted: {experiment.complete_runs()} of {len(experiment.jobs)} runs "

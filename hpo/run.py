@@ -23,6 +23,7 @@ algos.train --config`` loads it), trials.csv, summary.md and the plots.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import platform
@@ -37,6 +38,7 @@ from typing import Any
 import optuna
 import torch
 
+from algos.config import disk_full, disk_full_text
 from algos.parsing import command_parser, parse_int_list
 from algos.provenance import cpu_model, machine, versions
 from algos.registry import ALGOS, algorithm
@@ -331,13 +333,27 @@ def sit(request: StudyRequest, study: optuna.Study, storage_url: str) -> int:
         record = SittingRecord(study, request.workers, hours)
         try:
             interrupted = run_workers(study, request, stored, deadline)
-        except StudyError as error:  # the storage went bad under the sitting (a damaged line)
-            record.close(interrupted=True, out_of_time=False)
+        except (StudyError, OSError) as error:  # a full disk, a damaged journal line, failures
+            if isinstance(error, OSError) and not disk_full(error):
+                raise
+            with contextlib.suppress(OSError):  # what can be written is (trials.csv among it)
+                record.close(interrupted=True, out_of_time=False)
+                write_outputs(study, settings.algo, folder)
+            if isinstance(error, OSError):
+                error = f"{disk_full_text(error)}; free some space and rerun the same command: "
+                "the stopped trials run again first"
             print(f"error: {error}", file=sys.stderr)
             return 1
         out_of_time = deadline is not None and time.time() >= deadline
         record.close(interrupted, out_of_time)
-    written = write_outputs(study, settings.algo, folder)
+    try:
+        written = write_outputs(study, settings.algo, folder)
+    except OSError as error:
+        if not disk_full(error):
+            raise
+        print(f"error: {disk_full_text(error)}: the study is kept, its outputs are not all "
+              "written; free some space and rerun the same command", file=sys.stderr)  # fmt: skip
+        return 1
     print()
     print((folder / "summary.md").read_text())
     print(f"\nwall time {time.perf_counter() - start:,.0f} s on {platform.node()}")

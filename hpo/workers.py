@@ -28,6 +28,8 @@ from optuna.storages.journal import JournalFileOpenLock
 from optuna.trial import TrialState
 
 from algos.agent import NonFiniteError
+from algos.config import disk_full, disk_full_text
+from hpo.storage import StudyError
 from hpo.study import COUNTED, StudySettings, requeue
 from hpo.trial import OutOfTime, objective
 
@@ -92,8 +94,17 @@ def _alive(pid: int) -> bool:
     return True
 
 
-class TooManyFailures(RuntimeError):
+class TooManyFailures(StudyError):
     """More trials failed than the study allows: something other than a config is wrong."""
+
+
+class DiskFull(StudyError):
+    """The disk filled while a trial trained: the trial was stopped as Ctrl-C stops one (failed
+    with :data:`DISK_FULL`, its config queued to run again first), and the worker stops."""
+
+
+DISK_FULL = "stopped: the disk is full (a rerun once there is space runs it again)"
+"""The fail reason of a trial stopped by a full disk."""
 
 
 OUT_OF_TIME = (
@@ -142,7 +153,7 @@ def spent_wall_s(study: optuna.Study) -> float:
 def stopped(trial: optuna.trial.FrozenTrial) -> bool:
     """Whether a failed trial was stopped from outside (Ctrl-C, the time budget) rather than
     failing by itself: those do not count towards a study's failure limit."""
-    return trial.user_attrs.get("fail_reason") in (INTERRUPTED, OUT_OF_TIME)
+    return trial.user_attrs.get("fail_reason") in (INTERRUPTED, OUT_OF_TIME, DISK_FULL)
 
 
 class TrialSlots:
@@ -187,11 +198,26 @@ class TrialSlots:
                 )
             with warnings.catch_warnings():  # heartbeats are beaten by Heartbeat, below
                 warnings.filterwarnings("ignore", "Heartbeat of storage", UserWarning)
-                trial = self.study.ask()
+                trial = self._stopped_first(trials) or self.study.ask()
             trial.set_user_attr("worker", worker_id())
             return trial
         finally:
             self.lock.release()
+
+    def _stopped_first(self, trials: list[optuna.trial.FrozenTrial]) -> optuna.Trial | None:
+        """A waiting trial that runs a stopped one again (:func:`hpo.study.requeue`), claimed
+        before any other: Optuna's ``ask`` takes the oldest waiting trial, which put a baseline
+        stopped by Ctrl-C behind the configs enqueued after it, where the pruner judged it
+        against them (issue 50 item 4). None: no such trial, ``ask`` as usual."""
+        again = sorted((t for t in trials if t.state == TrialState.WAITING
+                        and "requeued_from" in t.user_attrs),
+                       key=lambda t: t.user_attrs["requeued_from"])  # fmt: skip
+        storage = self.study._storage  # Optuna's own claim (ask's _pop_waiting_trial_id)
+        for waiting in again:
+            with contextlib.suppress(optuna.exceptions.UpdateFinishedTrialError):
+                if storage.set_trial_state_values(waiting._trial_id, state=TrialState.RUNNING):
+                    return optuna.Trial(self.study, waiting._trial_id)
+        return None
 
 
 class Heartbeat:
@@ -308,6 +334,16 @@ def run_worker(
             trial.set_user_attr("pruned_reason", f"diverged: {error}")
             state = TrialState.PRUNED
         except Exception as error:  # the study survives a crashed trial, with the reason
+            if disk_full(error):  # a stop from outside, as Ctrl-C: not the config's fault
+                with sigint_held(), contextlib.suppress(OSError):  # the journal may be full too
+                    if heartbeat is not None:
+                        heartbeat.close()
+                    trial.set_user_attr("fail_reason", DISK_FULL)
+                    study.tell(trial, state=TrialState.FAIL)
+                    requeue(study, trial)
+                raise DiskFull(f"{disk_full_text(error)}; trial {trial.number} stopped and "
+                               "queued to run again first: free some space and rerun the same "
+                               "command") from None  # fmt: skip
             trial.set_user_attr("fail_reason", f"{type(error).__name__}: {error}")
             state = TrialState.FAIL
         if heartbeat is not None:

@@ -25,7 +25,9 @@ from hpo.storage import (
 )
 from hpo.study import (
     StudySettings,
+    ensure_baseline,
     open_study,
+    requeue,
     sampler_seed,
 )
 from hpo.workers import (
@@ -353,3 +355,22 @@ def test_a_dead_workers_trial_is_failed_and_its_slot_run_again(tmp_path):
     assert study.trials[0].state == TrialState.FAIL
     assert "died" in study.user_attrs["dead_worker_trials"]["0"]
     assert trial is not None and counted_trials(study) == 1  # the orphan no longer counts
+
+
+def test_a_trial_stopped_from_outside_runs_again_before_the_configs_queued_after_it(tmp_path):
+    """Issue 50 item 4: Ctrl-C during the baseline, and the rerun ran the enqueued batched-16
+    first; the halving pruner then pruned the requeued baseline against it."""
+    settings = StudySettings(timesteps=512, n_evaluations=1, eval_targets=100, enqueue=("sb3",))
+    storage, _ = open_storage(None, tmp_path)
+    study = open_study(storage, "s", settings, {})
+    ensure_baseline(study, settings)  # the baseline (0), then the enqueued config (1)
+    slots = TrialSlots(study, 3, tmp_path / "lock")
+    baseline = slots.next()
+    assert baseline.number == 0 and study.trials[0].user_attrs["baseline"]
+    baseline.set_user_attr("fail_reason", "interrupted (Ctrl-C)")
+    study.tell(baseline, state=TrialState.FAIL)
+    requeue(study, study.trials[0])  # as run_worker does on Ctrl-C: trial 2, waiting
+    again = slots.next()
+    assert again.number == 2 and study.trials[2].user_attrs["requeued_from"] == 0
+    assert study.trials[2].user_attrs["baseline"] and again.params == baseline.params
+    assert slots.next().number == 1  # then the queue as it was
