@@ -24,7 +24,7 @@ from gymnasium.vector import VectorEnv
 import kin_panda  # noqa: F401  (registers KinPandaReach-v0)
 from algos.config import atomic_write_bytes, config_from_dict, config_to_dict
 from algos.envs import EpisodeStats, make_vector_env
-from algos.provenance import cpu_model
+from algos.provenance import numerics
 from algos.threads import DEFAULT_THREADS, check_threads, held_threads
 
 FILE_FORMAT = "kin-panda-agent"
@@ -97,14 +97,6 @@ def denormals_as_zero(enabled: bool = True) -> Iterator[None]:
     finally:
         if changed:
             torch.set_flush_denormal(before)
-
-
-def numerics(threads: int) -> dict[str, Any]:
-    """What decides a run's floats besides its seed and config: the threads it computes with,
-    the CPU generation (its vector units pick the kernels) and the torch and NumPy builds. A
-    checkpoint records it; a resume is exact only where it is unchanged (docs/runner.md)."""
-    return {"threads": threads, "cpu": cpu_model(), "torch": str(torch.__version__),
-            "numpy": np.__version__}  # fmt: skip
 
 
 class Agent:

@@ -103,6 +103,18 @@ written only when it differs from its default, so every earlier config's data, i
 the hashes and comparisons made of them stay exactly what they were."""
 
 
+OURS_ONLY = "ours_only"
+"""Field metadata key: a field only our agent has (``engine``, ``compute_dtype``), which a peer
+library's agent would ignore: set, it is refused for ``--library sb3`` (:func:`ours_only_set`)."""
+
+
+def ours_only_set(config: Any) -> list[str]:
+    """``field=value`` of each :data:`OURS_ONLY` field set away from its default."""
+    fields = dataclasses.fields(config)
+    return [f"{f.name}={getattr(config, f.name)!r}" for f in fields
+            if f.metadata.get(OURS_ONLY) and getattr(config, f.name) != f.default]  # fmt: skip
+
+
 def config_to_dict(config: Any) -> dict[str, Any]:
     """The config as plain JSON-able data (tuples become lists); fields marked
     :data:`OMIT_AT_DEFAULT` only when set."""

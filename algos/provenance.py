@@ -16,6 +16,9 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import torch
+
 from algos.config import write_json
 
 
@@ -101,7 +104,7 @@ def record_resume(
     folder: Path, step: int, exact: bool, threads: dict[str, Any] | None = None
 ) -> None:
     """Append this resume (from which step, when, with which code and threads, and whether it
-    continues the run exactly: :func:`algos.runs.run.exact_resume` is the rule) to the run's
+    continues the run exactly: :func:`exact_resume` is the rule) to the run's
     ``resumes.json``: a run resumed twice, perhaps across a change of code, keeps both."""
     path = folder / "resumes.json"
     resumes = json.loads(path.read_text()) if path.is_file() else []
@@ -110,3 +113,21 @@ def record_resume(
                     "git": commit, "exact": exact, "cpu": cpu_model(),
                     **({} if threads is None else {"threads": threads})})  # fmt: skip
     write_json(path, resumes)
+
+
+def numerics(threads: int) -> dict[str, Any]:
+    """What decides a run's floats besides its seed and config: the threads it computes with,
+    the CPU generation (its vector units pick the kernels) and the torch and NumPy builds. A
+    checkpoint records it; a resume is exact only where it is unchanged (docs/runner.md)."""
+    return {"threads": threads, "cpu": cpu_model(), "torch": str(torch.__version__),
+            "numpy": np.__version__}  # fmt: skip
+
+
+def exact_resume(restored: bool, saved: dict[str, Any] | None, threads: int) -> bool:
+    """The rule for ``resumes.json``'s ``exact``: the resumed run is the uninterrupted one bit
+    for bit only where its checkpoint restored the run's state (the env mid-episode, every
+    generator) and what decides its floats is unchanged: the same held thread count, CPU
+    generation and torch and NumPy builds (:func:`numerics`, as the checkpoint
+    recorded it; a file from before that record is not exact). The environment's thread
+    variables and the core count are not among them: an agent holds its own threads."""
+    return restored and saved is not None and saved == numerics(threads)

@@ -61,6 +61,8 @@ class Algorithm:
     """The class's name in ``stable_baselines3`` (to load a saved model)."""
     stack: Callable[[list[Any]], Any] | None = None
     """Builds the group that trains several seeds' agents in one process (None: no stacking)."""
+    stack_refusal: Callable[[Any], str | None] | None = None
+    """Why a config cannot train stacked (None: it can), asked before anything is written."""
     paper: PaperResults | None = None
     """The paper's figures, for the report's paper columns (None: the paper has no such run)."""
     save_every: int = 10_000
@@ -113,6 +115,12 @@ def _stacked_sac(agents: list[Any]) -> Any:
     return StackedSAC(agents)
 
 
+def _sac_stacking_refusal(config: Any) -> str | None:
+    from algos.stacked import stacking_refusal
+
+    return stacking_refusal(config)
+
+
 ALGOS: dict[str, Algorithm] = {
     "ppo": Algorithm(
         ppo.PPO,
@@ -155,6 +163,7 @@ ALGOS: dict[str, Algorithm] = {
         sb3_builder=sac.sb3_sac,
         sb3_class="SAC",
         stack=_stacked_sac,
+        stack_refusal=_sac_stacking_refusal,
         paper=PaperResults(
             default=(3.22, 74.64, 86.59),
             tpe=(79.69, 85.12, 89.75),

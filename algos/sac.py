@@ -34,6 +34,7 @@ from torch import nn
 import kin_panda
 from algos.config import (
     OMIT_AT_DEFAULT,
+    OURS_ONLY,
     Param,
     check_field_types,
     config_from_preset,
@@ -111,11 +112,11 @@ class SACConfig:
     """Seed of the networks, the sampling, the buffer and the env (None: random)."""
     device: str = "cpu"
     """Torch device."""
-    compute_dtype: str = field(default="float32", metadata={OMIT_AT_DEFAULT: True})
+    compute_dtype: str = field(default="float32", metadata={OMIT_AT_DEFAULT: True, OURS_ONLY: True})
     """What the actor's trunk and the critics multiply in: float32 (SB3's), or bfloat16, ours
     only and opt-in, on CPUs with bf16 units (AVX512-BF16, AMX): the weights, losses and Adam
     stay float32. Its learning against float32's is in docs/performance.md ("bf16")."""
-    engine: str = field(default="torch", metadata={OMIT_AT_DEFAULT: True})
+    engine: str = field(default="torch", metadata={OMIT_AT_DEFAULT: True, OURS_ONLY: True})
     """How a gradient step's gradients are computed: torch (autograd, SB3's maths op for op),
     or numpy, ours only and opt-in: the same update with its gradients written out in NumPy
     (:mod:`algos.sac_numpy`), equal to float tolerance, faster on CPU; no gSDE or bf16."""

@@ -46,6 +46,7 @@ from __future__ import annotations
 import copy
 import time
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -62,6 +63,14 @@ from algos.optim import Adam, Select, StackedParameters, polyak_update
 from algos.sac import LOG_STD_MAX, LOG_STD_MIN, SAC, sac_update
 
 
+def stacking_refusal(config: Any) -> str | None:
+    """Why ``config``'s seeds cannot train stacked (None: they can): checked by the commands
+    before anything is written, and by :class:`StackedSAC` itself."""
+    if config.engine != "torch":
+        return f"engine={config.engine!r}: StackedSAC trains on autograd (engine='torch')"
+    return None
+
+
 class StackedSAC:
     """SAC agents of one config (their seeds apart) trained together; see the module's text."""
 
@@ -70,10 +79,9 @@ class StackedSAC:
         if not members:
             raise ValueError("StackedSAC needs at least one SAC agent")
         first = members[0]
-        if first.config.engine != "torch":
-            raise ValueError(
-                f"engine={first.config.engine!r}: StackedSAC trains on autograd (engine='torch')"
-            )
+        refusal = stacking_refusal(first.config)
+        if refusal is not None:
+            raise ValueError(refusal)
         base = without_seed(first.config)
         for m in members:
             if not isinstance(m, SAC):

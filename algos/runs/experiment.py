@@ -20,7 +20,15 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from algos.config import CorruptFile, config_to_dict, read_json, without_seed, write_json
+from algos.config import (
+    CorruptFile,
+    config_from_dict,
+    config_to_dict,
+    ours_only_set,
+    read_json,
+    without_seed,
+    write_json,
+)
 from algos.evaluate import evaluation_targets
 from algos.parsing import at_least, folder_name
 from algos.provenance import cpu_model, machine, versions
@@ -112,6 +120,12 @@ def build_jobs(
                 config = resolve_config(algo, variant.source, {**overrides, "seed": seed})
             except ValueError as error:
                 raise ValueError(f"config {variant.label!r}: {error}") from None
+            ignored = ours_only_set(config) if library != "ours" else []
+            if ignored:
+                raise ValueError(
+                    f"config {variant.label!r}: {', '.join(ignored)} is a field of our agent only, "
+                    f"which --library {library} would ignore: drop it, or train --library ours"
+                )
             jobs.append(
                 RunJob(
                     algo=algo,
@@ -353,6 +367,11 @@ def build(spec: ExperimentSpec, argv: Sequence[str] | None = None) -> Experiment
         save_every=spec.save_every,
         quiet=spec.quiet,
     )
+    refusal = algorithm(spec.algo).stack_refusal if spec.stack_seeds > 1 else None
+    for job in jobs if refusal is not None else ():
+        config = config_from_dict(agent_class(spec.algo).config_class, job.config)
+        if (why := refusal(config)) is not None:
+            raise ValueError(f"--stack-seeds {spec.stack_seeds}, config {job.label!r}: {why}")
     request = request_record(
         spec.algo, variants, jobs, spec.seeds, spec.timesteps, checkpoints, spec.eval_targets,
         spec.eval_seed, spec.library,

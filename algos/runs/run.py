@@ -20,10 +20,10 @@ import torch
 from tqdm.auto import tqdm
 
 import kin_panda
-from algos.agent import Agent, NonFiniteError, numerics
+from algos.agent import Agent, NonFiniteError
 from algos.config import config_from_dict, save_config, write_json
 from algos.evaluate import evaluate
-from algos.provenance import record_resume
+from algos.provenance import exact_resume, record_resume
 from algos.registry import agent_class
 from algos.runs.folder import (
     MetricsLog,
@@ -296,16 +296,6 @@ class OursRun:
         stacked = getattr(self.agent, "stacked_with", None)
         record: dict[str, Any] = {"threads": thread_settings(self.job.torch_threads)}
         return record if stacked is None else {**record, "stacked_with": list(stacked)}
-
-
-def exact_resume(restored: bool, saved: dict[str, Any] | None, threads: int) -> bool:
-    """The rule for ``resumes.json``'s ``exact``: the resumed run is the uninterrupted one bit
-    for bit only where its checkpoint restored the run's state (the env mid-episode, every
-    generator) and what decides its floats is unchanged: the same held thread count, CPU
-    generation and torch and NumPy builds (:func:`algos.agent.numerics`, as the checkpoint
-    recorded it; a file from before that record is not exact). The environment's thread
-    variables and the core count are not among them: an agent holds its own threads."""
-    return restored and saved is not None and saved == numerics(threads)
 
 
 def progress_line(

@@ -16,8 +16,8 @@ import kin_panda  # noqa: F401
 from algos.config import save_config
 from algos.evaluate import evaluate
 from algos.ppo import PPO, ppo_config
+from algos.provenance import exact_resume
 from algos.runs.experiment import prepare
-from algos.runs.run import exact_resume
 from algos.sac import SAC, SACConfig, sac_config
 from algos.threads import held_threads, thread_settings
 

@@ -603,3 +603,26 @@ def test_a_spec_and_its_command_line_are_one_request(tmp_path):
     assert ExperimentSpec("ppo").command() == ["--algo", "ppo"]
     with pytest.raises(ValueError, match="--jobs=0: must be >= 1"):
         build(ExperimentSpec("ppo", jobs=0))
+
+
+@pytest.mark.parametrize(
+    ("extra", "said"),
+    [(["--set", "engine=numpy", "--stack-seeds", "2", "--seeds", "0-1"],
+      "--stack-seeds 2, config 'engine=numpy': engine='numpy': StackedSAC trains on autograd"),
+     (["--library", "sb3", "--set", "compute_dtype=bfloat16"],
+      "compute_dtype='bfloat16' is a field of our agent only, which --library sb3 would ignore"),
+     (["--library", "sb3", "--set", "engine=numpy"],
+      "engine='numpy' is a field of our agent only")],
+)  # fmt: skip
+def test_option_combinations_are_refused_before_anything_is_written(extra, said, tmp_path, capsys):
+    """Issue 50 item 6: these failed deep in training after experiment.json was written (or, the
+    last, trained SB3 on autograd with config.json saying numpy), and the corrected command was
+    then refused as "a different experiment"."""
+    pytest.importorskip("stable_baselines3")
+    args = ["--algo", "sac", "--config", "batched-16", "--timesteps", "256", "--out",
+            str(tmp_path), "--name", "exp", *extra]  # fmt: skip
+    with pytest.raises(SystemExit) as exit_info:
+        main(args)
+    assert exit_info.value.code == 2
+    assert said in capsys.readouterr().err
+    assert not (tmp_path / "exp").exists()
