@@ -16,7 +16,7 @@ from algos.agent import (
     flushing_denormals,
 )
 from algos.distributions import diag_gaussian_entropy, diag_gaussian_log_prob
-from algos.envs import EpisodeStats
+from algos.envs import EnvOutputError, EpisodeStats
 from algos.evaluate import evaluate
 from algos.networks import numpy_layers, numpy_mlp
 from algos.optim import Adam, FlatParameters
@@ -429,11 +429,10 @@ def test_non_finite_weights_loss_or_parameters_stop_training_with_a_clear_error(
     with pytest.raises(NonFiniteError, match="non-finite actor weights at update 0"):
         agent.learn(128)
 
-    env = NaNRewards(KinPandaReachVectorEnv(num_envs=1))
+    env = NaNRewards(KinPandaReachVectorEnv(num_envs=1))  # the env's, not a divergence
     agent = PPO(PPOConfig(**SMALL), env=env)
-    with pytest.raises(NonFiniteError, match="non-finite loss at update 0") as error:
+    with pytest.raises(EnvOutputError, match=r"non-finite reward .* by env step 1:"):
         agent.learn(128)
-    assert error.value.what == "loss" and error.value.update == 0
 
     net = nn.Linear(2, 2)
     with torch.no_grad():

@@ -19,6 +19,7 @@ from algos.agent import AgentFileError, NonFiniteError, denormals_as_zero, flush
 from algos.buffers import ReplayBuffer
 from algos.config import config_to_dict, load_config, save_config
 from algos.distributions import StateDependentNoise, squashed_gaussian_log_prob
+from algos.envs import EnvOutputError
 from algos.evaluate import evaluate
 from algos.networks import StackedMLP
 from algos.optim import polyak_update
@@ -370,8 +371,14 @@ def test_save_load_round_trip_with_and_without_the_buffer(tmp_path):
 
 
 def test_a_diverging_run_stops_with_a_clear_error():
-    agent = SAC(SACConfig(**SMALL), env=NaNRewards(KinPandaReachVectorEnv(num_envs=1)))
+    agent = SAC(SACConfig(**SMALL), env="KinPandaReach-v0")
+    with torch.no_grad():
+        agent.critic.parameters().__next__().view(-1)[0] = float("nan")
     with pytest.raises(NonFiniteError, match="non-finite critic loss at update 0"):
+        agent.learn(100)
+    # NaN rewards are the env's, named where they enter the buffer (issue 50 item 8)
+    agent = SAC(SACConfig(**SMALL), env=NaNRewards(KinPandaReachVectorEnv(num_envs=1)))
+    with pytest.raises(EnvOutputError, match=r"non-finite reward .* by env step 1:"):
         agent.learn(100)
 
 
