@@ -20,9 +20,11 @@ guards, all in :class:`SealedJournalBackend` and :func:`open_journal`:
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
+import socket
 import sys
 from collections.abc import Callable
 from datetime import UTC, datetime
@@ -32,6 +34,7 @@ from typing import Any
 from optuna.storages import JournalStorage
 from optuna.storages.journal import JournalFileBackend, JournalFileOpenLock
 
+from algos.runs.processes import process_alive
 from hpo.storage import StudyError
 
 SEAL = b"\t<a torn record, sealed by the next writer>"
@@ -73,6 +76,39 @@ def record_fault(record: Any) -> str | None:
         if name in record and not (isinstance(record[name], dict) and len(record[name]) == 1):
             return f"{name} must set one attribute"
     return None
+
+
+class OwnedJournalLock(JournalFileOpenLock):
+    """Optuna's lock file (created with ``O_EXCL``), with its owner written in it: this
+    machine's name and the process's id. A lock whose owner is a dead process of this machine
+    (a writer SIGKILLed between its acquire and its release) is released at once, where
+    Optuna's own lock waits out a 30 s grace period with a warning every 10 s (issue 50 item
+    11). A lock of a live process, of another machine, or not yet signed is left to Optuna's
+    rule."""
+
+    def acquire(self) -> bool:
+        self.release_if_dead()
+        acquired = super().acquire()
+        with contextlib.suppress(OSError):  # unsigned: only Optuna's grace period applies
+            Path(self._lock_file).write_text(f"{socket.gethostname()}:{os.getpid()}")
+        return acquired
+
+    def release_if_dead(self) -> bool:
+        """Remove the lock file if its owner is a dead process of this machine; True if it did.
+        The file removed is the one read (its inode checked), not a live owner's new one."""
+        try:
+            with open(self._lock_file, "rb") as handle:
+                owner, inode = handle.read().decode(errors="replace"), os.fstat(handle.fileno())
+        except OSError:
+            return False
+        host, _, pid = owner.rpartition(":")
+        if host != socket.gethostname() or not pid.isdigit() or process_alive(int(pid)):
+            return False
+        with contextlib.suppress(OSError):
+            if os.stat(self._lock_file).st_ino == inode.st_ino:
+                os.unlink(self._lock_file)
+                return True
+        return False
 
 
 class JournalDamaged(StudyError):
@@ -173,7 +209,7 @@ def open_journal(path: Path) -> JournalStorage:
     :class:`JournalDamaged`."""
     path.parent.mkdir(parents=True, exist_ok=True)
     repair_journal(path)
-    backend = SealedJournalBackend(str(path), lock_obj=JournalFileOpenLock(str(path)))
+    backend = SealedJournalBackend(str(path), lock_obj=OwnedJournalLock(str(path)))
     return JournalStorage(backend)
 
 
@@ -182,7 +218,7 @@ def cut_journal(path: Path) -> tuple[int, Path] | None:
     keeping the whole file as ``journal.log.damaged-<UTC time>`` beside it; returns (the
     records kept, the copy), or None when nothing is damaged. Trials the cut leaves running
     are failed and their configs run again by the next ``hpo.run``, as after a kill."""
-    backend = SealedJournalBackend(str(path), lock_obj=JournalFileOpenLock(str(path)))
+    backend = SealedJournalBackend(str(path), lock_obj=OwnedJournalLock(str(path)))
     try:
         kept = sum(1 for _ in backend.read_logs(0))
     except JournalDamaged as damaged:
@@ -230,7 +266,7 @@ def _cut(path: Path, keep: Callable[[bytes], int], name: str) -> tuple[bytes, Pa
     """Under the journal's lock: cut ``path`` to its first ``keep(data)`` bytes, keeping the
     whole file as ``<file name>.<name>-<UTC time>`` first; returns (the data as it was, the copy),
     the copy None when nothing was to cut."""
-    lock = JournalFileOpenLock(str(path))
+    lock = OwnedJournalLock(str(path))
     lock.acquire()
     try:
         data = path.read_bytes()

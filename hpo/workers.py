@@ -24,11 +24,12 @@ from pathlib import Path
 from typing import Any
 
 import optuna
-from optuna.storages.journal import JournalFileOpenLock
 from optuna.trial import TrialState
 
 from algos.agent import NonFiniteError
 from algos.config import disk_full, disk_full_text
+from algos.runs.processes import process_alive
+from hpo.journal import OwnedJournalLock
 from hpo.storage import StudyError
 from hpo.study import COUNTED, StudySettings, requeue
 from hpo.trial import OutOfTime, objective
@@ -52,7 +53,7 @@ def reap_dead_workers(study: optuna.Study) -> list[int]:
     for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
         owner = t.user_attrs.get("worker", "")
         owner_host, _, pid = owner.rpartition(":")
-        if owner_host != host or not pid.isdigit() or _alive(int(pid)):
+        if owner_host != host or not pid.isdigit() or process_alive(int(pid)):
             continue
         reason = f"worker {owner} died"
         reasons = dict(study.user_attrs.get("dead_worker_trials", {}))
@@ -82,16 +83,6 @@ def _heartbeat_enabled(storage: Any) -> bool:
     """RDB storages made with a heartbeat interval (Optuna's BaseHeartbeat is not public)."""
     interval = getattr(storage, "get_heartbeat_interval", None)
     return callable(interval) and interval() is not None
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 class TooManyFailures(StudyError):
@@ -176,7 +167,7 @@ class TrialSlots:
         self.study = study
         self.n_trials = n_trials
         self.max_failed = n_trials if max_failed is None else max_failed
-        self.lock = JournalFileOpenLock(str(lock_path))
+        self.lock = OwnedJournalLock(str(lock_path))
         self.deadline = deadline
 
     def next(self) -> optuna.Trial | None:

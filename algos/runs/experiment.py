@@ -20,6 +20,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from algos.agent import check_machine
 from algos.config import (
     CorruptFile,
     config_from_dict,
@@ -118,6 +119,10 @@ def build_jobs(
         for seed in seeds:
             try:
                 config = resolve_config(algo, variant.source, {**overrides, "seed": seed})
+            except ValueError as error:
+                raise ValueError(f"config {variant.label!r}: {error}") from None
+            try:
+                check_machine(config)
             except ValueError as error:
                 raise ValueError(f"config {variant.label!r}: {error}") from None
             ignored = ours_only_set(config) if library != "ours" else []

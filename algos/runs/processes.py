@@ -21,6 +21,17 @@ from typing import Any
 from tqdm import tqdm
 
 
+def process_alive(pid: int) -> bool:
+    """Whether process ``pid`` of this machine is alive (one of another user's counts as alive)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def stop_on_sigterm() -> None:
     """SIGTERM raises KeyboardInterrupt, so ``kill`` stops as cleanly as Ctrl-C (a job started
     in the background by a shell ignores SIGINT). Only from the main thread."""

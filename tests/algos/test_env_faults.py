@@ -1,11 +1,14 @@
-"""An env's bad output is named where it enters training, for every registered algorithm (issue
-50 item 8: a NaN observation from step 150 was "non-finite critic loss at update 49: training
-diverged"), and an action range float32 cannot hold is refused when the agent is built."""
+"""What a machine or an env cannot give is named before training, for every registered
+algorithm: an env's non-finite output where it enters training (issue 50 item 8: a NaN
+observation from step 150 was "non-finite critic loss at update 49: training diverged"), an
+action range float32 cannot hold, and sizes and devices this machine cannot hold (item 7)."""
 
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 
+from algos.agent import check_machine
 from algos.envs import EnvOutputError
 from algos.registry import ALGOS, agent_class, resolve_config
 
@@ -53,3 +56,45 @@ def test_an_action_range_float32_cannot_hold_is_refused_when_the_agent_is_built(
     env.action_space = gym.spaces.Box(-3e38, 3e38, (1,), np.float32)
     with pytest.raises(ValueError, match=r"overflows float32.*RescaleAction"):
         agent_class(algo)(resolve_config(algo, "sb3", {"seed": 0}), env=env)
+
+
+@pytest.mark.parametrize("algo", sorted(ALGOS))
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("batch_size", 10**9), ("buffer_size", 10**12), ("net_arch", (10**6, 10**6)),
+     ("n_envs", 10**7)],
+)  # fmt: skip
+def test_a_size_this_machine_cannot_hold_is_named_before_anything_is_allocated(algo, field, value):
+    """Issue 50 item 7: these ended in RuntimeError or AssertionError tracebacks, or ran for
+    minutes with no output (n_envs)."""
+    try:
+        config = resolve_config(algo, "sb3", {"seed": 0, field: value})
+    except ValueError:  # not a field of this algorithm (PPO has no buffer), or out of bounds
+        pytest.skip(f"{algo} has no {field}={value}")
+    with pytest.raises(
+        ValueError, match=rf"this config needs about .* for [a-z_ ]*{field}"
+    ) as error:
+        check_machine(config)
+    assert "GiB available" in str(error.value)
+    with pytest.raises(ValueError, match="GiB available"):
+        agent_class(algo)(config, env="KinPandaReach-v0")
+
+
+def test_a_device_torch_cannot_reach_is_named():
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    config = resolve_config("sac", "sb3", {"device": "cuda"})
+    with pytest.raises(ValueError, match=r"device='cuda': this torch .* reaches no CUDA device"):
+        agent_class("sac")(config, env="KinPandaReach-v0")
+    with pytest.raises(ValueError, match="device='tpu'"):
+        check_machine(resolve_config("sac", "sb3", {"device": "tpu"}))
+
+
+def test_algos_train_refuses_a_size_before_writing_anything(tmp_path, capsys):
+    from algos.train import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--algo", "sac", "--set", "buffer_size=1000000000000", "--timesteps", "256",
+              "--out", str(tmp_path), "--name", "exp"])  # fmt: skip
+    assert exit_info.value.code == 2 and "for buffer_size" in capsys.readouterr().err
+    assert not (tmp_path / "exp").exists()

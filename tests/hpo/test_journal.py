@@ -1,15 +1,18 @@
 """The journal file: a torn last record repaired or sealed, a damaged one refused by line."""
 
 import json
+import os
+import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import optuna
 import pytest
 from optuna.trial import TrialState
 
-from hpo.journal import SEAL, JournalDamaged, complete_length, cut_journal
+from hpo.journal import SEAL, JournalDamaged, OwnedJournalLock, complete_length, cut_journal
 from hpo.storage import (
     open_storage,
 )
@@ -146,3 +149,23 @@ def test_a_damaged_middle_record_is_refused_by_line_and_cut_keeps_the_trials_bef
     assert [(t.number, t.value) for t in trials[:1]] == before[:1]  # the trial before, kept
     counted = [t for t in trials if t.state in (TrialState.COMPLETE, TrialState.PRUNED)]
     assert len(counted) == 3
+
+
+def test_a_lock_whose_owner_died_is_released_at_once(tmp_path, caplog):
+    """Issue 50 item 11: after a SIGKILL a rerun waited out Optuna's 30 s grace period, with
+    warnings, before it could write the journal."""
+    path = tmp_path / "journal.log"
+    lock = OwnedJournalLock(str(path))
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    lock_file = Path(lock._lock_file)
+    lock_file.write_text(f"{socket.gethostname()}:{dead.pid}")  # its owner killed mid-hold
+    start = time.monotonic()
+    assert lock.acquire()
+    assert time.monotonic() - start < 1.0 and "taking longer" not in caplog.text
+    assert lock_file.read_text() == f"{socket.gethostname()}:{os.getpid()}"  # signed
+    assert not OwnedJournalLock(str(path)).release_if_dead()  # a live owner's is kept
+    lock.release()
+    assert not lock_file.exists()
+    lock_file.write_text(f"another-machine:{dead.pid}")  # not ours to judge: Optuna's rule
+    assert not OwnedJournalLock(str(path)).release_if_dead() and lock_file.exists()
