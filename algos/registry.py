@@ -61,6 +61,9 @@ class Algorithm:
     """The class's name in ``stable_baselines3`` (to load a saved model)."""
     stack: Callable[[list[Any]], Any] | None = None
     """Builds the group that trains several seeds' agents in one process (None: no stacking)."""
+    recommended: str = "sb3"
+    """The preset a command given only ``--algo`` trains: the fast path a first try should take
+    (``sb3``, SB3's own defaults, stays one ``--config`` away)."""
     stack_refusal: Callable[[Any], str | None] | None = None
     """Why a config cannot train stacked (None: it can), asked before anything is written."""
     paper: PaperResults | None = None
@@ -132,6 +135,7 @@ ALGOS: dict[str, Algorithm] = {
         studies={"paper": StudyDefaults(n_trials=150)},
         sb3_builder=ppo.sb3_ppo,
         sb3_class="PPO",
+        recommended="batched-64",
         paper=PaperResults(default=(8.72, 49.65, 87.29), tpe=(71.69, 83.93, 89.41), sooner=0.7632),
     ),
     "sac": Algorithm(
@@ -162,6 +166,7 @@ ALGOS: dict[str, Algorithm] = {
         },
         sb3_builder=sac.sb3_sac,
         sb3_class="SAC",
+        recommended="batched-64",
         stack=_stacked_sac,
         stack_refusal=_sac_stacking_refusal,
         paper=PaperResults(
@@ -186,6 +191,7 @@ ALGOS: dict[str, Algorithm] = {
         studies={"batched": batched_study()},
         sb3_builder=td3.sb3_td3,
         sb3_class="TD3",
+        recommended="batched-64",
         save_every=2_000,
     ),
 }

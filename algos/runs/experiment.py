@@ -350,7 +350,11 @@ def build(spec: ExperimentSpec, argv: Sequence[str] | None = None) -> Experiment
         raise ValueError(f"--stack-seeds: only our {', '.join(stacking)} trains stacked "
                          f"(--algo {' or '.join(stacking).lower()} --library ours)")  # fmt: skip
     sets = [(field, list(values)) for field, values in spec.sets]
-    variants = make_variants(spec.configs, sets)
+    configs = spec.configs or (algorithm(spec.algo).recommended,)
+    if not spec.configs:  # recorded by name, so the command keeps its meaning if that changes
+        spec = dataclasses.replace(spec, configs=configs)
+        argv = None if argv is None else [*argv, "--config", *configs]
+    variants = make_variants(configs, sets)
     name = default_name(spec.algo, variants, sets) if spec.name is None else spec.name
     folder_name(name, "--name")
     if spec.library != "ours" and not spec.name:

@@ -28,8 +28,9 @@ class ExperimentSpec:
 
     algo: str
     """The algorithm (``algos.registry``)."""
-    configs: tuple[str, ...] = ("sb3",)
-    """Presets or config files (JSON/YAML), one variant each."""
+    configs: tuple[str, ...] = ()
+    """Presets or config files (JSON/YAML), one variant each (none: the algorithm's
+    recommended preset, ``algos.registry``)."""
     sets: tuple[tuple[str, tuple[Any, ...]], ...] = ()
     """Field overrides, each with its values: several values make an ablation (``--set``)."""
     timesteps: int = 100_000
@@ -109,8 +110,11 @@ def build_parser() -> argparse.ArgumentParser:
         "Train configs on seeds, checkpoint, evaluate on the paper's test, compare.",
     )
     parser.add_argument("--algo", required=True, choices=sorted(ALGOS), help="the algorithm")
-    parser.add_argument("--config", nargs="+", default=["sb3"],
-                        help="presets or config files (JSON/YAML), one variant each")  # fmt: skip
+    recommended = ", ".join(f"{a} {e.recommended}" for a, e in sorted(ALGOS.items()))
+    parser.add_argument("--config", nargs="+", default=None,
+                        help="presets or config files (JSON/YAML), one variant each; default: "
+                        f"the algorithm's recommended preset ({recommended}); sb3: SB3's "
+                        "own defaults")  # fmt: skip
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=V1[,V2...]",
                         help="override a field; several values make an ablation")  # fmt: skip
     parser.add_argument("--timesteps", type=str, default="100000",
@@ -159,7 +163,7 @@ def parse_spec(argv: Sequence[str]) -> ExperimentSpec:
     checkpoints = parse_int_list(args.checkpoints, "checkpoint") if args.checkpoints else []
     return ExperimentSpec(
         algo=args.algo,
-        configs=tuple(args.config),
+        configs=tuple(args.config or ()),
         sets=tuple((field, tuple(values)) for field, values in map(parse_set, args.set)),
         timesteps=parse_timesteps(args.timesteps),
         checkpoints=tuple(checkpoints),

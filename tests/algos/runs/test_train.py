@@ -16,6 +16,7 @@ from algos.agent import NonFiniteError
 from algos.evaluate import evaluate
 from algos.parsing import parse_int_list, parse_set
 from algos.ppo import PPO
+from algos.registry import ALGOS, algorithm
 from algos.runs.experiment import build, build_jobs, make_variants, prepare
 from algos.runs.folder import read_metrics
 from algos.runs.processes import FolderBusy, FolderLock
@@ -599,7 +600,8 @@ def test_a_spec_and_its_command_line_are_one_request(tmp_path):
         assert parse_spec(argv) == spec, argv
         by_spec, by_argv = build(spec), prepare(argv)
         assert by_spec.jobs == by_argv.jobs and by_spec.request == by_argv.request
-        assert by_spec.argv == tuple(argv) and by_spec.root == by_argv.root
+        assert by_spec.argv == by_argv.argv and by_spec.root == by_argv.root
+        assert by_spec.argv[: len(argv)] == tuple(argv)  # and the default preset, by name
     assert ExperimentSpec("ppo").command() == ["--algo", "ppo"]
     with pytest.raises(ValueError, match="--jobs=0: must be >= 1"):
         build(ExperimentSpec("ppo", jobs=0))
@@ -626,3 +628,16 @@ def test_option_combinations_are_refused_before_anything_is_written(extra, said,
     assert exit_info.value.code == 2
     assert said in capsys.readouterr().err
     assert not (tmp_path / "exp").exists()
+
+
+def test_a_command_given_only_the_algo_trains_its_recommended_preset_and_records_it(tmp_path):
+    """Issue 53 item 2: ``--algo td3`` alone trained SB3's defaults (one env, 19.6 env steps/s).
+    The recorded command names the preset, so it keeps its meaning if the default changes."""
+    for algo in sorted(ALGOS):
+        experiment = prepare(["--algo", algo, "--timesteps", "256", "--out", str(tmp_path)])
+        recommended = algorithm(algo).recommended
+        assert recommended != "sb3" and {j.label for j in experiment.jobs} == {recommended}
+        assert experiment.argv[-2:] == ("--config", recommended)
+        assert experiment.jobs[0].config["n_envs"] > 1
+    sb3 = prepare(["--algo", "td3", "--config", "sb3", "--out", str(tmp_path)])
+    assert sb3.jobs[0].config["n_envs"] == 1
