@@ -24,6 +24,8 @@ from algos.stats import mean_difference
 
 def read_runs(root: Path) -> dict[str, dict[int, dict[str, Any]]]:
     """label -> seed -> result.json of every complete run under an experiment folder."""
+    if not root.is_dir():
+        raise ValueError(f"{root}: no such folder")
     if not (root / "experiment.json").is_file():
         raise ValueError(f"{root}: not an algos.train experiment (no experiment.json)")
     runs: dict[str, dict[int, dict[str, Any]]] = {}
@@ -42,10 +44,10 @@ def evaluation_key(root: Path) -> tuple[Any, ...]:
 def compare(first: Path, second: Path) -> list[dict[str, Any]]:
     """One row per (label, checkpoint) both experiments hold; ``ValueError`` if they share
     none, or tested on different targets."""
+    a_runs, b_runs = read_runs(first), read_runs(second)
     if evaluation_key(first) != evaluation_key(second):
         raise ValueError(f"{first} and {second} were evaluated on different targets: "
                          f"{evaluation_key(first)} and {evaluation_key(second)}")  # fmt: skip
-    a_runs, b_runs = read_runs(first), read_runs(second)
     rows = []
     for label in sorted(set(a_runs) & set(b_runs)):
         a, b = a_runs[label], b_runs[label]
@@ -68,6 +70,16 @@ def compare(first: Path, second: Path) -> list[dict[str, Any]]:
     if not rows:
         raise ValueError(f"{first} and {second} share no config label with evaluations")
     return rows
+
+
+def left_out(first: Path, second: Path) -> str | None:
+    """The line that names the configs only one experiment holds (so no row compares them), or
+    None where both hold the same."""
+    a, b = set(read_runs(first)), set(read_runs(second))
+    only = [f"{', '.join(sorted(x - y))} (only in {name})" for x, y, name in
+            ((a, b, "A"), (b, a, "B")) if x - y]  # fmt: skip
+    return None if not only else f"left out: {'; '.join(only)}: a config is compared only "
+    "where both experiments trained it"
 
 
 def _success(result: dict[str, Any], checkpoint: int) -> float | None:
@@ -110,6 +122,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(str(error))
     print(f"A: {args.first}\nB: {args.second}\n")
     print(table(rows))
+    unshared = left_out(args.first, args.second)
+    if unshared is not None:
+        print(unshared, file=sys.stderr)
     return 0
 
 

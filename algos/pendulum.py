@@ -99,7 +99,10 @@ def table(algo: str, runs: Sequence[Result], steps: int) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = command_parser("python -m algos.pendulum", __doc__.splitlines()[0])
+    parser = command_parser(
+        "python -m algos.pendulum",
+        f'{__doc__.splitlines()[0]} Needs Stable-Baselines3: pip install -e ".[bench]".',
+    )
     parser.add_argument("--algo", nargs="+", choices=sorted(ZOO), default=sorted(ZOO),
                         help="which agents")  # fmt: skip
     parser.add_argument("--seeds", default="0-2", help="training seeds, for example 0-2")

@@ -122,13 +122,13 @@ def write_plots(study: optuna.Study, folder: Path) -> dict[str, Path | str]:
     back end of ``optuna.visualization``); a plot that cannot be drawn yet (too few complete
     trials) is named with the reason instead."""
     import matplotlib.pyplot as plt  # optuna draws with pyplot; headless, it picks Agg itself
-    from matplotlib.ticker import NullFormatter
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
     from optuna.visualization import matplotlib as ovm
 
     evaluator = IMPORTANCE(target_quantile=0.1, region_quantile=1.0, evaluate_on_local=True)
     score = score_name(study.user_attrs.get("settings", {}))
     plots = {
-        "optimization_history": lambda: ovm.plot_optimization_history(study, target_name=score),
+        "optimization_history": lambda: _history(ovm, study, score),
         "parallel_coordinate": lambda: ovm.plot_parallel_coordinate(study, target_name=score),
         "param_importances": lambda: ovm.plot_param_importances(
             study, evaluator=evaluator, target_name=score
@@ -156,8 +156,15 @@ def write_plots(study: optuna.Study, folder: Path) -> dict[str, Path | str]:
                 for ax in figure.axes:  # log axes label their minor ticks too: not here
                     ax.tick_params(which="both", labelsize=7)
                     ax.yaxis.set_minor_formatter(NullFormatter())
+                    if ax.get_yscale() == "log":  # n_steps, batch_size: 1-2-5 ticks, as numbers
+                        ax.yaxis.set_major_locator(LogLocator(base=10, subs=(1, 2, 5)))
+                        ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
                     if ax is not main:  # each parameter's own axis: its grid would cross all
                         ax.grid(False)
+                for lines in main.collections:  # Blues ends in white: lost on the grey ground
+                    lines.set_cmap("viridis")
+                    if lines.colorbar is not None:
+                        lines.colorbar.update_normal(lines)
             figure.tight_layout()
             written[name] = atomic_write_png(figure, folder / f"{name}.png", dpi=110)
         except (ValueError, RuntimeError) as error:
@@ -165,6 +172,17 @@ def write_plots(study: optuna.Study, folder: Path) -> dict[str, Path | str]:
         finally:
             plt.close("all")
     return written
+
+
+def _history(ovm: Any, study: optuna.Study, score: str) -> Any:
+    """Optuna's optimisation history (complete trials only), titled with how many pruned trials
+    it leaves out: a pruned trial has no score."""
+    axes = ovm.plot_optimization_history(study, target_name=score)
+    pruned = len(study.get_trials(deepcopy=False, states=(TrialState.PRUNED,)))
+    if pruned:
+        axes.set_title(f"Optimization history: complete trials ({pruned} pruned ones, with no "
+                       "score, left out)", fontsize=10)  # fmt: skip
+    return axes
 
 
 def trained_steps(study: optuna.Study) -> dict[str, Any]:
@@ -204,16 +222,17 @@ def summary_table(study: optuna.Study, algo: str) -> str:
         if t.state.name in states:
             states[t.state.name] += 1
         outside += t.state == TrialState.FAIL and stopped(t)
+    # "done" as the progress bar counts: complete and pruned (the failed hold no slot)
+    done = states["COMPLETE"] + states["PRUNED"]
     lines = [
-        f"study {study.study_name!r}: {sum(states.values())} finished trials "
-        f"({', '.join(f'{n.lower()} {c}' for n, c in states.items())}"
+        f"study {study.study_name!r}: {done} trials done (complete {states['COMPLETE']}, "
+        f"pruned {states['PRUNED']}), {states['FAIL']} failed"
         + (
-            f"; {outside} of the failed were stopped by Ctrl-C or the time budget, their slots "
-            "run again"
+            f" ({outside} of the failed were stopped by Ctrl-C, the time budget or a full disk, "
+            "their slots run again)"
             if outside
             else ""
-        )
-        + ")",
+        ),
         "",
         "| field | default (baseline trial) | best |",
         "|---|---|---|",

@@ -329,7 +329,9 @@ def sit(request: StudyRequest, study: optuna.Study, storage_url: str) -> int:
     start = time.perf_counter()
     deadline = None if hours is None else time.time() + hours * 3600 - spent
     interrupted, out_of_time = False, True  # a spent budget: no sitting
-    if deadline is None or time.time() < deadline:
+    if already >= request.n_trials:  # nothing to run: no workers to start (5 s of a bar)
+        out_of_time = False
+    elif deadline is None or time.time() < deadline:
         record = SittingRecord(study, request.workers, hours)
         try:
             interrupted = run_workers(study, request, stored, deadline)

@@ -66,3 +66,13 @@ def test_a_command_line_error_is_one_line_and_exit_2(argv, tmp_path, capsys):
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and ": error: " in err and "--help)" in err, err
     assert not (tmp_path / "runs").exists()
+
+
+def test_a_command_that_needs_stable_baselines3_says_so_in_its_help(capsys):
+    """Issue 53 item 6: ``algos.pendulum --help`` did not say it needs SB3."""
+    from algos.pendulum import main
+
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert 'Needs Stable-Baselines3: pip install -e ".[bench]"' in text

@@ -46,6 +46,7 @@ from hpo.study import (
     settings_match,
     trial_config,
 )
+from hpo.workers import sittings
 from tests.hpo.studies import TINY, load, run
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -258,9 +259,11 @@ def test_messages_point_the_right_way(tmp_path, capsys):
 
     assert run(tmp_path, "--n-trials", "2", "--workers", "1") == 0
     capsys.readouterr()
-    assert run(tmp_path, "--n-trials", "1", "--workers", "1") == 0
+    assert run(tmp_path, "--n-trials", "1", "--workers", "2") == 0
     out = capsys.readouterr().out
     assert "2 trials done, 1 asked for: nothing to run" in out and "2 of 1" not in out
+    assert len(sittings(load(tmp_path))) == 1  # no sitting, no workers, no bar (issue 53.6)
+    assert "2 trials done (complete" in out  # the summary's word is the progress's
     assert budget_text(4 / 60) == "4 min" and budget_text(4) == "4 h"
     assert budget_text(0.001) == "3.6 s" and budget_text(1.5) == "1.5 h"
     job = RunJob(algo="ppo", label="a", seed=0, config={}, timesteps=20_000,

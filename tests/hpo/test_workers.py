@@ -168,7 +168,7 @@ def test_the_time_budget_stops_the_study_and_a_larger_one_resumes_it(tmp_path, c
     assert "time budget (3.6 s over every sitting) is spent" in capsys.readouterr().err
     summary = (tmp_path / "kin-panda-ppo" / "summary.md").read_text()
     assert "Time budget 3.6 s: spent, the study stopped there." in summary
-    assert f"{len(stopped)} of the failed were stopped by Ctrl-C or the time budget" in summary
+    assert f"{len(stopped)} of the failed were stopped by Ctrl-C, the time budget" in summary
     # spent: a rerun trains nothing and says so
     assert run(tmp_path, *long, "--time-budget", "0.001h") == 0
     trials = load(tmp_path).trials
