@@ -186,6 +186,11 @@ def worker_process(
         sys.exit(1)
 
 
+ETA_AFTER = 5
+"""Trials finished in a sitting before its progress bar shows a time to go."""
+NO_ETA_FORMAT = "{desc}: {n_fmt}/{total_fmt} [{elapsed}, time to go after 5 trials]{postfix}"
+
+
 def run_workers(
     study: optuna.Study, request: StudyRequest, stored: int, deadline: float | None
 ) -> bool:
@@ -214,11 +219,17 @@ def run_workers(
     ]
     for child in children:
         child.start()
-    bar = tqdm(total=request.n_trials, initial=finished_trials(study), unit="trial", desc="trials",
-               disable=request.quiet)  # fmt: skip
+    initial = finished_trials(study)
+    # smoothing=0: the ETA from the mean time per trial of this sitting, shown only once
+    # ETA_AFTER trials have finished in it (a pruned trial ends in seconds, a full one takes
+    # minutes, so the first trial's time alone was wrong by up to 10x)
+    bar = tqdm(total=request.n_trials, initial=initial, unit="trial", desc="trials done",
+               smoothing=0, disable=request.quiet, bar_format=NO_ETA_FORMAT)  # fmt: skip
 
     def on_trial(_: optuna.trial.FrozenTrial) -> None:
         bar.n = finished_trials(study)
+        if bar.n - initial >= ETA_AFTER:
+            bar.bar_format = None  # tqdm's own, with the time to go
         best = [t.value for t in study.get_trials(deepcopy=False) if t.value is not None]
         if best:
             bar.set_postfix(best=f"{max(best):.4f}", refresh=False)

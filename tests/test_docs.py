@@ -1,6 +1,7 @@
 """The docs site builds strictly, with the four notebooks executed (tiny budgets: this is the test
 that runs them end to end) and their figures shown."""
 
+import contextlib
 import functools
 import html
 import http.server
@@ -13,6 +14,7 @@ import sys
 import threading
 from pathlib import Path
 
+import matplotlib.image
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -62,23 +64,40 @@ def test_a_quick_build_caches_its_notebook_pages_apart_from_a_full_one(monkeypat
     assert hooks().on_config(config)["plugins"]["mkdocs-jupyter"].config["cache_dir"] == full
 
 
-def rendered_dom(site: Path, page: str, chromium: str, tmp_path: Path) -> str:
-    """The page's DOM after its scripts ran, in headless Chromium, served over http."""
+@contextlib.contextmanager
+def served(site: Path):
+    """The site served over http on loopback for the block: its base URL."""
     handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(site))
     server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
+    threading.Thread(target=server.serve_forever, daemon=True).start()
     try:
-        url = f"http://127.0.0.1:{server.server_address[1]}/{page}"
-        done = subprocess.run(
-            [chromium, *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'chromium'}",
-             "--virtual-time-budget=20000", "--dump-dom", url],
-            capture_output=True, text=True, timeout=120,
-        )  # fmt: skip
+        yield f"http://127.0.0.1:{server.server_address[1]}/"
     finally:
         server.shutdown()
+
+
+def chromium_run(chromium: str, tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
+    done = subprocess.run(
+        [chromium, *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'chromium'}",
+         "--virtual-time-budget=20000", *args],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
     assert done.returncode == 0, done.stderr[-2000:]
-    return done.stdout
+    return done
+
+
+def rendered_dom(site: Path, page: str, chromium: str, tmp_path: Path) -> str:
+    """The page's DOM after its scripts ran, in headless Chromium, served over http."""
+    with served(site) as base:
+        return chromium_run(chromium, tmp_path, "--dump-dom", base + page).stdout
+
+
+def screenshot(site: Path, page: str, chromium: str, tmp_path: Path, out: Path) -> None:
+    """A 1280x900 screenshot of the page, served over http, in headless Chromium."""
+    with served(site) as base:
+        chromium_run(chromium, tmp_path, "--window-size=1280,900", f"--screenshot={out}",
+                     base + page)  # fmt: skip
+    assert out.is_file(), out
 
 
 @pytest.mark.slow
@@ -133,3 +152,16 @@ def test_the_site_builds_strictly_with_the_notebooks_rendered(tmp_path):
     assert typeset >= 4, f"{typeset} formulas typeset"
     text = html.unescape(re.sub(r"<script.*?</script>|<[^>]+>", " ", dom, flags=re.S))
     assert "\\delta_t" not in text.replace("MathJax", "")  # no raw TeX left on the page
+    # As a newcomer sees them (issue 53 item 7): the home page, a notebook page and the API,
+    # drawn (not blank), with no raw TeX or Sphinx role outside code, and one title each.
+    for page in ("", "notebooks/04_tuning_with_tpe/", "api/"):
+        dom = rendered_dom(site, page, chromium, tmp_path)
+        prose = re.sub(r"<(script|pre|code|style)\b.*?</\1>|<[^>]+>", " ", dom, flags=re.S)
+        prose = html.unescape(prose)
+        for raw in ("\\(", "_{", ":class:", ":func:", ":meth:"):
+            assert raw not in prose, f"{page or 'home'}: {raw!r} shows on the page"
+        assert len(re.findall(r"<h1\b", dom)) == 1, f"{page or 'home'}: not one title"
+        shot = tmp_path / f"{page.strip('/').replace('/', '_') or 'home'}.png"
+        screenshot(site, page, chromium, tmp_path, shot)
+        pixels = matplotlib.image.imread(shot)
+        assert pixels.shape[0] >= 600 and pixels[..., :3].std() > 0.05, f"{shot.name}: blank"

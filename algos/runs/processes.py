@@ -44,7 +44,12 @@ def _raise_interrupt(signum: int, frame: object) -> None:
 
 
 def ignore_sigint() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides; workers die with it
+    """A pool worker's start: SIGINT ignored (the parent decides; workers die with it), and
+    tqdm's lock a thread lock, not its default multiprocessing one: a named semaphore, which a
+    worker the parent terminates leaves behind, and the resource tracker then warned of "leaked
+    semaphore objects" on a clean stop by SIGTERM (issue 53 item 6)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    tqdm.set_lock(threading.RLock())
 
 
 def map_in_processes(

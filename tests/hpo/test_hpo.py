@@ -258,7 +258,8 @@ def test_messages_point_the_right_way(tmp_path, capsys):
     from hpo.run import build_parser
 
     assert run(tmp_path, "--n-trials", "2", "--workers", "1") == 0
-    capsys.readouterr()
+    bar = capsys.readouterr().err.split("\r")[-1]  # the progress bar's last state
+    assert "trials done: 2/2 [" in bar and "time to go after 5 trials" in bar and "<" not in bar
     assert run(tmp_path, "--n-trials", "1", "--workers", "2") == 0
     out = capsys.readouterr().out
     assert "2 trials done, 1 asked for: nothing to run" in out and "2 of 1" not in out

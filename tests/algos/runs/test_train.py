@@ -641,3 +641,22 @@ def test_a_command_given_only_the_algo_trains_its_recommended_preset_and_records
         assert experiment.jobs[0].config["n_envs"] > 1
     sb3 = prepare(["--algo", "td3", "--config", "sb3", "--out", str(tmp_path)])
     assert sb3.jobs[0].config["n_envs"] == 1
+
+
+def test_a_stop_by_sigterm_of_parallel_runs_is_clean(tmp_path):
+    """Issue 53 item 6: SIGTERM of ``--jobs 2`` printed the resource tracker's "leaked
+    semaphore objects" (tqdm's multiprocessing lock in each terminated worker), which reads
+    like a crash."""
+    command = [sys.executable, "-m", "algos.train", "--algo", "ppo", "--config", "sb3",
+               "--timesteps", "50000", "--seeds", "0-1", "--jobs", "2", "--eval-targets", "100",
+               "--out", str(tmp_path), "--name", "x", "--no-tensorboard"]  # fmt: skip
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                               text=True, start_new_session=True)  # fmt: skip
+    deadline = time.monotonic() + 120
+    rows = [tmp_path / "x" / "sb3" / f"seed_{s}" / "metrics.csv" for s in (0, 1)]
+    while time.monotonic() < deadline and not all(r.is_file() for r in rows):
+        time.sleep(0.2)
+    os.killpg(process.pid, signal.SIGTERM)  # as a service manager stops a job: every process
+    _, err = process.communicate(timeout=120)
+    assert process.returncode == 130, err
+    assert "interrupted" in err and "leaked" not in err and "Traceback" not in err, err
