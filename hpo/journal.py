@@ -11,8 +11,9 @@ guards, all in :class:`SealedJournalBackend` and :func:`open_journal`:
   opened, keeping a copy of the torn file;
 - a writer that finds the file not ending in a newline under the journal's lock (a writer
   killed mid-append while the study's workers are alive, a disk that filled and freed again)
-  seals the torn line with :data:`SEAL` and starts its own records on a new line, so appends
-  never merge with a torn predecessor; readers skip a sealed line, saying so once;
+  cuts the torn line off, keeping its bytes beside the journal, before it appends, so appends
+  never merge with a torn predecessor and the file stays one stock Optuna reads (a journal
+  from before 2026-12-23 may hold a line sealed with :data:`SEAL`, which readers skip);
 - any other line that is not a record (a journal damaged in the middle) is refused with
   :class:`JournalDamaged`, naming the file and the line, and ``python -m hpo.storage cut``
   (:func:`cut_journal`) keeps every record before it (docs: Tuning, "A damaged journal").
@@ -176,17 +177,37 @@ class SealedJournalBackend(JournalFileBackend):
             self._lock.release()
 
     def _append(self, text: str) -> None:
-        with open(self._file_path, "a+b") as handle:
+        with open(self._file_path, "r+b" if os.path.exists(self._file_path) else "w+b") as handle:
             handle.seek(0, os.SEEK_END)
             if handle.tell() > 0:
                 handle.seek(-1, os.SEEK_END)
-                if handle.read(1) != b"\n":  # a torn predecessor: seal it, then a new line
+                if handle.read(1) != b"\n":  # a torn predecessor
                     handle.seek(0, os.SEEK_END)
                     last = _last_line(handle)
-                    handle.write(b"\n" if _is_record(last) else SEAL + b"\n")
+                    if _is_record(last):  # whole, but for its newline
+                        handle.write(b"\n")
+                    else:  # cut, a copy kept: the file stays one any Optuna reads
+                        self._cut_torn(handle, last)
             handle.write(text.encode("utf-8"))
             handle.flush()
             os.fsync(handle.fileno())
+
+    def _cut_torn(self, handle: Any, torn: bytes) -> None:
+        """Cut the torn last line off (under the journal's lock), keeping its bytes beside the
+        journal as ``journal.log.torn-<UTC time>``: no reader has read past the line's start
+        (a line without its newline is one they wait at), so their offsets stay right, and
+        stock Optuna and optuna-dashboard read the file as it is then (issue 50 of
+        optuna-dashboard's users, issue 52 item 5 here). Before 2026-12-23 the line was sealed
+        (:data:`SEAL`) instead, which only this reader skips."""
+        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S.%fZ")
+        path = Path(self._file_path)
+        path.with_name(f"{path.name}.torn-{stamp}").write_bytes(torn)
+        end = handle.tell()
+        handle.truncate(end - len(torn))
+        handle.seek(0, os.SEEK_END)
+        print(f"{path}: its last record was torn by a writer that died mid-append ({len(torn):,} "
+              f"bytes); cut, the bytes kept as {path.name}.torn-{stamp}",
+              file=sys.stderr, flush=True)  # fmt: skip
 
 
 def _last_line(handle: Any) -> bytes:

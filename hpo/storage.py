@@ -208,7 +208,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"{args.journal}: no such journal file")
     done = cut_journal(args.journal)
     if done is None:
-        print(f"{args.journal}: every line is a record (or a sealed torn one); nothing to cut")
+        print(f"{args.journal}: every line is a record (or an old sealed torn one); nothing to cut")
         return 0
     kept, backup = done
     print(f"{args.journal}: cut to its {kept:,} records before the damage; the whole file kept "

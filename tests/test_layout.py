@@ -100,3 +100,11 @@ def test_no_source_file_is_ignored_by_git():
         capture_output=True, text=True, cwd=ROOT,
     ).stdout.split()  # fmt: skip
     assert ignored == []
+
+
+def test_no_module_needs_a_posix_only_lock():
+    """Issue 52 item 6: ``FolderLock`` took ``fcntl``, so every command ran on POSIX only; the
+    folder lock is ``filelock`` now, and the journal's lock a file made with ``O_EXCL``."""
+    posix_only = [(str(path.relative_to(ROOT)), line) for path in MODULES
+                  for line, module in imported(path) if module == "fcntl"]  # fmt: skip
+    assert posix_only == []

@@ -6,7 +6,6 @@ Used by the training command, the report and the tuner (``hpo.run``).
 
 from __future__ import annotations
 
-import fcntl
 import json
 import multiprocessing
 import os
@@ -18,6 +17,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+import filelock
 from tqdm import tqdm
 
 
@@ -90,42 +90,45 @@ class FolderBusy(RuntimeError):
 
 
 class FolderLock:
-    """Ownership of a folder by one process at a time: an exclusive ``flock`` on
-    ``folder/owner.lock``, which records its owner (host, pid, since when) for the message
-    another process gets.
+    """Ownership of a folder by one process at a time: an exclusive lock on
+    ``folder/owner.lock`` (``filelock``: ``flock`` on POSIX, ``msvcrt`` on Windows), which records
+    its owner (host, pid, since when) for the message another process gets.
 
-    The kernel drops the lock when its process ends, however it ends (SIGKILL included), so a
-    dead owner's folder is taken over at once, with no stale lock to clear. ``flock`` holds
-    between processes on one machine (as ``hpo.run``'s trial slots do); it is not meant for
-    network file systems.
+    The operating system drops the lock when its process ends, however it ends (SIGKILL
+    included), so a dead owner's folder is taken over at once, with no stale lock to clear. It
+    holds between processes on one machine (as ``hpo.run``'s trial slots do); it is not meant
+    for network file systems.
     """
 
     NAME = "owner.lock"
 
     def __init__(self, folder: Path) -> None:
         self.path = Path(folder) / self.NAME
-        self.fd: int | None = None
+        self.lock: filelock.FileLock | None = None
 
     def acquire(self) -> None:
         """Take the folder, or raise :class:`FolderBusy` naming its owner."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+        lock = filelock.FileLock(self.path)
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            owner = os.pread(fd, 4096, 0).decode(errors="replace").strip() or "another process"
-            os.close(fd)
-            raise FolderBusy(f"{self.path.parent} is owned by {owner}") from None
+            lock.acquire(timeout=0)
+        except filelock.Timeout:
+            try:
+                owner = self.path.read_text(errors="replace").strip()
+            except OSError:
+                owner = ""
+            raise FolderBusy(
+                f"{self.path.parent} is owned by {owner or 'another process'}"
+            ) from None
         record = {"host": socket.gethostname(), "pid": os.getpid(),
                   "since": datetime.now(UTC).isoformat(timespec="seconds")}  # fmt: skip
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, json.dumps(record).encode(), 0)
-        self.fd = fd
+        self.path.write_text(json.dumps(record))  # another process's try leaves it as it is
+        self.lock = lock
 
     def release(self) -> None:
-        if self.fd is not None:
-            os.close(self.fd)  # closing the descriptor drops the lock
-            self.fd = None
+        if self.lock is not None:
+            self.lock.release()
+            self.lock = None
 
     def __enter__(self) -> FolderLock:
         self.acquire()
@@ -138,14 +141,12 @@ class FolderLock:
     def is_held(cls, folder: Path) -> bool:
         """Whether a live process owns ``folder`` now (False for no lock file)."""
         path = Path(folder) / cls.NAME
-        try:
-            fd = os.open(path, os.O_RDWR)
-        except FileNotFoundError:
+        if not path.is_file():
             return False
+        lock = filelock.FileLock(path)
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
+            lock.acquire(timeout=0)
+        except filelock.Timeout:
             return True
-        finally:
-            os.close(fd)  # also drops the lock if this call took it
+        lock.release()  # this call took it: nobody holds it
         return False

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import optuna
 import pytest
+from optuna.storages import JournalStorage
+from optuna.storages.journal import JournalFileBackend
 from optuna.trial import TrialState
 
 from hpo.journal import SEAL, JournalDamaged, OwnedJournalLock, complete_length, cut_journal
@@ -82,32 +84,34 @@ def test_a_torn_journal_is_repaired_and_the_rerun_completes_the_study(tmp_path, 
     assert len(list(journal.parent.glob("journal.log.torn-*"))) == 1
 
 
-def test_a_record_torn_while_workers_live_is_sealed_skipped_and_the_study_goes_on(tmp_path, capsys):
-    """Issue 37.3: a third writer dies mid-append under the lock. The live workers' next
-    appends start on a new line (the torn one sealed), their reads skip it saying so once, and
-    every later opening reads the whole study."""
+def test_a_record_torn_while_workers_live_is_cut_and_stock_optuna_reads_the_journal(
+    tmp_path, capsys
+):
+    """Issue 37.3: a third writer dies mid-append under the lock; the live workers' next append
+    cuts the torn line (its bytes kept beside the journal) and every later opening reads the
+    whole study. Issue 52 item 5: stock Optuna's JournalStorage, and so optuna-dashboard, open
+    it too (a sealed line made them raise JSONDecodeError)."""
     path = tmp_path / "journal.log"
     workers = [open_storage(str(path), tmp_path)[0] for _ in range(2)]
     studies = [optuna.create_study(study_name="s", storage=workers[0])]
     studies.append(optuna.load_study(study_name="s", storage=workers[1]))
     studies[0].optimize(lambda t: t.suggest_float("x", 0, 1), n_trials=2)
     record = path.read_bytes().splitlines(keepends=True)[-1]
-    torn = len(path.read_bytes().splitlines()) + 1  # the torn line's number
     with path.open("ab") as handle:  # a writer killed 40 bytes into its record
         handle.write(record[:40])
     capsys.readouterr()
     for study in studies * 2:  # both live workers go on, in turn
         study.optimize(lambda t: t.suggest_float("x", 0, 1), n_trials=1)
-    err = capsys.readouterr().err
-    said = f"journal.log line {torn}: a record torn by a writer that died mid-append; skipped"
-    assert err.count(said) == 2, err  # once by each worker
-    lines = path.read_bytes().splitlines()
-    assert lines[torn - 1] == record[:40] + SEAL  # sealed on its own line, the next apart
-    assert all(json.loads(line) for i, line in enumerate(lines) if i != torn - 1)
+    assert "cut, the bytes kept as journal.log.torn-" in capsys.readouterr().err
+    (kept,) = tmp_path.glob("journal.log.torn-*")
+    assert kept.read_bytes() == record[:40]
+    assert all(json.loads(line) for line in path.read_bytes().splitlines())
     fresh = optuna.load_study(study_name="s", storage=open_storage(str(path), tmp_path)[0])
     values = [t.value for t in fresh.get_trials()]
     assert len(values) == 6 and all(v is not None for v in values)
     assert values == [t.value for t in studies[0].get_trials()]
+    stock = JournalStorage(JournalFileBackend(str(path)))
+    assert [t.value for t in optuna.load_study(study_name="s", storage=stock).trials] == values
 
 
 def test_a_damaged_middle_record_is_refused_by_line_and_cut_keeps_the_trials_before(
@@ -169,3 +173,16 @@ def test_a_lock_whose_owner_died_is_released_at_once(tmp_path, caplog):
     assert not lock_file.exists()
     lock_file.write_text(f"another-machine:{dead.pid}")  # not ours to judge: Optuna's rule
     assert not OwnedJournalLock(str(path)).release_if_dead() and lock_file.exists()
+
+
+def test_a_journal_sealed_before_2026_12_23_is_still_read(tmp_path, capsys):
+    path = tmp_path / "journal.log"
+    study = optuna.create_study(study_name="s", storage=open_storage(str(path), tmp_path)[0])
+    study.optimize(lambda t: t.suggest_float("x", 0, 1), n_trials=2)
+    values = [t.value for t in study.trials]
+    lines = path.read_bytes().splitlines(keepends=True)
+    lines.insert(len(lines) - 1, lines[-1][:30] + SEAL + b"\n")  # as the old writer sealed one
+    path.write_bytes(b"".join(lines))
+    again = optuna.load_study(study_name="s", storage=open_storage(str(path), tmp_path)[0])
+    assert [t.value for t in again.trials] == values
+    assert "a record torn by a writer that died mid-append; skipped" in capsys.readouterr().err
