@@ -20,7 +20,6 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from algos.agent import check_machine
 from algos.config import (
     CorruptFile,
     config_from_dict,
@@ -31,6 +30,7 @@ from algos.config import (
     write_json,
 )
 from algos.evaluate import evaluation_targets
+from algos.machine import check_machine
 from algos.parsing import at_least, folder_name
 from algos.provenance import cpu_model, machine, versions
 from algos.registry import agent_class, algorithm, resolve_config, stacking_algos

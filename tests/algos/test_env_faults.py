@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from algos.agent import check_machine
 from algos.envs import EnvOutputError
+from algos.machine import check_machine
 from algos.registry import ALGOS, agent_class, resolve_config
 
 SMALL = {
