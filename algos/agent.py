@@ -24,6 +24,7 @@ from gymnasium.vector import VectorEnv
 import kin_panda  # noqa: F401  (registers KinPandaReach-v0)
 from algos.config import atomic_write_bytes, config_from_dict, config_to_dict
 from algos.envs import EpisodeStats, make_vector_env
+from algos.export import export_policy
 from algos.machine import check_machine
 from algos.provenance import numerics
 from algos.threads import DEFAULT_THREADS, check_threads, held_threads
@@ -237,6 +238,23 @@ class Agent:
     def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         """Actions in [-1, 1] for one observation or a batch of them."""
         raise NotImplementedError
+
+    # --- export ---------------------------------------------------------------------------------
+    clips_actions: ClassVar[bool] = False
+    """Whether ``predict`` clips the policy's actions to the env's Box (PPO, as SB3's PPO) rather
+    than rescaling them from [-1, 1] (SAC, TD3)."""
+
+    def _deterministic_actor(self) -> torch.nn.Module:
+        """Observations (B, obs_dim) -> the deterministic action before it is mapped onto the
+        env's Box (what ``predict(obs, deterministic=True)`` computes first)."""
+        raise NotImplementedError
+
+    def export(self, path: str | os.PathLike[str]) -> Path:
+        """Write the deterministic policy, observations in and actions in the env's units out, to
+        ``path``: ONNX for ``.onnx`` (opset 18, a dynamic batch axis; needs ``pip install
+        onnx onnxscript``), TorchScript for ``.pt`` or ``.ts`` (``torch.jit.load``). It runs
+        without this package; docs: The agents, "Export"."""
+        return export_policy(self, path)
 
     # --- files --------------------------------------------------------------------------------
     def _state(self, **options: Any) -> dict[str, Any]:

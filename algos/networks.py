@@ -132,7 +132,7 @@ class StackedMLP(nn.Module):
                 weight, bias = weight.detach(), bias.detach()
             if low:
                 weight, bias = weight.to(self.dtype), bias.to(self.dtype)
-            if weight.shape[2] == 1:
+            if weight.shape[2] == 1 and torch.is_grad_enabled():  # its backward is the point
                 x = ScalarOutput.apply(bias, x, weight)
             else:
                 x = torch.baddbmm(bias, x, weight)

@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -45,6 +45,7 @@ from algos.distributions import (
     gaussian_log_prob,
 )
 from algos.envs import EpisodeStats, check_env_output, final_observations
+from algos.export import FirstOutput
 from algos.gae import compute_gae
 from algos.networks import (
     ACTIVATIONS,
@@ -334,6 +335,11 @@ class PPO(Agent):
         self.stats = EpisodeStats(config.n_envs)
 
     # --- inference ------------------------------------------------------------------------------
+    clips_actions: ClassVar[bool] = True
+
+    def _deterministic_actor(self) -> nn.Module:
+        return FirstOutput(self.policy)
+
     @torch.no_grad()
     def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         """Actions for one (obs_dim,) or a batch (B, obs_dim) of observations, clipped to the

@@ -42,6 +42,7 @@ from algos.config import (
     require_int,
 )
 from algos.distributions import StateDependentNoise, squashed_gaussian_log_prob
+from algos.export import FirstOutput
 from algos.networks import ACTIVATIONS, COMPUTE_DTYPES, StackedMLP, numpy_layers, numpy_mlp
 from algos.off_policy import OffPolicyAgent
 from algos.optim import Adam, FlatParameters, polyak_update
@@ -482,6 +483,9 @@ class SAC(OffPolicyAgent):
         self.stacked_with: tuple[int, ...] | None = None
 
     # --- inference ------------------------------------------------------------------------------
+    def _deterministic_actor(self) -> nn.Module:
+        return FirstOutput(self.actor, squash=True)
+
     def _policy(self, obs: torch.Tensor, deterministic: bool) -> torch.Tensor:
         if deterministic:
             return torch.tanh(self.actor(obs)[0])

@@ -216,6 +216,9 @@ class TD3(OffPolicyAgent):
         self.critic_optimizer = Adam(self.critic_flat, lr=config.learning_rate)
 
     # --- acting ---------------------------------------------------------------------------------
+    def _deterministic_actor(self) -> nn.Module:
+        return self.actor
+
     def _policy(self, obs: torch.Tensor, deterministic: bool) -> torch.Tensor:
         return self.actor(obs)  # deterministic either way, as SB3's TD3 policy
 
