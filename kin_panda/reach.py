@@ -293,6 +293,16 @@ class KinPandaReachEnv(gym.Env):
             self._renderer = ArmRenderer()
         return self._renderer.draw(self.robot.link_positions(self._q), self._goal)
 
+    def render_frame(self, tool_path: Any, title: str = "") -> np.ndarray:
+        """The frame :meth:`render` draws, with the tool's path so far (T, 3, metres) as a line
+        and a title: what ``python -m algos.play`` records."""
+        from kin_panda.render import ArmRenderer
+
+        if self._renderer is None:
+            self._renderer = ArmRenderer()
+        return self._renderer.draw(self.robot.link_positions(self._q), self._goal,
+                                   np.asarray(tool_path), title)  # fmt: skip
+
     def close(self) -> None:
         if self._renderer is not None:
             self._renderer.close()

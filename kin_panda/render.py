@@ -38,9 +38,21 @@ class ArmRenderer:
         (self._arm,) = self.axes.plot([], [], [], "-o", color="tab:blue", linewidth=4, markersize=4)
         (self._tool,) = self.axes.plot([], [], [], "o", color="tab:orange", markersize=7)
         (self._goal,) = self.axes.plot([], [], [], "*", color="tab:red", markersize=14)
+        (self._path,) = self.axes.plot([], [], [], "-", color="tab:orange", linewidth=1.5)
+        self._title = self.axes.set_title("", fontsize=9)
 
-    def draw(self, link_positions: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        """Render links (K, 3) and goal (3,), world frame metres, to an RGB image."""
+    def draw(
+        self,
+        link_positions: np.ndarray,
+        goal: np.ndarray,
+        path: np.ndarray | None = None,
+        title: str = "",
+    ) -> np.ndarray:
+        """Render links (K, 3) and goal (3,), world frame metres, to an RGB image; ``path``
+        (T, 3): the tool's positions so far, drawn as a line; ``title`` above the axes."""
+        trail = np.zeros((0, 3)) if path is None else np.asarray(path).reshape(-1, 3)
+        self._path.set_data_3d(*trail.T)
+        self._title.set_text(title)
         self._arm.set_data_3d(*link_positions.T)
         self._tool.set_data_3d(*link_positions[-1:].T)
         self._goal.set_data_3d([goal[0]], [goal[1]], [goal[2]])
