@@ -12,6 +12,7 @@ import dataclasses
 import errno
 import io
 import json
+import math
 import numbers
 import os
 import tempfile
@@ -257,18 +258,51 @@ class CorruptFile(ValueError):
     cannot be read: the message names it and says whether the command can go on without it."""
 
 
+NAN_FIELDS = frozenset({
+    "iqm", "mean", "std", "median", "ci_low", "ci_high", "mean_steps_on_success", "delta",
+    "worst_lower_bound", "final_distance_mean_m", "final_distance_median_m",
+    "final_distance_p90_m",
+})  # fmt: skip
+"""Float fields whose ``null`` in a file is NaN (an interval of one seed, an IQM of fewer than
+four, no success to count steps on): strict JSON has no NaN (issue 52 item 6), so
+:func:`write_json` writes ``null`` and :func:`loads` reads these back as NaN."""
+
+
+def strict(data: Any) -> Any:
+    """``data`` with every NaN or infinite float as None: what strict JSON can hold."""
+    if isinstance(data, float) and not math.isfinite(data):
+        return None
+    if isinstance(data, dict):
+        return {k: strict(v) for k, v in data.items()}
+    if isinstance(data, list | tuple):
+        return [strict(v) for v in data]
+    return data
+
+
+def loads(text: str) -> Any:
+    """JSON as this project writes it: :data:`NAN_FIELDS` read back as NaN where ``null``
+    (files from before 2026-12-23 hold a bare ``NaN``, which this reads too)."""
+
+    def hook(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+        return {k: math.nan if v is None and k in NAN_FIELDS else v for k, v in pairs}
+
+    return json.loads(text, object_pairs_hook=hook)
+
+
 def read_json(path: str | os.PathLike[str], then: str) -> Any:
-    """The JSON in ``path`` (NaN allowed); one that cannot be read raises :class:`CorruptFile`
+    """The JSON in ``path`` (:func:`loads`); one that cannot be read raises :class:`CorruptFile`
     naming the file, followed by ``then``: what the command does about it or what to do."""
     try:
-        return json.loads(Path(path).read_text())
+        return loads(Path(path).read_text())
     except (UnicodeDecodeError, json.JSONDecodeError) as error:
         raise CorruptFile(f"{path}: not readable JSON ({error}); {then}") from None
 
 
 def write_json(path: str | os.PathLike[str], data: Any) -> None:
-    """``data`` as indented JSON (NaN allowed) with :func:`atomic_write_bytes`."""
-    atomic_write_bytes(path, (json.dumps(data, indent=2, allow_nan=True) + "\n").encode())
+    """``data`` as indented strict JSON (NaN and infinities as ``null``: ``jq``, JavaScript and
+    most readers refuse a bare NaN) with :func:`atomic_write_bytes`."""
+    text = json.dumps(strict(data), indent=2, allow_nan=False)
+    atomic_write_bytes(path, (text + "\n").encode())
 
 
 def atomic_write_png(figure: Any, path: str | os.PathLike[str], dpi: float | None = None) -> Path:
@@ -289,7 +323,8 @@ def _umask() -> int:
 def save_config(config: Any, path: str | os.PathLike[str], **metadata: Any) -> None:
     """Write ``{"config": ..., **metadata}`` as JSON, atomically; :func:`load_config` reads it."""
     payload = {"config": config_to_dict(config), **metadata}
-    atomic_write_bytes(path, (json.dumps(payload, indent=2) + "\n").encode())
+    text = json.dumps(strict(payload), indent=2, allow_nan=False)
+    atomic_write_bytes(path, (text + "\n").encode())
 
 
 @dataclasses.dataclass(frozen=True)

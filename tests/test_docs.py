@@ -6,6 +6,7 @@ import functools
 import html
 import http.server
 import importlib.util
+import json
 import os
 import re
 import shutil
@@ -165,3 +166,16 @@ def test_the_site_builds_strictly_with_the_notebooks_rendered(tmp_path):
         screenshot(site, page, chromium, tmp_path, shot)
         pixels = matplotlib.image.imread(shot)
         assert pixels.shape[0] >= 600 and pixels[..., :3].std() > 0.05, f"{shot.name}: blank"
+
+
+def test_every_committed_json_file_is_strict_json():
+    """Issue 52 item 7 of the attack: ``"iqm": NaN`` is not JSON (``jq`` and JavaScript refuse
+    it); NaN is written as null, and read back as NaN where it is a float field."""
+
+    def refuse(constant: str) -> None:
+        raise ValueError(f"{constant} is not JSON")
+
+    files = sorted((ROOT / "results").rglob("*.json"))
+    assert files
+    for path in files:
+        json.loads(path.read_text(), parse_constant=refuse)

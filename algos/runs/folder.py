@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from algos.config import CorruptFile, read_json, write_json
+from algos.config import CorruptFile, loads, read_json, write_json
 from algos.stats import steps_to_converge
 
 if TYPE_CHECKING:
@@ -135,7 +135,7 @@ def read_evaluation(folder: Path, c: int) -> dict[str, Any] | None:
     if not path.is_file():
         return None
     try:
-        record = json.loads(path.read_text())
+        record = loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
         record, reason = None, f"not readable JSON ({error})"
     else:
