@@ -251,8 +251,8 @@ class Agent:
 
     def export(self, path: str | os.PathLike[str]) -> Path:
         """Write the deterministic policy, observations in and actions in the env's units out, to
-        ``path``: ONNX for ``.onnx`` (opset 18, a dynamic batch axis; needs ``pip install
-        onnx onnxscript``), TorchScript for ``.pt`` or ``.ts`` (``torch.jit.load``). It runs
+        ``path``: ONNX for ``.onnx`` (opset 18, a dynamic batch axis; needs ``pip install -e
+        ".[export]"``), TorchScript for ``.pt`` or ``.ts`` (``torch.jit.load``). It runs
         without this package; docs: The agents, "Export"."""
         return export_policy(self, path)
 

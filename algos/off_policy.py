@@ -160,12 +160,14 @@ class OffPolicyAgent(Agent):
         actions = self._act(obs, layers)  # in [-1, 1], as the buffer keeps them (SB3)
         new_obs, rewards, terminated, truncated, infos = self.env.step(self.to_env_actions(actions))
         ended = terminated | truncated
+        step = self.num_timesteps + self.config.n_envs
+        check_env_output(self.env, step, observation=new_obs, reward=rewards)
         next_obs = new_obs
-        if ended.any():
+        if ended.any():  # only the ended rows differ from new_obs: only they are checked again
+            finals = final_observations(infos, ended)
+            check_env_output(self.env, step, final_observation=finals)
             next_obs = new_obs.copy()
-            next_obs[ended] = final_observations(infos, ended)
-        check_env_output(self.env, self.num_timesteps + self.config.n_envs, observation=new_obs,
-                         reward=rewards, final_observation=next_obs)  # fmt: skip
+            next_obs[ended] = finals
         self.buffer.add(obs, actions, rewards, next_obs, terminated)
         self.stats.update(rewards, terminated, truncated, infos)
         self._obs = new_obs
