@@ -217,13 +217,26 @@ def test_a_sitting_is_on_record_from_its_start_and_a_killed_one_keeps_its_time(m
     assert spent_wall_s(study) == pytest.approx(killed["wall_s"], abs=0.01)
 
 
+def _heartbeat_written(folder: Path) -> bool:
+    """Whether the study in ``folder`` holds a sitting past its first heartbeat."""
+    if not (folder / "kin-panda-ppo" / "journal.log").exists():
+        return False
+    try:
+        study = load(folder)
+    except KeyError:  # the journal is there, the study not yet
+        return False
+    return any(s["wall_s"] >= hpo.sitting.HEARTBEAT_S for s in sittings(study))
+
+
 def test_a_sigkilled_sitting_counts_towards_the_time_budget(tmp_path):
     """Issue 50 item 2: ``--time-budget 1m``, SIGKILL at 45 s, and the rerun said "0 s of its 1
     min budget spent" and trained 60 s more."""
     command = [sys.executable, "-m", "hpo.run", "--out", str(tmp_path), *TINY, "--timesteps",
                "60000", "--n-trials", "3", "--workers", "1", "--time-budget", "1m"]  # fmt: skip
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    time.sleep(hpo.sitting.HEARTBEAT_S + 8)  # past a heartbeat
+    beaten = time.monotonic() + 240  # start-up under a loaded CI takes a while: wait for a beat
+    while not _heartbeat_written(tmp_path) and time.monotonic() < beaten and process.poll() is None:
+        time.sleep(1)
     process.send_signal(signal.SIGKILL)
     process.wait()
     (killed,) = sittings(load(tmp_path))
