@@ -17,7 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from algos.config import read_json
+from algos.core.io import read_json
 from algos.parsing import command_parser
 from algos.stats import mean_difference
 

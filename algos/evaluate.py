@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 from gymnasium.vector import AutoresetMode
 
-from algos.threads import DEFAULT_THREADS, check_threads, held_threads
+from algos.core.threads import DEFAULT_THREADS, check_threads, held_threads
 from kin_panda import EVAL_MAX_EPISODE_STEPS
 from kin_panda.reach import GOAL_HIGH_M, GOAL_LOW_M
 from kin_panda.vector import KinPandaReachVectorEnv
@@ -87,7 +87,7 @@ def evaluate(
 
     The default is the paper's test: 100,000 targets from ``EVAL_SEED``, 5 steps, deterministic.
     It computes on ``threads`` (default: the agent's own ``threads``, else 1), held as
-    ``learn`` holds them (:func:`algos.threads.held_threads`), so its figure does not depend on
+    ``learn`` holds them (:func:`algos.core.threads.held_threads`), so its figure does not depend on
     the machine's core count or thread variables.
     """
     act = as_policy_fn(policy)

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import math
 import textwrap
+from collections.abc import Sequence
 from typing import Any, NoReturn
 
 import yaml
@@ -135,3 +136,17 @@ def command_parser(prog: str, doc: str | None) -> argparse.ArgumentParser:
     double backquotes dropped), every option's default shown in ``--help``, errors one line."""
     description = (doc or "").split("\n\n")[0].replace("``", "")
     return CommandParser(prog=prog, description=description, formatter_class=HelpFormatter)
+
+
+def parse_overrides(texts: Sequence[str]) -> dict[str, Any]:
+    """``--set FIELD=VALUE`` flags as a dict, one value each, for a command that trains one
+    config per source (``hpo.validate``; ``algos.train --set`` crosses several values)."""
+    overrides: dict[str, Any] = {}
+    for text in texts:
+        name, values = parse_set(text)
+        if len(values) != 1:
+            raise ValueError(f"--set {text!r}: one value (this command trains each config once)")
+        if name in overrides:
+            raise ValueError(f"--set names {name!r} twice")
+        overrides[name] = values[0]
+    return overrides

@@ -4,7 +4,7 @@
     python -m algos.pendulum --algo sac --seeds 0
 
 Pendulum-v1 is the first env a learner tries, and its actions are in [-2, 2], not [-1, 1]: it
-is taken by its id, as SB3 takes it (``algos.envs.make_vector_env``; SAC maps its squashed
+is taken by its id, as SB3 takes it (``algos.core.envs.make_vector_env``; SAC maps its squashed
 actions onto the bounds as SB3's ``unscale_action`` does, PPO clips to them as SB3's PPO does).
 Each seed trains ours and then SB3's on the same hyperparameters (:data:`ZOO`: rl-zoo3's
 ``hyperparams/ppo.yml`` and ``sac.yml`` entries for Pendulum-v1, the rest each library's
@@ -26,9 +26,9 @@ import numpy as np
 import torch
 
 from algos.parsing import command_parser, parse_int_list
+from algos.peers.sb3 import require_sb3
 from algos.provenance import cpu_model
 from algos.registry import algorithm, resolve_config
-from algos.sb3 import require_sb3
 
 ENV_ID = "Pendulum-v1"
 EPISODES = 10

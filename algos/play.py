@@ -22,11 +22,12 @@ import numpy as np
 import torch
 from PIL import Image
 
-from algos.agent import AgentFileError
-from algos.config import config_from_dict, read_json
+from algos.core.agent import AgentFileError
+from algos.core.config import config_from_dict
+from algos.core.io import read_json
 from algos.evaluate import evaluate
 from algos.parsing import command_parser
-from algos.registry import ALGOS, agent_class
+from algos.registry import ALGOS, agent_class, load_sb3
 from kin_panda import EVAL_MAX_EPISODE_STEPS
 from kin_panda.reach import KinPandaReachEnv
 
@@ -53,10 +54,8 @@ def load_policy(source: Path) -> tuple[Any, str]:
         record = read_json(path.parent.parent / "config.json", "it names the SB3 agent's config")
         algo = record["algo"]
         config = config_from_dict(agent_class(algo).config_class, record["config"])
-        from algos import sb3  # SB3 is an optional extra
 
-        sb3.require_sb3()
-        return sb3.load_sb3(algo, config, path), algo
+        return load_sb3(algo, config, path), algo
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
         algo = payload["algo"]

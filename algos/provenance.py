@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from algos.config import write_json
+from algos.core.io import write_json
 
 
 def versions() -> dict[str, str]:

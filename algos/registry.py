@@ -12,8 +12,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from algos import ppo, sac, td3
-from algos.agent import Agent
-from algos.config import Param, config_from_dict, load_config
+from algos.core.agent import Agent
+from algos.core.config import config_from_dict, load_config
+from algos.core.tuning import Param
+from algos.peers import sb3
 
 
 @dataclass(frozen=True)
@@ -113,13 +115,13 @@ def batched_study(**settings: Any) -> StudyDefaults:
 
 
 def _stacked_sac(agents: list[Any]) -> Any:
-    from algos.stacked import StackedSAC  # the group's module imports SAC's
+    from algos.sac.stacked import StackedSAC  # the group's module imports SAC's
 
     return StackedSAC(agents)
 
 
 def _sac_stacking_refusal(config: Any) -> str | None:
-    from algos.stacked import stacking_refusal
+    from algos.sac.stacked import stacking_refusal
 
     return stacking_refusal(config)
 
@@ -232,3 +234,20 @@ def resolve_config(
     cls = agent_class(algo).config_class
     config = load_config(cls, source, presets(algo), algo)
     return config_from_dict(cls, overrides, config) if overrides else config
+
+
+def make_sb3(algo: str, config: Any) -> Any:
+    """SB3's model of ``algo`` with ``config``'s hyperparameters (the entry's ``sb3_builder``)."""
+    builder = algorithm(algo).sb3_builder
+    if builder is None:
+        peers = sorted(a for a, entry in ALGOS.items() if entry.sb3_builder is not None)
+        raise ValueError(f"no SB3 peer for algorithm {algo!r}; peers: {peers}")
+    sb3.require_sb3()
+    return builder(config)
+
+
+def load_sb3(algo: str, config: Any, path: Any, include_buffer: bool = False) -> Any:
+    """SB3's model of ``algo`` saved at ``path`` (:func:`algos.peers.sb3.load_model`), ready to
+    train on; ``include_buffer`` refills an off-policy model's replay buffer."""
+    sb3.require_sb3()
+    return sb3.load_model(str(algorithm(algo).sb3_class), config, path, include_buffer)

@@ -47,8 +47,8 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 
-from algos.config import disk_full, disk_full_text
-from algos.envs import EnvOutputError
+from algos.core.envs import EnvOutputError
+from algos.core.io import disk_full, disk_full_text
 from algos.runs.experiment import ExperimentClash, prepare
 from algos.runs.processes import stop_on_sigterm
 from algos.runs.spec import build_parser

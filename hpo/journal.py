@@ -36,7 +36,7 @@ from optuna.storages import JournalStorage
 from optuna.storages.journal import JournalFileBackend, JournalFileOpenLock
 
 from algos.runs.processes import process_alive
-from hpo.storage import StudyError
+from hpo.errors import StudyError
 
 SEAL = b"\t<a torn record, sealed by the next writer>"
 """What a writer appends to a torn last line before its own records (then a newline)."""

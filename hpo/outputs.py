@@ -14,14 +14,8 @@ from typing import Any
 import optuna
 from optuna.trial import TrialState
 
-from algos.config import (
-    CorruptFile,
-    atomic_write_bytes,
-    atomic_write_png,
-    config_from_dict,
-    read_json,
-    save_config,
-)
+from algos.core.config import config_from_dict, save_config
+from algos.core.io import CorruptFile, atomic_write_bytes, atomic_write_png, read_json
 from algos.registry import algorithm
 from hpo.pick import validation_table
 from hpo.study import search_space

@@ -38,15 +38,16 @@ from typing import Any
 import optuna
 import torch
 
-from algos.config import disk_full, disk_full_text
+from algos.core.io import disk_full, disk_full_text
+from algos.core.threads import DEFAULT_THREADS, thread_settings
 from algos.parsing import command_parser, parse_int_list
 from algos.provenance import cpu_model, machine, versions
-from algos.registry import ALGOS, algorithm
+from algos.registry import ALGOS, algorithm, stacking_algos
 from algos.runs.processes import stop_on_sigterm
-from algos.threads import DEFAULT_THREADS, thread_settings
+from hpo.errors import StudyError
 from hpo.outputs import budget_text, dashboard_hint, write_outputs
 from hpo.sitting import SittingRecord, StudyRequest, finished_trials, hours_text, run_workers
-from hpo.storage import STORAGE_ENV, HeartbeatOptions, StudyError, open_storage, redact_argv
+from hpo.storage import STORAGE_ENV, HeartbeatOptions, open_storage, redact_argv
 from hpo.study import (
     METRICS,
     PRUNERS,
@@ -204,10 +205,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "outside goes on where it stopped when its config runs again; 0: none "
                         + by_algo("resume_every"))  # fmt: skip
     p.add_argument("--stack-seeds", type=int, default=1, metavar="N",
-                   help="SAC: up to N seeds of a trial (--seeds) trained together in one "
-                        "process, and of a validated one (--validate) (algos.stacked: each as "
-                        "alone up to float rounding; the trial's 'stacked' attribute names "
-                        "them)")  # fmt: skip
+                   help=f"up to N seeds of a trial (--seeds) trained together in one process, "
+                        f"and of a validated one (--validate), for "
+                        f"{' and '.join(stacking_algos()).upper()} (each as alone up to float "
+                        "rounding; the trial's 'stacked' attribute names them)")  # fmt: skip
     p.add_argument("--out", type=Path, default=Path("runs/hpo"), help="parent of study folders")
     p.add_argument("--validate", type=int, nargs="?", const=3, default=0, metavar="K",
                    help="then train the K (3) best trials again to 100K steps on unseen seeds "

@@ -22,11 +22,12 @@ import optuna
 import torch
 from tqdm import tqdm
 
+from algos.core.threads import DEFAULT_THREADS, thread_settings
 from algos.parsing import at_least, folder_name
 from algos.provenance import cpu_model
 from algos.registry import algorithm, stacking_algos
-from algos.threads import DEFAULT_THREADS, thread_settings
-from hpo.storage import STORAGE_ENV, HeartbeatOptions, StudyError, open_storage
+from hpo.errors import StudyError
+from hpo.storage import STORAGE_ENV, HeartbeatOptions, open_storage
 from hpo.study import StudySettings, make_pruner, make_sampler
 from hpo.workers import SITTING_KEY, run_worker
 

@@ -17,9 +17,9 @@ from pathlib import Path
 import optuna
 from optuna.storages import RDBStorage
 
-
-class StudyError(ValueError):
-    """A study that cannot be opened or does not match the request: nothing was changed."""
+from hpo.errors import StudyError
+from hpo.journal import cut_journal, open_journal
+from hpo.study import StaleTrialRequeue
 
 
 @dataclasses.dataclass(frozen=True)
@@ -144,8 +144,6 @@ def open_storage(
     is created. A storage that cannot be opened raises :class:`StudyError` naming it, with its
     password masked.
     """
-    from hpo.journal import open_journal  # it imports StudyError from here
-
     if storage is None or (storage.endswith(".log") and "://" not in storage):
         path = folder / "journal.log" if storage is None else Path(storage)
         try:
@@ -168,7 +166,6 @@ def open_storage(
         with warnings.catch_warnings():  # heartbeats are "experimental" in Optuna's terms
             warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
             beat = heartbeat or HeartbeatOptions()
-            from hpo.study import StaleTrialRequeue  # the study's rules; it imports this module
 
             retry = StaleTrialRequeue(max_retry=beat.retry)
             rdb = RDBStorage(
@@ -192,8 +189,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     """``python -m hpo.storage cut JOURNAL``: :func:`hpo.journal.cut_journal`, said in one
     line."""
     import argparse
-
-    from hpo.journal import cut_journal
 
     parser = argparse.ArgumentParser(
         prog="python -m hpo.storage",

@@ -20,9 +20,10 @@ import numpy as np
 import optuna
 from optuna.trial import TrialState
 
-from algos.config import check_space, config_from_dict, config_to_dict
+from algos.core.config import config_from_dict, config_to_dict
+from algos.core.tuning import check_space
 from algos.registry import DEFAULT_ALGO, algorithm, resolve_config
-from hpo.storage import StudyError
+from hpo.errors import StudyError
 
 PRUNERS = ("median", "none", "halving")
 METRICS = ("success", "reward")

@@ -24,13 +24,15 @@ from typing import Any
 import numpy as np
 import optuna
 
-from algos.agent import NonFiniteError
-from algos.config import config_to_dict
+from algos.core.agent import NonFiniteError
+from algos.core.config import config_to_dict
+from algos.core.threads import DEFAULT_THREADS
 from algos.registry import algorithm
 from algos.runs.folder import read_metrics
+from algos.runs.job import OutOfTime, RunJob, check_deadline
 from algos.runs.many import train_stacked
-from algos.runs.run import OutOfTime, RunJob, check_deadline, paused_on_record, train_run
-from algos.threads import DEFAULT_THREADS
+from algos.runs.points import paused_on_record
+from algos.runs.run import train_run
 from hpo.study import StudySettings, scored_steps, trial_config
 
 __all__ = ["OutOfTime", "RunDiverged", "check_deadline", "objective", "stack_groups",

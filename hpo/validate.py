@@ -24,33 +24,27 @@ study's best is validated stops at the first checkpoint (:func:`validate`'s two 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import sys
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import optuna
 import torch
 
-from algos.config import (
-    atomic_write_bytes,
-    config_from_dict,
-    read_json,
-    save_config,
-    write_json,
-)
+from algos.core.config import config_from_dict, save_config
+from algos.core.io import atomic_write_bytes, read_json, write_json
 from algos.evaluate import N_TARGETS
-from algos.parsing import command_parser, parse_int_list
-from algos.registry import ALGOS, algorithm
+from algos.parsing import command_parser, parse_int_list, parse_overrides
+from algos.registry import ALGOS, algorithm, stacking_algos
 from algos.runs.experiment import Experiment, build
 from algos.runs.folder import process_wall_s, stacked_groups, training_wall_s
+from algos.runs.job import DEFAULT_SAVE_EVERY
 from algos.runs.processes import stop_on_sigterm
-from algos.runs.run import DEFAULT_SAVE_EVERY
 from algos.runs.spec import ExperimentSpec
-from algos.sac import ENGINES
+from hpo.errors import StudyError
 from hpo.pick import (
     RULE,
     VALIDATION_HEADING,
@@ -62,34 +56,38 @@ from hpo.pick import (
     validation_table,
     worst_lower_bound,
 )
-from hpo.storage import STORAGE_ENV, StudyError, open_storage
+from hpo.storage import STORAGE_ENV, open_storage
 
 DEFAULT_SEEDS = (100, 101, 102)
 """Validation seeds: no study's default seeds (0, 1) and no report row's (0-4)."""
 DEFAULT_CHECKPOINTS = (20_000, 50_000, 100_000)
 
 
-def trial_config(trial: optuna.trial.FrozenTrial, algo: str, engine: str | None = None) -> Any:
-    """A trial's config; ``engine``: SAC's gradient engine to train it on instead (``"numpy"``:
-    the same update to float tolerance, faster; :mod:`algos.sac_numpy`)."""
-    config = config_from_dict(algorithm(algo).agent_class.config_class, trial.user_attrs["config"])
-    if engine is None:
+def trial_config(
+    trial: optuna.trial.FrozenTrial, algo: str, overrides: Mapping[str, Any] | None = None
+) -> Any:
+    """A trial's config, with field ``overrides`` on top (``--set engine=numpy``: SAC's same
+    update to float tolerance, faster); ``ValueError`` names a field or value at fault."""
+    cls = algorithm(algo).agent_class.config_class
+    config = config_from_dict(cls, trial.user_attrs["config"])
+    if not overrides:
         return config
-    if not hasattr(config, "engine"):
-        raise ValueError(f"--engine {engine}: {algo} has one engine (SAC has torch and numpy)")
-    return dataclasses.replace(config, engine=engine)
+    try:
+        return config_from_dict(cls, overrides, config)
+    except ValueError as error:
+        raise ValueError(f"--set: {error}") from None
 
 
 def save_trial_config(
     study: optuna.Study,
     trial: optuna.trial.FrozenTrial,
     path: Path,
-    engine: str | None = None,
+    overrides: Mapping[str, Any] | None = None,
     **metadata: Any,
 ) -> None:
     """A trial's full config as the JSON ``algos.train --config`` loads, with its provenance."""
     algo = study.user_attrs["settings"]["algo"]
-    save_config(trial_config(trial, algo, engine), path, algo=algo, study=study.study_name,
+    save_config(trial_config(trial, algo, overrides), path, algo=algo, study=study.study_name,
                 trial=trial.number, score=trial.value, **metadata)  # fmt: skip
 
 
@@ -125,14 +123,15 @@ def plan(
     jobs: int = 2,
     save_every: int | None = None,
     stack_seeds: int = 1,
-    engine: str | None = None,
+    overrides: Mapping[str, Any] | None = None,
 ) -> tuple[Experiment, list[optuna.trial.FrozenTrial]]:
     """The validation experiment of ``study`` (in ``folder/validation``), its config files
     written; ``ValueError`` names what is wrong before anything is written. ``save_every``:
     env steps between resume points (default: the algorithm's ``save_every`` in
     ``algos.registry``); ``stack_seeds``: seeds of a trial trained together, for an algorithm
-    that stacks them (``algos.train --stack-seeds``); ``engine``: SAC's gradient engine for
-    the runs (:func:`trial_config`; ``best_config.json`` stays the trial's own config)."""
+    that stacks them (``algos.train --stack-seeds``); ``overrides``: fields set on every
+    trial's config for the runs (:func:`trial_config`; ``best_config.json`` stays the trial's
+    own config)."""
     settings = study.user_attrs.get("settings")
     if settings is None:
         raise ValueError(f"study {study.study_name!r} was not made by hpo.run")
@@ -142,8 +141,6 @@ def plan(
         raise ValueError(f"--top-k={top_k}: must be >= 1")
     if stack_seeds > 1 and algorithm(algo).stack is None:
         raise ValueError(f"--stack-seeds={stack_seeds}: {algo} does not train stacked")
-    if stack_seeds > 1 and engine not in (None, "torch"):
-        raise ValueError(f"--stack-seeds={stack_seeds}: stacked seeds train on --engine torch")
     used = set(settings["seeds"]) & set(seeds)
     if used:
         raise ValueError(f"--seeds {sorted(used)}: the study trains on them; validate on others")
@@ -161,22 +158,22 @@ def plan(
                 f"{root} validated {', '.join(held)}; the study's top {top_k} is now "
                 f"{', '.join(wanted)}: move {root} away to validate again"
             )
-    configs = [trial_config(t, algo, engine) for t in trials]  # all checked before any write
+    configs = [trial_config(t, algo, overrides) for t in trials]  # all checked before any write
     paths = [folder / "validation_configs" / f"{label(t)}.json" for t in trials]
     cls = algorithm(algo).agent_class.config_class
     again = f"move {folder / 'validation_configs'} and {root} away to validate again"
     for config, path in zip(configs, paths, strict=True):
         if path.is_file() and config_from_dict(cls, read_json(path, again)["config"]) != config:
-            raise ValueError(f"{path} holds another config (another --engine?): {again}")
+            raise ValueError(f"{path} holds another config (another --set?): {again}")
     with tempfile.TemporaryDirectory() as scratch:  # the whole command checked, nothing kept
         drafts = [Path(scratch) / f"{label(t)}.json" for t in trials]
         for trial, path in zip(trials, drafts, strict=True):
-            save_trial_config(study, trial, path, engine)
+            save_trial_config(study, trial, path, overrides)
         build(validation_spec(algo, drafts, seeds, timesteps, checkpoints, eval_targets, folder,
                               jobs, save_every, stack_seeds))  # fmt: skip
     for trial, path in zip(trials, paths, strict=True):
         if not path.is_file():
-            save_trial_config(study, trial, path, engine)
+            save_trial_config(study, trial, path, overrides)
     spec = validation_spec(algo, paths, seeds, timesteps, checkpoints, eval_targets, folder, jobs,
                            save_every, stack_seeds)  # fmt: skip
     return build(spec), trials
@@ -307,13 +304,13 @@ def build_parser():
     p.add_argument("--eval-targets", type=int, default=N_TARGETS, help="targets of each test")
     p.add_argument("--jobs", type=int, default=2, help="runs trained in parallel processes")
     p.add_argument("--stack-seeds", type=int, default=1, metavar="N",
-                   help="SAC: up to N seeds of a trial trained together in one process "
-                        "(algos.stacked: each as alone up to float rounding; summary.md names "
-                        "them)")  # fmt: skip
-    p.add_argument("--engine", choices=ENGINES, default=None,
-                   help="SAC: the gradient engine of the runs; numpy is the same update to "
-                        "float tolerance, faster on CPU (algos.sac_numpy); default: the "
-                        "trials' own (torch)")  # fmt: skip
+                   help=f"up to N seeds of a trial trained together in one process, for "
+                        f"{' and '.join(stacking_algos()).upper()} (each as alone up to float "
+                        "rounding; summary.md names them)")  # fmt: skip
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="a field set on every trial's config for the runs, repeatable (SAC's "
+                        "engine=numpy: the same update to float tolerance, faster on CPU); "
+                        "best_config.json stays the trial's own")  # fmt: skip
     per_algo = ", ".join(f"{a.upper()} {entry.save_every}" for a, entry in ALGOS.items())
     p.add_argument("--save-every", type=int, default=argparse.SUPPRESS,
                    help=f"env steps between resume points; a rerun may change it (default: "
@@ -350,7 +347,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             jobs=args.jobs,
             save_every=getattr(args, "save_every", None),
             stack_seeds=args.stack_seeds,
-            engine=args.engine,
+            overrides=parse_overrides(args.set),
         )
     except (ValueError, StudyError) as error:
         parser.error(str(error))

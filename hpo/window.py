@@ -35,11 +35,12 @@ import optuna
 from optuna.trial import FrozenTrial, TrialState
 
 from algos.compare import evaluation_key
-from algos.config import read_json, without_seed
+from algos.core.config import without_seed
+from algos.core.io import read_json
 from algos.parsing import command_parser
 from algos.runs.summary import steps_label
+from hpo.errors import StudyError
 from hpo.pick import worst_lower_bound
-from hpo.storage import StudyError
 from hpo.study import StudySettings
 from hpo.validate import load_study_folder
 

@@ -26,11 +26,11 @@ from typing import Any
 import optuna
 from optuna.trial import TrialState
 
-from algos.agent import NonFiniteError
-from algos.config import disk_full, disk_full_text
+from algos.core.agent import NonFiniteError
+from algos.core.io import disk_full, disk_full_text
 from algos.runs.processes import process_alive
+from hpo.errors import StudyError
 from hpo.journal import OwnedJournalLock
-from hpo.storage import StudyError
 from hpo.study import COUNTED, StudySettings, requeue
 from hpo.trial import OutOfTime, objective
 

@@ -24,8 +24,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import least_squares
 
-from kin_panda.reach import GOAL_HIGH_M, GOAL_LOW_M
-from kin_panda.robot import PandaKinematics, load_panda
+from kin_panda.robot import GOAL_HIGH_M, GOAL_LOW_M, PandaKinematics, load_panda
 
 
 def reachable_box(

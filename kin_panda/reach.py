@@ -14,12 +14,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from kin_panda.robot import PandaKinematics, load_panda
+from kin_panda.robot import GOAL_HIGH_M, GOAL_LOW_M, PandaKinematics, load_panda
 
-GOAL_LOW_M = np.array([-0.15, -0.15, 0.0])
-"""Lower corner of the goal box, world frame, metres (panda-gym's Reach, goal_range=0.3)."""
-GOAL_HIGH_M = np.array([0.15, 0.15, 0.3])
-"""Upper corner of the goal box, world frame, metres."""
 ACTION_DIM = 7
 REWARD_TYPES = ("dense", "sparse")
 OBS_TYPES = ("state", "dict")

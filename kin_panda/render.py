@@ -14,7 +14,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from kin_panda.reach import GOAL_HIGH_M, GOAL_LOW_M
+from kin_panda.robot import GOAL_HIGH_M, GOAL_LOW_M
 
 
 class ArmRenderer:

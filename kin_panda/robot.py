@@ -29,6 +29,10 @@ LOCKED_JOINTS = ("panda_finger_joint1", "panda_finger_joint2")
 EE_FRAME = "panda_hand_tcp"
 BASE_POSITION_M = np.array([-0.6, 0.0, 0.0])
 """Robot base in the world frame, metres (panda-gym places the Panda here)."""
+GOAL_LOW_M = np.array([-0.15, -0.15, 0.0])
+"""Lower corner of the goal box, world frame, metres (panda-gym's Reach, goal_range=0.3)."""
+GOAL_HIGH_M = np.array([0.15, 0.15, 0.3])
+"""Upper corner of the goal box, world frame, metres."""
 Q0_RAD = np.array([0.0, 0.41, 0.0, -1.85, 0.0, 2.26, 0.79])
 """panda-gym's neutral configuration, the start of every episode, radians."""
 SMALL_BATCH = 24

@@ -4,11 +4,11 @@ import argparse
 
 import pytest
 
-import algos.bench
+import algos.bench.cli
 import hpo.bench
 import kin_panda.bench
 from algos.runs.spec import build_parser as train_parser
-from hpo.report import build_parser as report_parser
+from hpo.report.cli import build_parser as report_parser
 from hpo.run import build_parser as run_parser
 from hpo.validate import build_parser as validate_parser
 
@@ -33,7 +33,7 @@ def test_every_option_is_explained_with_its_default(parser, prog):
 
 @pytest.mark.parametrize(
     ("module", "prog"),
-    [(algos.bench, "python -m algos.bench"), (hpo.bench, "python -m hpo.bench"),
+    [(algos.bench.cli, "python -m algos.bench"), (hpo.bench, "python -m hpo.bench"),
      (kin_panda.bench, "python -m kin_panda.bench")],
 )  # fmt: skip
 def test_the_benches_are_named_as_they_are_run(module, prog, capsys):

@@ -1,11 +1,13 @@
-"""The layers of docs/layout.md, checked on the code: each imports only from the ones above it,
-and no module but an algorithm's own file grows past about 400 lines."""
+"""The house of docs/layout.md, checked on the code: each layer imports only from the ones above
+it, no import circle (counting imports inside functions), and no module but an algorithm's own
+grows past about 400 lines. No generic module names an algorithm: tests/algos/test_registry.py."""
 
 from __future__ import annotations
 
 import ast
 import shutil
 import subprocess
+from graphlib import CycleError, TopologicalSorter
 from pathlib import Path
 
 import pytest
@@ -15,10 +17,12 @@ LAYERS = ("the env", "agents", "runs", "studies")
 """Top to bottom: ``kin_panda``; ``algos``; ``algos.runs``; ``hpo``."""
 COMMANDS = {"algos.train": "runs"}
 """A layer's command kept where ``python -m`` has always found it (the results record it)."""
-OWN_FILES = {"algos/ppo.py", "algos/sac.py", "algos/td3.py"}
-"""An algorithm reads top to bottom in its own file, however long."""
-MAX_LINES = 420
-"""About 400 (issue 36): a module past it holds two jobs."""
+ALGORITHM_PACKAGES = ("algos.ppo", "algos.sac", "algos.td3")
+"""One algorithm each: its config and spaces, its agent, its SB3 builder."""
+MAX_LINES = 400
+"""Issue 51: a module past it holds two jobs."""
+MAX_ALGORITHM_LINES = 500
+"""An algorithm's agent reads top to bottom in its own module, config and spaces split out."""
 
 
 def layer_of(module: str) -> str | None:
@@ -40,14 +44,14 @@ def module_name(path: Path) -> str:
 
 def imported(path: Path) -> list[tuple[int, str]]:
     """(line, module) of every import in ``path``, those inside functions too; ``from algos
-    import sb3`` counts as ``algos.sb3``."""
+    import sb3`` counts as ``algos.peers.sb3``."""
     found = []
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):
             found += [(node.lineno, alias.name) for alias in node.names]
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             found.append((node.lineno, node.module))
-            if node.module in ("kin_panda", "algos", "hpo", "algos.runs"):
+            if node.module.split(".")[0] in ("kin_panda", "algos", "hpo"):
                 found += [(node.lineno, f"{node.module}.{alias.name}") for alias in node.names]
     return found
 
@@ -68,12 +72,65 @@ def test_a_module_imports_only_from_its_layer_and_the_ones_above(path):
     assert below == [], f"{path.relative_to(ROOT)} imports from a layer below its own"
 
 
+def within(module: str, packages: tuple[str, ...]) -> bool:
+    return any(module == p or module.startswith(p + ".") for p in packages)
+
+
 @pytest.mark.parametrize("path", MODULES, ids=lambda p: str(p.relative_to(ROOT)))
-def test_no_module_but_an_algorithms_own_file_is_long(path):
-    if str(path.relative_to(ROOT)) in OWN_FILES:
-        return
+def test_no_module_but_an_algorithms_own_is_long(path):
+    cap = MAX_ALGORITHM_LINES if within(module_name(path), ALGORITHM_PACKAGES) else MAX_LINES
     lines = len(path.read_text().splitlines())
-    assert lines <= MAX_LINES, f"{path.relative_to(ROOT)}: {lines} lines; split it by what it does"
+    assert lines <= cap, f"{path.relative_to(ROOT)}: {lines} lines; split it by what it does"
+
+
+def import_graph(paths: list[Path]) -> dict[str, set[str]]:
+    """Each project module and the project modules it imports, anywhere in its file (``from
+    algos.sac import SAC`` is an edge to ``algos.sac``; ``from algos import registry`` to
+    ``algos.registry``). A package's parent, run implicitly first, is not an edge."""
+    names = {module_name(path): path for path in paths}
+    graph: dict[str, set[str]] = {}
+    for name, path in names.items():
+        edges = set()
+        for _, module in imported(path):
+            parts = module.split(".")
+            while parts and ".".join(parts) not in names:
+                parts.pop()
+            if parts and ".".join(parts) != name:
+                edges.add(".".join(parts))
+        graph[name] = edges
+    return graph
+
+
+def cycle_in(graph: dict[str, set[str]]) -> list[str] | None:
+    try:
+        tuple(TopologicalSorter(graph).static_order())
+    except CycleError as error:
+        return list(error.args[1])
+    return None
+
+
+def test_no_import_circle():
+    """Issue 51: four circles (registry <-> sb3, sac <-> sac_numpy, run <-> sb3_run, storage <->
+    journal/study) were held together by imports placed inside functions."""
+    assert cycle_in(import_graph(MODULES)) is None
+
+
+def test_the_circle_check_sees_a_circle_inside_a_function(tmp_path):
+    (tmp_path / "kin_panda").mkdir()
+    (tmp_path / "kin_panda" / "a.py").write_text("import kin_panda.b\n")
+    (tmp_path / "kin_panda" / "b.py").write_text("def f():\n    from kin_panda import a\n")
+    paths = sorted((tmp_path / "kin_panda").glob("*.py"))
+    graph = import_graph_in(paths, tmp_path)
+    assert sorted(set(cycle_in(graph) or [])) == ["kin_panda.a", "kin_panda.b"]
+
+
+def module_name_in(path: Path, root: Path) -> str:
+    return ".".join(path.relative_to(root).with_suffix("").parts)
+
+
+def import_graph_in(paths: list[Path], root: Path) -> dict[str, set[str]]:
+    names = {module_name_in(p, root) for p in paths}
+    return {module_name_in(p, root): {m for _, m in imported(p) if m in names} for p in paths}
 
 
 def test_the_check_sees_each_layer_and_a_violation():
@@ -81,7 +138,7 @@ def test_the_check_sees_each_layer_and_a_violation():
     assert layer_of("algos.runs.run") == "runs" and layer_of("algos.sac") == "agents"
     assert layer_of("algos.train") == "runs" and layer_of("optuna") is None
     imports = dict((m, line) for line, m in imported(ROOT / "algos" / "runs" / "sb3_run.py"))
-    assert "algos.sb3" in imports  # `from algos import sb3` is seen as the module it names
+    assert "algos.peers.sb3" in imports  # `from algos import sb3` is seen as the module it names
 
 
 def test_no_source_file_is_ignored_by_git():

@@ -20,25 +20,18 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from algos.config import (
-    CorruptFile,
-    config_from_dict,
-    config_to_dict,
-    ours_only_set,
-    read_json,
-    without_seed,
-    write_json,
-)
+from algos.core.config import config_from_dict, config_to_dict, ours_only_set, without_seed
+from algos.core.io import CorruptFile, read_json, write_json
+from algos.core.machine import check_machine
+from algos.core.threads import DEFAULT_THREADS, thread_settings
 from algos.evaluate import evaluation_targets
-from algos.machine import check_machine
 from algos.parsing import at_least, folder_name
 from algos.provenance import cpu_model, machine, versions
 from algos.registry import agent_class, algorithm, resolve_config, stacking_algos
+from algos.runs.job import DEFAULT_SAVE_EVERY, LIBRARIES, RunJob
 from algos.runs.many import run_jobs
-from algos.runs.run import DEFAULT_SAVE_EVERY, LIBRARIES, RunJob
 from algos.runs.spec import ExperimentSpec, parse_spec
 from algos.runs.summary import summarise
-from algos.threads import DEFAULT_THREADS, thread_settings
 
 EXPERIMENT_FORMAT = "kin-panda-experiment"
 
@@ -101,7 +94,7 @@ def build_jobs(
     if library not in LIBRARIES:
         raise ValueError(f"--library={library!r}: choose from {list(LIBRARIES)}")
     if library == "sb3":
-        from algos.sb3 import require_sb3
+        from algos.peers.sb3 import require_sb3
 
         require_sb3()
     at_least("--timesteps", timesteps)

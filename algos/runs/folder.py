@@ -14,16 +14,13 @@ import math
 import sys
 from collections.abc import Iterable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-from algos.config import CorruptFile, loads, read_json, write_json
+from algos.core.io import CorruptFile, loads, read_json, write_json
+from algos.runs.job import RunJob
 from algos.stats import steps_to_converge
-
-if TYPE_CHECKING:
-    from algos.runs.run import RunJob
-
 
 CURVE_METRIC = "ep_rew_mean"
 """The training curve: SB3's rollout/ep_rew_mean (mean return of the last 100 episodes)."""

@@ -14,16 +14,18 @@ from typing import Any
 
 import torch
 
-from algos.config import config_from_dict, save_config, without_seed
+from algos.core.config import config_from_dict, save_config, without_seed
 from algos.registry import agent_class, algorithm
 from algos.runs.folder import read_result
+from algos.runs.job import RunJob
+from algos.runs.points import paused_on_record
 from algos.runs.processes import FolderBusy, FolderLock, map_in_processes
-from algos.runs.run import OursRun, RunJob, ours_points, paused_on_record, train_run
+from algos.runs.run import OursRun, ours_points, train_run
 
 
 def train_stacked(jobs: Sequence[RunJob]) -> dict[str, dict[str, Any] | None]:
     """Train runs of one config (seeds apart) together, as one group of the algorithm's
-    ``stack`` (``algos.registry``; SAC's :class:`algos.stacked.StackedSAC`): each run keeps its
+    ``stack`` (``algos.registry``; SAC's :class:`algos.sac.stacked.StackedSAC`): each run keeps its
     own folder, metrics, checkpoints, evaluations and resume points, in a solo run's format (a
     stacked run resumes alone or stacked). ``result.json`` records the seeds it was stacked with.
 

@@ -9,96 +9,30 @@ trains many, stacked in one process or over worker processes.
 
 from __future__ import annotations
 
-import dataclasses
-import sys
 import time
-from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import torch
-from tqdm.auto import tqdm
 
 import kin_panda
-from algos.agent import Agent, NonFiniteError
-from algos.config import config_from_dict, save_config, write_json
-from algos.evaluate import evaluate
+from algos.core.agent import Agent, NonFiniteError
+from algos.core.config import config_from_dict, save_config
+from algos.core.threads import thread_settings
 from algos.provenance import exact_resume, record_resume
 from algos.registry import agent_class
 from algos.runs.folder import (
     MetricsLog,
     checkpoint_path,
-    evaluation_path,
-    read_evaluation,
     read_result,
     resume_path,
     run_record,
-    sb3_checkpoint_path,
     write_result,
 )
+from algos.runs.job import PAUSED, RunJob, check_deadline, progress_line
+from algos.runs.points import Point, evaluation_of, run_points
 from algos.runs.processes import FolderLock
-from algos.threads import thread_settings
-
-LIBRARIES = ("ours", "sb3")
-"""Whose agent trains: ours (algos/) or Stable-Baselines3's with the same config."""
-
-
-class OutOfTime(BaseException):
-    """A run's ``deadline`` passed while it trained (raised from its training callback, so at
-    the next rollout or 1,000 off-policy env steps, in any thread; a BaseException, as
-    KeyboardInterrupt, so no ``except Exception`` on the way out of training swallows it). The
-    run stops as a Ctrl-C stops it: its folder keeps the points it reached, and it resumes."""
-
-
-def check_deadline(deadline: float | None) -> None:
-    """Raise :class:`OutOfTime` once the clock (``time.time()``) is past ``deadline``."""
-    if deadline is not None and time.time() >= deadline:
-        raise OutOfTime()
-
-
-DEFAULT_SAVE_EVERY = 10_000
-"""Env steps between a run's resume points: a kill loses at most this much training (a SAC
-run of the paper's best config trains about 20 env steps/s here, so 10,000 steps is ~8 min)."""
-
-
-@dataclasses.dataclass(frozen=True)
-class RunJob:
-    """One (variant, seed) training run: everything a worker process needs."""
-
-    algo: str
-    label: str
-    seed: int
-    config: dict[str, Any]
-    timesteps: int
-    checkpoints: tuple[int, ...]
-    n_targets: int
-    eval_seed: int
-    folder: str
-    tensorboard: bool
-    progress_bar: bool
-    torch_threads: int
-    library: str = "ours"
-    """"ours" (algos/) or "sb3" (Stable-Baselines3's agent with the same config)."""
-    save_every: int = DEFAULT_SAVE_EVERY
-    """Env steps between resume points (``checkpoints/resume.pt``); 0: checkpoints only."""
-    stop_at: int | None = None
-    """Train no further than this env step in this call (our agents only): a run stopped there
-    short of ``timesteps`` is paused, not finished (no ``result.json``; its checkpoints are
-    written and a later call resumes it). Not part of the request, like ``save_every``."""
-    quiet: bool = False
-    """No progress lines on stderr (``--quiet``); not part of the request."""
-    deadline: float | None = None
-    """Stop training with :class:`OutOfTime` once ``time.time()`` passes this (a study's time
-    budget; our agents only), at the next callback; not part of the request."""
-
-    @property
-    def target(self) -> int:
-        """The env step this call trains to."""
-        return self.timesteps if self.stop_at is None else min(self.stop_at, self.timesteps)
-
-
-PAUSED = "paused"
-"""The status of a run stopped at its job's ``stop_at``: resumable, no ``result.json``."""
+from algos.runs.sb3_run import train_sb3_run
 
 
 def train_run(job: RunJob) -> dict[str, Any]:
@@ -128,8 +62,6 @@ def _train_owned_run(job: RunJob) -> dict[str, Any]:
     if job.library == "sb3":
         if job.stop_at is not None:
             raise ValueError("stop_at: SB3's runs train to their budget in one call")
-        from algos.runs.sb3_run import train_sb3_run  # SB3 is an optional extra; it imports us
-
         return train_sb3_run(job, config)
     return _learn_alone(OursRun(job, config))
 
@@ -162,7 +94,7 @@ def ours_points(job: RunJob) -> tuple[list[Point], dict[int, dict[str, Any]]]:
 class OursRun:
     """One run of our agent in its folder: resumed (or made) on construction, then trained by
     whoever calls ``agent.learn`` with :meth:`callback` (alone, or as a member of a
-    :class:`algos.stacked.StackedSAC`), and closed by :meth:`finish`. The callback writes the
+    :class:`algos.sac.stacked.StackedSAC`), and closed by :meth:`finish`. The callback writes the
     metrics rows, the checkpoints with their evaluations, and the resume points.
 
     The run goes on from its latest usable point (:func:`run_points`; ``found`` when the caller
@@ -290,131 +222,9 @@ class OursRun:
                            {**self._provenance(), **(extra or {})})  # fmt: skip
 
     def _provenance(self) -> dict[str, Any]:
-        """The threads this sitting held (:func:`algos.threads.thread_settings`), and
+        """The threads this sitting held (:func:`algos.core.threads.thread_settings`), and
         ``stacked_with``: the seeds the run trained stacked with, in this or an earlier sitting
         (our SAC agents keep it in their saved state)."""
         stacked = getattr(self.agent, "stacked_with", None)
         record: dict[str, Any] = {"threads": thread_settings(self.job.torch_threads)}
         return record if stacked is None else {**record, "stacked_with": list(stacked)}
-
-
-def progress_line(
-    job: RunJob,
-    steps: int,
-    start_steps: int,
-    start: float,
-    evaluation: dict[str, Any] | None = None,
-) -> None:
-    """A run's progress as one line on stderr, at its resume points and evaluations, when it
-    has no progress bar of its own (``--jobs`` > 1: the parent's bar counts finished runs only,
-    and a SAC run can take hours): its steps, speed and time to go, and the success measured."""
-    if job.progress_bar or job.quiet:
-        return
-    elapsed = time.perf_counter() - start
-    rate = (steps - start_steps) / elapsed if elapsed > 0 else 0.0
-    if steps > job.target:  # a rollout or vector step can end past the target: done
-        line = f"{job.label} seed {job.seed}: {steps:,} env steps, done ({rate:.1f}/s)"
-    else:
-        left = f", {tqdm.format_interval((job.target - steps) / rate)} to go" if rate > 0 else ""
-        line = f"{job.label} seed {job.seed}: {steps:,} of {job.target:,} env steps"
-        line += f" ({rate:.1f}/s{left})"
-    if evaluation is not None:
-        line += f"; success {evaluation['success_rate']:.2%} on {evaluation['n_targets']:,} targets"
-    print(line, file=sys.stderr, flush=True)
-
-
-@dataclasses.dataclass(frozen=True)
-class Point:
-    """A saved state a run can go on from: a checkpoint's file or the resume point."""
-
-    step: int
-    """The env steps the saved agent has taken."""
-    path: Path
-    checkpoint: int | None
-    """The checkpoint this file is (None: the resume point between checkpoints)."""
-    agent: Any = dataclasses.field(default=None, compare=False, repr=False)
-    """The agent as :func:`run_points` read it (with its env): the run goes on from this one
-    instead of reading the file a second time."""
-
-
-def run_points(
-    job: RunJob,
-    load: Callable[[Path], Any],
-    checkpoint: Callable[[int], Path],
-    resume: Path,
-    companions: Callable[[Path], Sequence[Path]] = lambda path: (),
-) -> tuple[list[Point], dict[int, dict[str, Any]]]:
-    """The run's points it can go on from, latest first, and its evaluations on record (by
-    checkpoint, :func:`read_evaluation`). The points are each read with ``load`` (checkpoint
-    ``c``'s file at ``checkpoint(c)``, the resume point at ``resume``), and usable: every
-    checkpoint the point is past has its evaluation on record or a readable file to make it
-    from. A point past a checkpoint that has neither would leave it to a later agent, so it is
-    passed over, with one line, for an earlier one (or a fresh start).
-
-    A file that cannot be read (truncated, foreign) is set aside as ``<name>.damaged`` (with
-    its ``companions``, such as SB3's replay buffer), with one line on stderr naming it, and the
-    run goes on from the next valid point."""
-    folder = Path(job.folder)
-    files = [(c, checkpoint(c)) for c in job.checkpoints if checkpoint(c).is_file()]
-    if resume.is_file():
-        files.append((None, resume))
-    points = []
-    for c, path in files:
-        try:
-            agent = load(path)
-        except ValueError as error:  # AgentFileError, or SB3's unreadable model or buffer
-            for damaged in (path, *companions(path)):
-                if damaged.is_file():
-                    damaged.replace(damaged.with_name(f"{damaged.name}.damaged"))
-            print(f"skipped: {error} (set aside as {path.name}.damaged); going on from the "
-                  "run's next valid point", file=sys.stderr, flush=True)  # fmt: skip
-            continue
-        points.append(Point(int(agent.num_timesteps), path, c, agent))
-    points.sort(key=lambda p: (p.step, p.checkpoint is not None), reverse=True)
-    records = {c: read_evaluation(folder, c) for c in job.checkpoints}
-    recorded = {c: r for c, r in records.items() if r is not None}
-    files_ok = {p.checkpoint for p in points if p.checkpoint is not None}
-    usable = []
-    for point in points:
-        missing = [c for c in job.checkpoints
-                   if c <= point.step and c not in recorded and c not in files_ok]  # fmt: skip
-        if missing:
-            print(f"{folder / 'checkpoints' / point.path.name} ({point.step:,} env steps) is past "
-                  f"checkpoint {missing[0]:,}, which has neither its file nor its evaluation: "
-                  "going on from an earlier point", file=sys.stderr, flush=True)  # fmt: skip
-        else:
-            usable.append(point)
-    return usable, recorded
-
-
-def evaluation_of(folder: Path, c: int, job: RunJob, agent: Agent | None = None) -> dict[str, Any]:
-    """The paper's test of checkpoint ``c``, run on ``agent`` (at its step) or on the
-    checkpoint's file, and written to eval/ (:func:`read_evaluation` reads it back)."""
-    path = evaluation_path(folder, c)
-    if agent is None and job.library == "sb3":  # a checkpoint saved just before a kill
-        from algos import sb3
-
-        config = config_from_dict(agent_class(job.algo).config_class, job.config)
-        agent = sb3.load_sb3(job.algo, config, sb3_checkpoint_path(folder, c))
-    elif agent is None:
-        agent = agent_class(job.algo).load(checkpoint_path(folder, c))
-    result = evaluate(agent, n_targets=job.n_targets, seed=job.eval_seed, threads=job.torch_threads)
-    record = {"checkpoint": c, "timesteps": agent.num_timesteps, **result.to_dict()}
-    write_json(path, record)
-    return record
-
-
-def paused_on_record(job: RunJob) -> dict[str, Any] | None:
-    """A run asked to stop short of its budget (``job.stop_at``) whose evaluations up to there
-    are all on record: its :data:`PAUSED` result, read from ``eval/`` with nothing loaded or
-    trained; None for any other run. A decision at ``stop_at`` needs the evaluations, not the
-    weights, so a committed folder (evaluations kept, checkpoints not) is decided again as it
-    was; the weights are rebuilt, by the same deterministic training, only if the run goes on."""
-    folder = Path(job.folder)
-    if job.stop_at is None or job.target >= job.timesteps or (folder / "result.json").is_file():
-        return None
-    due = [c for c in job.checkpoints if c <= job.target]
-    evals = {c: read_evaluation(folder, c) for c in due}
-    if job.target not in due or any(e is None for e in evals.values()):
-        return None
-    return run_record(job, PAUSED, None, job.target, evals, 0.0, job.target, None)

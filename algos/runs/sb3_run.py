@@ -9,9 +9,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from algos import sb3
+from algos.core.threads import held_threads
+from algos.peers import sb3
 from algos.provenance import record_resume
-from algos.registry import algorithm
+from algos.registry import algorithm, load_sb3, make_sb3
 from algos.runs.folder import (
     MetricsLog,
     run_record,
@@ -19,19 +20,19 @@ from algos.runs.folder import (
     sb3_resume_path,
     write_result,
 )
-from algos.runs.run import RunJob, evaluation_of, progress_line, run_points
-from algos.threads import held_threads
+from algos.runs.job import RunJob, progress_line
+from algos.runs.points import evaluation_of, run_points
 
 
 def train_sb3_run(job: RunJob, config: Any) -> dict[str, Any]:
     """:func:`train_run` for Stable-Baselines3's agent: same folder, metrics, evaluations,
     checkpoints and resume points (an off-policy agent's with its replay buffer,
-    ``algos.sb3.save_sb3``)."""
+    ``algos.peers.sb3.save_sb3``)."""
     folder = Path(job.folder)
     include_buffer = algorithm(job.algo).replay_buffer
     points, records = run_points(
         job,
-        lambda path: sb3.load_sb3(job.algo, config, path, include_buffer),
+        lambda path: load_sb3(job.algo, config, path, include_buffer),
         lambda c: sb3_checkpoint_path(folder, c),
         sb3_resume_path(folder),
         companions=lambda path: [sb3.buffer_path(path)],
@@ -41,7 +42,7 @@ def train_sb3_run(job: RunJob, config: Any) -> dict[str, Any]:
         resumed_from: int | None = int(model.num_timesteps)
         record_resume(folder, model.num_timesteps, exact=False)  # SB3 does not save its env
     else:
-        model, resumed_from = sb3.make_sb3(job.algo, config), None
+        model, resumed_from = make_sb3(job.algo, config), None
     due = [c for c in job.checkpoints if c <= model.num_timesteps]
     evals = {c: records[c] if c in records else evaluation_of(folder, c, job) for c in due}
     log = MetricsLog(folder, model.num_timesteps if resumed_from else None, job.tensorboard)

@@ -17,8 +17,8 @@ from typing import Any
 
 from algos.evaluate import EVAL_SEED, N_TARGETS
 from algos.parsing import command_parser, parse_int_list, parse_set
-from algos.registry import ALGOS
-from algos.runs.run import DEFAULT_SAVE_EVERY, LIBRARIES
+from algos.registry import ALGOS, stacking_algos
+from algos.runs.job import DEFAULT_SAVE_EVERY, LIBRARIES
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,8 +124,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seeds", type=str, default="0", help="for example 0-4 or 0,3,7")
     parser.add_argument("--jobs", type=int, default=1, help="runs trained in parallel processes")
     parser.add_argument("--stack-seeds", type=int, default=1, metavar="N",
-                        help="SAC: train up to N seeds of a config together in one process "
-                        "(algos.stacked; each run as if alone, up to float rounding)")  # fmt: skip
+                        help=f"train up to N seeds of a config together in one process, for "
+                        f"{' and '.join(stacking_algos()).upper()} (each run as if alone, up to "
+                        "float rounding)")  # fmt: skip
     parser.add_argument("--eval-targets", type=int, default=N_TARGETS,
                         help="targets of the paper's 5-step test at each checkpoint")  # fmt: skip
     parser.add_argument("--eval-seed", type=int, default=EVAL_SEED,

@@ -13,9 +13,9 @@ from typing import Any
 import numpy as np
 
 import kin_panda
-from algos.config import atomic_write_bytes, atomic_write_png, write_json
+from algos.core.io import atomic_write_bytes, atomic_write_png, write_json
 from algos.runs.folder import CURVE_METRIC, curve_convergence, read_curve
-from algos.runs.run import PAUSED, RunJob
+from algos.runs.job import PAUSED, RunJob
 from algos.stats import (
     CONVERGENCE_FRACTION,
     INTERVAL,

@@ -6,10 +6,12 @@ import re
 
 import pytest
 
-from algos import bench, bench_sac, bench_threshold
+from algos.bench import cli as bench
+from algos.bench import sac as bench_sac
+from algos.bench import threshold as bench_threshold
+from algos.peers.sb3 import sbx_available
 from algos.provenance import native_bf16
 from algos.sac import sac_config, sbx_sac
-from algos.sb3 import sbx_available
 
 
 def table(text: str, header: str) -> dict[str, str]:
@@ -148,8 +150,8 @@ def test_sbx_peer_gets_our_hyperparameters() -> None:
 
 def test_the_flops_of_a_sac_step_count_every_product() -> None:
     """At the batched presets' 256-256 networks, batch 256: 577 MFLOP (counted by hand from the
-    layer shapes in algos.bench_step's docstring); linear in the batch."""
-    from algos.bench_step import sac_step_flops
+    layer shapes in algos.bench.step's docstring); linear in the batch."""
+    from algos.bench.step import sac_step_flops
 
     config = sac_config("batched-64")
     actor = 13 * 256 + 256 * 256 + 256 * 14

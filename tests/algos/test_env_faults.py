@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from algos.envs import EnvOutputError
-from algos.machine import check_machine
+from algos.core.envs import EnvOutputError
+from algos.core.machine import check_machine
 from algos.registry import ALGOS, agent_class, resolve_config
 
 SMALL = {

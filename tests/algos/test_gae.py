@@ -6,7 +6,7 @@ import pytest
 import torch
 from stable_baselines3.common.buffers import RolloutBuffer
 
-from algos.gae import compute_gae
+from algos.core.gae import compute_gae
 
 
 def slow_gae(rewards, values, next_values, terminated, truncated, gamma, lam):

@@ -4,7 +4,7 @@ back as NaN where the field is a float that can be undefined (an IQM of three se
 import json
 import math
 
-from algos.config import NAN_FIELDS, read_json, write_json
+from algos.core.io import NAN_FIELDS, read_json, write_json
 
 
 def test_nan_is_written_as_null_and_read_back_as_nan(tmp_path):

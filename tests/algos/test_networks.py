@@ -6,7 +6,7 @@ import pytest
 import torch
 from torch import nn
 
-from algos.networks import ACTIVATIONS, StackedMLP
+from algos.core.networks import ACTIVATIONS, StackedMLP
 
 
 def member_as_sequential(stack: StackedMLP, i: int, activation: str) -> nn.Sequential:
@@ -62,7 +62,7 @@ def test_frozen_passes_gradients_to_the_input_only():
 def test_a_one_output_layer_is_autograds_baddbmm_bit_for_bit(monkeypatch, n, batch, frozen):
     """``ScalarOutput`` (the critic's and value head's last layer) gives the outputs and every
     gradient that autograd's own ``baddbmm`` gives, exactly: the committed runs stay valid."""
-    import algos.networks as networks
+    import algos.core.networks as networks
 
     torch.manual_seed(0)
     stack = StackedMLP(n, 20, (256, 256), "relu", 1)

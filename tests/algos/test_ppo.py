@@ -9,17 +9,17 @@ import pytest
 import torch
 from torch import nn
 
-from algos.agent import (
+from algos.core.agent import (
     AgentFileError,
     NonFiniteError,
     check_parameters_finite,
     flushing_denormals,
 )
-from algos.distributions import diag_gaussian_entropy, diag_gaussian_log_prob
-from algos.envs import EnvOutputError, EpisodeStats
+from algos.core.distributions import diag_gaussian_entropy, diag_gaussian_log_prob
+from algos.core.envs import EnvOutputError, EpisodeStats
+from algos.core.networks import numpy_layers, numpy_mlp
+from algos.core.optim import Adam, FlatParameters
 from algos.evaluate import evaluate
-from algos.networks import numpy_layers, numpy_mlp
-from algos.optim import Adam, FlatParameters
 from algos.ppo import (
     PPO,
     PPOConfig,

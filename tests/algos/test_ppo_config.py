@@ -10,7 +10,7 @@ import stable_baselines3 as sb3
 from torch import nn
 
 import kin_panda  # noqa: F401
-from algos.config import load_config, save_config
+from algos.core.config import load_config, save_config
 from algos.ppo import PRESETS, PPOConfig, ppo_config
 from algos.sac import sac_config
 
@@ -143,7 +143,7 @@ def test_files_written_atomically_get_the_usual_permissions(tmp_path):
     import os
     import stat
 
-    from algos.config import atomic_write_bytes
+    from algos.core.io import atomic_write_bytes
 
     mask = os.umask(0o022)
     try:

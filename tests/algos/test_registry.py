@@ -13,25 +13,27 @@ from algos.registry import ALGOS, algorithm, resolve_config
 from hpo.study import StudySettings, search_space
 
 ROOT = Path(__file__).resolve().parents[2]
-MAY_NAME = {
-    "algos/ppo.py", "algos/sac.py", "algos/td3.py",  # an algorithm's own file
+MAY_NAME = (
+    "algos/ppo/", "algos/sac/", "algos/td3/",  # an algorithm's own package
     "algos/registry.py",  # the table of them
-    "algos/bench.py", "algos/bench_threshold.py", "algos/pendulum.py", "hpo/bench.py",  # benches
-}  # fmt: skip
-"""The modules that may name an algorithm: its own file, the registry, and the benchmarks, which
-measure named algorithms against their peers."""
+    "algos/bench/", "algos/pendulum.py", "hpo/bench.py",  # benches
+)  # fmt: skip
+"""The modules that may name an algorithm, or import one: its own package, the registry, and the
+benchmarks, which measure named algorithms against their peers."""
+ALGORITHM_PACKAGES = tuple(f"algos.{algo}" for algo in ALGOS)
 GENERIC = sorted(
     str(path.relative_to(ROOT))
     for folder in ("kin_panda", "algos", "hpo")
     for path in (ROOT / folder).rglob("*.py")
-    if str(path.relative_to(ROOT)) not in MAY_NAME
+    if not str(path.relative_to(ROOT)).startswith(MAY_NAME)
 )
 """Every other module: the env, the shared maths, and what trains, tunes, validates and reports
 any algorithm (a new module is checked as soon as it exists)."""
 
 
 def names_in_code(path: Path) -> list[tuple[int, str]]:
-    """(line, name) of every string constant that is an algorithm's name, docstrings aside."""
+    """(line, name) of every string constant that is an algorithm's name, docstrings aside, and
+    (line, module) of every import of an algorithm's package, inside functions too."""
     tree = ast.parse(path.read_text())
     docstrings = {
         id(node.body[0].value)
@@ -41,7 +43,18 @@ def names_in_code(path: Path) -> list[tuple[int, str]]:
         and isinstance(node.body[0], ast.Expr)
         and isinstance(node.body[0].value, ast.Constant)
     }
-    return [
+    imports = [
+        (node.lineno, module)
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Import | ast.ImportFrom)
+        for module in (
+            [a.name for a in node.names]
+            if isinstance(node, ast.Import)
+            else [node.module or ""] + [f"{node.module}.{a.name}" for a in node.names]
+        )
+        if any(module == p or module.startswith(p + ".") for p in ALGORITHM_PACKAGES)
+    ]
+    return imports + [
         (node.lineno, node.value)
         for node in ast.walk(tree)
         if isinstance(node, ast.Constant) and node.value in ALGOS and id(node) not in docstrings
@@ -50,18 +63,23 @@ def names_in_code(path: Path) -> list[tuple[int, str]]:
 
 @pytest.mark.parametrize("module", GENERIC)
 def test_no_generic_module_names_an_algorithm(module):
+    """Issue 51: hpo.validate imported ``algos.sac.ENGINES`` for a SAC-only ``--engine``; a
+    generic module asks ``algos.registry`` (``--set engine=numpy`` now)."""
     assert names_in_code(ROOT / module) == [], f"{module} names an algorithm: use algos.registry"
 
 
 def test_the_modules_that_may_name_an_algorithm_exist_and_the_rest_are_many():
-    assert all((ROOT / module).is_file() for module in MAY_NAME)
-    many = {"algos/runs/run.py", "algos/runs/many.py", "hpo/study.py", "algos/stacked.py"}
+    assert all((ROOT / module).exists() for module in MAY_NAME)
+    many = {"algos/runs/run.py", "algos/runs/many.py", "hpo/study.py", "algos/__init__.py"}
     assert many <= set(GENERIC)  # the subpackages' modules too
 
 
-def test_the_check_finds_a_name_in_code():
+def test_the_check_finds_a_name_in_code_and_an_import(tmp_path):
     probe = ROOT / "algos" / "registry.py"  # the table itself names every algorithm
-    assert {name for _, name in names_in_code(probe)} == set(ALGOS)
+    assert {name for _, name in names_in_code(probe)} >= set(ALGOS)
+    (tmp_path / "generic.py").write_text("def f():\n    from algos.sac.config import ENGINES\n")
+    assert names_in_code(tmp_path / "generic.py") == [(2, "algos.sac.config"),
+                                                      (2, "algos.sac.config.ENGINES")]  # fmt: skip
 
 
 @pytest.mark.parametrize("algo", sorted(ALGOS))

@@ -15,14 +15,14 @@ from stable_baselines3.common.logger import configure
 from torch import nn
 
 import kin_panda  # noqa: F401
-from algos.agent import AgentFileError, NonFiniteError, denormals_as_zero, flushing_denormals
-from algos.buffers import ReplayBuffer
-from algos.config import config_to_dict, load_config, save_config
-from algos.distributions import StateDependentNoise, squashed_gaussian_log_prob
-from algos.envs import EnvOutputError
+from algos.core.agent import AgentFileError, NonFiniteError, denormals_as_zero, flushing_denormals
+from algos.core.buffers import ReplayBuffer
+from algos.core.config import config_to_dict, load_config, save_config
+from algos.core.distributions import StateDependentNoise, squashed_gaussian_log_prob
+from algos.core.envs import EnvOutputError
+from algos.core.networks import StackedMLP
+from algos.core.optim import polyak_update
 from algos.evaluate import evaluate
-from algos.networks import StackedMLP
-from algos.optim import polyak_update
 from algos.pendulum import ZOO, mean_return
 from algos.pendulum import main as pendulum_main
 from algos.ppo import PPO, PPOConfig, ppo_config
@@ -424,10 +424,10 @@ def test_bf16_is_ours_only_and_warns_without_bf16_units(monkeypatch):
     config = SACConfig(**SMALL, compute_dtype="bfloat16")
     with pytest.raises(ValueError, match="compute_dtype='bfloat16' is ours only"):
         sb3_sac(config)
-    monkeypatch.setattr("algos.sac.native_bf16", lambda: False)
+    monkeypatch.setattr("algos.sac.agent.native_bf16", lambda: False)
     with pytest.warns(UserWarning, match="without bf16 units .*slower than float32"):
         SAC(config, env="KinPandaReach-v0")
-    monkeypatch.setattr("algos.sac.native_bf16", lambda: True)
+    monkeypatch.setattr("algos.sac.agent.native_bf16", lambda: True)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         SAC(config, env="KinPandaReach-v0")
@@ -578,7 +578,7 @@ def test_the_pendulum_table_trains_ours_and_sb3s_on_the_same_settings(capsys):
 @pytest.mark.parametrize("mode", [AutoresetMode.NEXT_STEP, AutoresetMode.DISABLED])
 def test_a_vector_env_in_any_autoreset_mode_trains_as_in_same_step_mode(mode):
     """A vector env in Gymnasium's default NEXT_STEP mode, or DISABLED, is reset in the step its
-    episodes end (``algos.envs.SameStepAutoreset``): the agents learn exactly what they learn
+    episodes end (``algos.core.envs.SameStepAutoreset``): the agents learn exactly what they learn
     on the SAME_STEP env, on Gymnasium's ``SyncVectorEnv`` (Pendulum-v1, 200-step episodes)
     and on our batched env (episodes that end early, on success)."""
 

@@ -7,10 +7,10 @@ import pytest
 import torch
 
 import kin_panda  # noqa: F401
-from algos.config import config_to_dict, load_config, save_config
+from algos.core.config import config_to_dict, load_config, save_config
 from algos.evaluate import evaluate
 from algos.sac import PRESETS, SAC, SACConfig, sac_config
-from algos.stacked import StackedSAC
+from algos.sac.stacked import StackedSAC
 
 # learning_rate: Adam's first step moves each weight by about the step size whatever its
 # gradient's size, so a gradient near 0 whose last bits differ would move it the other way; a

@@ -1,4 +1,4 @@
-"""Stacked seeds (algos.stacked): each seed trains as it would alone, stops alone, resumes alone."""
+"""Stacked seeds (algos.sac.stacked): each seed trains as if alone, stops alone, resumes alone."""
 
 import json
 import math
@@ -8,10 +8,10 @@ import torch
 
 import kin_panda
 from algos import compare, train
+from algos.runs.job import RunJob
 from algos.runs.many import stack_jobs
-from algos.runs.run import RunJob
 from algos.sac import SAC, sac_config
-from algos.stacked import StackedSAC
+from algos.sac.stacked import StackedSAC
 
 SMALL = {"learning_starts": 50, "batch_size": 48, "net_arch": (64, 64), "buffer_size": 2_000}
 CASES = {

@@ -13,7 +13,7 @@ from stable_baselines3.common.logger import configure
 from torch import nn
 
 import kin_panda  # noqa: F401
-from algos.agent import NonFiniteError
+from algos.core.agent import NonFiniteError
 from algos.evaluate import evaluate
 from algos.td3 import (
     TD3,
@@ -200,8 +200,8 @@ def test_td3_trains_resumes_tunes_validates_and_reports(tmp_path, capsys):
     """``algos.train`` (ours and SB3's), ``hpo.run --algo td3`` with its validation, and
     ``hpo.report --algo td3``: the commands know TD3 from its registry entry only."""
     from algos.train import main as train
-    from hpo import report as report_module
-    from hpo.report import main as report
+    from hpo.report import cli as report_module
+    from hpo.report.cli import main as report
     from hpo.run import main as run
     from hpo.validate import main as validate
 

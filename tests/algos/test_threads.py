@@ -13,13 +13,13 @@ import torch
 from threadpoolctl import threadpool_info, threadpool_limits
 
 import kin_panda  # noqa: F401
-from algos.config import save_config
+from algos.core.config import save_config
+from algos.core.threads import held_threads, thread_settings
 from algos.evaluate import evaluate
 from algos.ppo import PPO, ppo_config
 from algos.provenance import exact_resume
 from algos.runs.experiment import prepare
 from algos.sac import SAC, SACConfig, sac_config
-from algos.threads import held_threads, thread_settings
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY_SAC = {"learning_starts": 64, "batch_size": 48, "n_envs": 4}

@@ -1,4 +1,4 @@
-"""algos.threshold: the race to a success threshold, on models whose learning curve is known."""
+"""algos.bench.race: the race to a success threshold, on models whose learning curve is known."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import types
 
 import pytest
 
-import algos.threshold as threshold
-from algos.threshold import Contender, race, summarise, table
+import algos.bench.race as threshold
+from algos.bench.race import Contender, race, summarise, table
 
 
 class Curve:

@@ -15,13 +15,8 @@ import optuna
 import pytest
 from optuna.trial import FixedTrial, TrialState
 
-from algos.config import (
-    Param,
-    check_space,
-    config_from_dict,
-    config_to_dict,
-    load_config,
-)
+from algos.core.config import config_from_dict, config_to_dict, load_config
+from algos.core.tuning import Param, check_space
 from algos.ppo import PRESETS as PPO_PRESETS
 from algos.ppo import PPOConfig, fit_sampled
 from algos.provenance import cpu_model
@@ -104,7 +99,7 @@ def test_the_batched_sac_space_is_the_papers_fields_plus_the_batched_env():
     steps per vector step, n_envs and a log-scale temperature from 1e-4; every point is a
     valid config within the replay cap, which lowers gradient_steps (and the batch where one
     step of it is over the cap), and the default SAC study searches it."""
-    from algos.sac import MAX_REPLAY, replay_per_env_step
+    from algos.core.tuning import MAX_REPLAY, replay_per_env_step
 
     space = algorithm("sac").space("batched")
     described = {p.name: (p.choices if p.choices else (p.low, p.high)) for p in space}
@@ -253,7 +248,7 @@ def test_a_sqlite_storage_gets_its_folder_and_a_refused_base_writes_nothing(tmp_
 def test_messages_point_the_right_way(tmp_path, capsys):
     """Issue 38.7: a study past --n-trials, a sub-hour budget, a run past its target, and
     --help without a doubled default or a measurement date."""
-    from algos.runs.run import RunJob, progress_line
+    from algos.runs.job import RunJob, progress_line
     from hpo.outputs import budget_text
     from hpo.run import build_parser
 

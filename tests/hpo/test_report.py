@@ -6,10 +6,13 @@ from pathlib import Path
 import pytest
 
 from algos.stats import aggregate
-from hpo import report, report_provenance, report_render, report_rows
-from hpo.report import main, parse_tuned
-from hpo.report_render import success_table
-from hpo.report_rows import PAPER_TABLE5, Row, differs, paper_value, same_config
+from hpo.report import cli as report
+from hpo.report import provenance as report_provenance
+from hpo.report import render as report_render
+from hpo.report import rows as report_rows
+from hpo.report.cli import main, parse_tuned
+from hpo.report.render import success_table
+from hpo.report.rows import PAPER_TABLE5, Row, differs, paper_value, same_config
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -307,9 +310,9 @@ def test_without_sb3_the_report_says_what_to_install(tmp_path, monkeypatch, caps
     lines = report_render.missing_rows(tmp_path, "sac", [])
     sb3_rows = [line for line in lines if "sb3-agent" in line]
     assert sb3_rows and all('pip install -e ".[bench]"' in line for line in sb3_rows)
-    import algos.sb3
+    import algos.peers.sb3
 
-    monkeypatch.setattr(algos.sb3, "sb3_available", lambda: False)
+    monkeypatch.setattr(algos.peers.sb3, "sb3_available", lambda: False)
     out = tmp_path / "report"
     assert main(["--algo", "ppo", "--configs", "sb3-agent-sb3", "--out", str(out)]) == 0
     err = capsys.readouterr().err

@@ -8,9 +8,7 @@ import optuna
 import pytest
 from optuna.trial import FixedTrial, TrialState
 
-from algos.config import (
-    save_config,
-)
+from algos.core.config import save_config
 from algos.ppo import PPO
 from algos.registry import resolve_config
 from algos.runs.run import OursRun

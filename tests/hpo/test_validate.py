@@ -12,7 +12,7 @@ import numpy as np
 import optuna
 import pytest
 
-from algos.config import load_config
+from algos.core.config import load_config
 from algos.ppo import PRESETS as PPO_PRESETS
 from algos.ppo import PPOConfig
 from algos.runs.folder import training_wall_s
@@ -150,7 +150,8 @@ def test_bad_validation_requests_are_refused_before_anything_is_written(tiny_stu
         (["--save-every", "-1"], "--save-every=-1: must be >= 0"),
         (["--stack-seeds", "0"], "--stack-seeds=0"),
         (["--seeds", "7-100000000"], "at most 100,000"),
-        (["--engine", "numpy"], "--engine numpy: ppo has one engine"),
+        (["--set", "engine=numpy"], "--set: unknown PPOConfig field(s) ['engine']"),
+        (["--set", "n_envs=2,4"], "--set 'n_envs=2,4': one value"),
     ]:
         with pytest.raises(SystemExit) as exit_info:
             main([str(tiny_study), *args])
@@ -284,7 +285,7 @@ def test_the_sac_pipeline_study_validation_report_row(tmp_path, capsys):
     batched space from batched-64, batched-16 enqueued, successive halving, the mean of the
     last two evaluations), its validation on unseen seeds, and the report's tuned-batched row
     made of the validated runs."""
-    from hpo.report import main as report_main
+    from hpo.report.cli import main as report_main
 
     budget = ["--timesteps", "1500", "--eval-targets", "200"]
     assert run_main(["--algo", "sac", "--out", str(tmp_path), *budget, "--n-trials", "2",
@@ -321,13 +322,13 @@ def test_the_sac_pipeline_study_validation_report_row(tmp_path, capsys):
     text = (report / "report.md").read_text()
     assert "| tuned-batched | 1 |" in text and "### The study of the tuned-batched row" in text
 
-    # --engine numpy: refused over a validation written for the trials' own engine, and a
+    # --set engine=numpy: refused over a validation written for the trials' own engine, and a
     # fresh one trains on it while best_config.json stays the trial's own config.
     again = [str(folder), "--top-k", "2", "--seeds", "5", *budget, "--checkpoints", "1500",
-             "--jobs", "1", "--engine", "numpy"]  # fmt: skip
+             "--jobs", "1", "--set", "engine=numpy"]  # fmt: skip
     with pytest.raises(SystemExit):
         main(again)
-    assert "holds another config (another --engine?)" in capsys.readouterr().err
+    assert "holds another config (another --set?)" in capsys.readouterr().err
     shutil.rmtree(folder / "validation")
     shutil.rmtree(folder / "validation_configs")
     assert main(again) == 0
@@ -343,8 +344,8 @@ def test_sac_seeds_stacked_in_a_trial_its_validation_and_the_report_say_so(
     """--stack-seeds through the pipeline: a SAC trial's two seeds train together, so do the
     validation's, and the study's summary, the validation's and the report's provenance name
     the groups (that stacked seeds train as alone is tests/algos/test_stacked.py's)."""
-    from algos.stacked import StackedSAC
-    from hpo.report import main as report_main
+    from algos.sac.stacked import StackedSAC
+    from hpo.report.cli import main as report_main
 
     groups = []  # the seeds of each StackedSAC this process trains (the trial's: --workers 1)
     learn = StackedSAC.learn

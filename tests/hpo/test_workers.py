@@ -17,7 +17,7 @@ import pytest
 from optuna.trial import TrialState
 
 import hpo.sitting
-from algos.agent import NonFiniteError
+from algos.core.agent import NonFiniteError
 from hpo.run import parse_hours
 from hpo.sitting import SittingRecord
 from hpo.storage import (

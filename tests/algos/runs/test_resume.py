@@ -198,9 +198,9 @@ def test_training_wall_time_sums_the_sittings_a_log_holds(tmp_path):
 def test_a_run_paused_at_a_checkpoint_goes_on_to_the_uninterrupted_runs_numbers(stack, tmp_path):
     """``stop_at`` (hpo.validate's first stage): paused, not finished, then resumed exactly;
     stacked SAC seeds too."""
-    from algos.config import save_config
+    from algos.core.config import save_config
     from algos.runs.experiment import prepare
-    from algos.runs.run import PAUSED
+    from algos.runs.job import PAUSED
     from algos.sac import sac_config
 
     small = tmp_path / "small.json"
@@ -251,8 +251,8 @@ class Killed(BaseException):
 
 
 def run_job(tmp_path, name, algo="ppo", seed=0, n_envs=None, **fields):
-    from algos.config import config_to_dict
-    from algos.runs.run import RunJob
+    from algos.core.config import config_to_dict
+    from algos.runs.job import RunJob
 
     config = {"ppo": {"n_steps": 64, "n_envs": 8, "batch_size": 64},
               "sac": {k: v for k, v in SMALL_SAC.items() if k != "seed"}}[algo]  # fmt: skip

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from algos.agent import NonFiniteError
+from algos.core.agent import NonFiniteError
 from algos.evaluate import evaluate
 from algos.parsing import parse_int_list, parse_set
 from algos.ppo import PPO
@@ -382,9 +382,9 @@ def test_sb3_library_runs_through_the_same_pipeline(tiny_config, tmp_path, monke
 
 
 def test_sb3_library_needs_stable_baselines3(tiny_config, tmp_path, monkeypatch, capsys):
-    import algos.sb3
+    import algos.peers.sb3
 
-    monkeypatch.setattr(algos.sb3, "sb3_available", lambda: False)
+    monkeypatch.setattr(algos.peers.sb3, "sb3_available", lambda: False)
     with pytest.raises(SystemExit):
         run_cli(tiny_config, tmp_path, "--library", "sb3")
     assert "pip install stable-baselines3" in capsys.readouterr().err
@@ -433,7 +433,7 @@ def test_an_interrupted_sb3_run_resumes_from_its_resume_point(algo, tmp_path, mo
     """SB3's runs resume as ours do: from the later of the last checkpoint and the resume
     point, SAC with its replay buffer (the rows collected before the kill kept)."""
     pytest.importorskip("stable_baselines3")
-    import algos.sb3
+    import algos.peers.sb3
 
     if algo == "sac":
         sets = [("learning_starts", [50]), ("batch_size", [16]), ("net_arch", [[16]])]
@@ -443,23 +443,25 @@ def test_an_interrupted_sb3_run_resumes_from_its_resume_point(algo, tmp_path, mo
         steps, checkpoints, kill_at = 1536, [512, 1536], 1024
     (job,) = build_jobs(algo, make_variants(["sb3"], sets), [0], steps, checkpoints, 100, 0,
                         tmp_path, tensorboard=False, library="sb3", save_every=256)  # fmt: skip
-    save = algos.sb3.save_sb3
+    save = algos.peers.sb3.save_sb3
 
     def killed(model, path, include_buffer=False):
         save(model, path, include_buffer)
         if model.num_timesteps >= kill_at:
             raise KeyboardInterrupt
 
-    monkeypatch.setattr(algos.sb3, "save_sb3", killed)
+    monkeypatch.setattr(algos.peers.sb3, "save_sb3", killed)
     with pytest.raises(KeyboardInterrupt):
         train_run(job)
     monkeypatch.undo()
     folder = Path(job.folder)
     config = job_config(job)
-    resume = algos.sb3.load_sb3(algo, config, folder / "checkpoints" / "resume.zip", True)
+    resume = algos.registry.load_sb3(algo, config, folder / "checkpoints" / "resume.zip", True)
     assert resume.num_timesteps == kill_at
     if algo == "sac":
-        first = algos.sb3.load_sb3(algo, config, folder / "checkpoints" / "step_1000.zip", True)
+        first = algos.registry.load_sb3(
+            algo, config, folder / "checkpoints" / "step_1000.zip", True
+        )
         assert first.replay_buffer.pos == 1000 and resume.replay_buffer.pos == kill_at
         np.testing.assert_array_equal(resume.replay_buffer.observations[:1000],
                                       first.replay_buffer.observations[:1000])  # fmt: skip
@@ -478,7 +480,7 @@ def test_an_interrupted_sb3_run_resumes_from_its_resume_point(algo, tmp_path, mo
     assert again["evaluations"] == result["evaluations"]
     assert [r["from"] for r in again["resumes"]] == [kill_at, steps]  # both resumes kept
     if algo == "sac":
-        last = algos.sb3.load_sb3(algo, config, folder / "checkpoints" / "step_3000.zip", True)
+        last = algos.registry.load_sb3(algo, config, folder / "checkpoints" / "step_3000.zip", True)
         assert last.replay_buffer.pos == 3000
         np.testing.assert_array_equal(last.replay_buffer.observations[:kill_at],
                                       resume.replay_buffer.observations[:kill_at])  # fmt: skip
@@ -486,11 +488,11 @@ def test_an_interrupted_sb3_run_resumes_from_its_resume_point(algo, tmp_path, mo
         other = folder / "checkpoints" / "step_1000.buffer.npz"
         other.replace(folder / "checkpoints" / "step_3000.buffer.npz")
         with pytest.raises(ValueError, match="holds the buffer of step 1000"):
-            algos.sb3.load_sb3(algo, config, folder / "checkpoints" / "step_3000.zip", True)
+            algos.registry.load_sb3(algo, config, folder / "checkpoints" / "step_3000.zip", True)
 
 
 def job_config(job):
-    from algos.config import config_from_dict
+    from algos.core.config import config_from_dict
     from algos.registry import agent_class
 
     return config_from_dict(agent_class(job.algo).config_class, job.config)
