@@ -45,7 +45,6 @@ from algos.provenance import cpu_model, machine, versions
 from algos.registry import ALGOS, algorithm, stacking_algos
 from algos.runs.processes import stop_on_sigterm
 from hpo.errors import StudyError
-from hpo.outputs import budget_text, dashboard_hint, write_outputs
 from hpo.sitting import SittingRecord, StudyRequest, finished_trials, hours_text, run_workers
 from hpo.storage import STORAGE_ENV, HeartbeatOptions, open_storage, redact_argv
 from hpo.study import (
@@ -57,6 +56,7 @@ from hpo.study import (
     make_sampler,
     open_study,
 )
+from hpo.study_files import budget_text, dashboard_hint, write_outputs
 from hpo.validate import plan as validate_plan
 from hpo.validate import run_validation
 from hpo.workers import spent_wall_s

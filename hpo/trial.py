@@ -1,13 +1,13 @@
 """One trial: its config's runs on every seed, trained a rung at a time, reported, pruned, scored.
 
-The objective of a study (:mod:`hpo.study`), run by its workers (:mod:`hpo.workers`). A trial
-is its seeds' runs (:mod:`algos.runs.run`, the one thing that trains, checkpoints and resumes), each
-with the trial's scored steps (the rungs) as its checkpoints: it trains them to a rung and
-pauses (``RunJob.stop_at``), reports the rung's mean score to the pruner, and goes on or
-stops. The runs' folder, keyed by the trial's config, is its resume point: a trial stopped from
-outside (Ctrl-C, the time budget, the end of a sitting) has its config enqueued again, and
-when that config runs its runs go on from their last point, their evaluations on record are
-reported again, and the trial scores what the uninterrupted one would have.
+The objective of a study (:mod:`hpo.study`), run by its workers (:mod:`hpo.workers`). A trial is its
+seeds' runs (:mod:`algos.runs.trainer`, the one thing that trains, checkpoints and resumes), each
+with the trial's scored steps (the rungs) as its checkpoints: it trains them to a rung and pauses
+(``RunJob.stop_at``), reports the rung's mean score to the pruner, and goes on or stops. The runs'
+folder, keyed by the trial's config, is its resume point: a trial stopped from outside (Ctrl-C, the
+time budget, the end of a sitting) has its config enqueued again, and when that config runs its runs
+go on from their last point, their evaluations on record are reported again, and the trial scores
+what the uninterrupted one would have.
 """
 
 from __future__ import annotations
@@ -30,9 +30,9 @@ from algos.core.threads import DEFAULT_THREADS
 from algos.registry import algorithm
 from algos.runs.folder import read_metrics
 from algos.runs.job import OutOfTime, RunJob, check_deadline
-from algos.runs.many import train_stacked
 from algos.runs.points import paused_on_record
-from algos.runs.run import train_run
+from algos.runs.pool import train_stacked
+from algos.runs.trainer import train_run
 from hpo.study import StudySettings, scored_steps, trial_config
 
 __all__ = ["OutOfTime", "RunDiverged", "check_deadline", "objective", "stack_groups",
@@ -68,7 +68,7 @@ def objective(
     only), and go on from there when the trial's config runs again; without, in a temporary
     folder. Either is removed once the trial ends by itself (complete, pruned, failed). With
     ``stack`` > 1, a trial's seeds of an algorithm that stacks train together, up to ``stack``
-    at a time (:func:`algos.runs.many.train_stacked`); the trial's ``stacked`` user attribute
+    at a time (:func:`algos.runs.pool.train_stacked`); the trial's ``stacked`` user attribute
     then gives the seed groups that did train together. Past ``deadline`` (``time.time()``,
     the study's time budget) training stops at the runs' next callback with
     :class:`OutOfTime`: cooperatively, in whatever thread runs the trial."""

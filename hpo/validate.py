@@ -12,10 +12,10 @@ test (100,000 targets). Their configs go to ``<study>/validation_configs/``, and
 ``algos.train`` experiment in ``<study>/validation/``, with its layout, its resume (rerun the
 same command) and its report.
 
-The pick (:func:`hpo.pick.choose`): the config whose worst checkpoint has the highest 95% lower
-bound on its mean success, ties broken by the study's score. A config that is good at the budget and
-falls later has a low worst checkpoint, and one that is good on average but unsteady over seeds has
-a low bound. ``best_config.json`` becomes that config; the study's own best stays in
+The pick (:func:`hpo.validated_pick.choose`): the config whose worst checkpoint has the highest 95%
+lower bound on its mean success, ties broken by the study's score. A config that is good at the
+budget and falls later has a low worst checkpoint, and one that is good on average but unsteady over
+seeds has a low bound. ``best_config.json`` becomes that config; the study's own best stays in
 ``study_best_config.json``, and ``summary.md`` shows the study's scores beside the validated ones
 (``validation.json`` holds the same as data). A trial that can no longer be the pick once the
 study's best is validated stops at the first checkpoint (:func:`validate`'s two stages).
@@ -45,7 +45,8 @@ from algos.runs.job import DEFAULT_SAVE_EVERY
 from algos.runs.processes import stop_on_sigterm
 from algos.runs.spec import ExperimentSpec
 from hpo.errors import StudyError
-from hpo.pick import (
+from hpo.storage import STORAGE_ENV, open_storage
+from hpo.validated_pick import (
     RULE,
     VALIDATION_HEADING,
     choose,
@@ -56,7 +57,6 @@ from hpo.pick import (
     validation_table,
     worst_lower_bound,
 )
-from hpo.storage import STORAGE_ENV, open_storage
 
 DEFAULT_SEEDS = (100, 101, 102)
 """Validation seeds: no study's default seeds (0, 1) and no report row's (0-4)."""
@@ -257,7 +257,7 @@ def validate(
 
 def training_s(experiment: Experiment, results: Sequence[dict[str, Any]]) -> float:
     """The validation's training time: every run over all its sittings, read from its folder
-    (:func:`algos.runs.run.training_wall_s`), a stacked process's seeds counting it once."""
+    (:func:`algos.runs.trainer.training_wall_s`), a stacked process's seeds counting it once."""
     stacked = {(r["label"], r["seed"]): r.get("stacked_with") for r in results}
     return process_wall_s(
         {

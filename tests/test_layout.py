@@ -135,7 +135,7 @@ def import_graph_in(paths: list[Path], root: Path) -> dict[str, set[str]]:
 
 def test_the_check_sees_each_layer_and_a_violation():
     assert {layer_of(module_name(path)) for path in MODULES} == set(LAYERS)
-    assert layer_of("algos.runs.run") == "runs" and layer_of("algos.sac") == "agents"
+    assert layer_of("algos.runs.trainer") == "runs" and layer_of("algos.sac") == "agents"
     assert layer_of("algos.train") == "runs" and layer_of("optuna") is None
     imports = dict((m, line) for line, m in imported(ROOT / "algos" / "runs" / "sb3_run.py"))
     assert "algos.peers.sb3" in imports  # `from algos import sb3` is seen as the module it names

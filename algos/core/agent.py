@@ -205,14 +205,16 @@ class Agent:
                 "action_low": self.action_low.tolist(),
                 "action_high": self.action_high.tolist()}  # fmt: skip
 
-    def _reset_env(self) -> np.ndarray:
+    def reset_env(self) -> np.ndarray:
+        """The observations training goes on from: the env's first reset (seeded), or where the
+        last ``learn`` left it. A hook of the training loop, as :meth:`learning_target`."""
         assert self.env is not None
         if self._obs is None:
             self._obs, _ = self.env.reset(seed=self.seed)
             self.env.action_space.seed(self.seed)
         return self._obs
 
-    def _learning_target(self, total_timesteps: int) -> int:
+    def learning_target(self, total_timesteps: int) -> int:
         """The step count ``learn`` trains up to; checks there is an env to train in."""
         if self.env is None:
             name = type(self).__name__

@@ -106,7 +106,22 @@ class OffPolicyAgent(Agent):
         return self.num_timesteps < self.config.learning_starts
 
     def _start_learning(self) -> None:
-        """Called at the start of every ``learn``."""
+        """Called at the start of every ``learn`` (SAC: refused for a member of a stack)."""
+
+    def reset_exploration(self) -> None:
+        """Called at the start of every ``learn``, and by a loop that drives this agent's steps
+        (:class:`~algos.sac.stacked.StackedSAC`): exploration state drawn afresh (SAC's gSDE
+        matrices); none by default."""
+
+    @property
+    def window_steps(self) -> int:
+        """Vector steps collected since the last update (the window ``train_freq`` closes)."""
+        return self._window_steps
+
+    def record_losses(self, losses: torch.Tensor) -> None:
+        """Keep one gradient step's losses (in :attr:`loss_names` order) for the next metrics
+        row (:meth:`metrics_row`)."""
+        self._losses.append(losses)
 
     # --- inference ------------------------------------------------------------------------------
     @torch.no_grad()
@@ -134,28 +149,29 @@ class OffPolicyAgent(Agent):
         """
         require(log_interval >= 1, "log_interval", log_interval, ">= 1")
         self._start_learning()
-        target = self._learning_target(total_timesteps)
-        obs = self._reset_env()
+        self.reset_exploration()
+        target = self.learning_target(total_timesteps)
+        obs = self.reset_env()
         layers = self._actor_layers()
         window = Window(self.num_timesteps)
         next_log = self.num_timesteps + log_interval
         bar = tqdm(total=total_timesteps, disable=not progress_bar, unit="step")
         with self.computing(), bar:
             while self.num_timesteps < target:
-                obs = self._env_step(obs, layers)
+                obs = self.collect_step(obs, layers)
                 bar.update(self.config.n_envs)
-                steps = self._due_gradient_steps()
+                steps = self.due_gradient_steps()
                 if steps:
                     start = time.perf_counter()
                     self._train(steps)
                     window.trained(steps, time.perf_counter() - start)
                 if self.num_timesteps >= next_log or self.num_timesteps >= target:
                     next_log = self.num_timesteps + log_interval
-                    if callback is not None and callback(self, self._metrics(window)) is False:
+                    if callback is not None and callback(self, self.metrics_row(window)) is False:
                         break
         return self
 
-    def _env_step(self, obs: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray]]):
+    def collect_step(self, obs: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray]]):
         """Act in every sub-env, store the transitions and count them; the new observations."""
         actions = self._act(obs, layers)  # in [-1, 1], as the buffer keeps them (SB3)
         new_obs, rewards, terminated, truncated, infos = self.env.step(self.to_env_actions(actions))
@@ -185,7 +201,7 @@ class OffPolicyAgent(Agent):
             raise NonFiniteError("action", self.num_gradient_steps)
         return actions
 
-    def _due_gradient_steps(self) -> int:
+    def due_gradient_steps(self) -> int:
         """The gradient steps due after this env step (0 if none), closing the collection
         window every ``train_freq`` env steps (updates start after ``learning_starts``)."""
         cfg = self.config
@@ -197,7 +213,7 @@ class OffPolicyAgent(Agent):
             return 0
         return cfg.gradient_steps if cfg.gradient_steps > 0 else collected
 
-    def _metrics(self, window: Window) -> dict[str, float]:
+    def metrics_row(self, window: Window) -> dict[str, float]:
         """The metrics row of the steps since the last one (checks the weights are finite)."""
         for module in self._checked_modules():
             check_parameters_finite(module, self.num_gradient_steps)

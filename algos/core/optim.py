@@ -98,8 +98,12 @@ class Adam:
 
     @property
     def steps(self) -> int:
-        """Steps taken (``t`` of the bias corrections)."""
+        """Steps taken (``t`` of the bias corrections); set it to go on from another's count."""
         return int(self._step.item())
+
+    @steps.setter
+    def steps(self, value: int) -> None:
+        self._step.fill_(int(value))
 
     @torch.no_grad()
     def step(self) -> None:

@@ -226,7 +226,7 @@ class PPO(Agent):
 
         ``callback(agent, metrics)`` runs after every update; returning ``False`` stops.
         """
-        target = self._learning_target(total_timesteps)
+        target = self.learning_target(total_timesteps)
         bar = tqdm(total=total_timesteps, disable=not progress_bar, unit="step")
         with self.computing(), bar:
             while self.num_timesteps < target:
@@ -258,7 +258,7 @@ class PPO(Agent):
         assert self.env is not None
         cfg, policy, sde = self.config, self.policy, self.policy.sde
         T, N, A = cfg.n_steps, cfg.n_envs, self.action_dim
-        obs = self._reset_env()
+        obs = self.reset_env()
         layers, n_hidden = policy.actor_layers(), len(cfg.net_arch)
         if not all(np.isfinite(w).all() and np.isfinite(b).all() for w, b in layers):
             raise NonFiniteError("actor weights", self.num_updates)

@@ -29,7 +29,7 @@ from algos.parsing import at_least, folder_name
 from algos.provenance import cpu_model, machine, versions
 from algos.registry import agent_class, algorithm, resolve_config, stacking_algos
 from algos.runs.job import DEFAULT_SAVE_EVERY, LIBRARIES, RunJob
-from algos.runs.many import run_jobs
+from algos.runs.pool import run_jobs
 from algos.runs.spec import ExperimentSpec, parse_spec
 from algos.runs.summary import summarise
 

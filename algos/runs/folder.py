@@ -1,8 +1,9 @@
 """What a run's folder holds, read back: the metrics log, the checkpoint, evaluation and resume
 point paths, ``result.json`` and the record it holds, the training curve and wall time.
 
-:mod:`algos.runs.run` trains into the folder (``algos.train``'s docstring draws its layout); what
-reports on runs (``algos.runs.summary``, ``hpo.validate``, ``hpo.report``) reads it through here.
+:mod:`algos.runs.trainer` trains into the folder (``algos.train``'s docstring draws its layout);
+what reports on runs (``algos.runs.summary``, ``hpo.validate``, ``hpo.report``) reads it through
+here.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """An experiment's outputs: aggregates over seeds, table.csv, report.md and the curves.
 
-Drawn from the runs' ``result.json`` and ``metrics.csv`` (:mod:`algos.runs.run`).
+Drawn from the runs' ``result.json`` and ``metrics.csv`` (:mod:`algos.runs.trainer`).
 """
 
 from __future__ import annotations

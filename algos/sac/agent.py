@@ -241,8 +241,8 @@ class SAC(OffPolicyAgent):
             self._numpy_step = NumpySACStep(self)
         self.group: Any = None  # the StackedSAC this agent trains in, if any
         # Provenance, kept in the run state: the seeds of the group the saved state was trained
-        # in (None: alone), and of the last group it ever trained in (``algos.runs.run`` records an
-        # exact resume only where the training mode goes on as it was).
+        # in (None: alone), and of the last group it ever trained in (``algos.runs.trainer``
+        # records an exact resume only where the training mode goes on as it was).
         self.saved_in_group: tuple[int, ...] | None = None
         self.stacked_with: tuple[int, ...] | None = None
 
@@ -265,6 +265,8 @@ class SAC(OffPolicyAgent):
     def _start_learning(self) -> None:
         if self.group is not None:
             raise RuntimeError("this agent trains in a StackedSAC: call the group's learn")
+
+    def reset_exploration(self) -> None:
         self._theta = None  # gSDE's exploration matrices for acting, drawn at the first act
 
     def _actor_layers(self) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -331,7 +333,7 @@ class SAC(OffPolicyAgent):
                 self.actor.sde.resample(1, self.generator)  # one Theta for the batch (SB3)
             losses = update(self.buffer.sample(cfg.batch_size, self.generator))
             self._check_losses(losses, ("critic loss", "actor loss", "temperature loss"))
-            self._losses.append(losses)
+            self.record_losses(losses)
             counter = step if cfg.target_update_per_call else self.num_gradient_steps
             if counter % cfg.target_update_interval == 0:
                 polyak_update(self.target_flat.param, self.critic_flat.param, cfg.tau)

@@ -92,8 +92,8 @@ class StackedSAC:
                 raise ValueError("an agent already trains in another StackedSAC")
             if without_seed(m.config) != base:
                 raise ValueError("StackedSAC trains one config: the agents' configs differ")
-            counters = (m.num_timesteps, m.num_gradient_steps, m._window_steps)
-            if counters != (first.num_timesteps, first.num_gradient_steps, first._window_steps):
+            counters = (m.num_timesteps, m.num_gradient_steps, m.window_steps)
+            if counters != (first.num_timesteps, first.num_gradient_steps, first.window_steps):
                 raise ValueError(
                     "the agents of a StackedSAC must be at the same step: "
                     f"{[(a.seed, a.num_timesteps) for a in members]} (env steps per seed)"
@@ -188,9 +188,9 @@ class StackedSAC:
             self.actor.load_moments(k, m.actor_optimizer, self.actor_optimizer)
             self.critic.load_moments(k, m.critic_optimizer, self.critic_optimizer)
             self.ent.load_moments(k, m.ent_coef_optimizer, self.ent_coef_optimizer)
-        self.actor_optimizer._step.copy_(first.actor_optimizer._step)
-        self.critic_optimizer._step.copy_(first.critic_optimizer._step)
-        self.ent_coef_optimizer._step.copy_(first.ent_coef_optimizer._step)
+        self.actor_optimizer.steps = first.actor_optimizer.steps
+        self.critic_optimizer.steps = first.critic_optimizer.steps
+        self.ent_coef_optimizer.steps = first.ent_coef_optimizer.steps
 
         # The replay buffers as rows of one (K, capacity, width) storage.
         buffer = first.buffer
@@ -224,11 +224,11 @@ class StackedSAC:
         :attr:`errors`; the others go on."""
         if log_interval < 1:
             raise ValueError(f"log_interval={log_interval}: must be >= 1")
-        targets = [m._learning_target(total_timesteps) for m in self.members]
-        obs = [m._reset_env() for m in self.members]
+        targets = [m.learning_target(total_timesteps) for m in self.members]
+        obs = [m.reset_env() for m in self.members]
         layers = [m.actor.numpy_layers() for m in self.members]  # views of the stacked weights
         for m in self.members:
-            m._theta = None
+            m.reset_exploration()
         window = Window(self.members[0].num_timesteps)
         next_log = self.members[0].num_timesteps + log_interval
         bar = tqdm(total=total_timesteps, disable=not progress_bar, unit="step")
@@ -240,11 +240,11 @@ class StackedSAC:
                     break
                 for k in live:
                     try:
-                        obs[k] = self.members[k]._env_step(obs[k], layers[k])
+                        obs[k] = self.members[k].collect_step(obs[k], layers[k])
                     except NonFiniteError as error:  # a non-finite action
                         self._stop(k, error)
                 # Every live member closes its collection window; they are in lockstep.
-                steps = [self.members[k]._due_gradient_steps() for k in live][0]  # noqa: RUF015
+                steps = [self.members[k].due_gradient_steps() for k in live][0]  # noqa: RUF015
                 bar.update(self.config.n_envs)
                 if steps:
                     start = time.perf_counter()
@@ -263,7 +263,7 @@ class StackedSAC:
         for k in self.active():
             member = self.members[k]
             try:
-                metrics = member._metrics(copy.copy(window))  # it restarts its copy
+                metrics = member.metrics_row(copy.copy(window))  # it restarts its copy
             except NonFiniteError as error:
                 self._stop(k, error)
                 continue
@@ -394,7 +394,7 @@ class StackedSAC:
             if counter % cfg.target_update_interval == 0:
                 polyak_update(self.target.flat.param, self.critic.flat.param, cfg.tau)
             for k in active:
-                members[k]._losses.append(losses[k])
+                members[k].record_losses(losses[k])
                 members[k].num_gradient_steps += 1
         for k in self.active():
             members[k].num_updates += 1

@@ -168,7 +168,7 @@ class TD3(OffPolicyAgent):
             losses = torch.stack([q_loss.detach(), pi_loss.detach()])
             computed = losses if pi_loss is not nan else losses[:1]  # one check, one sync
             self._check_losses(computed, ("critic loss", "actor loss"))
-            self._losses.append(losses)
+            self.record_losses(losses)
         self.num_updates += 1
 
     # --- files ----------------------------------------------------------------------------------

@@ -18,7 +18,6 @@ from algos.core.io import atomic_write_bytes, read_json, write_json
 from algos.parsing import parse_int_list
 from algos.registry import algorithm, resolve_config
 from algos.runs.experiment import Experiment
-from hpo.outputs import IMPORTANCE
 from hpo.report.rows import (
     STUDY_PLOTS,
     TUNED_ROWS,
@@ -27,6 +26,7 @@ from hpo.report.rows import (
 )
 from hpo.sitting import StudyRequest
 from hpo.study import StudySettings
+from hpo.study_files import IMPORTANCE
 
 
 # --- what to run ------------------------------------------------------------------------------

@@ -70,7 +70,7 @@ def test_no_generic_module_names_an_algorithm(module):
 
 def test_the_modules_that_may_name_an_algorithm_exist_and_the_rest_are_many():
     assert all((ROOT / module).exists() for module in MAY_NAME)
-    many = {"algos/runs/run.py", "algos/runs/many.py", "hpo/study.py", "algos/__init__.py"}
+    many = {"algos/runs/trainer.py", "algos/runs/pool.py", "hpo/study.py", "algos/__init__.py"}
     assert many <= set(GENERIC)  # the subpackages' modules too
 
 

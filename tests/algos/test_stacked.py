@@ -9,7 +9,7 @@ import torch
 import kin_panda
 from algos import compare, train
 from algos.runs.job import RunJob
-from algos.runs.many import stack_jobs
+from algos.runs.pool import stack_jobs
 from algos.sac import SAC, sac_config
 from algos.sac.stacked import StackedSAC
 
@@ -242,8 +242,8 @@ def test_train_stacks_seeds_records_it_and_resumes(tmp_path, capsys):
 def test_runs_at_different_steps_go_on_stacked_from_their_common_step(tmp_path, capsys):
     """Seed 0 trained alone to a checkpoint, seed 1 not at all: they train stacked from step 0
     (seed 0 goes back, with one line), so nothing a stacked run records comes from a solo one."""
-    from algos.runs.many import train_stacked
-    from algos.runs.run import train_run
+    from algos.runs.pool import train_stacked
+    from algos.runs.trainer import train_run
 
     def make(seed, timesteps, checkpoints):
         config = {"seed": seed, "learning_starts": 100, "batch_size": 32, "net_arch": [32, 32]}
@@ -273,3 +273,27 @@ def test_a_stacked_process_counts_its_training_time_once():
     assert process_wall_s(alone) == 20.0
     assert process_wall_s(stacked) == 30.0
     assert process_wall_s(alone + stacked) == 50.0
+
+
+def test_the_stack_drives_its_members_through_public_hooks_only():
+    """Issue 51: StackedSAC was a second off-policy loop on eight private members of SAC
+    (``_env_step``, ``_due_gradient_steps``, ...); it drives its members through the loop's
+    public hooks (``collect_step``, ``due_gradient_steps``, ``metrics_row``, ...) as SB3's
+    ``collect_rollouts`` and ``train`` are."""
+    import ast
+    from pathlib import Path
+
+    import algos.sac.stacked
+
+    tree = ast.parse(Path(algos.sac.stacked.__file__).read_text())
+    private = sorted(
+        {
+            node.attr
+            for node in ast.walk(tree)
+            if isinstance(node, ast.Attribute)
+            and node.attr.startswith("_")
+            and not node.attr.startswith("__")
+            and not (isinstance(node.value, ast.Name) and node.value.id == "self")
+        }
+    )
+    assert private == []

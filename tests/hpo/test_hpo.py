@@ -22,7 +22,6 @@ from algos.ppo import PPOConfig, fit_sampled
 from algos.provenance import cpu_model
 from algos.registry import algorithm, resolve_config
 from algos.train import main as train_main
-from hpo.outputs import summary_table
 from hpo.run import build_parser, main, parse_hours, request_from
 from hpo.sitting import StudyRequest
 from hpo.storage import (
@@ -41,6 +40,7 @@ from hpo.study import (
     settings_match,
     trial_config,
 )
+from hpo.study_files import summary_table
 from hpo.workers import sittings
 from tests.hpo.studies import TINY, load, run
 
@@ -249,8 +249,8 @@ def test_messages_point_the_right_way(tmp_path, capsys):
     """Issue 38.7: a study past --n-trials, a sub-hour budget, a run past its target, and
     --help without a doubled default or a measurement date."""
     from algos.runs.job import RunJob, progress_line
-    from hpo.outputs import budget_text
     from hpo.run import build_parser
+    from hpo.study_files import budget_text
 
     assert run(tmp_path, "--n-trials", "2", "--workers", "1") == 0
     bar = capsys.readouterr().err.split("\r")[-1]  # the progress bar's last state
@@ -395,7 +395,7 @@ def test_known_configs_are_enqueued_once_and_a_config_outside_the_space_is_refus
 
 
 def test_the_summary_says_how_many_env_steps_the_pruner_saved():
-    from hpo.outputs import trained_steps
+    from hpo.study_files import trained_steps
 
     study = optuna.create_study(direction="maximize")
     study.set_user_attr("settings", {"timesteps": 20000, "seeds": [0, 1]})
@@ -415,7 +415,7 @@ def test_the_summary_says_how_many_env_steps_the_pruner_saved():
 def test_trials_csv_and_the_summary_give_the_values_a_trial_trained_with(tmp_path):
     """A point the replay cap lowered (sampled 16 gradient steps, trained 4) is recorded as it
     trained: what the trial's config says, not what TPE drew."""
-    from hpo.outputs import write_trials_csv
+    from hpo.study_files import write_trials_csv
 
     study = optuna.create_study(direction="maximize")
     study.set_user_attr("settings", StudySettings.for_algo("sac").to_dict())

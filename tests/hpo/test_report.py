@@ -320,7 +320,7 @@ def test_without_sb3_the_report_says_what_to_install(tmp_path, monkeypatch, caps
 
 
 def test_study_plots_name_the_score():
-    from hpo.outputs import score_name
+    from hpo.study_files import score_name
 
     assert score_name({"metric": "success", "eval_targets": 10_000}) == (
         "success (5-step, 10,000 targets)"

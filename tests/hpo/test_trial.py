@@ -11,9 +11,8 @@ from optuna.trial import FixedTrial, TrialState
 from algos.core.config import save_config
 from algos.ppo import PPO
 from algos.registry import resolve_config
-from algos.runs.run import OursRun
+from algos.runs.trainer import OursRun
 from algos.sac import SAC, sac_config
-from hpo.outputs import summary_table
 from hpo.storage import (
     open_storage,
 )
@@ -24,6 +23,7 @@ from hpo.study import (
     scored_steps,
     trial_config,
 )
+from hpo.study_files import summary_table
 from hpo.trial import objective, trial_folder
 from hpo.workers import run_worker
 from tests.hpo.studies import run

@@ -17,10 +17,10 @@ from algos.ppo import PRESETS as PPO_PRESETS
 from algos.ppo import PPOConfig
 from algos.runs.folder import training_wall_s
 from hpo import validate as validation
-from hpo.pick import RULE, choose, falls, top_trials, validation_table, worst_lower_bound
 from hpo.run import main as run_main
 from hpo.storage import open_storage
 from hpo.validate import main
+from hpo.validated_pick import RULE, choose, falls, top_trials, validation_table, worst_lower_bound
 
 TINY_STUDY = ["--timesteps", "1024", "--n-evaluations", "2", "--eval-targets", "200",
               "--n-startup-trials", "2", "--seeds", "0", "--workers", "1"]  # fmt: skip
@@ -178,7 +178,7 @@ def test_corrupt_validation_records_are_named(tiny_study, tmp_path, capsys):
     err = capsys.readouterr().err
     assert exit_info.value.code == 2
     assert "validation/experiment.json: not readable JSON" in err and "move" in err
-    from hpo.outputs import write_outputs
+    from hpo.study_files import write_outputs
 
     (folder / "validation.json").write_text("{not json")
     write_outputs(load(folder), "ppo", folder)  # the study's outputs: written without it
@@ -244,7 +244,7 @@ def test_a_validation_killed_in_its_second_stage_resumes_to_the_same_record(
 ):
     """Issue 37: the kill/resume matrix's validation row. Killed while the second stage trains
     a trial past its first checkpoint, the rerun gives the uninterrupted validation's record."""
-    from algos.runs.run import OursRun
+    from algos.runs.trainer import OursRun
 
     args = ["--top-k", "2", "--seeds", "5,6", "--timesteps", "2048", "--checkpoints",
             "1024,2048", "--eval-targets", "200", "--jobs", "1", "--save-every", "256"]  # fmt: skip

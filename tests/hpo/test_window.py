@@ -1,4 +1,4 @@
-"""hpo.window: a finished study rescored with every score window, against validated runs."""
+"""hpo.score_window: a finished study rescored with every score window, against validated runs."""
 
 import json
 
@@ -6,8 +6,8 @@ import optuna
 import pytest
 from optuna.trial import TrialState, create_trial
 
+from hpo.score_window import analyse, main, validated_trials, window_scores
 from hpo.storage import open_storage
-from hpo.window import analyse, main, validated_trials, window_scores
 
 STEPS = (5000, 10000, 15000, 20000)
 CURVES = {

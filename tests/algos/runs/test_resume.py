@@ -293,7 +293,7 @@ def assert_same_files(a: dict, b: dict) -> None:
 def kill_when(monkeypatch, method: str, when) -> None:
     """Raise :class:`Killed` in ``OursRun.<method>`` the first time ``when(run, *args)`` holds,
     after the method has run (what it wrote is on disk, as at a kill just after it)."""
-    from algos.runs.run import OursRun
+    from algos.runs.trainer import OursRun
 
     original = getattr(OursRun, method)
     fired = []
@@ -327,7 +327,7 @@ def test_a_damaged_or_missing_file_never_lets_a_later_agent_write_a_checkpoint(
     the run's next valid point with one line naming it. Whatever was damaged, the rerun ends
     with the uninterrupted run's numbers."""
     from algos.runs.folder import checkpoint_path, evaluation_path, resume_path
-    from algos.runs.run import train_run
+    from algos.runs.trainer import train_run
 
     shape = {"timesteps": 3072, "checkpoints": (1024, 3072), "save_every": 512}
     whole = run_job(tmp_path, "whole", **shape)
@@ -389,7 +389,7 @@ STACK_JOB = {"algo": "sac", "timesteps": 3000, "checkpoints": (1000, 2000, 3000)
 @pytest.fixture(scope="module")
 def stacked_reference(tmp_path_factory):
     """Seeds 0 and 1 of a small SAC config trained stacked, uninterrupted."""
-    from algos.runs.many import train_stacked
+    from algos.runs.pool import train_stacked
 
     root = tmp_path_factory.mktemp("stacked")
     train_stacked([run_job(root, "whole", **STACK_JOB, seed=s) for s in (0, 1)])
@@ -408,7 +408,7 @@ def test_stacked_seeds_killed_at_any_checkpoint_resume_in_step_and_exactly(
     """Issue 37.2: stacked members killed at a checkpoint, between two members' saves or
     during the evaluations, go on stacked and in step: every member ends bit for bit as the
     uninterrupted group, its resumes recorded exact and its ``stacked_with`` kept."""
-    from algos.runs.many import train_stacked
+    from algos.runs.pool import train_stacked
 
     whole = stacked_reference
     jobs = [run_job(tmp_path, "killed", **STACK_JOB, seed=s) for s in (0, 1)]

@@ -20,8 +20,8 @@ from algos.registry import ALGOS, algorithm
 from algos.runs.experiment import build, build_jobs, make_variants, prepare
 from algos.runs.folder import read_metrics
 from algos.runs.processes import FolderBusy, FolderLock
-from algos.runs.run import train_run
 from algos.runs.spec import ExperimentSpec, parse_spec
+from algos.runs.trainer import train_run
 from algos.train import main
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -250,7 +250,7 @@ def test_a_diverging_run_is_recorded_and_the_experiment_goes_on(tmp_path, monkey
             super().learn(256, callback=callback)
             raise NonFiniteError("policy loss", self.num_updates)
 
-    monkeypatch.setattr("algos.runs.run.agent_class", lambda algo: Diverging)
+    monkeypatch.setattr("algos.runs.trainer.agent_class", lambda algo: Diverging)
     variants = make_variants(["sb3"], [("n_steps", [256]), ("batch_size", [64])])
     (job,) = build_jobs("ppo", variants, [0], 1024, [256, 1024], 100, 0, tmp_path)
     result = train_run(job)
@@ -406,7 +406,7 @@ def test_a_resumed_sac_run_learns_on_with_its_replay_buffer(tmp_path, monkeypatc
                                        ("net_arch", [[16]])])  # fmt: skip
     (job,) = build_jobs("sac", variants, [0], 3000, [1000, 3000], 100, 0, tmp_path,
                         tensorboard=False, save_every=1000)  # fmt: skip
-    monkeypatch.setattr("algos.runs.run.agent_class", lambda algo: Killed)
+    monkeypatch.setattr("algos.runs.trainer.agent_class", lambda algo: Killed)
     with pytest.raises(KeyboardInterrupt):
         train_run(job)
     checkpoints = Path(job.folder) / "checkpoints"

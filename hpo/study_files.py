@@ -17,8 +17,8 @@ from optuna.trial import TrialState
 from algos.core.config import config_from_dict, save_config
 from algos.core.io import CorruptFile, atomic_write_bytes, atomic_write_png, read_json
 from algos.registry import algorithm
-from hpo.pick import validation_table
 from hpo.study import search_space
+from hpo.validated_pick import validation_table
 from hpo.workers import sittings, spent_wall_s, stopped
 
 IMPORTANCE = optuna.importance.PedAnovaImportanceEvaluator

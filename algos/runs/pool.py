@@ -20,7 +20,7 @@ from algos.runs.folder import read_result
 from algos.runs.job import RunJob
 from algos.runs.points import paused_on_record
 from algos.runs.processes import FolderBusy, FolderLock, map_in_processes
-from algos.runs.run import OursRun, ours_points, train_run
+from algos.runs.trainer import OursRun, ours_points, train_run
 
 
 def train_stacked(jobs: Sequence[RunJob]) -> dict[str, dict[str, Any] | None]:

@@ -1,7 +1,7 @@
-"""Which score window ranks a study's trials as the horizon does: ``python -m hpo.window``.
+"""Which score window ranks a study's trials as the horizon does: ``python -m hpo.score_window``.
 
-    python -m hpo.window results/hpo-default-ppo
-    python -m hpo.window results/hpo-default-ppo --validated runs/window/ppo-window
+    python -m hpo.score_window results/hpo-default-ppo
+    python -m hpo.score_window results/hpo-default-ppo --validated runs/window/ppo-window
 
 A study scores a trial by the mean of its last ``--score-last`` evaluations (``hpo.run``). A
 config that learns early and falls, or that touches a high score once at the end, is ranked
@@ -40,9 +40,9 @@ from algos.core.io import read_json
 from algos.parsing import command_parser
 from algos.runs.summary import steps_label
 from hpo.errors import StudyError
-from hpo.pick import worst_lower_bound
 from hpo.study import StudySettings
 from hpo.validate import load_study_folder
+from hpo.validated_pick import worst_lower_bound
 
 LABEL = re.compile(r"trial_(\d+)$")
 
@@ -167,7 +167,7 @@ def analyse(
 
 
 def markdown(result: dict[str, Any]) -> str:
-    """The analysis as the tables ``python -m hpo.window`` prints."""
+    """The analysis as the tables ``python -m hpo.score_window`` prints."""
 
     def pct(value: float) -> str:
         return f"{100 * value:.2f}"
@@ -208,7 +208,7 @@ def markdown(result: dict[str, Any]) -> str:
 
 
 def build_parser():
-    p = command_parser("python -m hpo.window", __doc__)
+    p = command_parser("python -m hpo.score_window", __doc__)
     p.add_argument("folder", type=Path, help="the study's folder (hpo.run's --out/--study-name)")
     p.add_argument("--validated", type=Path, nargs="*", default=[],
                    help="more algos.train experiments of the study's trials (labels trial_N), "

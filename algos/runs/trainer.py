@@ -3,7 +3,7 @@
 A run is one (config, seed) pair trained into its own folder (``algos.train``'s docstring shows
 the layout; :mod:`algos.runs.folder` reads it). :func:`train_run` trains ours, or
 Stable-Baselines3's agent on the same config (:mod:`algos.runs.sb3_run`), and resumes an
-interrupted run from the later of its last checkpoint and its resume point; :mod:`algos.runs.many`
+interrupted run from the later of its last checkpoint and its resume point; :mod:`algos.runs.pool`
 trains many, stacked in one process or over worker processes.
 """
 
