@@ -53,7 +53,8 @@ def check_field_types(config: Any) -> None:
     Every config's ``__post_init__`` calls it first, so a value of the wrong kind from any
     source (a file, ``--set``, a keyword) is refused by name before a comparison can fail on
     it: the string ``"false"`` is not a bool (it would be true), ``"abc"`` not a number, ``64``
-    not a tuple of widths. A bool is not accepted where a number is due.
+    not a tuple of widths. A bool is not accepted where a number is due. A ``seed`` must be
+    a non-negative integer (numpy's and Gymnasium's seeding refuse a negative one mid-run).
     """
     hints = typing.get_type_hints(type(config))
     for field in dataclasses.fields(config):
@@ -61,6 +62,9 @@ def check_field_types(config: Any) -> None:
         annotation = hints[field.name]
         if not _holds(annotation, value):
             raise ValueError(f"{field.name}={value!r}: must be {_describe(annotation)}")
+    seed = getattr(config, "seed", None)
+    if isinstance(seed, int) and seed < 0:
+        raise ValueError(f"seed={seed}: must be >= 0")
 
 
 def _holds(annotation: Any, value: Any) -> bool:

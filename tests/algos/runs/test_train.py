@@ -27,6 +27,8 @@ from algos.train import main
 ROOT = Path(__file__).resolve().parents[3]
 TINY = {"preset": "sb3", "n_steps": 256, "batch_size": 64, "n_epochs": 2}
 TIMING = {"steps_per_s", "wall_s"}  # the only metrics a machine's speed changes
+SB3_PEERS = sorted(algo for algo, entry in ALGOS.items() if entry.sb3_builder is not None)
+"""Every algorithm with an SB3 peer: the SB3 contracts run on each, a new one with no edit."""
 
 
 @pytest.fixture
@@ -428,14 +430,15 @@ def test_a_resumed_sac_run_learns_on_with_its_replay_buffer(tmp_path, monkeypatc
     assert [r["timesteps"] for r in rows] == [1000.0, 2000.0, 3000.0]
 
 
-@pytest.mark.parametrize("algo", ["ppo", "sac"])
+@pytest.mark.parametrize("algo", SB3_PEERS)
 def test_an_interrupted_sb3_run_resumes_from_its_resume_point(algo, tmp_path, monkeypatch, capsys):
     """SB3's runs resume as ours do: from the later of the last checkpoint and the resume
-    point, SAC with its replay buffer (the rows collected before the kill kept)."""
+    point, an off-policy one with its replay buffer (the rows collected before the kill kept):
+    every algorithm with an SB3 peer."""
     pytest.importorskip("stable_baselines3")
     import algos.peers.sb3
 
-    if algo == "sac":
+    if algorithm(algo).replay_buffer:
         sets = [("learning_starts", [50]), ("batch_size", [16]), ("net_arch", [[16]])]
         steps, checkpoints, kill_at = 3000, [1000, 3000], 2000
     else:
@@ -458,7 +461,7 @@ def test_an_interrupted_sb3_run_resumes_from_its_resume_point(algo, tmp_path, mo
     config = job_config(job)
     resume = algos.registry.load_sb3(algo, config, folder / "checkpoints" / "resume.zip", True)
     assert resume.num_timesteps == kill_at
-    if algo == "sac":
+    if algorithm(algo).replay_buffer:
         first = algos.registry.load_sb3(
             algo, config, folder / "checkpoints" / "step_1000.zip", True
         )
@@ -479,7 +482,7 @@ def test_an_interrupted_sb3_run_resumes_from_its_resume_point(algo, tmp_path, mo
     again = train_run(job)
     assert again["evaluations"] == result["evaluations"]
     assert [r["from"] for r in again["resumes"]] == [kill_at, steps]  # both resumes kept
-    if algo == "sac":
+    if algorithm(algo).replay_buffer:
         last = algos.registry.load_sb3(algo, config, folder / "checkpoints" / "step_3000.zip", True)
         assert last.replay_buffer.pos == 3000
         np.testing.assert_array_equal(last.replay_buffer.observations[:kill_at],
@@ -511,13 +514,13 @@ def test_an_unreadable_resume_point_falls_back_to_the_checkpoint(tiny_config, tm
     assert result["resumed_from"] == 512 and result["status"] == "complete"
 
 
-@pytest.mark.parametrize("algo", ["ppo", "sac"])
+@pytest.mark.parametrize("algo", SB3_PEERS)
 def test_both_libraries_checkpoint_the_same_work(algo, tmp_path):
-    """A checkpoint at c is the agent at the first callback point at or past c (PPO: every
-    rollout of 256 steps here, SAC: every 1,000 steps), after its update, in ours as in SB3's:
-    on the grid that is what learn(c) returns, off it the same later step in both."""
+    """A checkpoint at c is the agent at the first callback point at or past c (on-policy: every
+    rollout of 256 steps here, off-policy: every 1,000 steps), after its update, in ours as in
+    SB3's: on the grid that is what learn(c) returns, off it the same later step in both."""
     pytest.importorskip("stable_baselines3")
-    if algo == "ppo":
+    if not algorithm(algo).replay_buffer:
         sets = [
             "--config",
             "sb3",
