@@ -70,8 +70,8 @@ def cpu_info() -> tuple[str, set[str]] | None:
 
 
 BF16_FLAGS = ("avx512_bf16", "amx_bf16")
-"""The ``lscpu`` flags of bf16 products in hardware: without one, torch emulates them (3.7-4.9x
-slower than float32 on a Skylake-SP here, 2026-12-17)."""
+"""The ``lscpu`` flags of bf16 products in hardware: without one, torch emulates them, slower
+than float32 (docs/performance.md, "The figures behind the code")."""
 
 
 def native_bf16() -> bool | None:
@@ -90,9 +90,9 @@ def cpu_model() -> str:
     """This CPU's generation as studies and runs record it: its model name and the
     :data:`VECTOR_FLAGS` it has, ``AMD EPYC (avx avx2 fma)`` (``platform.processor()`` without
     /proc/cpuinfo). Float results are bit-reproducible only on one generation, and the model
-    name alone does not tell one apart: on 2026-12-21 an ``AMD EPYC`` with AVX-512 gave another
-    PPO study than the ``AMD EPYC`` without it that made the committed one. Records before then
-    hold the model name alone."""
+    name alone does not tell one apart: an ``AMD EPYC`` with AVX-512 gave another PPO study than
+    the ``AMD EPYC`` without it that made the committed one. Older records hold the model name
+    alone."""
     info = cpu_info()
     if info is None:
         return platform.processor() or platform.machine()

@@ -148,10 +148,10 @@ ALGOS: dict[str, Algorithm] = {
         studies={
             # The batched study, with batched-16 tried second.
             "batched": batched_study(enqueue=("batched-16",)),
-            # The paper's space (`--space paper`, the default until 2026-12-18,
-            # results/hpo-default-sac): trials cost up to 20 gradient steps per env step (one
-            # could take an hour on this 2-core machine), so the same pruning and score, the
-            # paper's published pick second, and 40 trials or 4 hours.
+            # The paper's space (`--space paper`, results/hpo-default-sac): trials cost up to 20
+            # gradient steps per env step, so the same pruning and score, the paper's published
+            # pick second, and a time budget (docs/performance.md, "The figures behind the
+            # code").
             "paper": StudyDefaults(
                 settings={
                     "space": "paper",
@@ -181,8 +181,8 @@ ALGOS: dict[str, Algorithm] = {
                 "temperature instead: the `sb3` preset)"
             ),
         ),
-        # SAC's tuned configs can train 3.5 env steps/s here (the 2026-12-15 study's trial 43,
-        # 17 gradient steps per env step), so 10,000 steps would be 50 minutes lost to a stop.
+        # A tuned SAC config can take 17 gradient steps per env step: resume points every
+        # 2,000 steps keep what a stop loses short (docs/performance.md).
         save_every=2_000,
     ),
     "td3": Algorithm(

@@ -210,7 +210,7 @@ def percentile_bootstrap(
     seed: int = 0,
 ) -> tuple[float, float]:
     """The 95% percentile bootstrap interval of a mean (or, given ``second``, of a difference of
-    two means, resampled independently) that every figure here used until 2026-12-15
+    two means, resampled independently) that every figure here used before the t intervals
     (``scipy.stats.bootstrap``, resamples drawn from ``seed``). It never reaches past the
     values' own range, so at 3-5 seeds it covers the mean far less often than it claims
     (``tests/algos/test_stats.py``). Kept only so the report can say which of its verdicts the

@@ -12,8 +12,8 @@ guards, all in :class:`SealedJournalBackend` and :func:`open_journal`:
 - a writer that finds the file not ending in a newline under the journal's lock (a writer
   killed mid-append while the study's workers are alive, a disk that filled and freed again)
   cuts the torn line off, keeping its bytes beside the journal, before it appends, so appends
-  never merge with a torn predecessor and the file stays one stock Optuna reads (a journal
-  from before 2026-12-23 may hold a line sealed with :data:`SEAL`, which readers skip);
+  never merge with a torn predecessor and the file stays one stock Optuna reads (an older
+  journal may hold a line sealed with :data:`SEAL`, which readers skip);
 - any other line that is not a record (a journal damaged in the middle) is refused with
   :class:`JournalDamaged`, naming the file and the line, and ``python -m hpo.storage cut``
   (:func:`cut_journal`) keeps every record before it (docs: Tuning, "A damaged journal").
@@ -197,8 +197,8 @@ class SealedJournalBackend(JournalFileBackend):
         journal as ``journal.log.torn-<UTC time>``: no reader has read past the line's start
         (a line without its newline is one they wait at), so their offsets stay right, and
         stock Optuna and optuna-dashboard read the file as it is then (issue 50 of
-        optuna-dashboard's users, issue 52 item 5 here). Before 2026-12-23 the line was sealed
-        (:data:`SEAL`) instead, which only this reader skips."""
+        optuna-dashboard's users, issue 52 item 5 here). The line was once sealed (:data:`SEAL`)
+        instead, which only this reader skips."""
         stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S.%fZ")
         path = Path(self._file_path)
         path.with_name(f"{path.name}.torn-{stamp}").write_bytes(torn)

@@ -12,12 +12,11 @@ trains for ``--timesteps`` env steps and is scored by the 5-step success rate on
 
 The study lives in its storage (by default Optuna's journal file under ``runs/hpo/<study>/``);
 rerunning the same command resumes it until ``--n-trials`` trials exist, counted over all
-workers, or until ``--time-budget`` hours of wall time are spent over all its sittings (SAC's
-study of the paper's space, ``--space paper``: 4 h, all of which it takes on a 2-core machine,
-finishing 32 of its 40 trials, measured 2026-12-17; a trial running at the budget stops and
-is run again by a rerun with a larger one). Ctrl-C stops cleanly: finished trials are kept, the
-interrupted ones run again on the rerun. The folder receives best_config.json (``python -m
-algos.train --config`` loads it), trials.csv, summary.md and the plots.
+workers, or until ``--time-budget`` hours of wall time are spent over all its sittings (a
+trial running at the budget stops and is run again by a rerun with a larger one). Ctrl-C stops
+cleanly: finished trials are kept, the interrupted ones run again on the rerun. The folder
+receives best_config.json (``python -m algos.train --config`` loads it), trials.csv, summary.md
+and the plots.
 """
 
 from __future__ import annotations

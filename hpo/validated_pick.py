@@ -118,7 +118,7 @@ def validation_table(record: dict[str, Any]) -> str:
         lines += ["", "One seed: no interval, so the worst lower bound is the worst mean and no "
                   "decline can be told from noise; validate on two or more seeds (--seeds) for "
                   "intervals."]  # fmt: skip
-    if "training_s" in record:  # validations before 2026-12-17 did not record it
+    if "training_s" in record:  # older validations did not record it
         lines += ["", f"Training: {record['training_s'] / 3600:.2f} h, the runs' wall times "
                   "summed, each over all its sittings (time a run was paused or shared its core "
                   "counts; work a kill lost and redone does not)."]  # fmt: skip

@@ -115,7 +115,7 @@ per sitting, so two sittings at once never write over each other's record."""
 
 def sittings(study: optuna.Study) -> list[dict[str, Any]]:
     """Every sitting of ``hpo.run`` on record, in the order they began: those kept in the list
-    ``sittings`` (studies before 2026-12-23) and each sitting's own attribute, including one
+    ``sittings`` (older studies) and each sitting's own attribute, including one
     killed outright, whose record holds its time up to its last heartbeat."""
     attrs = study.user_attrs
     found = [
@@ -246,7 +246,7 @@ def sigint_held() -> Iterator[None]:
     Held by Python's handler, not by blocking the OS signal: Python runs a signal's handler
     between bytecodes, so a SIGINT that arrived just before the block (the terminal's and the
     first worker's, one after the other) can still be handled inside it. Blocking the signal
-    (``pthread_sigmask``, until 2026-12-21) did not hold that one back, and it cut a stopped
+    (``pthread_sigmask``, as this did once) did not hold that one back, and it cut a stopped
     trial's record short between its FAIL and its requeue: its config was lost."""
     if threading.current_thread() is not threading.main_thread():
         yield

@@ -15,8 +15,8 @@ somewhere in that box: a bounded inverse-kinematics problem, solved in two stage
 
 Both are local solvers, so a target reported unreachable could in rare cases be reachable from a
 start not tried: the ceiling is a lower bound on the true one (a tight one: at K=50 it is 1.0 on
-the goal box). scipy alone costs about 5 ms a target here (its own per-iteration overhead, not
-the 3 us FK), which is why stage 1 exists.
+the goal box). scipy alone costs milliseconds a target (its own per-iteration overhead, not the
+microseconds of FK), which is why stage 1 exists.
 """
 
 from __future__ import annotations

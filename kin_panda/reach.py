@@ -19,7 +19,7 @@ from kin_panda.robot import GOAL_HIGH_M, GOAL_LOW_M, PandaKinematics, load_panda
 ACTION_DIM = 7
 REWARD_TYPES = ("dense", "sparse")
 OBS_TYPES = ("state", "dict")
-try:  # the ufunc behind np.clip: np.clip's Python wrapper cost 0.9 us of a 7-element step here
+try:  # the ufunc behind np.clip: np.clip's Python wrapper costs more than a 7-element clip
     from numpy._core.umath import clip as _clip
 except ImportError:  # pragma: no cover - numpy < 2 spells the module numpy.core
     try:
@@ -274,7 +274,7 @@ class KinPandaReachEnv(gym.Env):
         self._q = apply_action(self._q, action, self._lower, self._upper, self.max_joint_delta_rad)
         self._ee = self.robot.ee_position(self._q)
         error = self._ee - self._goal
-        distance = math.sqrt(error @ error)  # goal_distance for one arm, 3 us faster
+        distance = math.sqrt(error @ error)  # goal_distance for one arm, without its array calls
         reward = reward_from_distance(distance, self.reward_type, self.distance_threshold)
         terminated = distance < self.distance_threshold
         info = {"distance": distance, "is_success": terminated}

@@ -37,7 +37,7 @@ Q0_RAD = np.array([0.0, 0.41, 0.0, -1.85, 0.0, 2.26, 0.79])
 """panda-gym's neutral configuration, the start of every episode, radians."""
 SMALL_BATCH = 24
 """Up to this many arms, ``ee_positions`` loops over Pinocchio (1 us an arm) instead of the
-numpy kernel (about 40 us of fixed cost at N=1 on the 2-core machine)."""
+numpy kernel, whose fixed cost is larger than a few arms' loop."""
 LINK_FRAMES = (
     "panda_link0",
     "panda_link1",
@@ -194,8 +194,8 @@ class PandaKinematics:
 def _cos_sin(angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """cos and sin of a float64 array, through torch when its kernels are accurate here.
 
-    torch's SIMD kernels (Sleef, 1 ulp) ran 10x faster than numpy's scalar float64 ones on the
-    2-core machine (docs/performance.md, History); torch.from_numpy shares the memory, so
+    torch's SIMD kernels (Sleef, 1 ulp) run far faster than numpy's scalar float64 ones
+    (docs/performance.md, History); torch.from_numpy shares the memory, so
     nothing is copied in.
     Which kernel torch dispatches to depends on the CPU and the build, so the fast path is
     checked against numpy once per process (:func:`_torch_trig_is_accurate`) and numpy is used

@@ -100,7 +100,7 @@ class KinPandaReachVectorEnv(VectorEnv):
         n = self.num_envs
         self._lower, self._upper, self._q0 = self.robot.lower, self.robot.upper, self.robot.q0
         # Each sub-env's generator is made at its first random goal: an evaluation that passes
-        # 100,000 goals explicitly never pays the ~20 us a generator costs to build.
+        # 100,000 goals explicitly never pays for building a generator it does not use.
         self._seeds: list[int | None] = [None] * n
         self._rngs: list[np.random.Generator | None] = [None] * n
         self._goal_block = np.empty((n, GOAL_BLOCK, 3))  # goals drawn ahead, per sub-env

@@ -83,7 +83,7 @@ def denormals_as_zero(enabled: bool = True) -> Iterator[None]:
     dead ReLU unit) shrinks by beta1 every step into the subnormal range and stays there, as
     0.9 times the smallest subnormal rounds back to itself; after 20,000 steps of the paper's
     best SAC 55% of the critics' Adam moments were subnormal, and an x86 CPU handles every
-    subnormal operand in microcode. Flushing made a gradient step from that state 1.5-1.7x faster
+    subnormal operand in microcode. Flushing makes a gradient step from that state faster
     (``python -m algos.bench --algo sac --subnormal-checkpoint``, ``docs/performance.md``). Values
     below 1.18e-38 become 0, nothing else changes: an Adam step they would take is
     ``lr * 1e-38 / eps``, far below a float32 weight's resolution.

@@ -76,7 +76,7 @@ def strict(data: Any) -> Any:
 
 def loads(text: str) -> Any:
     """JSON as this project writes it: :data:`NAN_FIELDS` read back as NaN where ``null``
-    (files from before 2026-12-23 hold a bare ``NaN``, which this reads too)."""
+    (older files hold a bare ``NaN``, which this reads too)."""
 
     def hook(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
         return {k: math.nan if v is None and k in NAN_FIELDS else v for k, v in pairs}

@@ -16,8 +16,8 @@ from algos.core.threads import held_threads
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU}
 INPLACE_ACTIVATIONS = {"tanh": torch.tanh_, "relu": torch.relu_, "elu": F.elu_}
-"""The same activations as in-place functions: a module call costs about 4 us here, more than
-the op, and writing over the layer's output (which its backward does not need; the
+"""The same activations as in-place functions: a module call costs more than the op on these
+small arrays, and writing over the layer's output (which its backward does not need; the
 activation's backward reads its own result) saves an allocation and a pass over memory."""
 
 COMPUTE_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
@@ -148,8 +148,8 @@ class ScalarOutput(torch.autograd.Function):
 
     Autograd's backward takes the input's gradient as ``grad @ weight^T``, a product with an
     inner size of 1: each element is one multiplication, which a broadcast multiply gives
-    exactly, while MKL's ``bmm`` of that shape ran 1.4 ms at batch 512 against 0.04 for the
-    multiply (``python -m algos.bench --algo sac``). The weight's and bias's gradients are
+    exactly and far faster than MKL's ``bmm`` of that shape (``python -m algos.bench --algo
+    sac``, docs/performance.md). The weight's and bias's gradients are
     autograd's own formulas.
     """
 
@@ -200,8 +200,8 @@ def numpy_mlp(
     """``x @ W + b`` through ``layers``, the activation after the first ``n_hidden``.
 
     Returns (output, last hidden features). Rollouts act through a NumPy snapshot of the actor
-    because a NumPy call costs about 1 us on a small array and a torch call about 4: at one env
-    this made the per-step policy 3x cheaper. The weights are frozen during a rollout anyway.
+    because a NumPy call on a small array costs a fraction of a torch call: at one env this made
+    the per-step policy severalfold cheaper. The weights are frozen during a rollout anyway.
     """
     act = NUMPY_ACTIVATIONS[activation]
     hidden = x

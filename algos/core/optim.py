@@ -24,8 +24,8 @@ class FlatParameters:
     Every parameter keeps its identity (modules, ``state_dict`` and ``load_state_dict`` work as
     before) but becomes a view of ``self.param``, and its ``.grad`` a view of ``self.grad``. The
     optimiser then steps one tensor, the global gradient norm is one reduction and zeroing the
-    gradients one fill: on the 5,000-parameter PPO net that took the optimiser, clipping and
-    zeroing from about 450 us a minibatch to about 50 (measured with torch 2.13 on 2 CPU cores).
+    gradients one fill: on the 5,000-parameter PPO net that cut the optimiser, clipping and
+    zeroing about ninefold (docs/performance.md, "The figures behind the code").
 
     Gradients must be zeroed with :meth:`zero_grad` (in place), never ``set_to_none``, and the
     module must not be moved to another device afterwards (that would break the views).
@@ -77,8 +77,8 @@ class Adam:
     what ``torch.optim.Adam(fused=True)`` calls). The kernel reads and writes each of the four
     buffers once per step, where the same arithmetic as seven in-place ops made seven passes:
     over the 142,850 parameters of SAC's twin 256-256 critics, whose buffers outgrow the L2
-    cache, our step takes a quarter of ``torch.optim.Adam``'s over SB3's per-tensor layout
-    (0.14 against 0.61 ms, ``python -m algos.bench --algo sac``, docs/performance.md). SB3
+    cache, our step takes about a quarter of ``torch.optim.Adam``'s over SB3's per-tensor layout
+    (``python -m algos.bench --algo sac``, docs/performance.md). SB3
     builds its PPO optimiser with ``eps=1e-5`` and its SAC optimisers with PyTorch's default
     ``1e-8``.
     """

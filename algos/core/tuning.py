@@ -88,10 +88,9 @@ def check_space(
 MAX_REPLAY = 64
 """The batched space's cap on transitions replayed per env step (``gradient_steps *
 batch_size / (n_envs * train_freq)``; the batched presets replay 16, SB3's defaults 256): it
-bounds what a trial and its pick cost. A 20K-step trial stays under about 90 s of gradient
-steps on one core here, and the pick's 100K-step validation run under about 8 minutes; at 256,
-the first study run's leading trials (batches of 3,000-4,000 at the cap) would have taken half
-an hour per validation seed."""
+bounds what a trial and its pick cost: at 256, a study's leading trials (batches of
+3,000-4,000) made each validation seed of the pick several times slower
+(docs/performance.md, "The figures behind the code")."""
 
 
 def replay_per_env_step(config: Any) -> float:

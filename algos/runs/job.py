@@ -29,8 +29,8 @@ def check_deadline(deadline: float | None) -> None:
 
 
 DEFAULT_SAVE_EVERY = 10_000
-"""Env steps between a run's resume points: a kill loses at most this much training (a SAC
-run of the paper's best config trains about 20 env steps/s here, so 10,000 steps is ~8 min)."""
+"""Env steps between a run's resume points: a kill loses at most this much training (an
+algorithm whose steps cost more sets its own: ``save_every`` in ``algos.registry``)."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -362,7 +362,7 @@ class SAC(OffPolicyAgent):
 
     def _load_extra_run_state(self, state: dict[str, Any]) -> None:
         super()._load_extra_run_state(state)
-        group, stacked = state.get("group"), state.get("stacked_with")  # absent before 2026-12-18
+        group, stacked = state.get("group"), state.get("stacked_with")  # absent in older files
         self.saved_in_group = None if group is None else tuple(int(s) for s in group)
         self.stacked_with = None if stacked is None else tuple(int(s) for s in stacked)
 

@@ -178,14 +178,12 @@ SEARCH_SPACE: tuple[Param, ...] = (
 )
 
 
-# The batched space (``hpo.run --algo sac``'s default since 2026-12-18): the paper's fields and
-# ranges, with batches up to 4,096, the batched env's width and gradient steps counted per
-# vector step (SB3's semantics: each vector step is n_envs transitions), and the fixed
-# temperature on a log scale from 1e-4 (since 2026-12-23). The squashed policy pays in entropy
-# for an action near +-1, and 1.7 of the test's 91.9 reachable points need one within 5% of it:
-# ``batched-64`` at 0.003 stays at 90.0% by 50K and 100K, at 0.001 it reaches 90.7 / 91.1%
-# (seeds 0-2; docs/agents.md, "The temperature and the squash"). Uniform on [0, 0.2], as the
-# paper samples it, a draw falls under 0.002 one time in a hundred.
+# The batched space (``hpo.run --algo sac``'s default): the paper's fields and ranges, with
+# batches up to 4,096, the batched env's width and gradient steps counted per vector step (SB3's
+# semantics: each vector step is n_envs transitions), and the fixed temperature on a log scale
+# from 1e-4: the squashed policy pays in entropy for an action near +-1, which some of the
+# test's targets need, so the best temperatures are small, and uniform on [0, 0.2], as the paper
+# samples it, a draw seldom falls there (docs/agents.md, "The temperature and the squash").
 BATCHED_SPACE: tuple[Param, ...] = (
     Param("n_envs", choices=(16, 32, 64, 128)),
     Param("batch_size", 64, 4096, log=True, integer=True),

@@ -7,12 +7,11 @@ step; only how the losses' gradients are computed differs. Autograd records ever
 256-256 network's step and replays it backwards; here each layer's backward is its two products
 and a mask, written next to its forward. Two things make it faster on CPU:
 
-- **Fewer, cheaper calls.** A NumPy call on these arrays costs about 1 us where a torch op with
-  autograd costs 4-10, and a step is some 150 of them.
-- **NumPy's BLAS.** On the AMD EPYC without AVX-512 (avx avx2 fma) of 2026-12-23, one thread of
-  OpenBLAS (NumPy's wheels) ran the critics' (2, 140, 256) x (2, 256, 256) products at 81
-  GFLOP/s against 65 for torch's MKL ``bmm``, and a (2, 140, 256) x (2, 256, 1) product (a
-  critic's Q head) in 7 us against 114.
+- **Fewer, cheaper calls.** A NumPy call on these arrays costs a fraction of a torch op with
+  autograd, and a step is some 150 of them.
+- **NumPy's BLAS.** One thread of OpenBLAS (NumPy's wheels) runs the critics' batched products,
+  and above all a critic's Q head (a product with an output width of 1), faster than torch's
+  MKL ``bmm`` on the CPUs we measured (docs/performance.md, "The figures behind the code").
 
 The gradients are the exact derivatives; autograd's differ from them in the last bits (it
 differentiates ``(u - mean) / std`` at ``u = mean + std * noise`` through both terms, which
@@ -39,8 +38,8 @@ Array = np.ndarray
 
 def _activate(name: str) -> tuple[Callable[[Array], Array], Callable[[Array, Array], Array]]:
     """(in-place activation of a pre-activation, gradient through it from its output ``h``):
-    torch's own kernels, autograd's formulas, run on the NumPy arrays' memory (no copy): a ReLU
-    over (2, 140, 256) took 8 us there against 57 for ``np.maximum``."""
+    torch's own kernels, autograd's formulas, run on the NumPy arrays' memory (no copy), several
+    times faster than ``np.maximum`` on these shapes."""
     t = torch.from_numpy
     if name == "relu":
         return (lambda z: torch.relu_(t(z)).numpy()), (

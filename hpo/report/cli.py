@@ -154,7 +154,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 setattr(args, key, value)
         args.run_study = True
     start = time.perf_counter()
-    for algo in sorted(ALGOS):  # rows stored under their old names (before 2026-12-15)
+    for algo in sorted(ALGOS):  # rows stored under their old names (RENAMED)
         for line in migrate_row_folders(args.out, algo):
             print(line)
     try:

@@ -47,7 +47,7 @@ TUNED_ROWS = {"tuned": "paper", "tuned-batched": "batched"}
 """The rows of a study's pick -> the search space such a study searched: ``--tuned ALGO=PATH``
 gives ``tuned``, ``--tuned ALGO.batched=PATH`` gives ``tuned-batched``."""
 RENAMED = {"sb3-library": "sb3-agent-paper-default", "sb3-library-sb3": "sb3-agent-sb3"}
-"""Row names before 2026-12-15 -> today's: still accepted by ``--configs``, and a report
+"""Old row names -> today's: still accepted by ``--configs``, and a report
 folder that holds a row under its old name has it renamed (:func:`migrate_row_folders`)."""
 BASELINE = "paper-default"
 """The default the paper tuned against: convergence is measured against it."""
@@ -311,7 +311,7 @@ NOT_LEARNED = 0.10
 
 
 def method_changes(rows: Sequence[Row]) -> list[str]:
-    """The verdicts the change from percentile bootstrap to t intervals (2026-12-15) moved: a
+    """The verdicts the change from percentile bootstrap to t intervals moved: a
     cell whose † (the paper outside our interval) and a comparison with SB3's agent whose
     "the seeds support a difference" (an interval excluding 0) would read otherwise under the
     old method, each with both intervals."""
