@@ -25,9 +25,9 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from algos.core.provenance import cpu_model
 from algos.parsing import command_parser, parse_int_list
 from algos.peers.sb3 import require_sb3
-from algos.provenance import cpu_model
 from algos.registry import algorithm, resolve_config
 
 ENV_ID = "Pendulum-v1"

@@ -37,9 +37,9 @@ process at a time (``owner.lock``). A different request under the same name is r
 This module is the command only; the runner is in parts, each readable top to bottom:
 :mod:`algos.runs.experiment` (the request, its validation and ``experiment.json``),
 :mod:`algos.runs.trainer` (one run: metrics log, checkpoints, evaluations, resume, SB3's agent),
-:mod:`algos.runs.summary` (aggregates, table.csv, report.md, curves.png), :mod:`algos.provenance`
-(versions, commit, machine, resumes), :mod:`algos.runs.processes` (signals, the worker pool) and
-:mod:`algos.parsing` (command-line values).
+:mod:`algos.runs.summary` (aggregates, table.csv, report.md, curves.png),
+:mod:`algos.core.provenance` (versions, commit, machine, resumes), :mod:`algos.runs.processes`
+(signals, the worker pool) and :mod:`algos.parsing` (command-line values).
 """
 
 from __future__ import annotations

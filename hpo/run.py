@@ -38,9 +38,9 @@ import optuna
 import torch
 
 from algos.core.io import disk_full, disk_full_text
+from algos.core.provenance import cpu_model, machine, versions
 from algos.core.threads import DEFAULT_THREADS, thread_settings
 from algos.parsing import command_parser, parse_int_list
-from algos.provenance import cpu_model, machine, versions
 from algos.registry import ALGOS, algorithm, stacking_algos
 from algos.runs.processes import stop_on_sigterm
 from hpo.errors import StudyError

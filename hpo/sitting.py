@@ -22,9 +22,9 @@ import optuna
 import torch
 from tqdm import tqdm
 
+from algos.core.provenance import cpu_model
 from algos.core.threads import DEFAULT_THREADS, thread_settings
 from algos.parsing import at_least, folder_name
-from algos.provenance import cpu_model
 from algos.registry import algorithm, stacking_algos
 from hpo.errors import StudyError
 from hpo.storage import STORAGE_ENV, HeartbeatOptions, open_storage

@@ -62,6 +62,7 @@ from algos.bench.sac import (
 )
 from algos.bench.step import BATCHES, STEPS_PER_CALL, step_by_batch, step_table
 from algos.bench.threshold import parse_variant, threshold_tables
+from algos.core.provenance import BF16_FLAGS, VECTOR_FLAGS, cpu_info
 from algos.evaluate import N_TARGETS, evaluate, evaluation_targets
 from algos.parsing import command_parser, parse_int_list
 from algos.peers.sb3 import sb3_available, sbx_available
@@ -69,7 +70,6 @@ from algos.ppo.agent import PPO
 from algos.ppo.config import PRESETS as PRESETS_PPO
 from algos.ppo.config import ppo_config
 from algos.ppo.sb3 import sb3_ppo
-from algos.provenance import BF16_FLAGS, VECTOR_FLAGS, cpu_info
 from algos.sac.config import PRESETS as PRESETS_SAC
 from kin_panda import EVAL_MAX_EPISODE_STEPS
 

@@ -24,8 +24,8 @@ import numpy as np
 import torch
 
 import kin_panda
+from algos.core.provenance import native_bf16
 from algos.core.threads import held_threads
-from algos.provenance import native_bf16
 from algos.sac.agent import SAC
 from algos.sac.config import SACConfig, sac_config
 

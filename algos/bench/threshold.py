@@ -10,11 +10,11 @@ from typing import Any
 
 import kin_panda
 from algos.bench.race import Contender, race, summarise, table
+from algos.core.provenance import native_bf16
 from algos.parsing import parse_value, split_top_level
 from algos.ppo.agent import PPO
 from algos.ppo.config import ppo_config
 from algos.ppo.sb3 import sb3_ppo
-from algos.provenance import native_bf16
 from algos.sac.agent import SAC
 from algos.sac.config import sac_config
 from algos.sac.sb3 import sb3_sac, sbx_sac

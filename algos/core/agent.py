@@ -27,8 +27,8 @@ from algos.core.envs import EpisodeStats, make_vector_env
 from algos.core.export import export_policy
 from algos.core.io import atomic_write_bytes
 from algos.core.machine import check_machine
+from algos.core.provenance import numerics
 from algos.core.threads import DEFAULT_THREADS, check_threads, held_threads
-from algos.provenance import numerics
 
 FILE_FORMAT = "kin-panda-agent"
 FILE_VERSION = 1

@@ -23,10 +23,10 @@ from typing import Any
 from algos.core.config import config_from_dict, config_to_dict, ours_only_set, without_seed
 from algos.core.io import CorruptFile, read_json, write_json
 from algos.core.machine import check_machine
+from algos.core.provenance import cpu_model, machine, versions
 from algos.core.threads import DEFAULT_THREADS, thread_settings
 from algos.evaluate import evaluation_targets
 from algos.parsing import at_least, folder_name
-from algos.provenance import cpu_model, machine, versions
 from algos.registry import agent_class, algorithm, resolve_config, stacking_algos
 from algos.runs.job import DEFAULT_SAVE_EVERY, LIBRARIES, RunJob
 from algos.runs.pool import run_jobs

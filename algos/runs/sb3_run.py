@@ -9,9 +9,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+from algos.core.provenance import record_resume
 from algos.core.threads import held_threads
 from algos.peers import sb3
-from algos.provenance import record_resume
 from algos.registry import algorithm, load_sb3, make_sb3
 from algos.runs.folder import (
     MetricsLog,

@@ -18,8 +18,8 @@ import torch
 import kin_panda
 from algos.core.agent import Agent, NonFiniteError
 from algos.core.config import config_from_dict, save_config
+from algos.core.provenance import exact_resume, record_resume
 from algos.core.threads import thread_settings
-from algos.provenance import exact_resume, record_resume
 from algos.registry import agent_class
 from algos.runs.folder import (
     MetricsLog,

@@ -40,7 +40,7 @@ from algos.core.export import FirstOutput
 from algos.core.networks import StackedMLP, TwinCritics, numpy_layers, numpy_mlp
 from algos.core.off_policy import OffPolicyAgent
 from algos.core.optim import Adam, FlatParameters, polyak_update
-from algos.provenance import BF16_FLAGS, native_bf16
+from algos.core.provenance import BF16_FLAGS, native_bf16
 from algos.sac.config import SACConfig
 
 

@@ -33,9 +33,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from algos.core.io import CorruptFile, atomic_write_bytes, write_json
+from algos.core.provenance import machine, versions
 from algos.evaluate import EVAL_SEED, N_TARGETS
 from algos.parsing import command_parser, parse_int_list
-from algos.provenance import machine, versions
 from algos.registry import ALGOS, algorithm, resolve_config
 from algos.runs.experiment import Experiment, build
 from algos.runs.processes import stop_on_sigterm

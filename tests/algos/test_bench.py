@@ -9,8 +9,8 @@ import pytest
 from algos.bench import cli as bench
 from algos.bench import sac as bench_sac
 from algos.bench import threshold as bench_threshold
+from algos.core.provenance import native_bf16
 from algos.peers.sb3 import sbx_available
-from algos.provenance import native_bf16
 from algos.sac import sac_config, sbx_sac
 
 

@@ -14,10 +14,10 @@ from threadpoolctl import threadpool_info, threadpool_limits
 
 import kin_panda  # noqa: F401
 from algos.core.config import save_config
+from algos.core.provenance import exact_resume
 from algos.core.threads import held_threads, thread_settings
 from algos.evaluate import evaluate
 from algos.ppo import PPO, ppo_config
-from algos.provenance import exact_resume
 from algos.runs.experiment import prepare
 from algos.sac import SAC, SACConfig, sac_config
 

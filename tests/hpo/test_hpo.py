@@ -16,10 +16,10 @@ import pytest
 from optuna.trial import FixedTrial, TrialState
 
 from algos.core.config import config_from_dict, config_to_dict, load_config
+from algos.core.provenance import cpu_model
 from algos.core.tuning import Param, check_space
 from algos.ppo import PRESETS as PPO_PRESETS
 from algos.ppo import PPOConfig, fit_sampled
-from algos.provenance import cpu_model
 from algos.registry import algorithm, resolve_config
 from algos.train import main as train_main
 from hpo.run import build_parser, main, parse_hours, request_from
