@@ -206,8 +206,7 @@ class Agent:
                 "action_high": self.action_high.tolist()}  # fmt: skip
 
     def reset_env(self) -> np.ndarray:
-        """The observations training goes on from: the env's first reset (seeded), or where the
-        last ``learn`` left it. A hook of the training loop, as :meth:`learning_target`."""
+        """The observations training goes on from: the first reset (seeded), or the last learn's."""
         assert self.env is not None
         if self._obs is None:
             self._obs, _ = self.env.reset(seed=self.seed)

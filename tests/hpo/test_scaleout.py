@@ -192,7 +192,9 @@ def test_sigkill_of_a_worker_mid_trial(kind, tmp_path, request):
 
 
 def test_ctrl_c_keeps_finished_trials_and_the_rerun_resumes(tmp_path):
-    argv = command(tmp_path, "--n-trials", "5", "--workers", "2")
+    # More trials than can finish before the Ctrl-C lands, however slowly this test polls on a
+    # loaded machine (with 5, all had finished once before the signal: exit 0, not 130).
+    argv = command(tmp_path, "--n-trials", "40", "--workers", "2")
     process = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                text=True, env=env())  # fmt: skip
     folder = tmp_path / "kin-panda-ppo"
@@ -211,9 +213,11 @@ def test_ctrl_c_keeps_finished_trials_and_the_rerun_resumes(tmp_path):
     study = load(None, folder, "kin-panda-ppo")
     kept = {t.number: t.value for t in study.get_trials(states=(TrialState.COMPLETE,))}
     assert kept and not study.get_trials(states=(TrialState.RUNNING,))
-    rerun = subprocess.run(argv, capture_output=True, text=True, env=env(), timeout=600)
+    total = max(5, len(kept) + 2)  # the rerun resumes to a total it can reach quickly
+    rerun_argv = command(tmp_path, "--n-trials", str(total), "--workers", "2")
+    rerun = subprocess.run(rerun_argv, capture_output=True, text=True, env=env(), timeout=600)
     assert rerun.returncode == 0, rerun.stderr[-2000:]
-    trials = check_total(load(None, folder, "kin-panda-ppo"), 5)
+    trials = check_total(load(None, folder, "kin-panda-ppo"), total)
     assert {n: trials[n].value for n in kept} == kept  # finished trials kept as they were
 
 
