@@ -30,8 +30,8 @@ def compute_gae(
     Args:
         rewards: r_t.
         values: V(s_t) under the policy that collected the rollout.
-        next_values: V(s_{t+1}) of the state reached (the final observation on truncation).
-        terminated: 1 where s_{t+1} is terminal (no bootstrap).
+        next_values: ``V(s_{t+1})`` of the state reached (the final observation on truncation).
+        terminated: 1 where ``s_{t+1}`` is terminal (no bootstrap).
         truncated: 1 where the episode was cut after t by a time limit (bootstrap, then stop).
     Returns:
         ``(advantages, returns)`` with ``returns = advantages + values`` (the value target).
