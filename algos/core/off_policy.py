@@ -55,7 +55,7 @@ class OffPolicyAgent(Agent):
 
     resume_options: ClassVar[dict[str, Any]] = {"include_buffer": True, "include_run_state": True}
     loss_names: ClassVar[tuple[str, ...]]
-    """The metrics' names of the losses :meth:`_train` appends to ``_losses``, in its order."""
+    """The metrics' names of the losses :meth:`_train` records (:meth:`record_losses`), in order."""
 
     def __init__(
         self,

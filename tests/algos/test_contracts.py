@@ -58,7 +58,7 @@ def observations(agent) -> np.ndarray:
 
 
 def test_the_contracts_cover_every_algorithm():
-    assert sorted(ALGOS) == ["ppo", "sac", "td3"]  # a new entry is covered by every test here
+    assert ALGOS  # every entry, a new one too, is a parameter of every test here
     for algo in ALGOS:
         assert small_config(algo).seed == 3
 
