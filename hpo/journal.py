@@ -35,7 +35,7 @@ from typing import Any
 from optuna.storages import JournalStorage
 from optuna.storages.journal import JournalFileBackend, JournalFileOpenLock
 
-from algos.runs.processes import process_alive
+from algos.runs.processes import process_alive, sigint_held
 from hpo.errors import StudyError
 
 SEAL = b"\t<a torn record, sealed by the next writer>"
@@ -170,11 +170,15 @@ class SealedJournalBackend(JournalFileBackend):
 
     def append_logs(self, logs: list[dict[str, Any]]) -> None:
         text = "".join(json.dumps(log, separators=(",", ":")) + "\n" for log in logs)
-        self._lock.acquire()  # the lock Optuna's own writer appends under
-        try:
-            self._append(text)
-        finally:
-            self._lock.release()
+        # SIGINT held back: Optuna's lock release, interrupted between its rename and its
+        # unlink, unlinks again and raises FileNotFoundError in place of the KeyboardInterrupt
+        # (a Ctrl-C then exits 1, not 130, and can leave the lock file behind).
+        with sigint_held():
+            self._lock.acquire()  # the lock Optuna's own writer appends under
+            try:
+                self._append(text)
+            finally:
+                self._lock.release()
 
     def _append(self, text: str) -> None:
         with open(self._file_path, "r+b" if os.path.exists(self._file_path) else "w+b") as handle:

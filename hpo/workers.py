@@ -13,12 +13,11 @@ from __future__ import annotations
 import contextlib
 import math
 import os
-import signal
 import socket
 import threading
 import time
 import warnings
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -28,7 +27,7 @@ from optuna.trial import TrialState
 
 from algos.core.agent import NonFiniteError
 from algos.core.io import disk_full, disk_full_text
-from algos.runs.processes import process_alive
+from algos.runs.processes import process_alive, sigint_held
 from hpo.errors import StudyError
 from hpo.journal import OwnedJournalLock
 from hpo.study import COUNTED, StudySettings, requeue
@@ -238,31 +237,6 @@ class Heartbeat:
             self.thread.join()
 
 
-@contextlib.contextmanager
-def sigint_held() -> Iterator[None]:
-    """SIGINT held back inside (in the main thread; elsewhere a no-op): one that arrives is
-    raised, as KeyboardInterrupt, when the block ends.
-
-    Held by Python's handler, not by blocking the OS signal: Python runs a signal's handler
-    between bytecodes, so a SIGINT that arrived just before the block (the terminal's and the
-    first worker's, one after the other) can still be handled inside it. Blocking the signal
-    (``pthread_sigmask``, as this did once) did not hold that one back, and it cut a stopped
-    trial's record short between its FAIL and its requeue: its config was lost."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    caught: list[int] = []
-    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
-    if caught and callable(previous):
-        previous(signal.SIGINT, None)  # Python's default handler raises KeyboardInterrupt
-    elif caught and previous == signal.SIG_DFL:
-        raise KeyboardInterrupt
-
-
 def run_worker(
     study: optuna.Study,
     settings: StudySettings,
@@ -291,26 +265,29 @@ def run_worker(
     """
     slots = TrialSlots(study, n_trials, lock_path, max_failed, deadline)
     ran = 0
-    while (trial := slots.next()) is not None:
+    while True:
         start = time.perf_counter()
+        trial = None
+        try:
+            # Asked with SIGINT held back: a Ctrl-C inside Optuna's lock release raised
+            # FileNotFoundError (exit 1, not 130), and one between the ask and the return
+            # left a running trial no worker recorded. Held, it lands once the trial is ours.
+            with sigint_held():
+                trial = slots.next()
+        except KeyboardInterrupt:
+            if trial is not None:
+                _record_stopped(study, trial, INTERRUPTED, None, start)
+            raise
+        if trial is None:
+            break
         value, state = None, TrialState.COMPLETE
         heartbeat = None
         try:
             heartbeat = Heartbeat(study, trial)
             value = objective(trial, settings, resume_folder, save_every, stack, deadline)
         except (OutOfTime, KeyboardInterrupt) as stop:  # stopped from outside
-            # Recorded with SIGINT held back: a second Ctrl-C (the terminal signals every
-            # worker, and the first worker passes one on) must not cut the record short and
-            # leave the trial running with no reason and its config not enqueued again.
-            with sigint_held():
-                if heartbeat is not None:
-                    heartbeat.close()
-                trial.set_user_attr(
-                    "fail_reason", OUT_OF_TIME if isinstance(stop, OutOfTime) else INTERRUPTED
-                )
-                trial.set_user_attr("wall_s", time.perf_counter() - start)
-                study.tell(trial, state=TrialState.FAIL)
-                requeue(study, trial)
+            reason = OUT_OF_TIME if isinstance(stop, OutOfTime) else INTERRUPTED
+            _record_stopped(study, trial, reason, heartbeat, start)
             if isinstance(stop, KeyboardInterrupt):
                 raise
             break
@@ -337,11 +314,32 @@ def run_worker(
                                "command") from None  # fmt: skip
             trial.set_user_attr("fail_reason", f"{type(error).__name__}: {error}")
             state = TrialState.FAIL
-        if heartbeat is not None:
-            heartbeat.close()
-        trial.set_user_attr("wall_s", time.perf_counter() - start)
-        frozen = study.tell(trial, value, state=state)
+        with sigint_held():  # a Ctrl-C here lands once the outcome is on record
+            if heartbeat is not None:
+                heartbeat.close()
+            trial.set_user_attr("wall_s", time.perf_counter() - start)
+            frozen = study.tell(trial, value, state=state)
         ran += 1
         if on_trial is not None:
             on_trial(frozen)
     return ran
+
+
+def _record_stopped(
+    study: optuna.Study,
+    trial: optuna.Trial,
+    reason: str,
+    heartbeat: Heartbeat | None,
+    start: float,
+) -> None:
+    """A trial stopped from outside ended FAIL with ``reason`` and its config enqueued again,
+    with SIGINT held back: a second Ctrl-C (the terminal signals every worker, and the first
+    worker passes one on) must not cut the record short and leave the trial running with no
+    reason and its config not enqueued again."""
+    with sigint_held():
+        if heartbeat is not None:
+            heartbeat.close()
+        trial.set_user_attr("fail_reason", reason)
+        trial.set_user_attr("wall_s", time.perf_counter() - start)
+        study.tell(trial, state=TrialState.FAIL)
+        requeue(study, trial)

@@ -6,13 +6,14 @@ Used by the training command, the report and the tuner (``hpo.run``).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing
 import os
 import signal
 import socket
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -37,6 +38,31 @@ def stop_on_sigterm() -> None:
     in the background by a shell ignores SIGINT). Only from the main thread."""
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _raise_interrupt)
+
+
+@contextlib.contextmanager
+def sigint_held() -> Iterator[None]:
+    """SIGINT held back inside (in the main thread; elsewhere a no-op): one that arrives is
+    raised, as KeyboardInterrupt, when the block ends.
+
+    Held by Python's handler, not by blocking the OS signal: Python runs a signal's handler
+    between bytecodes, so a SIGINT that arrived just before the block (the terminal's and the
+    first worker's, one after the other) can still be handled inside it. Blocking the signal
+    (``pthread_sigmask``, as this did once) did not hold that one back, and it cut a stopped
+    trial's record short between its FAIL and its requeue: its config was lost."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if caught and callable(previous):
+        previous(signal.SIGINT, None)  # Python's default handler raises KeyboardInterrupt
+    elif caught and previous == signal.SIG_DFL:
+        raise KeyboardInterrupt
 
 
 def _raise_interrupt(signum: int, frame: object) -> None:

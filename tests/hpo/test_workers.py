@@ -31,6 +31,7 @@ from hpo.study import (
     sampler_seed,
 )
 from hpo.workers import (
+    INTERRUPTED,
     OUT_OF_TIME,
     SITTING_KEY,
     TooManyFailures,
@@ -50,7 +51,7 @@ def test_a_sigint_in_the_held_block_is_raised_once_the_block_ends():
     runs) inside ``sigint_held`` does not cut the block short; it is raised after it."""
     import signal
 
-    from hpo.workers import sigint_held
+    from algos.runs.processes import sigint_held
 
     written = []
     with pytest.raises(KeyboardInterrupt), sigint_held():
@@ -387,3 +388,31 @@ def test_a_trial_stopped_from_outside_runs_again_before_the_configs_queued_after
     assert again.number == 2 and study.trials[2].user_attrs["requeued_from"] == 0
     assert study.trials[2].user_attrs["baseline"] and again.params == baseline.params
     assert slots.next().number == 1  # then the queue as it was
+
+
+def test_a_ctrl_c_inside_the_ask_ends_the_trial_stopped_and_queued_again(tmp_path, monkeypatch):
+    """CI saw a Ctrl-C land inside Optuna's journal lock release while a worker asked for a
+    trial: FileNotFoundError (exit 1, not 130). Held back, it is raised once the asked trial is
+    on record as stopped, its config queued again, and the journal's lock file is gone."""
+    import signal
+
+    settings = StudySettings(timesteps=512, n_evaluations=1, eval_targets=100)
+    storage, _ = open_storage(None, tmp_path)
+    study = open_study(storage, "s", settings, {})
+    backend = storage._backend
+    real = type(backend)._append
+
+    def append(self, text):  # the signal arrives while the record is written, under the lock
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.01)
+        real(self, text)
+
+    monkeypatch.setattr(type(backend), "_append", append)
+    with pytest.raises(KeyboardInterrupt):
+        run_worker(study, settings, 1, tmp_path / "lock")
+    monkeypatch.undo()
+    (stopped, queued) = study.get_trials()
+    assert stopped.state == TrialState.FAIL and stopped.user_attrs["fail_reason"] == INTERRUPTED
+    assert queued.state == TrialState.WAITING and queued.user_attrs["requeued_from"] == 0
+    assert not Path(backend._lock._lock_file).exists() and not (tmp_path / "lock").exists()
+    assert not list(tmp_path.glob("*.rename"))
