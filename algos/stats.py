@@ -19,7 +19,9 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
-import scipy.stats
+
+# scipy.stats is imported where it is used: it takes 1-3 s to import, which every process that
+# imports this module for its constants (each trial's worker, each training run) paid.
 
 SMOOTHING = 0.6
 """TensorBoard's default smoothing weight, the one its scalar plots (the paper's curves) use."""
@@ -67,6 +69,7 @@ class Aggregate:
 
 def t_half_width(std: np.ndarray | float, n: int | float, confidence: float) -> Any:
     """Half the width of the t interval of a mean: ``t_{(1+c)/2, n-1} * std / sqrt(n)``."""
+    import scipy.stats
     return scipy.stats.t.ppf((1.0 + confidence) / 2.0, n - 1) * std / np.sqrt(n)
 
 
@@ -82,6 +85,7 @@ def aggregate(
     clips the interval to the values' possible range (``(0, 1)`` for a success rate): the true
     mean lies inside it, so clipping never loses coverage.
     """
+    import scipy.stats
     if not 0.0 < confidence < 1.0:
         raise ValueError(f"confidence={confidence!r}: must be in (0, 1)")
     x = np.asarray(values, dtype=float)
@@ -128,6 +132,7 @@ def mean_difference(
     Satterthwaite's ``df`` (``scipy.stats.ttest_ind(..., equal_var=False)`` gives the same).
     With fewer than two values on a side there is no interval: its ends are nan.
     """
+    import scipy.stats
     x = np.asarray(first, dtype=float)
     y = np.asarray(second, dtype=float)
     x, y = x[np.isfinite(x)], y[np.isfinite(y)]
@@ -215,6 +220,7 @@ def percentile_bootstrap(
     values' own range, so at 3-5 seeds it covers the mean far less often than it claims
     (``tests/algos/test_stats.py``). Kept only so the report can say which of its verdicts the
     change to t intervals moved. Fewer than two values on a side: nan."""
+    import scipy.stats
     samples = [np.asarray(first, dtype=float)]
     if second is not None:
         samples.append(np.asarray(second, dtype=float))

@@ -138,6 +138,7 @@ def test_sbx_peer_refuses_what_sbx_cannot_do() -> None:
         sbx_sac(sac_config("paper-best", use_sde=False))
 
 
+@pytest.mark.slow
 def test_sbx_peer_gets_our_hyperparameters() -> None:
     pytest.importorskip("sbx")
     config = sac_config("sb3", seed=0, batch_size=64, gamma=0.9, net_arch=(32, 16))

@@ -442,6 +442,7 @@ def test_non_finite_weights_loss_or_parameters_stop_training_with_a_clear_error(
 
 
 # --- learning --------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_batched_preset_learns_to_reach_in_100k_steps():
     agent = PPO(ppo_config("batched-64", seed=0), env="KinPandaReach-v0")
     agent.learn(100_000)

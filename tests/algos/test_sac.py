@@ -285,6 +285,7 @@ def test_target_update_counting_follows_sb3_or_the_global_count():
 
 @pytest.mark.parametrize("mode", [{}, {"compute_dtype": "bfloat16"}, {"engine": "numpy"}],
                          ids=["float32", "bfloat16", "numpy engine"])  # fmt: skip
+@pytest.mark.slow
 def test_same_seed_same_numbers(mode):
     def run(seed):
         seen = []
@@ -311,6 +312,7 @@ def one_torch_thread():
     torch.set_num_threads(threads)
 
 
+@pytest.mark.slow
 def test_learn_treats_subnormals_as_zero_and_restores_the_mode(one_torch_thread):
     """Adam's first moments of dead ReLU units sink into the subnormal floats (slow on x86):
     ``learn`` flushes them unless ``flush_denormals`` is off, and leaves the caller's mode.
@@ -561,6 +563,7 @@ def test_sac_learns_pendulum_from_its_id():
     assert mean_return(agent.predict) > -400
 
 
+@pytest.mark.slow
 def test_the_pendulum_table_trains_ours_and_sb3s_on_the_same_settings(capsys):
     """``python -m algos.pendulum``: both agents on rl-zoo3's Pendulum-v1 settings, one row each
     with its returns per seed (a tiny budget here; the figures in docs/agents.md are its

@@ -89,6 +89,7 @@ def test_the_engine_is_written_only_when_set(tmp_path):
     assert load_config(SACConfig, tmp_path / "config.json", PRESETS) == config
 
 
+@pytest.mark.slow
 def test_sac_learns_to_reach_on_the_numpy_engine():
     agent = SAC(sac_config("batched-16", seed=0, engine="numpy"), env="KinPandaReach-v0")
     agent.learn(12_000)

@@ -214,6 +214,7 @@ def test_jobs_are_stacked_by_config_up_to_the_given_count():
     assert [len(t) for t in stack_jobs(jobs, 1)] == [1] * 5
 
 
+@pytest.mark.slow
 def test_train_stacks_seeds_records_it_and_resumes(tmp_path, capsys):
     argv = ["--algo", "sac", "--config", "sb3", "--set", "learning_starts=100",
             "--set", "batch_size=32", "--set", "net_arch=[32,32]", "--timesteps", "600",

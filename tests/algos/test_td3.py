@@ -196,6 +196,7 @@ def test_td3_learns_to_reach_on_the_batched_preset():
 
 
 # --- the pipeline, through the registry alone -----------------------------------------------
+@pytest.mark.slow
 def test_td3_trains_resumes_tunes_validates_and_reports(tmp_path, capsys):
     """``algos.train`` (ours and SB3's), ``hpo.run --algo td3`` with its validation, and
     ``hpo.report --algo td3``: the commands know TD3 from its registry entry only."""

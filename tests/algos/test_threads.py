@@ -109,6 +109,7 @@ print(json.dumps(out))
 """
 
 
+@pytest.mark.slow
 def test_the_same_seed_gives_the_same_floats_under_one_or_two_blas_threads():
     """Issue 49's case (batched-16, seed 3): 11.8% under ``OPENBLAS_NUM_THREADS=1`` and 13.5%
     under 2 before the agents held their threads; PPO's first weights differed too (orthogonal

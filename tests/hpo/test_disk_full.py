@@ -45,6 +45,7 @@ def no_traceback(text: str) -> None:
     assert "Traceback" not in text, text[-3000:]
 
 
+@pytest.mark.slow
 def test_a_study_stopped_by_a_full_disk_completes_when_rerun_with_space(small_disk):
     command = [sys.executable, "-m", "hpo.run", "--out", str(small_disk.path), *TINY,
                "--n-trials", "3", "--workers", "1", "--resume-every", "256",
@@ -67,6 +68,7 @@ def test_a_study_stopped_by_a_full_disk_completes_when_rerun_with_space(small_di
     assert (small_disk.path / "kin-panda-ppo" / "trials.csv").is_file()
 
 
+@pytest.mark.slow
 def test_a_training_run_stopped_by_a_full_disk_says_so_in_one_line_and_resumes(small_disk):
     command = [sys.executable, "-m", "algos.train", "--algo", "ppo", "--config", "batched-8",
                "--timesteps", "4096", "--checkpoints", "2048,4096", "--eval-targets", "200",

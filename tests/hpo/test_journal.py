@@ -61,6 +61,7 @@ def test_a_middle_line_that_is_json_but_no_record_is_named_and_can_be_cut(line, 
     optuna.load_study(study_name="s", storage=open_storage(str(path), tmp_path)[0])
 
 
+@pytest.mark.slow
 def test_a_torn_journal_is_repaired_and_the_rerun_completes_the_study(tmp_path, capsys):
     # The study's first sitting in a process of its own, which is gone by the rerun, as after
     # a crash (this process's own trials would look alive to the rerun).
@@ -114,6 +115,7 @@ def test_a_record_torn_while_workers_live_is_cut_and_stock_optuna_reads_the_jour
     assert [t.value for t in optuna.load_study(study_name="s", storage=stock).trials] == values
 
 
+@pytest.mark.slow
 def test_a_damaged_middle_record_is_refused_by_line_and_cut_keeps_the_trials_before(
     tmp_path, capsys
 ):

@@ -152,6 +152,7 @@ def test_workers_started_at_once_create_the_study_once(postgres_url, tmp_path):
 
 
 @pytest.mark.parametrize("kind", ["journal", "postgres"])
+@pytest.mark.slow
 def test_sigkill_of_a_worker_mid_trial(kind, tmp_path, request):
     """Two commands share one study; one is killed with SIGKILL inside a trial. The other
     fails the dead worker's trial, runs its slot again and reaches the total."""
@@ -191,6 +192,7 @@ def test_sigkill_of_a_worker_mid_trial(kind, tmp_path, request):
     assert "died" in study.user_attrs["dead_worker_trials"][str(killed)]
 
 
+@pytest.mark.slow
 def test_ctrl_c_keeps_finished_trials_and_the_rerun_resumes(tmp_path):
     # More trials than can finish before the Ctrl-C lands, however slowly this test polls on a
     # loaded machine (with 5, all had finished once before the signal: exit 0, not 130).

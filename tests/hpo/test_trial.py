@@ -83,6 +83,7 @@ def _one_trial(settings: StudySettings, point: dict, *resume: Any) -> tuple[floa
     return value, study.trials[0].intermediate_values, study.trials[0].user_attrs
 
 
+@pytest.mark.slow
 def test_a_trial_stopped_mid_training_goes_on_from_its_resume_point_to_the_same_score(
     tmp_path, monkeypatch
 ):
@@ -113,6 +114,7 @@ def test_a_trial_stopped_mid_training_goes_on_from_its_resume_point_to_the_same_
     assert not folder.exists() or not any(folder.iterdir())  # removed once the trial ended
 
 
+@pytest.mark.slow
 def test_a_stopped_trials_config_runs_again_from_its_points_and_the_summary_says_so(
     tmp_path, monkeypatch
 ):
@@ -171,6 +173,7 @@ def test_a_bad_resume_interval_is_refused(tmp_path, capsys):
     assert "--resume-every" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_a_trial_goes_on_from_its_runs_valid_points_only(tmp_path, capfd):
     """A damaged point is set aside, and a point past a rung with neither its checkpoint nor
     its evaluation is passed over: the trial still scores what a fresh one does."""

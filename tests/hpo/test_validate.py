@@ -82,6 +82,7 @@ def tiny_study(tmp_path_factory):
     return out / "kin-panda-ppo"
 
 
+@pytest.mark.slow
 def test_validation_end_to_end_outputs_and_resume(tiny_study, tmp_path, capsys):
     folder = tmp_path / "kin-panda-ppo"
     subprocess.run(["cp", "-r", str(tiny_study), str(folder)], check=True)
@@ -210,6 +211,7 @@ def test_hpo_run_validates_after_the_study(tmp_path, monkeypatch, capsys):
     assert "validating trials" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_a_validation_killed_mid_run_resumes_to_exactly_its_runs(tiny_study, tmp_path):
     folder = tmp_path / "kin-panda-ppo"
     subprocess.run(["cp", "-r", str(tiny_study), str(folder)], check=True)
@@ -239,6 +241,7 @@ class Killed(BaseException):
     """A kill in the middle of the validation's second stage (what it wrote is on disk)."""
 
 
+@pytest.mark.slow
 def test_a_validation_killed_in_its_second_stage_resumes_to_the_same_record(
     tiny_study, tmp_path, monkeypatch
 ):

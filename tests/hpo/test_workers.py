@@ -63,6 +63,7 @@ def test_a_sigint_in_the_held_block_is_raised_once_the_block_ends():
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
+@pytest.mark.slow
 def test_ctrl_c_of_two_workers_loses_no_trial(tmp_path):
     """Issue 37.9: Ctrl-C (SIGINT to the whole process group, as a terminal sends it) while
     two workers run trials. Every stopped trial ends FAIL with its reason, its config is
@@ -119,6 +120,7 @@ def test_a_dead_workers_trial_is_failed_with_its_reason_and_its_config_runs_agai
     assert waiting.system_attrs["fixed_params"] == failed.params
 
 
+@pytest.mark.slow
 def test_rerun_resumes_to_the_new_total_and_same_seed_same_study(tmp_path):
     RANDOM = ["--n-startup-trials", "10"]  # every trial drawn by the seeded random sampler
     run(tmp_path / "a", "--n-trials", "3", "--workers", "1", *RANDOM)
@@ -144,6 +146,7 @@ def test_time_budgets_are_parsed_with_their_unit_and_bad_ones_named():
             parse_hours(bad)
 
 
+@pytest.mark.slow
 def test_the_time_budget_stops_the_study_and_a_larger_one_resumes_it(tmp_path, capsys):
     # two workers (the spawned one has its own timer), trials far longer than a 3.6-second
     # budget (about 15 s each): stopped at the budget, not run to their end
@@ -229,6 +232,7 @@ def _heartbeat_written(folder: Path) -> bool:
     return any(s["wall_s"] >= hpo.sitting.HEARTBEAT_S for s in sittings(study))
 
 
+@pytest.mark.slow
 def test_a_sigkilled_sitting_counts_towards_the_time_budget(tmp_path):
     """Issue 50 item 2: ``--time-budget 1m``, SIGKILL at 45 s, and the rerun said "0 s of its 1
     min budget spent" and trained 60 s more."""
@@ -282,6 +286,7 @@ def test_a_resumed_sittings_samplers_are_seeded_apart_from_every_earlier_one():
     assert sampler_seed(settings, 1, 6) == sampler_seed(StudySettings(sampler_seed=7), 1, 6)
 
 
+@pytest.mark.slow
 def test_two_workers_reach_the_total_with_no_trial_lost_or_run_twice(tmp_path, capfd):
     # trials long enough that the spawned worker is up before the first one has taken them all
     assert run(tmp_path, "--n-trials", "6", "--workers", "2", "--pruner", "none",

@@ -68,6 +68,7 @@ def same(a, b):
 
 
 @pytest.mark.parametrize("case", list(CASES))
+@pytest.mark.slow
 def test_a_resumed_agent_continues_the_uninterrupted_run_bit_for_bit(case, tmp_path):
     algo, preset, overrides = CASES[case]
     cls, config = CLASSES[algo], resolve_config(algo, preset, overrides)
@@ -131,6 +132,7 @@ def thread_env(threads: str | None) -> dict[str, str]:
     return {**env, "PYTHONPATH": str(ROOT), **dict.fromkeys(names if threads else (), threads)}
 
 
+@pytest.mark.slow
 def test_a_run_killed_between_resume_points_resumes_bit_identical(batched_config, tmp_path):
     """Killed under one set of thread variables, resumed under none, against a run under
     another (issue 50 item 1): the agent holds its own threads, so all three agree and the
@@ -195,6 +197,7 @@ def test_training_wall_time_sums_the_sittings_a_log_holds(tmp_path):
 
 
 @pytest.mark.parametrize("stack", [1, 2])
+@pytest.mark.slow
 def test_a_run_paused_at_a_checkpoint_goes_on_to_the_uninterrupted_runs_numbers(stack, tmp_path):
     """``stop_at`` (hpo.validate's first stage): paused, not finished, then resumed exactly;
     stacked SAC seeds too."""
@@ -402,6 +405,7 @@ STACK_KILLS = [(c, when) for c in (1000, 2000, 3000) for when in ("between saves
 @pytest.mark.parametrize(
     ("checkpoint", "when"), STACK_KILLS, ids=[f"{c}-{w}" for c, w in STACK_KILLS]
 )
+@pytest.mark.slow
 def test_stacked_seeds_killed_at_any_checkpoint_resume_in_step_and_exactly(
     checkpoint, when, stacked_reference, tmp_path, monkeypatch, capsys
 ):
@@ -444,6 +448,7 @@ def test_stacked_seeds_killed_at_any_checkpoint_resume_in_step_and_exactly(
         assert all(r["exact"] for r in resumes), resumes
 
 
+@pytest.mark.slow
 def test_the_issues_stacked_reproduction_sigkilled_resumes_exactly(tmp_path):
     """Issue 37.2 as reported: ``algos.train --stack-seeds 2`` SIGKILLed just after seed 0's
     step_2000.pt appears; the rerun ends bit for bit as the uninterrupted command."""

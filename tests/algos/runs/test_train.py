@@ -190,6 +190,7 @@ def test_a_tiny_experiment_end_to_end(tiny_config, tmp_path, capsys):
     assert "tiny" in (root / "table.csv").read_text()
 
 
+@pytest.mark.slow
 def test_quiet_prints_no_progress_from_the_workers(tiny_config, tmp_path, capfd):
     """``--quiet`` (a notebook's page, issue 38): nothing on stderr, from this process or the
     spawned workers, where ``--jobs 2`` prints a progress bar and a line per evaluation."""
@@ -261,6 +262,7 @@ def test_a_diverging_run_is_recorded_and_the_experiment_goes_on(tmp_path, monkey
 
 
 @pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "kill"])
+@pytest.mark.slow
 def test_ctrl_c_keeps_checkpoints_and_the_rerun_finishes(tiny_config, tmp_path, stop):
     command = [sys.executable, "-m", "algos.train", "--algo", "ppo", "--config", tiny_config,
                "--timesteps", "20000", "--checkpoints", "512,20000", "--eval-targets", "200",
@@ -286,6 +288,7 @@ def test_ctrl_c_keeps_checkpoints_and_the_rerun_finishes(tiny_config, tmp_path, 
     assert result["resumed_from"] == 512 and result["status"] == "complete"
 
 
+@pytest.mark.slow
 def test_two_copies_of_one_command_share_the_runs_and_each_run_trains_once(tiny_config, tmp_path):
     # Issue 21: two copies started 0.3 s apart both trained both runs into the same files.
     command = [sys.executable, "-m", "algos.train", "--algo", "ppo", "--config", tiny_config,
@@ -393,6 +396,7 @@ def test_sb3_library_needs_stable_baselines3(tiny_config, tmp_path, monkeypatch,
     assert not (tmp_path / "exp").exists()
 
 
+@pytest.mark.slow
 def test_a_resumed_sac_run_learns_on_with_its_replay_buffer(tmp_path, monkeypatch):
     # SAC's checkpoints and resume points (at its callback, every 1,000 steps) carry the
     # buffer: without it a resumed run would sample its updates from the few transitions
@@ -431,6 +435,7 @@ def test_a_resumed_sac_run_learns_on_with_its_replay_buffer(tmp_path, monkeypatc
 
 
 @pytest.mark.parametrize("algo", SB3_PEERS)
+@pytest.mark.slow
 def test_an_interrupted_sb3_run_resumes_from_its_resume_point(algo, tmp_path, monkeypatch, capsys):
     """SB3's runs resume as ours do: from the later of the last checkpoint and the resume
     point, an off-policy one with its replay buffer (the rows collected before the kill kept):
@@ -515,6 +520,7 @@ def test_an_unreadable_resume_point_falls_back_to_the_checkpoint(tiny_config, tm
 
 
 @pytest.mark.parametrize("algo", SB3_PEERS)
+@pytest.mark.slow
 def test_both_libraries_checkpoint_the_same_work(algo, tmp_path):
     """A checkpoint at c is the agent at the first callback point at or past c (on-policy: every
     rollout of 256 steps here, off-policy: every 1,000 steps), after its update, in ours as in
@@ -564,6 +570,7 @@ def test_both_libraries_checkpoint_the_same_work(algo, tmp_path):
 
 
 @pytest.mark.parametrize("library", ["ours", "sb3"])
+@pytest.mark.slow
 def test_a_run_without_its_own_bar_prints_a_line_at_each_resume_point_and_evaluation(
     tmp_path, capsys, library
 ):
