@@ -7,7 +7,7 @@ Loads the agent of a run folder (its latest checkpoint) or of one checkpoint fil
 or Stable-Baselines3's (``.zip``, from ``algos.train --library sb3``; its run's ``config.json``
 says which algorithm and config), scores it on the paper's test over ``--targets`` random
 targets, and writes a GIF of the arm reaching ``--episodes`` of them, deterministic, each for
-the test's 5 steps, with the goal and the tool's path drawn (Pillow, which matplotlib brings).
+the test's 5 steps, with the goal and the tool's path drawn (:mod:`algos.clips`).
 """
 
 from __future__ import annotations
@@ -18,23 +18,15 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
-from PIL import Image
 
+from algos.clips import record_clip
 from algos.core.agent import AgentFileError
 from algos.core.config import config_from_dict
 from algos.core.io import read_json
 from algos.evaluate import evaluate
 from algos.parsing import command_parser
 from algos.registry import ALGOS, agent_class, load_sb3
-from kin_panda import EVAL_MAX_EPISODE_STEPS
-from kin_panda.reach import KinPandaReachEnv
-
-FPS = 4
-"""Frames per second of a clip: a 5-step episode lasts 1.5 s."""
-TOOL = slice(7, 10)
-"""The tool's position (m, world frame) in a ``KinPandaReach-v0`` observation."""
 
 
 def latest_checkpoint(run: Path) -> Path:
@@ -67,40 +59,6 @@ def load_policy(source: Path) -> tuple[Any, str]:
         return agent_class(algo).load(path), algo
     except AgentFileError as error:
         raise ValueError(str(error)) from None
-
-
-def record_clip(policy: Any, path: Path, episodes: int, seed: int = 0,
-                max_steps: int = EVAL_MAX_EPISODE_STEPS) -> int:  # fmt: skip
-    """A GIF of ``policy`` (deterministic) reaching ``episodes`` targets drawn from ``seed``,
-    ``max_steps`` steps each (fewer where it reaches one), the goal and the tool's path drawn;
-    returns the frames written."""
-    env = KinPandaReachEnv(render_mode="rgb_array")
-    frames = []
-    try:
-        for episode in range(episodes):
-            obs, info = env.reset(seed=seed + episode)
-            tool = [obs[TOOL].copy()]  # the tool's path, drawn
-            title = f"target {episode + 1}/{episodes}"
-            frames.append(env.render_frame(tool, f"{title}: start"))
-            for step in range(1, max_steps + 1):
-                action = np.asarray(_predict(policy, obs), dtype=np.float32)
-                obs, _, terminated, _, info = env.step(action)
-                tool.append(obs[TOOL].copy())
-                said = f"{title}: step {step}, {100 * info['distance']:.1f} cm away"
-                frames.append(env.render_frame(tool, said + (", reached" if terminated else "")))
-                if terminated:
-                    break
-    finally:
-        env.close()
-    images = [Image.fromarray(frame) for frame in frames]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    images[0].save(path, save_all=True, append_images=images[1:], duration=1000 // FPS, loop=0)
-    return len(images)
-
-
-def _predict(policy: Any, obs: np.ndarray) -> np.ndarray:
-    out = policy.predict(obs, deterministic=True)
-    return out[0] if isinstance(out, tuple) else out  # SB3 returns (actions, state)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

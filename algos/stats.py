@@ -70,6 +70,7 @@ class Aggregate:
 def t_half_width(std: np.ndarray | float, n: int | float, confidence: float) -> Any:
     """Half the width of the t interval of a mean: ``t_{(1+c)/2, n-1} * std / sqrt(n)``."""
     import scipy.stats
+
     return scipy.stats.t.ppf((1.0 + confidence) / 2.0, n - 1) * std / np.sqrt(n)
 
 
@@ -86,6 +87,7 @@ def aggregate(
     mean lies inside it, so clipping never loses coverage.
     """
     import scipy.stats
+
     if not 0.0 < confidence < 1.0:
         raise ValueError(f"confidence={confidence!r}: must be in (0, 1)")
     x = np.asarray(values, dtype=float)
@@ -133,6 +135,7 @@ def mean_difference(
     With fewer than two values on a side there is no interval: its ends are nan.
     """
     import scipy.stats
+
     x = np.asarray(first, dtype=float)
     y = np.asarray(second, dtype=float)
     x, y = x[np.isfinite(x)], y[np.isfinite(y)]
@@ -221,6 +224,7 @@ def percentile_bootstrap(
     (``tests/algos/test_stats.py``). Kept only so the report can say which of its verdicts the
     change to t intervals moved. Fewer than two values on a side: nan."""
     import scipy.stats
+
     samples = [np.asarray(first, dtype=float)]
     if second is not None:
         samples.append(np.asarray(second, dtype=float))

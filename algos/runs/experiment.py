@@ -87,9 +87,11 @@ def build_jobs(
     library: str = "ours",
     save_every: int = DEFAULT_SAVE_EVERY,
     quiet: bool = False,
+    video: int = 0,
 ) -> list[RunJob]:
     """Resolve and validate every run's config; raises ``ValueError`` before anything trains.
-    ``quiet``: no progress bar or lines (``progress_bar`` is then ignored)."""
+    ``quiet``: no progress bar or lines (``progress_bar`` is then ignored). ``video``: targets
+    in the clip recorded at each checkpoint's evaluation (0: none)."""
     agent_class(algo)
     if library not in LIBRARIES:
         raise ValueError(f"--library={library!r}: choose from {list(LIBRARIES)}")
@@ -104,6 +106,7 @@ def build_jobs(
         raise ValueError(f"--seeds {list(seeds)}: need one or more seeds >= 0")
     at_least("--eval-targets", n_targets)
     at_least("--save-every", save_every, 0, "0: checkpoints only")
+    at_least("--video", video, 0, "0: no clips")
     jobs = []
     for variant in variants:
         overrides = dict(variant.overrides)
@@ -141,6 +144,7 @@ def build_jobs(
                     library=library,
                     save_every=save_every,
                     quiet=quiet,
+                    video=video,
                 )
             )
     return jobs
@@ -368,6 +372,7 @@ def build(spec: ExperimentSpec, argv: Sequence[str] | None = None) -> Experiment
         library=spec.library,
         save_every=spec.save_every,
         quiet=spec.quiet,
+        video=spec.video,
     )
     refusal = algorithm(spec.algo).stack_refusal if spec.stack_seeds > 1 else None
     for job in jobs if refusal is not None else ():

@@ -59,6 +59,9 @@ class RunJob:
     written and a later call resumes it). Not part of the request, like ``save_every``."""
     quiet: bool = False
     """No progress lines on stderr (``--quiet``); not part of the request."""
+    video: int = 0
+    """Targets in the clip recorded beside each checkpoint's evaluation (``--video``; 0: no
+    clips); not part of the request."""
     deadline: float | None = None
     """Stop training with :class:`OutOfTime` once ``time.time()`` passes this (a study's time
     budget; our agents only), at the next callback; not part of the request."""

@@ -10,6 +10,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from algos.clips import record_clip
 from algos.core.agent import Agent
 from algos.core.config import config_from_dict
 from algos.core.io import write_json
@@ -91,13 +92,17 @@ def run_points(
 
 def evaluation_of(folder: Path, c: int, job: RunJob, agent: Agent | None = None) -> dict[str, Any]:
     """The paper's test of checkpoint ``c``, run on ``agent`` (at its step) or on the
-    checkpoint's file, and written to eval/ (:func:`read_evaluation` reads it back)."""
+    checkpoint's file, and written to eval/ (:func:`read_evaluation` reads it back). With
+    ``job.video``, its clip first (``clips/step_<steps>.gif``): a run killed between the two
+    evaluates the checkpoint again and records the clip again, so every evaluation has one."""
     path = evaluation_path(folder, c)
     if agent is None and job.library == "sb3":  # a checkpoint saved just before a kill
         config = config_from_dict(agent_class(job.algo).config_class, job.config)
         agent = load_sb3(job.algo, config, sb3_checkpoint_path(folder, c))
     elif agent is None:
         agent = agent_class(job.algo).load(checkpoint_path(folder, c))
+    if job.video:
+        record_clip(agent, Path(folder) / "clips" / f"step_{c}.gif", job.video)
     result = evaluate(agent, n_targets=job.n_targets, seed=job.eval_seed, threads=job.torch_threads)
     record = {"checkpoint": c, "timesteps": agent.num_timesteps, **result.to_dict()}
     write_json(path, record)

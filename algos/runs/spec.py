@@ -63,6 +63,8 @@ class ExperimentSpec:
     """Whose agent trains: ours, or SB3's with the same config."""
     quiet: bool = False
     """No progress bars or lines."""
+    video: int = 0
+    """Targets shown in the clip recorded beside each checkpoint's evaluation (0: no clips)."""
 
     def command(self) -> list[str]:
         """The ``algos.train`` arguments that ask for this spec (its non-default fields);
@@ -82,7 +84,7 @@ class ExperimentSpec:
             "jobs": "--jobs", "stack_seeds": "--stack-seeds", "eval_targets": "--eval-targets",
             "eval_seed": "--eval-seed", "out": "--out", "name": "--name",
             "torch_threads": "--torch-threads", "save_every": "--save-every",
-            "library": "--library",
+            "library": "--library", "video": "--video",
         }  # fmt: skip
         for field, flag in options.items():
             if changed(field):
@@ -146,6 +148,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--quiet", action="store_true",
                         help="no progress bars or lines, as in a notebook: the report and any "
                         "warning or error still print")  # fmt: skip
+    parser.add_argument("--video", type=int, default=0, metavar="N",
+                        help="a GIF of the arm reaching N targets beside each checkpoint's "
+                        "evaluation, <run>/clips/step_<steps>.gif, as python -m algos.play "
+                        "draws it (made when the checkpoint is evaluated; 0: none)")  # fmt: skip
     return parser
 
 
@@ -181,4 +187,5 @@ def parse_spec(argv: Sequence[str]) -> ExperimentSpec:
         save_every=args.save_every,
         library=args.library,
         quiet=args.quiet,
+        video=args.video,
     )

@@ -68,8 +68,11 @@ QUICK = {
     "checkpoints": "250,500",
     "seeds": "0-1",
     "eval_targets": 1000,
+    "jobs": 1,
 }
-"""``--quick``: budgets that exercise every step of the pipeline in a few minutes (CI)."""
+"""``--quick``: budgets that exercise every step of the pipeline in a few minutes (CI). One
+job: in this process, since spawning a pool of two for each row's 500 steps took longer than
+the training (each process imports torch)."""
 
 
 def row_spec(

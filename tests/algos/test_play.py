@@ -13,12 +13,12 @@ TINY = {"ppo": ["--set", "n_steps=64", "--set", "batch_size=64"],
         "td3": ["--set", "learning_starts=64", "--set", "batch_size=32"]}  # fmt: skip
 
 
-def run_folder(tmp_path, algo, library="ours"):
+def run_folder(tmp_path, algo, library="ours", *extra):
     out = tmp_path / library
     assert train(["--algo", algo, "--config", "sb3", *TINY[algo], "--timesteps", "256",
                   "--checkpoints", "128,256", "--eval-targets", "50", "--out", str(out),
                   "--name", "x", "--library", library, "--no-tensorboard",
-                  "--quiet"]) == 0  # fmt: skip
+                  "--quiet", *extra]) == 0  # fmt: skip
     (run,) = (out / "x").glob("*/seed_0")
     return run
 
@@ -56,3 +56,28 @@ def test_a_bad_source_is_one_line(source, said, tmp_path, capsys):
         main([str(tmp_path / source)])
     err = capsys.readouterr().err
     assert exit_info.value.code == 2 and said in err and err.count("\n") == 1
+
+
+@pytest.mark.parametrize("library", ["ours", "sb3"])
+def test_train_video_records_a_clip_beside_each_checkpoints_evaluation(library, tmp_path):
+    """``algos.train --video N``: a clip of N targets for every checkpoint evaluated, ours and
+    SB3's agents alike; the clips are read back. A finished run rerun trains and records
+    nothing again."""
+    if library == "sb3":
+        pytest.importorskip("stable_baselines3")
+    run = run_folder(tmp_path, "ppo", library, "--video", "2")
+    clips = sorted((run / "clips").glob("*.gif"))
+    assert [p.name for p in clips] == ["step_128.gif", "step_256.gif"]
+    for clip in clips:
+        n, size = frames(clip)
+        assert 2 * 2 <= n <= 2 * 6 and size == (400, 400)
+    stamps = [p.stat().st_mtime_ns for p in clips]
+    run_folder(tmp_path, "ppo", library, "--video", "2")
+    assert [p.stat().st_mtime_ns for p in clips] == stamps
+
+
+def test_a_negative_video_is_refused_in_one_line(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        train(["--algo", "ppo", "--video", "-1", "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert "--video=-1: must be >= 0 (0: no clips)" in err and not list(tmp_path.iterdir())
