@@ -17,6 +17,22 @@ from gymnasium.vector import AutoresetMode, SyncVectorEnv, VectorEnv, VectorWrap
 import kin_panda  # noqa: F401  (registers KinPandaReach-v0)
 
 
+def check_observations(obs: Any, obs_dim: int) -> np.ndarray:
+    """``predict``'s input as float32: one observation (``obs_dim``,) or a batch (B,
+    ``obs_dim``). Another shape, or a value that is NaN or infinite, is refused by name (a
+    policy would turn it into NaN actions, or actions from garbage, without a word)."""
+    array = np.asarray(obs, dtype=np.float32)
+    if array.ndim not in (1, 2) or array.shape[-1] != obs_dim:
+        raise ValueError(f"predict: observations of shape {array.shape}, where this agent takes "
+                         f"({obs_dim},) or (B, {obs_dim})")  # fmt: skip
+    finite = np.isfinite(array)
+    if not finite.all():
+        where = tuple(int(i) for i in np.argwhere(~finite)[0])
+        raise ValueError(f"predict: observation value {array[where]} at index {where} is not "
+                         "finite")  # fmt: skip
+    return array
+
+
 def make_vector_env(env: str | gym.Env | VectorEnv, n_envs: int) -> VectorEnv:
     """A vector env with same-step autoreset from an env id, a single env, or a vector env
     (one in another autoreset mode is wrapped in :class:`SameStepAutoreset`).

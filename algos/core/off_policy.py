@@ -23,7 +23,7 @@ from tqdm.auto import tqdm
 from algos.core.agent import Agent, Callback, NonFiniteError, check_parameters_finite
 from algos.core.buffers import ReplayBuffer
 from algos.core.config import require
-from algos.core.envs import EpisodeStats, check_env_output, final_observations
+from algos.core.envs import EpisodeStats, check_env_output, check_observations, final_observations
 
 LOG_INTERVAL = 1000
 """Env steps between two calls of ``learn``'s callback (and metrics rows), by default."""
@@ -128,7 +128,7 @@ class OffPolicyAgent(Agent):
     def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         """Actions for one (obs_dim,) or a batch (B, obs_dim) of observations: the policy's
         (-1, 1) mapped onto the env's Box (:meth:`to_env_actions`, as SB3 does)."""
-        obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
+        obs_t = torch.as_tensor(check_observations(obs, self.obs_dim), device=self.device)
         single = obs_t.ndim == 1
         obs_t = obs_t.unsqueeze(0) if single else obs_t
         action = self.to_env_actions(self._policy(obs_t, deterministic).cpu().numpy())

@@ -34,7 +34,7 @@ from algos.core.distributions import (
     gaussian_entropy,
     gaussian_log_prob,
 )
-from algos.core.envs import EpisodeStats, check_env_output, final_observations
+from algos.core.envs import EpisodeStats, check_env_output, check_observations, final_observations
 from algos.core.export import FirstOutput
 from algos.core.gae import compute_gae
 from algos.core.networks import HIDDEN_GAIN, StackedMLP, numpy_layers, numpy_mlp, orthogonal_init
@@ -198,7 +198,7 @@ class PPO(Agent):
     def predict(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
         """Actions for one (obs_dim,) or a batch (B, obs_dim) of observations, clipped to the
         env's Box as SB3's PPO clips them ([-1, 1] here)."""
-        obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
+        obs_t = torch.as_tensor(check_observations(obs, self.obs_dim), device=self.device)
         single = obs_t.ndim == 1
         obs_t = obs_t.unsqueeze(0) if single else obs_t
         mean, latent, _ = self.policy(obs_t)

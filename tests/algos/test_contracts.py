@@ -126,3 +126,25 @@ def test_bad_input_is_refused_by_name_before_anything_runs(algo):
     agent = make(algo)
     with pytest.raises(ValueError, match="total_timesteps"):
         agent.learn(0)
+
+
+@pytest.mark.parametrize("algo", sorted(ALGOS))
+def test_predict_refuses_a_non_finite_or_misshapen_observation_by_name(algo):
+    """A NaN observation made NaN actions without a word (an env's or a user's fault, found
+    only when the arm went nowhere); a wrong shape, actions from garbage or a torch error."""
+    agent = make(algo)
+    obs = observations(agent)
+    bad = obs.copy()
+    bad[5, 2] = np.nan
+    with pytest.raises(ValueError, match=r"predict: observation value nan at index \(5, 2\)"):
+        agent.predict(bad)
+    with pytest.raises(ValueError, match="value inf at index"):
+        agent.predict(np.full(agent.obs_dim, np.inf, np.float32))
+    with pytest.raises(
+        ValueError, match=rf"shape \(4,\), where this agent takes \({agent.obs_dim},\)"
+    ):
+        agent.predict(np.zeros(4, np.float32))
+    with pytest.raises(ValueError, match="shape"):
+        agent.predict(obs[None])  # (1, B, obs_dim)
+    assert agent.predict(obs).shape == (64, agent.action_dim)
+    assert agent.predict(obs[0]).shape == (agent.action_dim,)
