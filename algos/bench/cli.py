@@ -323,7 +323,8 @@ def _main(argv: list[str] | None) -> None:
         for name, ms in product_costs(args.repeats, with_jax=with_sbx):
             print(f"| {name} | {ms:.3f} |", flush=True)
         print("\n| SAC gradient step, batch 256, 256-256 | ms |\n|---|---|")
-        costs = dict(sac_step_costs(args.repeats, 5 if args.quick else 50, with_sb3, with_sbx))
+        costs = dict(sac_step_costs(args.repeats, 5 if args.quick else 50, with_sb3, with_sbx,
+                                    warmup=20 if args.quick else 200))  # fmt: skip
         for name, ms in costs.items():
             print(f"| {name} | {ms:.2f} |", flush=True)
         if with_sb3:

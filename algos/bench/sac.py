@@ -161,16 +161,20 @@ SB3_SAME_STATE_ROW = "SB3's gradient step from the same state, its own arithmeti
 
 
 def sac_step_costs(
-    repeats: int, steps: int = 50, with_sb3: bool = False, with_sbx: bool = False
+    repeats: int,
+    steps: int = 50,
+    with_sb3: bool = False,
+    with_sbx: bool = False,
+    warmup: int = 200,
 ) -> list[tuple[str, float]]:
     """(row, median ms): one full SAC gradient step at SB3's defaults against the matrix
     products and the bare forward and backward passes it contains, those passes under bf16
     autocast (this CPU may have AMX), the twin critics as one stacked module against two, and
     our Adam step over the critics against ``torch.optim.Adam`` as SB3 builds it; then SB3's
     and SBX's own gradient step (``train(1, 256)``; SBX's one compiled update, waited for) on
-    their buffers after the same warm-up."""
+    their buffers after the same warm-up (``warmup`` gradient steps past learning_starts)."""
     agent = SAC(sac_config("sb3", seed=0), env=kin_panda.ENV_ID)
-    agent.learn(agent.config.learning_starts + 200)
+    agent.learn(agent.config.learning_starts + warmup)
     batch = agent.buffer.sample(agent.config.batch_size, agent.generator)
     critic_pair = [TwinCritics(13, 7, SACConfig(net_arch=agent.config.net_arch)) for _ in "ab"]
     for critic in critic_pair:  # two single-member stacks: the unfused layout
@@ -233,7 +237,7 @@ def sac_step_costs(
 
     members = [SAC(sac_config("sb3", seed=s), env=kin_panda.ENV_ID) for s in range(3)]
     for member in members:
-        member.learn(member.config.learning_starts + 200)
+        member.learn(member.config.learning_starts + warmup)
     group = StackedSAC(members)
 
     def stacked_step() -> None:
@@ -245,7 +249,7 @@ def sac_step_costs(
     for name, (wanted, build) in builders.items():
         if wanted:
             peer = build(agent.config)
-            peer.learn(agent.config.learning_starts + 200)
+            peer.learn(agent.config.learning_starts + warmup)
             peers.append((name, median_ms(lambda peer=peer: peer_step(peer))))
     return [
         ("one gradient step (temperature, critics, actor, targets)", median_ms(full)),
