@@ -64,8 +64,8 @@ from hpo.report.tuned import (
 )
 
 QUICK = {
-    "timesteps": "500",
-    "checkpoints": "250,500",
+    "timesteps": "300",
+    "checkpoints": "150,300",
     "seeds": "0-1",
     "eval_targets": 1000,
     "jobs": 1,
