@@ -7,7 +7,9 @@ evaluated: the mean success over seeds of A and of B, A minus B with a 95% Welch
 (:func:`algos.stats.mean_difference`: an interval that excludes 0 is a difference the seeds
 support), and each seed's pair. This is how a training mode is checked against the default
 (``--stack-seeds`` against runs trained alone: issue 18's learning parity); whether both used
-the same targets is checked, not assumed.
+the same targets is checked, not assumed. Experiments on another env (``algos.train --env``) are
+compared by their mean return, on the same episodes: each experiment's env is read from its
+``experiment.json``, and two on different envs are refused.
 """
 
 from __future__ import annotations
@@ -18,8 +20,10 @@ from pathlib import Path
 from typing import Any
 
 from algos.core.io import read_json
-from algos.parsing import command_parser
+from algos.evaluate import score_for, score_of
+from algos.parsing import command_parser, steps_label
 from algos.stats import mean_difference
+from kin_panda import ENV_ID
 
 
 def read_runs(root: Path) -> dict[str, dict[int, dict[str, Any]]]:
@@ -35,9 +39,17 @@ def read_runs(root: Path) -> dict[str, dict[int, dict[str, Any]]]:
     return runs
 
 
+def _request(root: Path) -> dict[str, Any]:
+    return read_json(root / "experiment.json", "the experiment cannot be compared")["request"]
+
+
 def evaluation_key(root: Path) -> tuple[Any, ...]:
-    record = read_json(root / "experiment.json", "the experiment cannot be compared")
-    evaluation = record["request"]["evaluation"]
+    """What the experiment was evaluated on: the reach task's targets, or another env's
+    episodes (``env``, their number, their first seed)."""
+    request = _request(root)
+    evaluation = request["evaluation"]
+    if "env" in request:
+        return request["env"], evaluation["episodes"], evaluation["seed"]
     return evaluation["n_targets"], evaluation["seed"], evaluation["max_steps"]
 
 
@@ -48,6 +60,7 @@ def compare(first: Path, second: Path) -> list[dict[str, Any]]:
     if evaluation_key(first) != evaluation_key(second):
         raise ValueError(f"{first} and {second} were evaluated on different targets: "
                          f"{evaluation_key(first)} and {evaluation_key(second)}")  # fmt: skip
+    scale = score_for(_request(first).get("env", ENV_ID)).scale  # success in %, returns as are
     rows = []
     for label in sorted(set(a_runs) & set(b_runs)):
         a, b = a_runs[label], b_runs[label]
@@ -65,6 +78,7 @@ def compare(first: Path, second: Path) -> list[dict[str, Any]]:
                 "label": label, "checkpoint": c, "a": a_list, "b": b_list,
                 "a_mean": sum(a_list) / len(a_list), "b_mean": sum(b_list) / len(b_list),
                 "delta": delta, "ci_low": low, "ci_high": high,
+                "scale": scale,
                 "pairs": {s: (a_values.get(s), b_values.get(s)) for s in sorted(set(a) | set(b))},
             })  # fmt: skip
     if not rows:
@@ -85,27 +99,29 @@ def left_out(first: Path, second: Path) -> str | None:
 def _success(result: dict[str, Any], checkpoint: int) -> float | None:
     for evaluation in result["evaluations"]:
         if evaluation["checkpoint"] == checkpoint:
-            return float(evaluation["success_rate"])
+            return score_of(evaluation)
     return None
 
 
 def table(rows: Sequence[dict[str, Any]]) -> str:
-    """Markdown: success in %, A - B with its interval, and whether the interval holds 0."""
+    """Markdown: success in % (or mean return), A - B with its interval, and whether the
+    interval holds 0."""
 
     def pct(value: float | None) -> str:
-        return "-" if value is None else f"{100 * value:.2f}"
+        return "-" if value is None else f"{scale * value:.2f}"
 
     lines = [
         "| config | checkpoint | A | B | A - B [95% CI] | holds 0 | per seed (A / B) |",
         "|---|---|---|---|---|---|---|",
     ]
     for r in rows:
+        scale = r.get("scale", 100.0)
         holds = r["ci_low"] <= 0 <= r["ci_high"] if r["ci_low"] == r["ci_low"] else None
         seeds = ", ".join(f"{s}: {pct(x)} / {pct(y)}" for s, (x, y) in r["pairs"].items())
         lines.append(
-            f"| {r['label']} | {r['checkpoint'] // 1000}K | {pct(r['a_mean'])} | "
-            f"{pct(r['b_mean'])} | {100 * r['delta']:+.2f} [{100 * r['ci_low']:+.2f}, "
-            f"{100 * r['ci_high']:+.2f}] | {'-' if holds is None else 'yes' if holds else 'no'} "
+            f"| {r['label']} | {steps_label(r['checkpoint'])} | {pct(r['a_mean'])} | "
+            f"{pct(r['b_mean'])} | {scale * r['delta']:+.2f} [{scale * r['ci_low']:+.2f}, "
+            f"{scale * r['ci_high']:+.2f}] | {'-' if holds is None else 'yes' if holds else 'no'} "
             f"| {seeds} |"
         )
     return "\n".join(lines)

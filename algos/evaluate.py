@@ -4,6 +4,10 @@ All targets are stepped at once on the batched env (autoreset disabled): each ta
 episode from q0, a success is a termination (distance < 5 cm) within ``max_steps``, and the
 steps needed are the step of that first termination. The policy may be one of our agents, an SB3
 model (anything with ``predict(obs, deterministic=True)``) or a plain function obs -> action.
+
+On any other env (``--env``) there is no target and no success: :func:`evaluate_returns` scores
+the mean return of deterministic episodes reset with fixed seeds, and :class:`Score` says which
+of the two figures a run's evaluations hold, and how it is shown.
 """
 
 from __future__ import annotations
@@ -12,11 +16,12 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode
 
 from algos.core.threads import DEFAULT_THREADS, check_threads, held_threads
-from kin_panda import EVAL_MAX_EPISODE_STEPS
+from kin_panda import ENV_ID, EVAL_MAX_EPISODE_STEPS
 from kin_panda.reach import GOAL_HIGH_M, GOAL_LOW_M
 from kin_panda.vector import KinPandaReachVectorEnv
 
@@ -24,6 +29,49 @@ EVAL_SEED = 2_024_121
 """Default seed of the evaluation targets: a fixed set, apart from any training seed."""
 N_TARGETS = 100_000
 """The paper's evaluation size."""
+N_EPISODES = 10
+"""Episodes of an evaluation on an env other than the reach task (rl-zoo3 evaluates 5-10)."""
+
+
+@dataclass(frozen=True)
+class Score:
+    """The figure a run's evaluations are scored by: the reach task's success rate, or the mean
+    episode return on any other env. One place for its name, its field in an evaluation record
+    and its key in a summary, and how a table shows it."""
+
+    key: str
+    """Its key in a summary's variants (``summary.json``) and a validation's rows."""
+    field: str
+    """Its field in an evaluation record (``eval/step_<c>.json``)."""
+    name: str
+    scale: float
+    """Shown as ``scale * value`` (success in %)."""
+    bounds: tuple[float, float] | None
+    """Where its values lie, for intervals (:func:`algos.stats.aggregate`)."""
+
+    def text(self, value: float) -> str:
+        return f"{self.scale * value:.2f}"
+
+    @property
+    def unit(self) -> str:
+        """The table heading's unit: ``" (%)"`` or nothing."""
+        return " (%)" if self.scale == 100.0 else ""
+
+
+SUCCESS = Score("success", "success_rate", "success", 100.0, (0.0, 1.0))
+RETURN = Score("return", "mean_return", "mean return", 1.0, None)
+
+
+def score_for(env_id: str) -> Score:
+    """:data:`SUCCESS` on the reach task, :data:`RETURN` on any other env."""
+    return SUCCESS if env_id == ENV_ID else RETURN
+
+
+def score_of(record: dict[str, Any]) -> float:
+    """The score an evaluation record holds (:class:`Score`)."""
+    field = SUCCESS.field if SUCCESS.field in record else RETURN.field
+    return float(record[field])
+
 
 PolicyFn = Callable[[np.ndarray], np.ndarray]
 
@@ -152,3 +200,59 @@ def _run_chunk(
         final_distance[running] = info["distance"][running]
         success |= newly
     return success, steps_needed, final_distance
+
+
+@dataclass(frozen=True)
+class ReturnResult:
+    """What an evaluation on an env other than the reach task measured."""
+
+    mean_return: float
+    std_return: float
+    n_episodes: int
+    returns: tuple[float, ...]
+    """Each episode's return, episode ``i`` reset with seed ``seed + i``."""
+    mean_length: float
+    seed: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def evaluate_returns(
+    policy: Any,
+    env_id: str,
+    n_episodes: int = N_EPISODES,
+    seed: int = EVAL_SEED,
+    threads: int | None = None,
+) -> ReturnResult:
+    """Mean return of ``n_episodes`` deterministic episodes of ``env_id`` (episode ``i`` reset
+    with seed ``seed + i``, so every checkpoint and every run meets the same episodes), the
+    policy's actions in the env's units; on ``threads`` as :func:`evaluate` holds them."""
+    if n_episodes < 1:
+        raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
+    act = as_policy_fn(policy)
+    threads = getattr(policy, "threads", DEFAULT_THREADS) if threads is None else threads
+    env = gym.make(env_id)
+    returns, lengths = [], []
+    try:
+        with held_threads(check_threads(threads)):
+            for episode in range(n_episodes):
+                obs, _ = env.reset(seed=seed + episode)
+                total, length, done = 0.0, 0, False
+                while not done:
+                    action = np.asarray(act(np.asarray(obs, np.float32)[None]))[0]
+                    obs, reward, terminated, truncated, _ = env.step(action)
+                    total, length = total + float(reward), length + 1
+                    done = bool(terminated or truncated)
+                returns.append(total)
+                lengths.append(length)
+    finally:
+        env.close()
+    return ReturnResult(
+        mean_return=float(np.mean(returns)),
+        std_return=float(np.std(returns)),
+        n_episodes=n_episodes,
+        returns=tuple(returns),
+        mean_length=float(np.mean(lengths)),
+        seed=seed,
+    )

@@ -150,3 +150,8 @@ def parse_overrides(texts: Sequence[str]) -> dict[str, Any]:
             raise ValueError(f"--set names {name!r} twice")
         overrides[name] = values[0]
     return overrides
+
+
+def steps_label(steps: int) -> str:
+    """``20000`` -> ``20K``; other counts written out (``2,048``)."""
+    return f"{steps // 1000}K" if steps % 1000 == 0 else f"{steps:,}"

@@ -11,6 +11,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+import kin_panda
 from algos import ppo, sac, td3
 from algos.core.agent import Agent
 from algos.core.config import config_from_dict, load_config
@@ -236,18 +237,22 @@ def resolve_config(
     return config_from_dict(cls, overrides, config) if overrides else config
 
 
-def make_sb3(algo: str, config: Any) -> Any:
-    """SB3's model of ``algo`` with ``config``'s hyperparameters (the entry's ``sb3_builder``)."""
+def make_sb3(algo: str, config: Any, env_id: str = kin_panda.ENV_ID) -> Any:
+    """SB3's model of ``algo`` with ``config``'s hyperparameters (the entry's ``sb3_builder``),
+    on ``env_id``."""
     builder = algorithm(algo).sb3_builder
     if builder is None:
         peers = sorted(a for a, entry in ALGOS.items() if entry.sb3_builder is not None)
         raise ValueError(f"no SB3 peer for algorithm {algo!r}; peers: {peers}")
     sb3.require_sb3()
-    return builder(config)
+    return builder(config, env_id=env_id)
 
 
-def load_sb3(algo: str, config: Any, path: Any, include_buffer: bool = False) -> Any:
-    """SB3's model of ``algo`` saved at ``path`` (:func:`algos.peers.sb3.load_model`), ready to
-    train on; ``include_buffer`` refills an off-policy model's replay buffer."""
+def load_sb3(
+    algo: str, config: Any, path: Any, include_buffer: bool = False, env_id: str = kin_panda.ENV_ID
+) -> Any:
+    """SB3's model of ``algo`` saved at ``path`` (:func:`algos.peers.sb3.load_model`), on
+    ``env_id``, ready to train on; ``include_buffer`` refills an off-policy model's replay
+    buffer."""
     sb3.require_sb3()
-    return sb3.load_model(str(algorithm(algo).sb3_class), config, path, include_buffer)
+    return sb3.load_model(str(algorithm(algo).sb3_class), config, path, include_buffer, env_id)

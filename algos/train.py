@@ -25,6 +25,10 @@ evaluated through the same code, so ours and SB3's stand side by side on identic
 interrupted SB3 run resumes as ours do, from ``resume.zip`` or its last checkpoint (SAC with its
 replay buffer, ``step_<c>.buffer.npz`` beside each file).
 
+``--env ID`` trains on any registered Gymnasium env with Box spaces instead (``--env-package``
+imports the module that registers it), each checkpoint scored by the mean return of
+``--eval-episodes`` deterministic episodes on fixed seeds (docs: the runner).
+
 Every config is resolved and validated before anything trains. Rerunning the same command
 resumes: complete runs are kept, an interrupted run continues from its last checkpoint or resume
 point (``--save-every``), whichever is later. Both hold everything the run's future depends on:
@@ -49,8 +53,9 @@ from collections.abc import Sequence
 
 from algos.core.envs import EnvOutputError
 from algos.core.io import disk_full, disk_full_text
-from algos.runs.experiment import ExperimentClash, prepare
+from algos.runs.experiment import prepare
 from algos.runs.processes import stop_on_sigterm
+from algos.runs.request import ExperimentClash
 from algos.runs.spec import build_parser
 
 

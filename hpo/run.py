@@ -8,7 +8,8 @@
 A warm-up of random trials (``--n-startup-trials``), then TPE, over the paper's search space on
 top of a base config; the base config itself runs first, as a known baseline trial. Each trial
 trains for ``--timesteps`` env steps and is scored by the 5-step success rate on a fixed set of
-``--eval-targets`` targets, with ``--n-evaluations`` evaluations reported for pruning.
+``--eval-targets`` targets, with ``--n-evaluations`` evaluations reported for pruning (on
+another ``--env``, by the mean return of ``--eval-episodes`` episodes on fixed seeds).
 
 The study lives in its storage (by default Optuna's journal file under ``runs/hpo/<study>/``);
 rerunning the same command resumes it until ``--n-trials`` trials exist, counted over all
@@ -23,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import math
 import os
 import platform
 import shlex
@@ -44,7 +44,14 @@ from algos.parsing import command_parser, parse_int_list
 from algos.registry import ALGOS, algorithm, stacking_algos
 from algos.runs.processes import stop_on_sigterm
 from hpo.errors import StudyError
-from hpo.sitting import SittingRecord, StudyRequest, finished_trials, hours_text, run_workers
+from hpo.sitting import (
+    SittingRecord,
+    StudyRequest,
+    finished_trials,
+    hours_text,
+    parse_hours,
+    run_workers,
+)
 from hpo.storage import STORAGE_ENV, HeartbeatOptions, open_storage, redact_argv
 from hpo.study import (
     METRICS,
@@ -88,34 +95,6 @@ def _progress(done: int, asked: int) -> str:
     if done >= asked:
         return f"{done} trials done, {asked} asked for: nothing to run (raise --n-trials for more)"
     return f"{done} of {asked} trials done"
-
-
-MAX_BUDGET_H = 10_000.0
-"""The longest ``--time-budget``, in hours (over a year): the budget's timer cannot take one
-past the platform's time range (``--time-budget 1e9`` failed every trial)."""
-
-
-def parse_hours(text: str) -> float | None:
-    """``--time-budget``: hours (``4``, ``4h``, ``1.5``), minutes (``90m``), or ``none`` or any
-    zero (``0``, ``0.0``, ``0m``) for no budget; at most :data:`MAX_BUDGET_H`."""
-    value = text.strip().lower()
-    if value == "none":
-        return None
-    scale = 1.0
-    if value.endswith(("h", "m")):
-        value, scale = value[:-1], 1.0 if value.endswith("h") else 1 / 60
-    try:
-        hours = float(value) * scale
-    except ValueError:
-        hours = math.nan
-    if hours == 0:
-        return None
-    if not (math.isfinite(hours) and 0 < hours <= MAX_BUDGET_H):
-        raise ValueError(
-            f"--time-budget {text!r}: hours (4, 4h) or minutes (90m), at most "
-            f"{MAX_BUDGET_H:,.0f} h, or none (or 0) for no budget"
-        )
-    return hours
 
 
 def _steps(text: str, flag: str) -> int:
@@ -173,10 +152,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--score-last", type=int, default=per_algo,
                    help="the score is the mean of the last N evaluations "
                         + by_algo("score_last"))  # fmt: skip
-    p.add_argument("--metric", choices=METRICS, default=d.metric,
-                   help="the score: 5-step success rate, or mean reward on the test")  # fmt: skip
+    p.add_argument("--metric", choices=METRICS, default=None,
+                   help="the score: the 5-step success rate (the reach task's default), the mean "
+                        "return of the evaluation's episodes (any other --env's default), or the "
+                        "training episodes' mean reward")  # fmt: skip
     p.add_argument("--eval-targets", type=int, default=d.eval_targets,
                    help="targets of each evaluation (one fixed set for every trial)")  # fmt: skip
+    p.add_argument("--env", default=d.env, metavar="ID",
+                   help=f"the Gymnasium env trials train on (default {d.env}); any registered "
+                        "env with Box spaces, scored by its mean return over --eval-episodes "
+                        "deterministic episodes")  # fmt: skip
+    p.add_argument("--env-package", action="append", default=[], metavar="MODULE",
+                   help="import MODULE first, to register --env (repeatable)")  # fmt: skip
+    p.add_argument(
+        "--eval-episodes",
+        type=int,
+        default=d.eval_episodes,
+        help=f"episodes of each evaluation on an --env other than {d.env}",
+    )
     p.add_argument("--seeds", type=str, default=per_algo,
                    help="training seeds of every trial; the score is their mean "
                         + by_algo("seeds", _seeds))  # fmt: skip
@@ -238,7 +231,10 @@ def request_from(args: argparse.Namespace) -> StudyRequest:
         timesteps=timesteps[0],
         n_evaluations=args.n_evaluations,
         eval_targets=args.eval_targets,
-        metric=args.metric,
+        metric=args.metric or ("success" if args.env == StudySettings.env else "return"),
+        env=args.env,
+        env_packages=tuple(args.env_package),
+        eval_episodes=args.eval_episodes,
         sampler_seed=args.sampler_seed,
         multivariate=args.multivariate,
         constant_liar=args.constant_liar,
@@ -371,6 +367,8 @@ def sit(request: StudyRequest, study: optuna.Study, storage_url: str) -> int:
         print(
             f"train the best config: python -m algos.train --algo {settings.algo} --config "
             f"{written['best_config']} --seeds 0-4 --checkpoints 20000,50000,100000"
+            + ("" if settings.env == StudySettings.env else f" --env {settings.env}")
+            + "".join(f" --env-package {p}" for p in settings.env_packages)
         )
     if interrupted:
         print("interrupted: finished trials are kept; rerun the same command to resume",

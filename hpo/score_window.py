@@ -37,8 +37,7 @@ from optuna.trial import FrozenTrial, TrialState
 from algos.compare import evaluation_key
 from algos.core.config import without_seed
 from algos.core.io import read_json
-from algos.parsing import command_parser
-from algos.runs.summary import steps_label
+from algos.parsing import command_parser, steps_label
 from hpo.errors import StudyError
 from hpo.study import StudySettings
 from hpo.validate import load_study_folder

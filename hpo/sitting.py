@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 import multiprocessing
 import os
 import platform
@@ -30,13 +31,15 @@ from hpo.errors import StudyError
 from hpo.storage import STORAGE_ENV, HeartbeatOptions, open_storage
 from hpo.study import StudySettings, make_pruner, make_sampler
 from hpo.workers import SITTING_KEY, run_worker
+from kin_panda import ENV_ID
 
 OPTIONS = {
     "timesteps": "--timesteps", "space": "--space", "base": "--base", "enqueue": "--enqueue",
     "n_startup_trials": "--n-startup-trials", "pruner": "--pruner",
     "n_evaluations": "--n-evaluations", "score_last": "--score-last", "metric": "--metric",
     "eval_targets": "--eval-targets", "seeds": "--seeds", "sampler_seed": "--sampler-seed",
-    "multivariate": "--multivariate", "constant_liar": "--constant-liar",
+    "multivariate": "--multivariate", "constant_liar": "--constant-liar", "env": "--env",
+    "env_packages": "--env-package", "eval_episodes": "--eval-episodes",
 }  # fmt: skip
 """:class:`StudySettings`' fields by their ``hpo.run`` option (``eval_seed`` has none)."""
 
@@ -58,7 +61,7 @@ class StudyRequest:
     storage: str | None = None
     """RDB URL or journal path; None: ``$KIN_PANDA_STORAGE``, else the study folder's journal."""
     study_name: str | None = None
-    """None: ``kin-panda-ALGO``."""
+    """None: ``kin-panda-ALGO`` (``kin-panda-ALGO-ENV`` on an env other than the reach task)."""
     heartbeat: HeartbeatOptions = dataclasses.field(default_factory=HeartbeatOptions)
     stack_seeds: int = 1
     out: Path = Path("runs/hpo")
@@ -90,7 +93,10 @@ class StudyRequest:
 
     @property
     def name(self) -> str:
-        return f"kin-panda-{self.settings.algo}" if self.study_name is None else self.study_name
+        if self.study_name is not None:
+            return self.study_name
+        env = self.settings.env
+        return f"kin-panda-{self.settings.algo}" + ("" if env == ENV_ID else f"-{env}")
 
     @property
     def folder(self) -> Path:
@@ -121,6 +127,8 @@ class StudyRequest:
                 argv += [flag]
             elif field == "enqueue":
                 argv += [flag, *value]
+            elif field == "env_packages":
+                argv += [part for package in value for part in (flag, package)]
             else:
                 argv += [
                     flag,
@@ -310,3 +318,31 @@ def finished_trials(study: optuna.Study) -> int:
 def hours_text(hours: float | None) -> str:
     """A time budget as ``--time-budget`` reads it back: ``1.5h``, or ``none``."""
     return "none" if hours is None else f"{hours:g}h"
+
+
+MAX_BUDGET_H = 10_000.0
+"""The longest ``--time-budget``, in hours (over a year): the budget's timer cannot take one
+past the platform's time range (``--time-budget 1e9`` failed every trial)."""
+
+
+def parse_hours(text: str) -> float | None:
+    """``--time-budget``: hours (``4``, ``4h``, ``1.5``), minutes (``90m``), or ``none`` or any
+    zero (``0``, ``0.0``, ``0m``) for no budget; at most :data:`MAX_BUDGET_H`."""
+    value = text.strip().lower()
+    if value == "none":
+        return None
+    scale = 1.0
+    if value.endswith(("h", "m")):
+        value, scale = value[:-1], 1.0 if value.endswith("h") else 1 / 60
+    try:
+        hours = float(value) * scale
+    except ValueError:
+        hours = math.nan
+    if hours == 0:
+        return None
+    if not (math.isfinite(hours) and 0 < hours <= MAX_BUDGET_H):
+        raise ValueError(
+            f"--time-budget {text!r}: hours (4, 4h) or minutes (90m), at most "
+            f"{MAX_BUDGET_H:,.0f} h, or none (or 0) for no budget"
+        )
+    return hours

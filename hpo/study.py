@@ -21,12 +21,17 @@ import optuna
 from optuna.trial import TrialState
 
 from algos.core.config import config_from_dict, config_to_dict
+from algos.core.envs import check_env
 from algos.core.tuning import check_space
+from algos.evaluate import N_EPISODES
 from algos.registry import DEFAULT_ALGO, algorithm, resolve_config
 from hpo.errors import StudyError
+from kin_panda import ENV_ID
 
 PRUNERS = ("median", "none", "halving")
-METRICS = ("success", "reward")
+METRICS = ("success", "return", "reward")
+"""The reach task's 5-step success, another env's mean evaluation return, or the training
+episodes' mean reward (SB3's ep_rew_mean) on either."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,10 +47,18 @@ class StudySettings:
     """Evaluations per trial, evenly spaced; all but the last are intermediate (pruning)."""
     eval_targets: int = 10_000
     eval_seed: int = 2_024_121
+    env: str = ENV_ID
+    """The env trials train and are evaluated on (``--env``; any but the reach task is scored by
+    its mean return over ``eval_episodes`` episodes)."""
+    env_packages: tuple[str, ...] = ()
+    """Modules imported first, which register ``env``."""
+    eval_episodes: int = N_EPISODES
+    """Episodes of each evaluation on an env other than the reach task."""
     seeds: tuple[int, ...] = (0, 1)
     """Training seeds of every trial; the score is their mean."""
     metric: str = "success"
-    """``success``: 5-step success rate; ``reward``: training ep_rew_mean at the end."""
+    """``success``: 5-step success rate (the reach task); ``return``: the mean return of the
+    evaluation's episodes (any other env); ``reward``: training ep_rew_mean at the end."""
     n_startup_trials: int = 10
     """TPE's warm-up: random trials before TPE (the paper's warm-up phase)."""
     sampler_seed: int = 0
@@ -69,6 +82,12 @@ class StudySettings:
             (self.eval_seed >= 0, "eval_seed", ">= 0"),
             (len(self.seeds) >= 1 and min(self.seeds) >= 0, "seeds", "one or more seeds >= 0"),
             (self.metric in METRICS, "metric", f"one of {METRICS}"),
+            (
+                self.metric != ("return" if self.env == ENV_ID else "success"),
+                "metric",
+                "success or reward on the reach task, return or reward on any other env",
+            ),
+            (self.eval_episodes >= 1, "eval_episodes", ">= 1"),
             (self.n_startup_trials >= 0, "n_startup_trials", ">= 0"),
             (self.pruner in PRUNERS, "pruner", f"one of {PRUNERS}"),
             (1 <= self.score_last <= self.n_evaluations, "score_last", "in 1..n_evaluations"),
@@ -112,6 +131,7 @@ def check_settings(settings: StudySettings) -> Any:
     every enqueued config (a bad file or a point outside the space). ``ValueError`` or
     :class:`StudyError` names the first at fault."""
     algo = algorithm(settings.algo)
+    check_env(settings.env, settings.env_packages)
     base = resolve_config(settings.algo, settings.base)
     check_space(algo.agent_class.config_class, search_space(settings), base, algo.fit_sampled)
     for source in settings.enqueue:

@@ -107,6 +107,8 @@ def score_name(settings: dict[str, Any]) -> str:
     """What a trial's value is, as the study plots' axes name it (Optuna's "Objective Value")."""
     if settings.get("metric", "success") == "reward":
         return "training reward (ep_rew_mean, last evaluation)"
+    if settings.get("metric") == "return":
+        return f"mean return ({settings['eval_episodes']} episodes of {settings['env']})"
     targets = settings.get("eval_targets")
     return f"success (5-step, {targets:,} targets)" if targets else "success (5-step)"
 

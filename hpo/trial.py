@@ -27,6 +27,7 @@ import optuna
 from algos.core.agent import NonFiniteError
 from algos.core.config import config_to_dict
 from algos.core.threads import DEFAULT_THREADS
+from algos.evaluate import score_of
 from algos.registry import algorithm
 from algos.runs.folder import read_metrics
 from algos.runs.job import OutOfTime, RunJob, check_deadline
@@ -85,6 +86,8 @@ def objective(
                config=config_to_dict(dataclasses.replace(config, seed=seed)),
                timesteps=steps[-1], checkpoints=tuple(steps), n_targets=settings.eval_targets,
                eval_seed=settings.eval_seed, folder=str(folder / f"seed_{seed}"),
+               env=settings.env, env_packages=settings.env_packages,
+               eval_episodes=settings.eval_episodes,
                tensorboard=False, progress_bar=False, torch_threads=DEFAULT_THREADS,
                save_every=save_every, quiet=True, deadline=deadline)
         for seed in settings.seeds
@@ -161,15 +164,16 @@ def _train_and_score(
 
 def _score(settings: StudySettings, jobs: list[RunJob], results: list[Any], step: int) -> float:
     """The trial's value at ``step``: the mean over its seeds' runs of the 5-step success on
-    the study's targets (the rung's evaluation), or of the training episodes' mean reward
-    there (SB3's ep_rew_mean: the run's ``metrics.csv`` row at the rung's checkpoint)."""
+    the study's targets (the rung's evaluation; on another env, its episodes' mean return), or
+    of the training episodes' mean reward there (SB3's ep_rew_mean: the run's ``metrics.csv``
+    row at the rung's checkpoint)."""
     scores = []
     for job, result in zip(jobs, results, strict=True):
         if result["status"] == "diverged":
             raise RunDiverged(result["error"])
         (evaluation,) = [e for e in result["evaluations"] if e["checkpoint"] == step]
-        if settings.metric == "success":
-            scores.append(evaluation["success_rate"])
+        if settings.metric != "reward":
+            scores.append(score_of(evaluation))
             continue
         rows = read_metrics(Path(job.folder) / "metrics.csv")
         rows = [r for r in rows if r["timesteps"] <= evaluation["timesteps"]]

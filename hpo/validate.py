@@ -36,7 +36,7 @@ import torch
 
 from algos.core.config import config_from_dict, save_config
 from algos.core.io import atomic_write_bytes, read_json, write_json
-from algos.evaluate import N_TARGETS
+from algos.evaluate import N_EPISODES, N_TARGETS, SUCCESS
 from algos.parsing import command_parser, parse_int_list, parse_overrides
 from algos.registry import ALGOS, algorithm, stacking_algos
 from algos.runs.experiment import Experiment, build
@@ -44,6 +44,7 @@ from algos.runs.folder import process_wall_s, stacked_groups, training_wall_s
 from algos.runs.job import DEFAULT_SAVE_EVERY
 from algos.runs.processes import stop_on_sigterm
 from algos.runs.spec import ExperimentSpec
+from algos.runs.summary import summary_score
 from hpo.errors import StudyError
 from hpo.storage import STORAGE_ENV, open_storage
 from hpo.validated_pick import (
@@ -57,6 +58,7 @@ from hpo.validated_pick import (
     validation_table,
     worst_lower_bound,
 )
+from kin_panda import ENV_ID
 
 DEFAULT_SEEDS = (100, 101, 102)
 """Validation seeds: no study's default seeds (0, 1) and no report row's (0-4)."""
@@ -102,13 +104,18 @@ def validation_spec(
     jobs: int,
     save_every: int = DEFAULT_SAVE_EVERY,
     stack_seeds: int = 1,
+    settings: Mapping[str, Any] | None = None,
 ) -> ExperimentSpec:
-    """The validation runs' experiment, ``folder/validation``."""
+    """The validation runs' experiment, ``folder/validation``, on the study's env (its
+    ``settings``: ``env``, ``env_packages`` and ``eval_episodes``, where it has them)."""
+    settings = settings or {}
     return ExperimentSpec(
         algo=algo, configs=tuple(map(str, configs)), seeds=tuple(sorted(set(seeds))),
         timesteps=timesteps, checkpoints=tuple(sorted(set(checkpoints))),
         eval_targets=eval_targets, out=folder, name="validation", jobs=jobs, tensorboard=False,
         save_every=save_every, stack_seeds=stack_seeds,
+        env=settings.get("env", ENV_ID), env_packages=tuple(settings.get("env_packages", ())),
+        eval_episodes=settings.get("eval_episodes", N_EPISODES),
     )  # fmt: skip
 
 
@@ -170,12 +177,12 @@ def plan(
         for trial, path in zip(trials, drafts, strict=True):
             save_trial_config(study, trial, path, overrides)
         build(validation_spec(algo, drafts, seeds, timesteps, checkpoints, eval_targets, folder,
-                              jobs, save_every, stack_seeds))  # fmt: skip
+                              jobs, save_every, stack_seeds, settings))  # fmt: skip
     for trial, path in zip(trials, paths, strict=True):
         if not path.is_file():
             save_trial_config(study, trial, path, overrides)
     spec = validation_spec(algo, paths, seeds, timesteps, checkpoints, eval_targets, folder, jobs,
-                           save_every, stack_seeds)  # fmt: skip
+                           save_every, stack_seeds, settings)  # fmt: skip
     return build(spec), trials
 
 
@@ -194,9 +201,9 @@ def validate(
     first = min(experiment.request["checkpoints"])
     lead, others = label(trials[0]), [label(t) for t in trials[1:]]
     results, summary = experiment.run(stop_at=dict.fromkeys(others, first))
-    variants = summary["variants"]
-    bar = worst_lower_bound(variants[lead]["success"])
-    stopped = [n for n in others if lower_bound(variants[n]["success"][str(first)]) < bar]
+    variants, key = summary["variants"], summary_score(summary)
+    bar = worst_lower_bound(variants[lead][key])
+    stopped = [n for n in others if lower_bound(variants[n][key][str(first)]) < bar]
     if len(stopped) < len(others):
         later, summary = experiment.run(stop_at=dict.fromkeys(stopped, first))
         results = [*results, *later]  # a run paused in stage 1 is not trained in stage 2
@@ -211,22 +218,26 @@ def validate(
                 "score": trial.value,
                 "known": trial.user_attrs.get("known")
                 or ("baseline" if trial.user_attrs.get("baseline") else None),
-                "success": variant["success"],
+                key: variant[key],
                 "diverged": variant["diverged"],
                 # paused there: a run an earlier validation trained to the end stays whole
                 "stopped_at": first if variant.get("paused") else None,
                 "stacked_with": stacked_groups(r for r in results if r["label"] == label(trial)),
             }
         )
-    pick = choose(rows)
+    pick = choose(rows, key)
     request = experiment.request
+    evaluation = request["evaluation"]
+    on_env = {"env": request.get("env"), "score_key": key,
+              "eval_episodes": evaluation.get("episodes")}  # fmt: skip
     record = {
         "study": study.study_name,
-        "rule": RULE,
+        "rule": RULE if key == SUCCESS.key else RULE.replace("mean success", "mean return"),
+        **({} if key == SUCCESS.key else on_env),
         "seeds": request["seeds"],
         "timesteps": request["timesteps"],
         "checkpoints": request["checkpoints"],
-        "eval_targets": request["evaluation"]["n_targets"],
+        "eval_targets": evaluation.get("n_targets"),
         "study_budget": settings["timesteps"],
         "chosen": pick["trial"],
         "study_best": rows[0]["trial"],
@@ -235,8 +246,8 @@ def validate(
         "rows": [
             {
                 **r,
-                "worst_lower_bound": worst_lower_bound(r["success"]),
-                "falls": falls(r["success"]),
+                "worst_lower_bound": worst_lower_bound(r[key]),
+                "falls": falls(r[key]),
             }
             for r in rows
         ],
@@ -245,7 +256,7 @@ def validate(
     # trials[0] is the study's best (top_trials ranks by score)
     save_trial_config(study, trials[0], folder / "study_best_config.json", settings=settings)
     chosen = next(t for t in trials if t.number == pick["trial"])
-    validation = {"rule": RULE, "seeds": request["seeds"], "success": pick["success"]}
+    validation = {"rule": record["rule"], "seeds": request["seeds"], key: pick[key]}
     save_trial_config(study, chosen, folder / "best_config.json", settings=settings,
                       validation=validation)  # fmt: skip
     summary_path = folder / "summary.md"

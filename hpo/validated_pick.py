@@ -16,6 +16,8 @@ RULE = (
     "the highest 95% lower bound at its worst checkpoint (mean success over the validation "
     "seeds), ties broken by the study's score"
 )
+"""On an env other than the reach task the mean is of the evaluation's return (``score``
+``return`` in the record); the rule is the same."""
 
 
 def top_trials(study: optuna.Study, k: int) -> list[optuna.trial.FrozenTrial]:
@@ -65,9 +67,10 @@ FALLS_TEXT = {True: "yes", False: "no", None: "needs 2 seeds"}
 """The table's "falls later" cell for :func:`falls`' answer."""
 
 
-def choose(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """The validated pick among ``rows`` (each with ``score`` and ``success``): :data:`RULE`."""
-    return max(rows, key=lambda r: (worst_lower_bound(r["success"]), r["score"]))
+def choose(rows: Sequence[dict[str, Any]], key: str = "success") -> dict[str, Any]:
+    """The validated pick among ``rows`` (each with ``score`` and its checkpoints' aggregates
+    under ``key``: ``success``, or ``return`` on another env): :data:`RULE`."""
+    return max(rows, key=lambda r: (worst_lower_bound(r[key]), r["score"]))
 
 
 VALIDATION_HEADING = "## Validation at the horizon"
@@ -77,31 +80,39 @@ def validation_table(record: dict[str, Any]) -> str:
     """Markdown: each validated trial's study score beside its success at every checkpoint."""
     checkpoints = record["checkpoints"]
     seeds = record["seeds"]
+    key = record.get("score_key", "success")
+    scale = 100 if key == "success" else 1
     head = " | ".join(f"{c // 1000}K" if c % 1000 == 0 else str(c) for c in checkpoints)
+    if key == "success":
+        test = (f"each checkpoint on the paper's test ({record['eval_targets']:,} targets): "
+                "success (%)")  # fmt: skip
+    else:
+        test = (f"each checkpoint scored by the mean return of {record['eval_episodes']} "
+                f"deterministic episodes of {record['env']}")  # fmt: skip
     lines = [
         VALIDATION_HEADING,
         "",
         f"The {len(record['rows'])} best trials, trained again on seeds "
         f"{', '.join(map(str, seeds))} (the study never trained on them) to "
-        f"{record['timesteps']:,} env steps, each checkpoint on the paper's test "
-        f"({record['eval_targets']:,} targets): success (%), mean with its 95% Student t "
+        f"{record['timesteps']:,} env steps, {test}, mean with its 95% Student t "
         f"interval over the seeds. The study's score is at {record['study_budget']:,} steps "
         "on its own seeds and targets.",
         "",
-        f"| trial | study score (%) | {head} | worst lower bound | falls later (intervals apart) |",
+        f"| trial | study score{' (%)' if scale == 100 else ''} | {head} | worst lower bound | "
+        "falls later (intervals apart) |",
         "|---|---|" + "---|" * len(checkpoints) + "---|---|",
     ]
     for row in record["rows"]:
         cells = []
         for c in checkpoints:
-            cell = row["success"][str(c)]
+            cell = row[key][str(c)]
             if row.get("stopped_at") is not None and c > row["stopped_at"]:
                 cells.append("not trained")
                 continue
             cells.append(
-                f"{100 * cell['mean']:.2f}" if cell.get("n", 2) < 2 else
-                f"{100 * cell['mean']:.2f} [{100 * cell['ci_low']:.2f}, "
-                f"{100 * cell['ci_high']:.2f}]"
+                f"{scale * cell['mean']:.2f}" if cell.get("n", 2) < 2 else
+                f"{scale * cell['mean']:.2f} [{scale * cell['ci_low']:.2f}, "
+                f"{scale * cell['ci_high']:.2f}]"
             )  # fmt: skip
         name = str(row["trial"]) + (f" ({row['known']})" if row["known"] else "")
         if row["trial"] == record["chosen"]:
@@ -109,8 +120,8 @@ def validation_table(record: dict[str, Any]) -> str:
         if row["trial"] == record["study_best"]:
             name += " (the study's best)"
         lines.append(
-            f"| {name} | {100 * row['score']:.2f} | {' | '.join(cells)} | "
-            f"{100 * row['worst_lower_bound']:.2f} | {FALLS_TEXT[row['falls']]} |"
+            f"| {name} | {scale * row['score']:.2f} | {' | '.join(cells)} | "
+            f"{scale * row['worst_lower_bound']:.2f} | {FALLS_TEXT[row['falls']]} |"
         )
     lines += ["", f"best_config.json is the pick by {record['rule']}; the study's own best is "
               "study_best_config.json."]  # fmt: skip
@@ -135,11 +146,11 @@ def validation_table(record: dict[str, Any]) -> str:
     if stopped:
         bar = record["stop_bar"]
         names = ", ".join(
-            f"{r['trial']} ({100 * lower_bound(r['success'][str(r['stopped_at'])]):.2f})"
+            f"{r['trial']} ({scale * lower_bound(r[key][str(r['stopped_at'])]):.2f})"
             for r in stopped
         )
         lines += ["", f"Stopped at {stopped[0]['stopped_at']:,} steps, where their lower bound "
-                  f"lies below trial {bar['trial']}'s worst ({100 * bar['worst_lower_bound']:.2f}"
+                  f"lies below trial {bar['trial']}'s worst ({scale * bar['worst_lower_bound']:.2f}"
                   f"): trials {names}. A trial's worst lower bound is at most that, so no later "
                   "checkpoint could make one the pick; rerunning hpo.validate keeps them "
                   "paused there."]  # fmt: skip

@@ -23,7 +23,7 @@ from gymnasium.vector import VectorEnv
 
 import kin_panda  # noqa: F401  (registers KinPandaReach-v0)
 from algos.core.config import config_from_dict, config_to_dict
-from algos.core.envs import EpisodeStats, make_vector_env
+from algos.core.envs import EpisodeStats, check_spaces, make_vector_env
 from algos.core.export import export_policy
 from algos.core.io import atomic_write_bytes
 from algos.core.machine import check_machine
@@ -173,23 +173,7 @@ class Agent:
     # --- spaces -------------------------------------------------------------------------------
     @staticmethod
     def _dims(env: VectorEnv) -> tuple[int, int]:
-        obs_space, act_space = env.single_observation_space, env.single_action_space
-        if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
-            raise ValueError(f"observations must be a flat Box, got {obs_space}")
-        if not isinstance(act_space, gym.spaces.Box) or len(act_space.shape) != 1:
-            raise ValueError(f"actions must be a flat Box, got {act_space}")
-        if not (np.isfinite(act_space.low).all() and np.isfinite(act_space.high).all()):
-            raise ValueError(
-                f"actions must be a bounded Box (finite low and high), got {act_space}"
-            )
-        with np.errstate(over="ignore"):
-            span = act_space.high.astype(np.float32) - act_space.low.astype(np.float32)
-        if not np.isfinite(span).all():
-            raise ValueError(
-                f"the action range of {act_space} (high - low) overflows float32, the agents' "
-                "precision: rescale the env's actions (gymnasium.wrappers.RescaleAction)"
-            )
-        return obs_space.shape[0], act_space.shape[0]
+        return check_spaces(env.single_observation_space, env.single_action_space)
 
     def to_env_actions(self, actions: np.ndarray) -> np.ndarray:
         """Actions in [-1, 1] mapped onto the env's Box, as SB3's ``unscale_action`` maps a

@@ -8,13 +8,72 @@ observation is the reset one), which :class:`algos.core.agent.Agent` and its sub
 from __future__ import annotations
 
 import collections
+import importlib
+from collections.abc import Sequence
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode, SyncVectorEnv, VectorEnv, VectorWrapper
 
-import kin_panda  # noqa: F401  (registers KinPandaReach-v0)
+import kin_panda
+
+REACH = kin_panda.ENV_ID
+"""The reach task's id: the env every command trains and evaluates on unless given ``--env``."""
+
+
+def check_spaces(obs_space: gym.Space, act_space: gym.Space) -> tuple[int, int]:
+    """(obs_dim, action_dim) of spaces the agents take: flat Box observations and a flat,
+    bounded Box of actions whose range float32 holds; anything else is refused by name."""
+    if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
+        raise ValueError(f"observations must be a flat Box, got {obs_space}")
+    if not isinstance(act_space, gym.spaces.Box) or len(act_space.shape) != 1:
+        raise ValueError(f"actions must be a flat Box, got {act_space}")
+    if not (np.isfinite(act_space.low).all() and np.isfinite(act_space.high).all()):
+        raise ValueError(f"actions must be a bounded Box (finite low and high), got {act_space}")
+    with np.errstate(over="ignore"):
+        span = act_space.high.astype(np.float32) - act_space.low.astype(np.float32)
+    if not np.isfinite(span).all():
+        raise ValueError(
+            f"the action range of {act_space} (high - low) overflows float32, the agents' "
+            "precision: rescale the env's actions (gymnasium.wrappers.RescaleAction)"
+        )
+    return obs_space.shape[0], act_space.shape[0]
+
+
+def import_env_packages(packages: Sequence[str]) -> None:
+    """Import each module that registers envs (``--env-package``, as rl-zoo3's
+    ``--gym-packages``); one that cannot be imported is named."""
+    for name in packages:
+        try:
+            importlib.import_module(name)
+        except ImportError as error:
+            raise ValueError(f"--env-package {name}: cannot be imported ({error})") from None
+
+
+def check_env(env_id: str, packages: Sequence[str] = ()) -> None:
+    """Refuse, in one line and before anything is written, an ``--env`` the agents cannot train
+    on: an id Gymnasium has not registered (after importing ``packages``), an env that cannot be
+    made, or spaces :func:`check_spaces` refuses (a Discrete action space, an unbounded Box)."""
+    import_env_packages(packages)
+    hint = "; --env-package MODULE imports a package that registers it first"
+    try:
+        gym.spec(env_id)
+    except gym.error.Error as error:
+        message = f"--env {env_id}: not a registered Gymnasium env ({error}){hint}"
+        raise ValueError(message) from None
+    if env_id == REACH:
+        return
+    try:
+        env = gym.make(env_id)
+    except Exception as error:  # an env's constructor may raise anything
+        raise ValueError(f"--env {env_id}: gymnasium.make failed ({error})") from None
+    try:
+        check_spaces(env.observation_space, env.action_space)
+    except ValueError as error:
+        raise ValueError(f"--env {env_id}: {error}") from None
+    finally:
+        env.close()
 
 
 def check_observations(obs: Any, obs_dim: int) -> np.ndarray:

@@ -177,7 +177,13 @@ def save_sb3(model: Any, path: Path, include_buffer: bool = False) -> None:
         raise
 
 
-def load_model(sb3_class: str, config: Any, path: Path, include_buffer: bool = False) -> Any:
+def load_model(
+    sb3_class: str,
+    config: Any,
+    path: Path,
+    include_buffer: bool = False,
+    env_id: str = kin_panda.ENV_ID,
+) -> Any:
     """A model of SB3's class ``sb3_class`` ("SAC") saved by :func:`save_sb3`, in a fresh env
     built as its builder builds it (:func:`algos.registry.make_sb3`),
     ready to train on (``learn(..., reset_num_timesteps=False)``); ``include_buffer`` refills an
@@ -189,7 +195,7 @@ def load_model(sb3_class: str, config: Any, path: Path, include_buffer: bool = F
     from stable_baselines3.common.env_util import make_vec_env
 
     cls = getattr(sb3, sb3_class)
-    env = make_vec_env(kin_panda.ENV_ID, n_envs=config.n_envs, seed=config.seed)
+    env = make_vec_env(env_id, n_envs=config.n_envs, seed=config.seed)
     try:
         model = cls.load(path, env=env, device="cpu")
     except Exception as error:  # zipfile, pickle and torch raise many kinds for a bad file

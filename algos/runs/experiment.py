@@ -13,27 +13,24 @@ import dataclasses
 import itertools
 import json
 import re
-import shlex
 import sys
 from collections.abc import Sequence
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from algos.core.config import config_from_dict, config_to_dict, ours_only_set, without_seed
+from algos.core.config import config_from_dict, config_to_dict, ours_only_set
+from algos.core.envs import check_env
 from algos.core.io import CorruptFile, read_json, write_json
 from algos.core.machine import check_machine
-from algos.core.provenance import cpu_model, machine, versions
-from algos.core.threads import DEFAULT_THREADS, thread_settings
-from algos.evaluate import evaluation_targets
+from algos.evaluate import N_EPISODES, evaluation_targets
 from algos.parsing import at_least, folder_name
 from algos.registry import agent_class, algorithm, resolve_config, stacking_algos
 from algos.runs.job import DEFAULT_SAVE_EVERY, LIBRARIES, RunJob
 from algos.runs.pool import run_jobs
+from algos.runs.request import open_experiment, request_record
 from algos.runs.spec import ExperimentSpec, parse_spec
 from algos.runs.summary import summarise
-
-EXPERIMENT_FORMAT = "kin-panda-experiment"
+from kin_panda import ENV_ID
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,11 +85,20 @@ def build_jobs(
     save_every: int = DEFAULT_SAVE_EVERY,
     quiet: bool = False,
     video: int = 0,
+    env: str = ENV_ID,
+    env_packages: Sequence[str] = (),
+    eval_episodes: int = N_EPISODES,
 ) -> list[RunJob]:
     """Resolve and validate every run's config; raises ``ValueError`` before anything trains.
     ``quiet``: no progress bar or lines (``progress_bar`` is then ignored). ``video``: targets
-    in the clip recorded at each checkpoint's evaluation (0: none)."""
+    in the clip recorded at each checkpoint's evaluation (0: none). ``env``: the env id trained
+    on (:func:`algos.core.envs.check_env`), after importing ``env_packages``; on any env but
+    the reach task each evaluation is ``eval_episodes`` episodes."""
     agent_class(algo)
+    check_env(env, env_packages)
+    at_least("--eval-episodes", eval_episodes)
+    if video and env != ENV_ID:
+        raise ValueError(f"--video draws the arm reaching its targets: {ENV_ID} only, not {env}")
     if library not in LIBRARIES:
         raise ValueError(f"--library={library!r}: choose from {list(LIBRARIES)}")
     if library == "sb3":
@@ -145,112 +151,21 @@ def build_jobs(
                     save_every=save_every,
                     quiet=quiet,
                     video=video,
+                    env=env,
+                    env_packages=tuple(env_packages),
+                    eval_episodes=eval_episodes,
                 )
             )
     return jobs
 
 
-def request_record(
-    algo: str,
-    variants: Sequence[Variant],
-    jobs: Sequence[RunJob],
-    seeds: Sequence[int],
-    timesteps: int,
-    checkpoints: Sequence[int],
-    n_targets: int,
-    eval_seed: int,
-    library: str = "ours",
-) -> dict[str, Any]:
-    """What an experiment is: the part of experiment.json a rerun must match to resume.
-
-    ``library`` is recorded only when it is not "ours", so experiments of our agents written
-    before the option existed still resume.
-    """
-    configs = {}
-    for job in jobs:
-        configs.setdefault(job.label, without_seed(job.config))
-    return json.loads(
-        json.dumps(
-            {
-                "algo": algo,
-                **({"library": library} if library != "ours" else {}),
-                "variants": [
-                    {"label": v.label, "source": v.source, "overrides": dict(v.overrides)}
-                    for v in variants
-                ],
-                "configs": configs,
-                "seeds": list(seeds),
-                "timesteps": timesteps,
-                "checkpoints": sorted(set(checkpoints)),
-                "evaluation": {"n_targets": n_targets, "seed": eval_seed, "max_steps": 5},
-            }
-        )
-    )
-
-
-def _comparable(request: dict[str, Any]) -> dict[str, Any]:
-    """What a rerun must match: the request without where each variant's config was read from
-    (its full config is in ``configs``), so a study folder moved, or named by another path,
-    resumes its validation (``hpo.validate``)."""
-    variants = [{k: v for k, v in variant.items() if k != "source"}
-                for variant in request.get("variants", [])]  # fmt: skip
-    return {**request, "variants": variants}
-
-
-class ExperimentClash(ValueError):
-    """The folder holds another experiment's request: nothing was written."""
-
-
-def open_experiment(
-    root: Path, request: dict[str, Any], argv: Sequence[str], threads: int = DEFAULT_THREADS
-) -> bool:
-    """Create ``root/experiment.json``, or check that it holds the same request.
-
-    Returns True when resuming. A different request raises ``ValueError`` naming what differs.
-    """
-    path = root / "experiment.json"
-    if path.is_file():
-        try:
-            existing = read_json(
-                path,
-                "the experiment's request is unknown: move the folder "
-                "away, or remove that file to make it anew (its runs are kept)",
-            )
-        except OSError as error:
-            raise ValueError(f"{path} cannot be read ({error}); move the folder away") from None
-        if existing.get("format") != EXPERIMENT_FORMAT:
-            raise ValueError(f"{path} is not a kin-panda experiment; choose another --name")
-        old = existing.get("request", {})
-        before, now = _comparable(old), _comparable(request)
-        if before != now:
-            differ = sorted(k for k in set(before) | set(now) if before.get(k) != now.get(k))
-            raise ExperimentClash(
-                f"{root} holds a different experiment ({', '.join(differ)} differ): refusing to "
-                "mix runs. Rerun its own command to resume it, or pick another --name/--out."
-            )
-        return True
-    # (a dot file is another copy of this command writing experiment.json at this moment)
-    if root.exists() and any(not p.name.startswith(".") for p in root.iterdir()):
-        raise ValueError(f"{root} exists and is not an experiment folder; choose another --name")
-    write_json(
-        path,
-        {
-            "format": EXPERIMENT_FORMAT,
-            "request": request,
-            "command": shlex.join([sys.executable, "-m", "algos.train", *argv]),
-            "versions": versions(),
-            "machine": machine(),
-            "cpu": cpu_model(),
-            "threads": thread_settings(threads),
-            "created": datetime.now(UTC).isoformat(timespec="seconds"),
-        },
-    )
-    return False
-
-
-def default_name(algo: str, variants: Sequence[Variant], sets: Sequence[tuple[str, Any]]) -> str:
+def default_name(
+    algo: str, variants: Sequence[Variant], sets: Sequence[tuple[str, Any]], env: str = ENV_ID
+) -> str:
+    """``ALGO-CONFIGS[-set-FIELDS]``, with the env's id after the algorithm on any env but the
+    reach task (``sac-Pendulum-v1-sb3``)."""
     sources = list(dict.fromkeys(config_label(v.source) for v in variants))
-    name = f"{algo}-{'+'.join(sources)}"
+    name = f"{algo}-{'' if env == ENV_ID else env + '-'}{'+'.join(sources)}"
     if sets:
         name += "-set-" + "+".join(field for field, _ in sets)
     return re.sub(r"[^A-Za-z0-9._=+-]+", "_", name)
@@ -352,7 +267,7 @@ def build(spec: ExperimentSpec, argv: Sequence[str] | None = None) -> Experiment
         spec = dataclasses.replace(spec, configs=configs)
         argv = None if argv is None else [*argv, "--config", *configs]
     variants = make_variants(configs, sets)
-    name = default_name(spec.algo, variants, sets) if spec.name is None else spec.name
+    name = default_name(spec.algo, variants, sets, spec.env) if spec.name is None else spec.name
     folder_name(name, "--name")
     if spec.library != "ours" and not spec.name:
         name += f"-{spec.library}-library"
@@ -373,7 +288,12 @@ def build(spec: ExperimentSpec, argv: Sequence[str] | None = None) -> Experiment
         save_every=spec.save_every,
         quiet=spec.quiet,
         video=spec.video,
+        env=spec.env,
+        env_packages=spec.env_packages,
+        eval_episodes=spec.eval_episodes,
     )
+    if spec.ceiling and spec.env != ENV_ID:
+        raise ValueError(f"--ceiling is the oracle's on the reach task's targets: {ENV_ID} only")
     refusal = algorithm(spec.algo).stack_refusal if spec.stack_seeds > 1 else None
     for job in jobs if refusal is not None else ():
         config = config_from_dict(agent_class(spec.algo).config_class, job.config)
@@ -381,7 +301,7 @@ def build(spec: ExperimentSpec, argv: Sequence[str] | None = None) -> Experiment
             raise ValueError(f"--stack-seeds {spec.stack_seeds}, config {job.label!r}: {why}")
     request = request_record(
         spec.algo, variants, jobs, spec.seeds, spec.timesteps, checkpoints, spec.eval_targets,
-        spec.eval_seed, spec.library,
+        spec.eval_seed, spec.library, spec.env, spec.eval_episodes,
     )  # fmt: skip
     argv = spec.command() if argv is None else argv
     return Experiment(tuple(argv), root, tuple(jobs), request, spec.jobs, spec.ceiling,

@@ -125,10 +125,11 @@ def read_result(folder: Path) -> dict[str, Any] | None:
         return None
 
 
-def read_evaluation(folder: Path, c: int) -> dict[str, Any] | None:
-    """Checkpoint ``c``'s evaluation on record in ``eval/``, or None: none, or one that cannot
-    be read (said in one line naming the file: the run makes it again from its checkpoint, or
-    trains to it again)."""
+def read_evaluation(folder: Path, c: int, field: str = "success_rate") -> dict[str, Any] | None:
+    """Checkpoint ``c``'s evaluation on record in ``eval/`` (with its score ``field``: the
+    reach task's ``success_rate``, another env's ``mean_return``), or None: none, or one that
+    cannot be read (said in one line naming the file: the run makes it again from its
+    checkpoint, or trains to it again)."""
     path = evaluation_path(folder, c)
     if not path.is_file():
         return None
@@ -139,7 +140,7 @@ def read_evaluation(folder: Path, c: int) -> dict[str, Any] | None:
     else:
         reason = "not an evaluation of this checkpoint"
         fits = isinstance(record, dict) and record.get("checkpoint") == c
-        if not fits or not isinstance(record.get("success_rate"), int | float):
+        if not fits or not isinstance(record.get(field), int | float):
             record = None
     if record is None:
         print(f"{path}: {reason}; ignored, the run evaluates checkpoint {c:,} again",

@@ -11,6 +11,8 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
+from kin_panda import ENV_ID
+
 LIBRARIES = ("ours", "sb3")
 """Whose agent trains: ours (algos/) or Stable-Baselines3's with the same config."""
 
@@ -51,6 +53,13 @@ class RunJob:
     torch_threads: int
     library: str = "ours"
     """"ours" (algos/) or "sb3" (Stable-Baselines3's agent with the same config)."""
+    env: str = ENV_ID
+    """The Gymnasium id trained and evaluated on (``--env``): the reach task's, or any with Box
+    spaces, whose evaluation is the mean return of ``eval_episodes`` episodes."""
+    env_packages: tuple[str, ...] = ()
+    """Modules imported before the env is made (``--env-package``: they register it)."""
+    eval_episodes: int = 10
+    """Episodes of each evaluation on an env other than the reach task."""
     save_every: int = DEFAULT_SAVE_EVERY
     """Env steps between resume points (``checkpoints/resume.pt``); 0: checkpoints only."""
     stop_at: int | None = None
@@ -96,6 +105,9 @@ def progress_line(
         left = f", {tqdm.format_interval((job.target - steps) / rate)} to go" if rate > 0 else ""
         line = f"{job.label} seed {job.seed}: {steps:,} of {job.target:,} env steps"
         line += f" ({rate:.1f}/s{left})"
-    if evaluation is not None:
+    if evaluation is not None and "success_rate" in evaluation:
         line += f"; success {evaluation['success_rate']:.2%} on {evaluation['n_targets']:,} targets"
+    elif evaluation is not None:
+        line += (f"; mean return {evaluation['mean_return']:.2f} over "
+                 f"{evaluation['n_episodes']} episodes")  # fmt: skip
     print(line, file=sys.stderr, flush=True)

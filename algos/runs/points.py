@@ -14,7 +14,7 @@ from algos.clips import record_clip
 from algos.core.agent import Agent
 from algos.core.config import config_from_dict
 from algos.core.io import write_json
-from algos.evaluate import evaluate
+from algos.evaluate import evaluate, evaluate_returns, score_for
 from algos.registry import agent_class, load_sb3
 from algos.runs.folder import (
     checkpoint_path,
@@ -24,6 +24,7 @@ from algos.runs.folder import (
     sb3_checkpoint_path,
 )
 from algos.runs.job import PAUSED, RunJob
+from kin_panda import ENV_ID
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,7 +75,8 @@ def run_points(
             continue
         points.append(Point(int(agent.num_timesteps), path, c, agent))
     points.sort(key=lambda p: (p.step, p.checkpoint is not None), reverse=True)
-    records = {c: read_evaluation(folder, c) for c in job.checkpoints}
+    field = score_for(job.env).field
+    records = {c: read_evaluation(folder, c, field) for c in job.checkpoints}
     recorded = {c: r for c, r in records.items() if r is not None}
     files_ok = {p.checkpoint for p in points if p.checkpoint is not None}
     usable = []
@@ -91,19 +93,25 @@ def run_points(
 
 
 def evaluation_of(folder: Path, c: int, job: RunJob, agent: Agent | None = None) -> dict[str, Any]:
-    """The paper's test of checkpoint ``c``, run on ``agent`` (at its step) or on the
+    """The paper's test of checkpoint ``c`` (on an env other than the reach task, the mean
+    return of ``job.eval_episodes`` episodes), run on ``agent`` (at its step) or on the
     checkpoint's file, and written to eval/ (:func:`read_evaluation` reads it back). With
     ``job.video``, its clip first (``clips/step_<steps>.gif``): a run killed between the two
     evaluates the checkpoint again and records the clip again, so every evaluation has one."""
     path = evaluation_path(folder, c)
     if agent is None and job.library == "sb3":  # a checkpoint saved just before a kill
         config = config_from_dict(agent_class(job.algo).config_class, job.config)
-        agent = load_sb3(job.algo, config, sb3_checkpoint_path(folder, c))
+        agent = load_sb3(job.algo, config, sb3_checkpoint_path(folder, c), env_id=job.env)
     elif agent is None:
         agent = agent_class(job.algo).load(checkpoint_path(folder, c))
     if job.video:
         record_clip(agent, Path(folder) / "clips" / f"step_{c}.gif", job.video)
-    result = evaluate(agent, n_targets=job.n_targets, seed=job.eval_seed, threads=job.torch_threads)
+    if job.env != ENV_ID:
+        result: Any = evaluate_returns(agent, job.env, job.eval_episodes, job.eval_seed,
+                                       threads=job.torch_threads)  # fmt: skip
+    else:
+        result = evaluate(agent, n_targets=job.n_targets, seed=job.eval_seed,
+                          threads=job.torch_threads)  # fmt: skip
     record = {"checkpoint": c, "timesteps": agent.num_timesteps, **result.to_dict()}
     write_json(path, record)
     return record
@@ -119,7 +127,7 @@ def paused_on_record(job: RunJob) -> dict[str, Any] | None:
     if job.stop_at is None or job.target >= job.timesteps or (folder / "result.json").is_file():
         return None
     due = [c for c in job.checkpoints if c <= job.target]
-    evals = {c: read_evaluation(folder, c) for c in due}
+    evals = {c: read_evaluation(folder, c, score_for(job.env).field) for c in due}
     if job.target not in due or any(e is None for e in evals.values()):
         return None
     return run_record(job, PAUSED, None, job.target, evals, 0.0, job.target, None)

@@ -11,6 +11,7 @@ from typing import Any
 
 from algos.core.provenance import record_resume
 from algos.core.threads import held_threads
+from algos.evaluate import score_for
 from algos.peers import sb3
 from algos.registry import algorithm, load_sb3, make_sb3
 from algos.runs.folder import (
@@ -29,10 +30,11 @@ def train_sb3_run(job: RunJob, config: Any) -> dict[str, Any]:
     checkpoints and resume points (an off-policy agent's with its replay buffer,
     ``algos.peers.sb3.save_sb3``)."""
     folder = Path(job.folder)
+    score = score_for(job.env)
     include_buffer = algorithm(job.algo).replay_buffer
     points, records = run_points(
         job,
-        lambda path: load_sb3(job.algo, config, path, include_buffer),
+        lambda path: load_sb3(job.algo, config, path, include_buffer, env_id=job.env),
         lambda c: sb3_checkpoint_path(folder, c),
         sb3_resume_path(folder),
         companions=lambda path: [sb3.buffer_path(path)],
@@ -42,7 +44,7 @@ def train_sb3_run(job: RunJob, config: Any) -> dict[str, Any]:
         resumed_from: int | None = int(model.num_timesteps)
         record_resume(folder, model.num_timesteps, exact=False)  # SB3 does not save its env
     else:
-        model, resumed_from = make_sb3(job.algo, config), None
+        model, resumed_from = make_sb3(job.algo, config, env_id=job.env), None
     due = [c for c in job.checkpoints if c <= model.num_timesteps]
     evals = {c: records[c] if c in records else evaluation_of(folder, c, job) for c in due}
     log = MetricsLog(folder, model.num_timesteps if resumed_from else None, job.tensorboard)
@@ -54,7 +56,7 @@ def train_sb3_run(job: RunJob, config: Any) -> dict[str, Any]:
         sb3.save_sb3(model, sb3_checkpoint_path(folder, c), include_buffer)
         next_save = model.num_timesteps + job.save_every  # a checkpoint is a resume point too
         evals[c] = evaluation_of(folder, c, job, model)
-        log.scalar("eval/success_rate", evals[c]["success_rate"], model.num_timesteps)
+        log.scalar(f"eval/{score.field}", evals[c][score.field], model.num_timesteps)
         progress_line(job, model.num_timesteps, start_steps, start, evals[c])
 
     def on_point(model: Any) -> None:

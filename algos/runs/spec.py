@@ -15,10 +15,11 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from algos.evaluate import EVAL_SEED, N_TARGETS
+from algos.evaluate import EVAL_SEED, N_EPISODES, N_TARGETS
 from algos.parsing import command_parser, parse_int_list, parse_set
 from algos.registry import ALGOS, stacking_algos
 from algos.runs.job import DEFAULT_SAVE_EVERY, LIBRARIES
+from kin_panda import ENV_ID
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,6 +66,13 @@ class ExperimentSpec:
     """No progress bars or lines."""
     video: int = 0
     """Targets shown in the clip recorded beside each checkpoint's evaluation (0: no clips)."""
+    env: str = ENV_ID
+    """The Gymnasium env id trained and evaluated on (any other than the reach task is scored
+    by its mean return over ``eval_episodes`` episodes)."""
+    env_packages: tuple[str, ...] = ()
+    """Modules imported first, which register ``env`` (rl-zoo3's ``--gym-packages``)."""
+    eval_episodes: int = N_EPISODES
+    """Episodes of each evaluation on an env other than the reach task."""
 
     def command(self) -> list[str]:
         """The ``algos.train`` arguments that ask for this spec (its non-default fields);
@@ -84,13 +92,16 @@ class ExperimentSpec:
             "jobs": "--jobs", "stack_seeds": "--stack-seeds", "eval_targets": "--eval-targets",
             "eval_seed": "--eval-seed", "out": "--out", "name": "--name",
             "torch_threads": "--torch-threads", "save_every": "--save-every",
-            "library": "--library", "video": "--video",
+            "library": "--library", "video": "--video", "env": "--env",
+            "eval_episodes": "--eval-episodes",
         }  # fmt: skip
         for field, flag in options.items():
             if changed(field):
                 value = getattr(self, field)
                 text = ",".join(map(str, value)) if isinstance(value, tuple) else str(value)
                 argv += [flag, text]
+        for package in self.env_packages:
+            argv += ["--env-package", package]
         argv += ["--ceiling"] if self.ceiling else []
         argv += [] if self.tensorboard else ["--no-tensorboard"]
         argv += ["--quiet"] if self.quiet else []
@@ -131,6 +142,16 @@ def build_parser() -> argparse.ArgumentParser:
                         "float rounding)")  # fmt: skip
     parser.add_argument("--eval-targets", type=int, default=N_TARGETS,
                         help="targets of the paper's 5-step test at each checkpoint")  # fmt: skip
+    parser.add_argument("--env", default=ENV_ID, metavar="ID",
+                        help=f"the Gymnasium env to train on (default {ENV_ID}); any registered "
+                        "env with Box spaces, scored by its mean return over --eval-episodes "
+                        "deterministic episodes")  # fmt: skip
+    parser.add_argument("--env-package", action="append", default=[], metavar="MODULE",
+                        help="import MODULE first, to register --env (repeatable; rl-zoo3's "
+                        "--gym-packages)")  # fmt: skip
+    parser.add_argument("--eval-episodes", type=int, default=N_EPISODES,
+                        help=f"episodes of each evaluation on an --env other than {ENV_ID}, "
+                        "reset with seeds --eval-seed, --eval-seed + 1, ...")  # fmt: skip
     parser.add_argument("--eval-seed", type=int, default=EVAL_SEED,
                         help="seed the test's targets are drawn from")  # fmt: skip
     parser.add_argument("--ceiling", action="store_true",
@@ -188,4 +209,7 @@ def parse_spec(argv: Sequence[str]) -> ExperimentSpec:
         library=args.library,
         quiet=args.quiet,
         video=args.video,
+        env=args.env,
+        env_packages=tuple(args.env_package),
+        eval_episodes=args.eval_episodes,
     )

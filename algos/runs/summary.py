@@ -12,8 +12,9 @@ from typing import Any
 
 import numpy as np
 
-import kin_panda
 from algos.core.io import atomic_write_bytes, atomic_write_png, write_json
+from algos.evaluate import SUCCESS, score_for
+from algos.parsing import steps_label
 from algos.runs.folder import CURVE_METRIC, curve_convergence, read_curve
 from algos.runs.job import PAUSED, RunJob
 from algos.stats import (
@@ -22,7 +23,6 @@ from algos.stats import (
     NONNEGATIVE,
     SMOOTHING,
     STEPS_BOUNDS,
-    SUCCESS_BOUNDS,
     aggregate,
     mean_band,
     relative_reduction,
@@ -38,25 +38,32 @@ def summarise(
     curves = {job.folder: read_curve(Path(job.folder)) for job in jobs}  # read once, used twice
     folders = {(job.label, job.seed): job.folder for job in jobs}
     checkpoints = jobs[0].checkpoints
+    score = score_for(jobs[0].env)
     summary: dict[str, Any] = {"checkpoints": list(checkpoints), "variants": {}}
+    if score is not SUCCESS:  # a reach experiment's summary keeps the form it always had
+        summary = {"env": jobs[0].env, "score": score.key, **summary}
     for label in labels:
         runs = sorted(by_label[label], key=lambda r: r["seed"])
         evals = [e for r in runs for e in r["evaluations"]]
-        success = {
-            c: aggregate(
-                [e["success_rate"] for e in evals if e["checkpoint"] == c], bounds=SUCCESS_BOUNDS
-            )
+        scores = {
+            c: aggregate([e[score.field] for e in evals if e["checkpoint"] == c],
+                         bounds=score.bounds)
             for c in checkpoints
-        }
-        steps_needed = [
-            e["mean_steps_on_success"] for e in evals if e["checkpoint"] == checkpoints[-1]
-        ]
+        }  # fmt: skip
         summary["variants"][label] = {
             "seeds": [r["seed"] for r in runs],
             "diverged": [r["seed"] for r in runs if r["status"] == "diverged"],
             "paused": [r["seed"] for r in runs if r["status"] == PAUSED],
-            "success": {str(c): a.to_dict() for c, a in success.items()},
-            "mean_steps_on_success": aggregate(steps_needed, bounds=STEPS_BOUNDS).to_dict(),
+            score.key: {str(c): a.to_dict() for c, a in scores.items()},
+        }
+        if score is SUCCESS:
+            steps_needed = [
+                e["mean_steps_on_success"] for e in evals if e["checkpoint"] == checkpoints[-1]
+            ]
+            summary["variants"][label]["mean_steps_on_success"] = aggregate(
+                steps_needed, bounds=STEPS_BOUNDS
+            ).to_dict()
+        summary["variants"][label] |= {
             # From each run's curve with today's measure, not result.json's value at its end.
             "convergence_steps": aggregate(
                 [curve_convergence(curves[folders[label, r["seed"]]]) for r in runs],
@@ -73,16 +80,21 @@ def summarise(
             baseline, other
         )
     write_json(root / "summary.json", summary)
-    _write_table(summary, root / "table.csv")
+    _write_table(summary, root / "table.csv", score.key)
     figure = plot_curves(jobs, root / "curves.png", curves)
     atomic_write_bytes(root / "report.md", report_markdown(summary, jobs, figure).encode())
     return summary
 
 
-def _write_table(summary: dict[str, Any], path: Path) -> None:
+def summary_score(summary: dict[str, Any]) -> str:
+    """The key a summary's variants hold their scores under (:class:`algos.evaluate.Score`)."""
+    return summary.get("score", SUCCESS.key)
+
+
+def _write_table(summary: dict[str, Any], path: Path, key: str) -> None:
     lines = ["variant,checkpoint,n,mean,ci_low,ci_high,iqm,values"]
     for label, data in summary["variants"].items():
-        for c, a in data["success"].items():
+        for c, a in data[key].items():
             values = " ".join(f"{v:.6f}" for v in a["values"])
             lines.append(
                 f'"{label}",{c},{a["n"]},{a["mean"]:.6f},{a["ci_low"]:.6f},'
@@ -95,28 +107,39 @@ def report_markdown(summary: dict[str, Any], jobs: Sequence[RunJob], figure: Pat
     job = jobs[0]
     seeds = sorted({j.seed for j in jobs})
     checkpoints = summary["checkpoints"]
+    score = score_for(job.env)
+    success = score is SUCCESS
     head = " | ".join(steps_label(c) for c in checkpoints)
+    if success:
+        title = f"# {agent_name(job)}: success on the 5-step test"
+        test = f"{job.n_targets:,} targets (seed {job.eval_seed}), deterministic policy"
+    else:
+        title = f"# {agent_name(job)} on {job.env}: mean return"
+        test = (f"{job.eval_episodes} deterministic episodes (reset with seeds {job.eval_seed}-"
+                f"{job.eval_seed + job.eval_episodes - 1})")  # fmt: skip
+    on_success = " steps on success |" if success else ""
     lines = [
-        f"# {agent_name(job)}: success on the 5-step test",
+        title,
         "",
-        f"{job.n_targets:,} targets (seed {job.eval_seed}), deterministic policy; seeds {seeds}; "
-        f"each cell the mean over seeds with a 95% {INTERVAL}, in %.",
+        f"{test}; seeds {seeds}; each cell the mean over seeds with a 95% {INTERVAL}"
+        f"{', in %' if success else ''}.",
         "",
-        f"| variant | {head} | steps on success | steps to 95% of max reward | IQM at "
+        f"| variant | {head} |{on_success} steps to 95% of max reward | IQM at "
         f"{steps_label(checkpoints[-1])} |",
-        "|---" * (len(checkpoints) + 4) + "|",
+        "|---" * (len(checkpoints) + 3 + success) + "|",
     ]
     for label, data in summary["variants"].items():
-        cells = [_fmt(data["success"][str(c)], 100) for c in checkpoints]
+        cells = [_fmt(data[score.key][str(c)], score.scale) for c in checkpoints]
         sooner = data.get("convergence_sooner_than_first")
         convergence = _fmt(data["convergence_steps"], 1, 0)
         if sooner is not None and math.isfinite(sooner):
             word = "sooner" if sooner >= 0 else "later"
             convergence += f" ({100 * abs(sooner):.1f}% {word})"
-        iqm = data["success"][str(checkpoints[-1])]["iqm"]
+        iqm = data[score.key][str(checkpoints[-1])]["iqm"]
+        steps = f" {_fmt(data['mean_steps_on_success'], 1)} |" if success else ""
         lines.append(
-            f"| {label} | {' | '.join(cells)} | {_fmt(data['mean_steps_on_success'], 1)} | "
-            f"{convergence} | {'-' if math.isnan(iqm) else f'{100 * iqm:.2f}'} |"
+            f"| {label} | {' | '.join(cells)} |{steps} "
+            f"{convergence} | {'-' if math.isnan(iqm) else score.text(iqm)} |"
         )
         if data["diverged"]:
             lines.append(f"|  | diverged on seeds {data['diverged']} | | | |")
@@ -137,11 +160,6 @@ def report_markdown(summary: dict[str, Any], jobs: Sequence[RunJob], figure: Pat
 def agent_name(job: RunJob) -> str:
     """``PPO``, or ``PPO (Stable-Baselines3)`` for an SB3 run."""
     return job.algo.upper() + (" (Stable-Baselines3)" if job.library == "sb3" else "")
-
-
-def steps_label(steps: int) -> str:
-    """``20000`` -> ``20K``; other counts written out (``2,048``)."""
-    return f"{steps // 1000}K" if steps % 1000 == 0 else f"{steps:,}"
 
 
 def _fmt(data: dict[str, Any], scale: float, digits: int = 2) -> str:
@@ -182,7 +200,7 @@ def plot_curves(
         return None
     ax.set_xlabel("env steps")
     ax.set_ylabel(f"mean episode reward ({CURVE_METRIC})")
-    ax.set_title(f"{agent_name(jobs[0])} on {kin_panda.ENV_ID}: mean and 95% t band")
+    ax.set_title(f"{agent_name(jobs[0])} on {jobs[0].env}: mean and 95% t band")
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()

@@ -15,11 +15,12 @@ from typing import Any
 
 import torch
 
-import kin_panda
 from algos.core.agent import Agent, NonFiniteError
 from algos.core.config import config_from_dict, save_config
+from algos.core.envs import import_env_packages
 from algos.core.provenance import exact_resume, record_resume
 from algos.core.threads import thread_settings
+from algos.evaluate import score_for
 from algos.registry import agent_class
 from algos.runs.folder import (
     MetricsLog,
@@ -54,6 +55,7 @@ def train_run(job: RunJob) -> dict[str, Any]:
 
 def _train_owned_run(job: RunJob) -> dict[str, Any]:
     torch.set_num_threads(job.torch_threads)
+    import_env_packages(job.env_packages)  # in this process too: they register job.env
     folder = Path(job.folder)
     cls = agent_class(job.algo)
     config = config_from_dict(cls.config_class, job.config)
@@ -87,7 +89,7 @@ def _learn_alone(run: OursRun) -> dict[str, Any]:
 def ours_points(job: RunJob) -> tuple[list[Point], dict[int, dict[str, Any]]]:
     """:func:`run_points` for a run of our agent."""
     cls, folder = agent_class(job.algo), Path(job.folder)
-    return run_points(job, lambda path: cls.load(path, env=kin_panda.ENV_ID),
+    return run_points(job, lambda path: cls.load(path, env=job.env),
                       lambda c: checkpoint_path(folder, c), resume_path(folder))  # fmt: skip
 
 
@@ -118,7 +120,7 @@ class OursRun:
         points, records = found if found is not None else ours_points(job)
         point = next((p for p in points if at_most is None or p.step <= at_most), None)
         if point is None:
-            agent = cls(config, env=kin_panda.ENV_ID)
+            agent = cls(config, env=job.env)
             agent.threads = job.torch_threads
             self.resumed_from: int | None = None
         else:
@@ -156,7 +158,8 @@ class OursRun:
         while self.unevaluated:
             c = self.unevaluated.pop(0)
             self.evals[c] = evaluation_of(self.folder, c, self.job, agent)
-            self.log.scalar("eval/success_rate", self.evals[c]["success_rate"], agent.num_timesteps)
+            field = score_for(self.job.env).field
+            self.log.scalar(f"eval/{field}", self.evals[c][field], agent.num_timesteps)
             progress_line(self.job, agent.num_timesteps, self.start_steps, self.start,
                           self.evals[c])  # fmt: skip
 

@@ -11,11 +11,12 @@ from pathlib import Path
 import numpy as np
 
 from algos.core.io import read_json
+from algos.parsing import steps_label
 from algos.peers.sb3 import sb3_available
 from algos.registry import algorithm
 from algos.runs.experiment import Variant, oracle_ceiling
 from algos.runs.folder import CURVE_METRIC
-from algos.runs.summary import plot_curves, steps_label
+from algos.runs.summary import plot_curves
 from algos.stats import (
     DIFFERENCE_INTERVAL,
     INTERVAL,

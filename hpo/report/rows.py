@@ -18,11 +18,11 @@ from typing import Any
 
 from algos.core.config import config_to_dict
 from algos.core.io import read_json
+from algos.parsing import steps_label
 from algos.registry import ALGOS, algorithm, resolve_config
 from algos.runs.experiment import Variant
 from algos.runs.folder import training_wall_s
 from algos.runs.job import RunJob
-from algos.runs.summary import steps_label
 from algos.stats import (
     SUCCESS_BOUNDS,
     Aggregate,

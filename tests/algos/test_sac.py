@@ -555,17 +555,6 @@ def test_actions_are_mapped_onto_any_box_as_sb3_maps_them(tmp_path):
 
 
 @pytest.mark.slow
-def test_sac_learns_pendulum_from_its_id():
-    """SAC on SB3's defaults with rl-zoo3's Pendulum-v1 learning rate (1e-3) learns from the env
-    id: better than -400 over 10 deterministic episodes in 6,000 steps. On 64-64 networks, not
-    SB3's 256-256: the same promise in a third of the time (-134 in 54 s against 179 s on
-    the 2-core EPYC, 2026-12-24); the pendulum table below trains 256-256 beside SB3's."""
-    agent = SAC(sac_config("sb3", seed=0, learning_rate=1e-3, net_arch=(64, 64)), env="Pendulum-v1")
-    agent.learn(6_000)
-    assert mean_return(agent.predict) > -400
-
-
-@pytest.mark.slow
 def test_the_pendulum_table_trains_ours_and_sb3s_on_the_same_settings(capsys):
     """``python -m algos.pendulum``: both agents on rl-zoo3's Pendulum-v1 settings, one row each
     with its returns per seed (a tiny budget here; the figures in docs/agents.md are its

@@ -12,8 +12,8 @@ from algos.core.config import config_from_dict, load_config
 from algos.ppo import PRESETS as PPO_PRESETS
 from algos.ppo import PPOConfig
 from algos.train import main as train_main
-from hpo.run import build_parser, main, parse_hours, request_from
-from hpo.sitting import StudyRequest
+from hpo.run import build_parser, main, request_from
+from hpo.sitting import StudyRequest, parse_hours
 from hpo.study import (
     StudySettings,
     baseline_params,

@@ -18,8 +18,7 @@ from optuna.trial import TrialState
 
 import hpo.sitting
 from algos.core.agent import NonFiniteError
-from hpo.run import parse_hours
-from hpo.sitting import SittingRecord
+from hpo.sitting import SittingRecord, parse_hours
 from hpo.storage import (
     open_storage,
 )
