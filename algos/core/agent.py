@@ -28,6 +28,7 @@ from algos.core.export import export_policy
 from algos.core.io import atomic_write_bytes
 from algos.core.machine import check_machine
 from algos.core.provenance import numerics
+from algos.core.schedules import scheduled
 from algos.core.threads import DEFAULT_THREADS, check_threads, held_threads
 
 FILE_FORMAT = "kin-panda-agent"
@@ -188,6 +189,20 @@ class Agent:
         return {"obs_dim": self.obs_dim, "action_dim": self.action_dim,
                 "action_low": self.action_low.tolist(),
                 "action_high": self.action_high.tolist()}  # fmt: skip
+
+    def schedule_learning_rate(self, *optimizers: Any, num_timesteps: int | None = None) -> None:
+        """Set each optimiser's step size to ``learning_rate`` as its schedule has it after
+        ``num_timesteps`` (default: this agent's) env steps, at the start of an update, as SB3's
+        ``_update_learning_rate`` does (:mod:`algos.core.schedules`); nothing for a constant
+        one, whose step size the optimisers already hold."""
+        cfg = self.config
+        if cfg.learning_rate_schedule == "constant":
+            return
+        steps = self.num_timesteps if num_timesteps is None else num_timesteps
+        lr = scheduled(cfg.learning_rate, cfg.learning_rate_schedule, steps,
+                       cfg.schedule_timesteps)  # fmt: skip
+        for optimizer in optimizers:
+            optimizer.lr = lr
 
     def reset_env(self) -> np.ndarray:
         """The observations training goes on from: the first reset (seeded), or the last learn's."""

@@ -21,6 +21,7 @@ from typing import Any, TypeVar
 import yaml
 
 from algos.core.io import atomic_write_bytes, strict
+from algos.core.zoo import zoo_entry, zoo_fields
 
 C = TypeVar("C")
 
@@ -183,7 +184,8 @@ def load_config(
     presets: Mapping[str, Any],
     algo: str | None = None,
 ) -> C:
-    """A config from a preset name (``presets``) or a ``.json`` / ``.yaml`` / ``.yml`` file.
+    """A config from a preset name (``presets``), a ``.json`` / ``.yaml`` / ``.yml`` file, or
+    an entry of an rl-zoo3 hyperparameter file, ``FILE.yml:ENTRY`` (:mod:`algos.core.zoo`).
 
     A file may hold the fields at its top level, or under ``"config"`` (what the training and
     tuning commands write, beside their metadata), optionally with a ``"preset"`` to start from.
@@ -193,6 +195,9 @@ def load_config(
     text = str(source)
     if text in presets:
         return config_from_dict(cls, presets[text])
+    if zoo_entry(text) is not None:  # an rl-zoo3 entry: on SB3's defaults, as rl-zoo3 sets them
+        base = config_from_dict(cls, presets["sb3"]) if "sb3" in presets else None
+        return config_from_dict(cls, zoo_fields(text, cls), base)
     path = Path(text)
     if not path.suffix:
         raise ValueError(f"unknown preset {text!r}; presets: {sorted(presets)} (or a config file)")

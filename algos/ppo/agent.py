@@ -39,6 +39,7 @@ from algos.core.export import FirstOutput
 from algos.core.gae import compute_gae
 from algos.core.networks import HIDDEN_GAIN, StackedMLP, numpy_layers, numpy_mlp, orthogonal_init
 from algos.core.optim import Adam, FlatParameters
+from algos.core.schedules import scheduled
 from algos.ppo.config import PPOConfig
 
 
@@ -81,16 +82,19 @@ def ppo_loss(
     returns: torch.Tensor,
     entropy: torch.Tensor,
     config: PPOConfig,
+    clip_range: float | None = None,
 ) -> PPOLoss:
     """SB3's PPO loss: clipped surrogate + vf_coef * value MSE - ent_coef * entropy.
 
     ``policy = -mean(min(r A, clip(r, 1 - eps, 1 + eps) A))`` with ``r = exp(log_prob -
     old_log_prob)``; with ``clip_range_vf`` the new values are first clipped to within it of the
     old ones (SB3 then takes the MSE of the clipped values only, not the max of both).
+    ``clip_range``: eps where a schedule moves it (default: the config's).
     """
     log_ratio = log_prob - old_log_prob
     ratio = torch.exp(log_ratio)
-    clipped = torch.clamp(ratio, 1 - config.clip_range, 1 + config.clip_range)
+    eps = config.clip_range if clip_range is None else clip_range
+    clipped = torch.clamp(ratio, 1 - eps, 1 + eps)
     policy_loss = -torch.min(advantages * ratio, advantages * clipped).mean()
     if config.clip_range_vf is not None:
         bound = config.clip_range_vf
@@ -337,8 +341,13 @@ class PPO(Agent):
         return obs, actions, rows[:, -4], rows[:, -3], rows[:, -2], rows[:, -1]
 
     def _update(self, rollout: torch.Tensor) -> dict[str, float]:
-        """n_epochs of clipped-surrogate updates over shuffled minibatches (SB3's ``train``)."""
+        """n_epochs of clipped-surrogate updates over shuffled minibatches (SB3's ``train``),
+        at the step size and clip range their schedules give after the rollout."""
         cfg, policy = self.config, self.policy
+        self.schedule_learning_rate(self.optimizer)
+        clip = scheduled(cfg.clip_range, cfg.clip_range_schedule, self.num_timesteps,
+                         cfg.schedule_timesteps)  # fmt: skip
+        self.clip_range_now = clip  # the last update's, for a look from outside
         size = rollout.shape[0]
         pg_losses, value_losses, entropy_losses = [], [], []
         ratios: list[torch.Tensor] = []  # detached, for approx KL and clip fraction
@@ -353,9 +362,8 @@ class PPO(Agent):
                 batch = self._split(shuffled[start : start + cfg.batch_size])
                 obs, actions, old_log_prob, old_values, advantages, returns = batch
                 log_prob, entropy, value = policy.evaluate(obs, actions)
-                terms = ppo_loss(
-                    log_prob, old_log_prob, advantages, value, old_values, returns, entropy, cfg
-                )
+                terms = ppo_loss(log_prob, old_log_prob, advantages, value, old_values, returns,
+                                 entropy, cfg, clip)  # fmt: skip
                 ratios.append(terms.ratio.detach())
                 pg_losses.append(terms.policy.detach())
                 value_losses.append(terms.value.detach())
@@ -383,7 +391,7 @@ class PPO(Agent):
             all_ratios = torch.cat(ratios)
             last_epoch = torch.cat(ratios[epoch_starts[-1] :])  # SB3 logs the last epoch's KL
             approx_kl = approx_kl_divergence(last_epoch, torch.log(last_epoch))
-            clip_fraction = ((all_ratios - 1).abs() > cfg.clip_range).float().mean()
+            clip_fraction = ((all_ratios - 1).abs() > clip).float().mean()
             _, _, _, values, _, returns = self._split(rollout)
             variance = returns.var()
             explained = 1 - (returns - values).var() / variance if variance > 0 else torch.nan

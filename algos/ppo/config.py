@@ -3,11 +3,18 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
-from algos.core.config import check_field_types, config_from_preset, require, require_int
+from algos.core.config import (
+    OMIT_AT_DEFAULT,
+    check_field_types,
+    config_from_preset,
+    require,
+    require_int,
+)
 from algos.core.networks import ACTIVATIONS
+from algos.core.schedules import check_schedules
 from algos.core.tuning import Param
 
 
@@ -16,7 +23,7 @@ class PPOConfig:
     """PPO hyperparameters; field names and defaults are SB3's (``stable_baselines3.PPO``)."""
 
     learning_rate: float = 3e-4
-    """Adam step size (constant; SB3 also accepts a schedule)."""
+    """Adam step size (its start, under a linear ``learning_rate_schedule``)."""
     n_steps: int = 2048
     """Steps collected per sub-env per rollout; the rollout holds n_steps * n_envs transitions."""
     batch_size: int = 64
@@ -59,9 +66,20 @@ class PPOConfig:
     """Seed of the networks, the sampling, the minibatches and the env (None: random)."""
     device: str = "cpu"
     """Torch device."""
+    learning_rate_schedule: str = field(default="constant", metadata={OMIT_AT_DEFAULT: True})
+    """How learning_rate changes over training: constant, or linear (SB3's and rl-zoo3's
+    ``lin_X``: from learning_rate at step 0 down to 0 at schedule_timesteps,
+    :mod:`algos.core.schedules`)."""
+    clip_range_schedule: str = field(default="constant", metadata={OMIT_AT_DEFAULT: True})
+    """How clip_range changes over training: constant, or linear (rl-zoo3's ``lin_0.2``)."""
+    schedule_timesteps: int | None = field(default=None, metadata={OMIT_AT_DEFAULT: True})
+    """The env steps at which a linear schedule reaches 0 (SB3: the ``learn`` call's total;
+    rl-zoo3: the entry's ``n_timesteps``); None without one."""
 
     def __post_init__(self) -> None:
         check_field_types(self)
+        check_schedules(self, {"learning_rate": "learning_rate_schedule",
+                               "clip_range": "clip_range_schedule"})  # fmt: skip
         require(self.learning_rate > 0 and math.isfinite(self.learning_rate),
                 "learning_rate", self.learning_rate, "a finite number > 0")  # fmt: skip
         for name in ("n_steps", "batch_size", "n_epochs", "n_envs"):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import kin_panda
+from algos.core.schedules import sb3_schedule
 from algos.ppo.config import PPOConfig
 
 
@@ -17,13 +18,13 @@ def sb3_ppo(config: PPOConfig, env_id: str = kin_panda.ENV_ID):
     return sb3.PPO(
         "MlpPolicy",
         make_vec_env(env_id, n_envs=config.n_envs, seed=config.seed),
-        learning_rate=config.learning_rate,
+        learning_rate=sb3_schedule(config.learning_rate, config.learning_rate_schedule),
         n_steps=config.n_steps,
         batch_size=config.batch_size,
         n_epochs=config.n_epochs,
         gamma=config.gamma,
         gae_lambda=config.gae_lambda,
-        clip_range=config.clip_range,
+        clip_range=sb3_schedule(config.clip_range, config.clip_range_schedule),
         clip_range_vf=config.clip_range_vf,
         normalize_advantage=config.normalize_advantage,
         ent_coef=config.ent_coef,

@@ -22,6 +22,7 @@ from algos.core.config import config_from_dict, config_to_dict, ours_only_set
 from algos.core.envs import check_env
 from algos.core.io import CorruptFile, read_json, write_json
 from algos.core.machine import check_machine
+from algos.core.zoo import zoo_label
 from algos.evaluate import N_EPISODES, evaluation_targets
 from algos.parsing import at_least, folder_name
 from algos.registry import agent_class, algorithm, resolve_config, stacking_algos
@@ -47,7 +48,11 @@ class Variant:
 
 
 def config_label(source: str) -> str:
-    """A preset's name, or a file's stem (``runs/x/best_config.json`` -> ``best_config``)."""
+    """A preset's name, a file's stem (``runs/x/best_config.json`` -> ``best_config``), or an
+    rl-zoo3 entry's file and entry (``hyperparams/sac.yml:Pendulum-v1`` -> ``sac-Pendulum-v1``)."""
+    zoo = zoo_label(source)
+    if zoo is not None:
+        return zoo
     return Path(source).stem if Path(source).suffix else source
 
 
@@ -132,6 +137,13 @@ def build_jobs(
                 raise ValueError(
                     f"config {variant.label!r}: {', '.join(ignored)} is a field of our agent only, "
                     f"which --library {library} would ignore: drop it, or train --library ours"
+                )
+            horizon = getattr(config, "schedule_timesteps", None)
+            if library == "sb3" and horizon is not None and horizon != timesteps:
+                raise ValueError(
+                    f"config {variant.label!r}: schedule_timesteps={horizon:,}, but SB3's "
+                    f"schedules run over its learn call, --timesteps {timesteps:,}: set one to "
+                    "the other"
                 )
             jobs.append(
                 RunJob(

@@ -125,7 +125,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--algo", required=True, choices=sorted(ALGOS), help="the algorithm")
     recommended = ", ".join(f"{a} {e.recommended}" for a, e in sorted(ALGOS.items()))
     parser.add_argument("--config", nargs="+", default=None,
-                        help="presets or config files (JSON/YAML), one variant each; default: "
+                        help="presets, config files (JSON/YAML) or rl-zoo3 entries "
+                        "(hyperparams/sac.yml:Pendulum-v1), one variant each; default: "
                         f"the algorithm's recommended preset ({recommended}); sb3: SB3's "
                         "own defaults")  # fmt: skip
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=V1[,V2...]",

@@ -310,6 +310,8 @@ class SAC(OffPolicyAgent):
     def _train(self, gradient_steps: int) -> None:
         """``gradient_steps`` updates in SB3's order: temperature, critics, actor, targets."""
         cfg = self.config
+        self.schedule_learning_rate(self.ent_coef_optimizer, self.critic_optimizer,
+                                    self.actor_optimizer)  # fmt: skip
         optimizers = [(self.ent_coef_flat, self.ent_coef_optimizer),
                       (self.critic_flat, self.critic_optimizer),
                       (self.actor_flat, self.actor_optimizer)]  # fmt: skip

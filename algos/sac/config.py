@@ -15,6 +15,7 @@ from algos.core.config import (
     require_int,
 )
 from algos.core.networks import ACTIVATIONS, COMPUTE_DTYPES
+from algos.core.schedules import check_schedules
 from algos.core.tuning import Param, fit_replay_cap
 
 ENGINES = ("torch", "numpy")
@@ -87,6 +88,13 @@ class SACConfig:
     """How a gradient step's gradients are computed: torch (autograd, SB3's maths op for op),
     or numpy, ours only and opt-in: the same update with its gradients written out in NumPy
     (:mod:`algos.sac.numpy_engine`), equal to float tolerance, faster on CPU; no gSDE or bf16."""
+    learning_rate_schedule: str = field(default="constant", metadata={OMIT_AT_DEFAULT: True})
+    """How learning_rate changes over training: constant, or linear (SB3's and rl-zoo3's
+    ``lin_X``: from learning_rate at step 0 down to 0 at schedule_timesteps,
+    :mod:`algos.core.schedules`)."""
+    schedule_timesteps: int | None = field(default=None, metadata={OMIT_AT_DEFAULT: True})
+    """The env steps at which a linear schedule reaches 0 (SB3: the ``learn`` call's total;
+    rl-zoo3: the entry's ``n_timesteps``); None without one."""
 
     def __post_init__(self) -> None:
         if isinstance(self.ent_coef, str) and self.ent_coef.startswith("auto"):
@@ -96,6 +104,7 @@ class SACConfig:
                 "'auto_0.1': 0.1)"
             )
         check_field_types(self)
+        check_schedules(self, {"learning_rate": "learning_rate_schedule"})
         require(self.learning_rate > 0 and math.isfinite(self.learning_rate),
                 "learning_rate", self.learning_rate, "a finite number > 0")  # fmt: skip
         for name in ("buffer_size", "batch_size", "train_freq", "target_update_interval",

@@ -8,6 +8,7 @@ from collections.abc import Callable
 from typing import Any
 
 import kin_panda
+from algos.core.schedules import sb3_schedule
 from algos.sac.agent import SAC
 from algos.sac.config import SACConfig
 
@@ -26,7 +27,7 @@ def sac_arguments(config: SACConfig, env_id: str = kin_panda.ENV_ID) -> dict[str
         ent_coef = "auto" if config.ent_coef == 1.0 else f"auto_{config.ent_coef}"
     return {
         "env": make_vec_env(env_id, n_envs=config.n_envs, seed=config.seed),
-        "learning_rate": config.learning_rate,
+        "learning_rate": sb3_schedule(config.learning_rate, config.learning_rate_schedule),
         "buffer_size": config.buffer_size,
         "learning_starts": config.learning_starts,
         "batch_size": config.batch_size,

@@ -137,6 +137,7 @@ class TD3(OffPolicyAgent):
         """``gradient_steps`` updates: critics, then every ``policy_delay``-th the actor and
         the targets (SB3's ``TD3.train``)."""
         cfg = self.config
+        self.schedule_learning_rate(self.actor_optimizer, self.critic_optimizer)
         nan = torch.full((), float("nan"))
         for _ in range(gradient_steps):
             self.num_gradient_steps += 1  # SB3's _n_updates: counted before the step

@@ -3,11 +3,18 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
-from algos.core.config import check_field_types, config_from_preset, require, require_int
+from algos.core.config import (
+    OMIT_AT_DEFAULT,
+    check_field_types,
+    config_from_preset,
+    require,
+    require_int,
+)
 from algos.core.networks import ACTIVATIONS
+from algos.core.schedules import check_schedules
 from algos.core.tuning import Param, fit_replay_cap
 
 
@@ -54,9 +61,17 @@ class TD3Config:
     """Seed of the networks, the sampling, the buffer and the env (None: random)."""
     device: str = "cpu"
     """Torch device."""
+    learning_rate_schedule: str = field(default="constant", metadata={OMIT_AT_DEFAULT: True})
+    """How learning_rate changes over training: constant, or linear (SB3's and rl-zoo3's
+    ``lin_X``: from learning_rate at step 0 down to 0 at schedule_timesteps,
+    :mod:`algos.core.schedules`)."""
+    schedule_timesteps: int | None = field(default=None, metadata={OMIT_AT_DEFAULT: True})
+    """The env steps at which a linear schedule reaches 0 (SB3: the ``learn`` call's total;
+    rl-zoo3: the entry's ``n_timesteps``); None without one."""
 
     def __post_init__(self) -> None:
         check_field_types(self)
+        check_schedules(self, {"learning_rate": "learning_rate_schedule"})
         require(self.learning_rate > 0 and math.isfinite(self.learning_rate),
                 "learning_rate", self.learning_rate, "a finite number > 0")  # fmt: skip
         for name in ("buffer_size", "batch_size", "train_freq", "policy_delay", "n_envs"):

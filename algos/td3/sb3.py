@@ -7,6 +7,7 @@ from typing import Any
 import numpy as np
 
 import kin_panda
+from algos.core.schedules import sb3_schedule
 from algos.td3.agent import TD3, Actor
 from algos.td3.config import TD3Config
 
@@ -27,7 +28,7 @@ def sb3_td3(config: TD3Config, env_id: str = kin_panda.ENV_ID) -> Any:
     return sb3.TD3(
         "MlpPolicy",
         env,
-        learning_rate=config.learning_rate,
+        learning_rate=sb3_schedule(config.learning_rate, config.learning_rate_schedule),
         buffer_size=config.buffer_size,
         learning_starts=config.learning_starts,
         batch_size=config.batch_size,
