@@ -131,8 +131,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = command_parser("python -m algos.compare", __doc__)
     parser.add_argument("first", type=Path, help="experiment A (an algos.train folder)")
     parser.add_argument("second", type=Path, help="experiment B")
+    parser.add_argument("--env", default=None, metavar="ID",
+                        help="the env both experiments trained on, checked (each records its "
+                        "own: algos.train --env)")  # fmt: skip
     args = parser.parse_args(argv)
     try:
+        for root in (args.first, args.second):
+            trained_on = _request(root).get("env", ENV_ID) if root.is_dir() else args.env
+            if args.env is not None and trained_on != args.env:
+                raise ValueError(f"--env {args.env}: {root} trained on {trained_on}")
         rows = compare(args.first, args.second)
     except ValueError as error:
         parser.error(str(error))

@@ -333,6 +333,9 @@ def build_parser():
     )
     p.add_argument("--study-name", default=None,
                    help="default: the journal's only study, else the folder's name")  # fmt: skip
+    p.add_argument("--env", default=None, metavar="ID",
+                   help="the env the study tuned on, checked (the runs train on the study's "
+                        "own env, which it records: hpo.run --env)")  # fmt: skip
     return p
 
 
@@ -347,6 +350,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if len(timesteps) != 1:
             raise ValueError(f"--timesteps {args.timesteps!r}: one number")
         study = load_study_folder(args.folder, storage, args.study_name)
+        tuned_on = study.user_attrs.get("settings", {}).get("env", ENV_ID)
+        if args.env is not None and args.env != tuned_on:
+            raise ValueError(f"--env {args.env}: study {study.study_name!r} tuned on {tuned_on}")
         experiment, trials = plan(
             study,
             args.folder,

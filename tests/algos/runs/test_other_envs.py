@@ -130,6 +130,10 @@ def test_a_pendulum_experiment_trains_evaluates_resumes_and_records_its_env(tmp_
     out = capsys.readouterr().out
     assert "| net_arch=[32,32],learning_starts=100 | 200 | " in out  # returns, not in %
     first, last = compare(root, tmp_path / "twin" / root.name)
+    with pytest.raises(SystemExit):  # --env, as rl-zoo3 users write it, is checked
+        compare_main([str(root), str(tmp_path / "twin" / root.name), "--env", "Hopper-v4"])
+    assert f"{root} trained on {PENDULUM}" in capsys.readouterr().err
+    assert compare_main([str(root), str(tmp_path / "twin" / root.name), "--env", PENDULUM]) == 0
     assert first["delta"] == last["delta"] == 0.0 and first["scale"] == 1.0  # same seed, same
 
 
@@ -187,8 +191,12 @@ def test_pendulum_is_tuned_and_validated_from_the_command_line(tmp_path, capsys)
     with (folder / "trials.csv").open() as handle:
         trials = list(csv.DictReader(handle))
     assert len(trials) == 3 and all(float(t["score"]) < 0 for t in trials)  # returns, not rates
+    with pytest.raises(SystemExit):
+        validate_main([str(folder), "--env", "KinPandaReach-v0"])
+    assert "tuned on Pendulum-v1" in capsys.readouterr().err
     assert validate_main([str(folder), "--top-k", "2", "--seeds", "100,101", "--timesteps",
-                          "600", "--checkpoints", "300,600", "--jobs", "1"]) == 0  # fmt: skip
+                          "600", "--checkpoints", "300,600", "--jobs", "1", "--env",
+                          PENDULUM]) == 0  # fmt: skip
     record = json.loads((folder / "validation.json").read_text())
     assert record["score_key"] == "return" and record["env"] == PENDULUM
     assert "mean return" in record["rule"] and record["eval_episodes"] == 2
