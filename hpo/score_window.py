@@ -39,8 +39,8 @@ from algos.core.config import without_seed
 from algos.core.io import read_json
 from algos.parsing import command_parser, steps_label
 from hpo.errors import StudyError
+from hpo.storage import load_study_folder
 from hpo.study import StudySettings
-from hpo.validate import load_study_folder
 from hpo.validated_pick import worst_lower_bound
 
 LABEL = re.compile(r"trial_(\d+)$")

@@ -213,3 +213,25 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
+
+
+def load_study_folder(folder: Path, storage: str | None, name: str | None) -> optuna.Study:
+    """The study of ``folder`` (its journal by default; a study folder copied elsewhere, such as
+    ``results/hpo-default-ppo``, keeps its one study), or ``name`` in ``storage``."""
+    if storage is None and not folder.is_dir():
+        raise ValueError(f"{folder} does not exist: give the folder hpo.run wrote the study to "
+                         "(runs/hpo/kin-panda-ALGO by default)")  # fmt: skip
+    if storage is None and not (folder / "journal.log").is_file():
+        raise ValueError(
+            f"{folder} is not a study folder (it holds no journal.log, which hpo.run writes); "
+            f"for a study in a database, give --storage (or ${STORAGE_ENV})"
+        )
+    backend, _ = open_storage(storage, folder)
+    study_name = name or folder.name
+    if name is None and storage is None:  # a copied folder: its journal holds one study
+        names = [s.study_name for s in optuna.get_all_study_summaries(backend)]
+        study_name = names[0] if len(names) == 1 else study_name
+    try:
+        return optuna.load_study(study_name=study_name, storage=backend)
+    except KeyError:
+        raise ValueError(f"no study {study_name!r} in {folder}: give --study-name") from None

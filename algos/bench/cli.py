@@ -37,6 +37,7 @@ test, bootstrap intervals).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import platform
 import statistics
@@ -144,25 +145,28 @@ def training_rate(make: Callable[[], Any], steps: int) -> float:
 
 
 def ppo_speed_table(steps: int, repeats: int, with_sb3: bool) -> list[tuple[str, float]]:
-    """(row, median steps/s): the sb3 preset (ours, SB3's), then ours batched."""
-    config = ppo_config("sb3", seed=0)
-    ours: list[float] = []
-    theirs: list[float] = []
+    """(row, median steps/s): the sb3 preset (ours, ours on ``engine="numpy"``, SB3's), then
+    ours batched on each engine; every contender once per repeat, interleaved."""
+    contenders: dict[str, Callable[[], Any]] = {}
+    for preset in ("sb3", "batched-8", "batched-64"):
+        config = ppo_config(preset, seed=0)
+        where = (
+            "sb3 preset, n_envs=1"
+            if preset == "sb3"
+            else f"{preset} preset, n_envs={config.n_envs}"
+        )
+        contenders[f"ours, {where}"] = lambda c=config: PPO(c, env=kin_panda.ENV_ID)
+        numpy_config = dataclasses.replace(config, engine="numpy")
+        contenders[f"ours, {where}, engine=numpy"] = lambda c=numpy_config: PPO(
+            c, env=kin_panda.ENV_ID
+        )
+        if preset == "sb3" and with_sb3:
+            contenders["SB3, the same hyperparameters"] = lambda c=config: sb3_ppo(c)
+    rates: dict[str, list[float]] = {name: [] for name in contenders}
     for _ in range(repeats):
-        ours.append(training_rate(lambda: PPO(config, env=kin_panda.ENV_ID), steps))
-        if with_sb3:
-            theirs.append(training_rate(lambda: sb3_ppo(config), steps))
-    rows = [("ours, sb3 preset, n_envs=1", statistics.median(ours))]
-    if with_sb3:
-        rows.append(("SB3, the same hyperparameters", statistics.median(theirs)))
-    for preset in ("batched-8", "batched-64"):
-        batched = ppo_config(preset, seed=0)
-        rates = [
-            training_rate(lambda c=batched: PPO(c, env=kin_panda.ENV_ID), steps)
-            for _ in range(repeats)
-        ]
-        rows.append((f"ours, {preset} preset, n_envs={batched.n_envs}", statistics.median(rates)))
-    return rows
+        for name, make in contenders.items():
+            rates[name].append(training_rate(make, steps))
+    return [(name, statistics.median(values)) for name, values in rates.items()]
 
 
 def print_rates(rows: list[tuple[str, float]]) -> None:

@@ -190,6 +190,11 @@ class PPO(Agent):
         # One contiguous buffer for all trained parameters: one Adam tensor, one norm.
         self.flat = FlatParameters([p for p in self.policy.parameters() if p.requires_grad])
         self.optimizer = Adam(self.flat, lr=config.learning_rate, eps=1e-5)  # SB3's PPO eps
+        self._numpy_loss: Any = None  # engine="numpy": its views of the parameters, built once
+        if config.engine == "numpy":
+            from algos.ppo.numpy_engine import NumpyPPOLoss
+
+            self._numpy_loss = NumpyPPOLoss(self)
         self.stats = EpisodeStats(config.n_envs)
 
     # --- inference ------------------------------------------------------------------------------
@@ -361,9 +366,12 @@ class PPO(Agent):
             for start in range(0, size, cfg.batch_size):
                 batch = self._split(shuffled[start : start + cfg.batch_size])
                 obs, actions, old_log_prob, old_values, advantages, returns = batch
-                log_prob, entropy, value = policy.evaluate(obs, actions)
-                terms = ppo_loss(log_prob, old_log_prob, advantages, value, old_values, returns,
-                                 entropy, cfg, clip)  # fmt: skip
+                if self._numpy_loss is not None:  # the gradients written out, and written
+                    terms = PPOLoss(**self._numpy_loss(batch, clip))
+                else:
+                    log_prob, entropy, value = policy.evaluate(obs, actions)
+                    terms = ppo_loss(log_prob, old_log_prob, advantages, value, old_values,
+                                     returns, entropy, cfg, clip)  # fmt: skip
                 ratios.append(terms.ratio.detach())
                 pg_losses.append(terms.policy.detach())
                 value_losses.append(terms.value.detach())
@@ -375,8 +383,9 @@ class PPO(Agent):
                         stop = True  # SB3 checks before stepping the optimiser
                         break
                 loss = terms.total
-                self.flat.zero_grad()
-                loss.backward()
+                if self._numpy_loss is None:
+                    self.flat.zero_grad()
+                    loss.backward()
                 grad_norm = self.flat.clip_grad_norm_(cfg.max_grad_norm)
                 if not bool(torch.isfinite(grad_norm)):
                     what = "loss" if not bool(torch.isfinite(loss)) else "gradient"

@@ -8,6 +8,7 @@ from typing import Any
 
 from algos.core.config import (
     OMIT_AT_DEFAULT,
+    OURS_ONLY,
     check_field_types,
     config_from_preset,
     require,
@@ -16,6 +17,9 @@ from algos.core.config import (
 from algos.core.networks import ACTIVATIONS
 from algos.core.schedules import check_schedules
 from algos.core.tuning import Param
+
+ENGINES = ("torch", "numpy")
+"""``PPOConfig.engine``: autograd (the default), or the gradients written out in NumPy."""
 
 
 @dataclass(frozen=True)
@@ -66,6 +70,10 @@ class PPOConfig:
     """Seed of the networks, the sampling, the minibatches and the env (None: random)."""
     device: str = "cpu"
     """Torch device."""
+    engine: str = field(default="torch", metadata={OMIT_AT_DEFAULT: True, OURS_ONLY: True})
+    """How a minibatch's gradients are computed: torch (autograd, SB3's maths op for op), or
+    numpy, ours only and opt-in: the same loss with its gradients written out in NumPy
+    (:mod:`algos.ppo.numpy_engine`), equal to float tolerance, faster on CPU; no gSDE."""
     learning_rate_schedule: str = field(default="constant", metadata={OMIT_AT_DEFAULT: True})
     """How learning_rate changes over training: constant, or linear (SB3's and rl-zoo3's
     ``lin_X``: from learning_rate at step 0 down to 0 at schedule_timesteps,
@@ -106,6 +114,9 @@ class PPOConfig:
         require(self.activation in ACTIVATIONS, "activation", self.activation,
                 f"one of {sorted(ACTIVATIONS)}")  # fmt: skip
         require(math.isfinite(self.log_std_init), "log_std_init", self.log_std_init, "finite")
+        require(self.engine in ENGINES, "engine", self.engine, f"one of {list(ENGINES)}")
+        if self.engine == "numpy":
+            require(not self.use_sde, "use_sde", self.use_sde, "False with engine='numpy'")
 
 
 PRESETS: dict[str, dict[str, Any]] = {

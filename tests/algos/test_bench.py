@@ -35,12 +35,10 @@ def test_quick_bench_prints_every_table(capsys: pytest.CaptureFixture[str]) -> N
     out = capsys.readouterr().out
 
     ppo = table(out, "# PPO training throughput")
-    assert set(ppo) == {
-        "ours, sb3 preset, n_envs=1",
-        "SB3, the same hyperparameters",
-        "ours, batched-8 preset, n_envs=8",
-        "ours, batched-64 preset, n_envs=64",
-    }
+    ours = {"ours, sb3 preset, n_envs=1", "ours, batched-8 preset, n_envs=8",
+            "ours, batched-64 preset, n_envs=64"}  # fmt: skip
+    assert set(ppo) == {*ours, *(f"{row}, engine=numpy" for row in ours),
+                        "SB3, the same hyperparameters"}  # fmt: skip
     sac = table(out, "# SAC training throughput")
     peers = {"SB3, the same hyperparameters", bench_sac.SB3_FLUSHED_ROW}
     if sbx_available():  # the dev extra installs it: CI times SBX too

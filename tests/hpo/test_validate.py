@@ -151,7 +151,7 @@ def test_bad_validation_requests_are_refused_before_anything_is_written(tiny_stu
         (["--save-every", "-1"], "--save-every=-1: must be >= 0"),
         (["--stack-seeds", "0"], "--stack-seeds=0"),
         (["--seeds", "7-100000000"], "at most 100,000"),
-        (["--set", "engine=numpy"], "--set: unknown PPOConfig field(s) ['engine']"),
+        (["--set", "learn_ent_coef=true"], "--set: unknown PPOConfig field(s) ['learn_ent_coef']"),
         (["--set", "n_envs=2,4"], "--set 'n_envs=2,4': one value"),
     ]:
         with pytest.raises(SystemExit) as exit_info:
