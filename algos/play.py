@@ -18,6 +18,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import torch
 
 from algos.clips import record_clip
@@ -27,6 +28,7 @@ from algos.core.io import read_json
 from algos.evaluate import evaluate
 from algos.parsing import command_parser
 from algos.registry import ALGOS, agent_class, load_sb3
+from kin_panda import ENV_ID
 
 
 def latest_checkpoint(run: Path) -> Path:
@@ -61,6 +63,23 @@ def load_policy(source: Path) -> tuple[Any, str]:
         raise ValueError(str(error)) from None
 
 
+def check_reach_agent(policy: Any, source: Path) -> None:
+    """Refuse, by name, an agent trained on another env (``algos.train --env``): it is scored
+    and drawn on the reach task, whose spaces it must have."""
+    space = getattr(policy, "observation_space", None)  # SB3's model
+    dims = ((space.shape[0], policy.action_space.shape[0]) if space is not None
+            else (policy.obs_dim, policy.action_dim))  # fmt: skip
+    env = gym.make(ENV_ID)
+    reach = (env.observation_space.shape[0], env.action_space.shape[0])
+    env.close()
+    if dims != reach:
+        raise ValueError(
+            f"{source}: an agent of {dims[0]} observations and {dims[1]} actions, not "
+            f"{ENV_ID}'s {reach[0]} and {reach[1]}: algos.play scores and draws the reach task "
+            "only (a run on another --env has its mean returns in its report.md)"
+        )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = command_parser("python -m algos.play", __doc__)
     parser.add_argument("source", type=Path, help="a run folder, or a checkpoint file")
@@ -74,6 +93,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.targets < 1 or args.episodes < 1:
             raise ValueError("--targets and --episodes: at least 1")
         policy, algo = load_policy(args.source)
+        check_reach_agent(policy, args.source)
         path = args.source if args.source.is_file() else latest_checkpoint(args.source)
         out = args.out or path.parent.parent / "clips" / f"{path.stem}.gif"
         if out.suffix.lower() != ".gif":

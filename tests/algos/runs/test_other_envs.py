@@ -16,6 +16,7 @@ from algos.compare import compare
 from algos.compare import main as compare_main
 from algos.evaluate import EVAL_SEED, evaluate_returns
 from algos.pendulum import mean_return
+from algos.play import main as play_main
 from algos.train import main as train_main
 from hpo.run import main as hpo_main
 from hpo.validate import main as validate_main
@@ -119,6 +120,9 @@ def test_a_pendulum_experiment_trains_evaluates_resumes_and_records_its_env(tmp_
 
     assert train_main(argv) == 0  # the rerun trains nothing
     assert [p.stat().st_mtime_ns for p in results] == stamps
+    with pytest.raises(SystemExit):  # it draws the arm: another env's agent is named, not run
+        play_main([str(results[0].parent)])
+    assert "algos.play scores and draws the reach task only" in capsys.readouterr().err
     reach = [a for a in argv if a not in ("--env", PENDULUM)]
     with pytest.raises(SystemExit):  # the reach task under the same name: another experiment
         train_main([*reach, "--name", root.name])
