@@ -559,9 +559,9 @@ def test_the_pendulum_table_trains_ours_and_sb3s_on_the_same_settings(capsys):
     """``python -m algos.pendulum``: both agents on rl-zoo3's Pendulum-v1 settings, one row each
     with its returns per seed (a tiny budget here; the figures in docs/agents.md are its
     defaults)."""
-    pendulum_main(["--algo", "sac", "--seeds", "0-1", "--timesteps", "300"])
+    pendulum_main(["--algo", "sac", "--seeds", "0-1", "--timesteps", "150"])  # 50 updates each
     out = capsys.readouterr().out
-    assert "| SAC, 300 env steps |" in out and "CPU: " in out
+    assert "| SAC, 150 env steps |" in out and "CPU: " in out
     rows = {line.split(" | ")[0]: line for line in out.splitlines() if line.startswith("| ")}
     assert set(rows) >= {"| ours", "| SB3"}
     assert all(len(rows[name].split(" | ")[1].split(", ")) == 2 for name in ("| ours", "| SB3"))
