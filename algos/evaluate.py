@@ -36,14 +36,13 @@ N_EPISODES = 10
 @dataclass(frozen=True)
 class Score:
     """The figure a run's evaluations are scored by: the reach task's success rate, or the mean
-    episode return on any other env. One place for its name, its field in an evaluation record
-    and its key in a summary, and how a table shows it."""
+    episode return on any other env. One place for its key in a summary, its field in an
+    evaluation record, and how a table shows it."""
 
     key: str
     """Its key in a summary's variants (``summary.json``) and a validation's rows."""
     field: str
     """Its field in an evaluation record (``eval/step_<c>.json``)."""
-    name: str
     scale: float
     """Shown as ``scale * value`` (success in %)."""
     bounds: tuple[float, float] | None
@@ -58,8 +57,10 @@ class Score:
         return " (%)" if self.scale == 100.0 else ""
 
 
-SUCCESS = Score("success", "success_rate", "success", 100.0, (0.0, 1.0))
-RETURN = Score("return", "mean_return", "mean return", 1.0, None)
+SUCCESS = Score("success", "success_rate", 100.0, (0.0, 1.0))
+RETURN = Score("return", "mean_return", 1.0, None)
+SCORES = {score.key: score for score in (SUCCESS, RETURN)}
+"""Each :class:`Score` by its key (a summary's or a validation record's ``score_key``)."""
 
 
 def score_for(env_id: str) -> Score:

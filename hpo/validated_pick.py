@@ -12,6 +12,8 @@ from typing import Any
 import optuna
 from optuna.trial import TrialState
 
+from algos.evaluate import SCORES
+
 RULE = (
     "the highest 95% lower bound at its worst checkpoint (mean success over the validation "
     "seeds), ties broken by the study's score"
@@ -81,7 +83,7 @@ def validation_table(record: dict[str, Any]) -> str:
     checkpoints = record["checkpoints"]
     seeds = record["seeds"]
     key = record.get("score_key", "success")
-    scale = 100 if key == "success" else 1
+    scale = SCORES[key].scale
     head = " | ".join(f"{c // 1000}K" if c % 1000 == 0 else str(c) for c in checkpoints)
     if key == "success":
         test = (f"each checkpoint on the paper's test ({record['eval_targets']:,} targets): "
@@ -98,7 +100,7 @@ def validation_table(record: dict[str, Any]) -> str:
         f"interval over the seeds. The study's score is at {record['study_budget']:,} steps "
         "on its own seeds and targets.",
         "",
-        f"| trial | study score{' (%)' if scale == 100 else ''} | {head} | worst lower bound | "
+        f"| trial | study score{SCORES[key].unit} | {head} | worst lower bound | "
         "falls later (intervals apart) |",
         "|---|---|" + "---|" * len(checkpoints) + "---|---|",
     ]

@@ -190,16 +190,15 @@ class Agent:
                 "action_low": self.action_low.tolist(),
                 "action_high": self.action_high.tolist()}  # fmt: skip
 
-    def schedule_learning_rate(self, *optimizers: Any, num_timesteps: int | None = None) -> None:
-        """Set each optimiser's step size to ``learning_rate`` as its schedule has it after
-        ``num_timesteps`` (default: this agent's) env steps, at the start of an update, as SB3's
-        ``_update_learning_rate`` does (:mod:`algos.core.schedules`); nothing for a constant
-        one, whose step size the optimisers already hold."""
+    def schedule_learning_rate(self, *optimizers: Any) -> None:
+        """Set each optimiser's step size to ``learning_rate`` as its schedule has it after this
+        agent's env steps, at the start of an update, as SB3's ``_update_learning_rate`` does
+        (:mod:`algos.core.schedules`); nothing for a constant one, whose step size the
+        optimisers already hold."""
         cfg = self.config
         if cfg.learning_rate_schedule == "constant":
             return
-        steps = self.num_timesteps if num_timesteps is None else num_timesteps
-        lr = scheduled(cfg.learning_rate, cfg.learning_rate_schedule, steps,
+        lr = scheduled(cfg.learning_rate, cfg.learning_rate_schedule, self.num_timesteps,
                        cfg.schedule_timesteps)  # fmt: skip
         for optimizer in optimizers:
             optimizer.lr = lr

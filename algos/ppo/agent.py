@@ -196,6 +196,8 @@ class PPO(Agent):
 
             self._numpy_loss = NumpyPPOLoss(self)
         self.stats = EpisodeStats(config.n_envs)
+        self.clip_range_now = config.clip_range
+        """The clip range of the last update (its schedule's value there)."""
 
     # --- inference ------------------------------------------------------------------------------
     clips_actions: ClassVar[bool] = True
@@ -352,7 +354,7 @@ class PPO(Agent):
         self.schedule_learning_rate(self.optimizer)
         clip = scheduled(cfg.clip_range, cfg.clip_range_schedule, self.num_timesteps,
                          cfg.schedule_timesteps)  # fmt: skip
-        self.clip_range_now = clip  # the last update's, for a look from outside
+        self.clip_range_now = clip
         size = rollout.shape[0]
         pg_losses, value_losses, entropy_losses = [], [], []
         ratios: list[torch.Tensor] = []  # detached, for approx KL and clip fraction
@@ -367,7 +369,7 @@ class PPO(Agent):
                 batch = self._split(shuffled[start : start + cfg.batch_size])
                 obs, actions, old_log_prob, old_values, advantages, returns = batch
                 if self._numpy_loss is not None:  # the gradients written out, and written
-                    terms = PPOLoss(**self._numpy_loss(batch, clip))
+                    terms = PPOLoss(*self._numpy_loss(batch, clip))
                 else:
                     log_prob, entropy, value = policy.evaluate(obs, actions)
                     terms = ppo_loss(log_prob, old_log_prob, advantages, value, old_values,

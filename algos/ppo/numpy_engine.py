@@ -33,8 +33,8 @@ class NumpyPPOLoss:
 
     Holds NumPy views of the policy's parameters and of their gradients (which are views of the
     agent's flat buffers, :class:`~algos.core.optim.FlatParameters`): calling it writes every
-    gradient, so no zeroing is needed before it, and returns the loss terms as
-    :func:`~algos.ppo.ppo_loss` does."""
+    gradient, so no zeroing is needed before it, and returns the loss terms in the order of
+    :class:`~algos.ppo.agent.PPOLoss` (total, policy, value, entropy, ratio, log ratio)."""
 
     def __init__(self, agent: Any) -> None:
         cfg, policy = agent.config, agent.policy
@@ -42,15 +42,12 @@ class NumpyPPOLoss:
             raise ValueError("engine='numpy': no gSDE (use_sde=False, or engine='torch')")
         self.cfg = cfg
 
-        def arrays(tensors: Any, grads: bool) -> list[Array]:
-            return [(t.grad if grads else t.detach()).numpy() for t in tensors]
-
         trunk_w, trunk_b = list(policy.trunks.weights), list(policy.trunks.biases)
+        w, b = [t.detach().numpy() for t in trunk_w], [t.detach().numpy() for t in trunk_b]
+        gw, gb = [t.grad.numpy() for t in trunk_w], [t.grad.numpy() for t in trunk_b]
         heads = (policy.mean_head, policy.value_head)
         self.members = []
         for member, head in enumerate(heads):  # 0: the actor, 1: the critic
-            w, b = arrays(trunk_w, False), arrays(trunk_b, False)
-            gw, gb = arrays(trunk_w, True), arrays(trunk_b, True)
             self.members.append(Layers(
                 [x[member] for x in w] + [head.weight.detach().numpy().T],
                 [x[member] for x in b] + [head.bias.detach().numpy()],
@@ -61,7 +58,7 @@ class NumpyPPOLoss:
         self.log_std = policy.log_std.detach().numpy()
         self.log_std_grad = policy.log_std.grad.numpy()
 
-    def __call__(self, batch: tuple[torch.Tensor, ...], clip: float) -> dict[str, Any]:
+    def __call__(self, batch: tuple[torch.Tensor, ...], clip: float) -> tuple[torch.Tensor, ...]:
         """The loss terms of ``batch`` (obs, actions, old log-probs, old values, advantages,
         returns), its gradients written into the agent's gradient buffer."""
         cfg = self.cfg
@@ -85,9 +82,9 @@ class NumpyPPOLoss:
         policy_loss = -np.minimum(surrogate, surrogate_clipped).mean()
         if cfg.clip_range_vf is not None:
             bound = np.float32(cfg.clip_range_vf)
-            step = np.clip(value - old_values, -bound, bound)
-            value_passes = (value - old_values >= -bound) & (value - old_values <= bound)
-            fitted = old_values + step
+            change = value - old_values
+            value_passes = (change >= -bound) & (change <= bound)
+            fitted = old_values + np.clip(change, -bound, bound)
         else:
             value_passes, fitted = None, value
         error = fitted - returns
@@ -116,12 +113,6 @@ class NumpyPPOLoss:
             grad_value = grad_value * value_passes
         actor.backward(grad_mean.astype(np.float32), actor_inputs, True, False)
         critic.backward(grad_value.astype(np.float32)[:, None], critic_inputs, True, False)
-        as_tensor = torch.from_numpy
-        return {
-            "total": as_tensor(np.asarray(total, np.float32)),
-            "policy": as_tensor(np.asarray(policy_loss, np.float32)),
-            "value": as_tensor(np.asarray(value_loss, np.float32)),
-            "entropy": as_tensor(np.asarray(entropy_loss, np.float32)),
-            "ratio": as_tensor(ratio),
-            "log_ratio": as_tensor(log_ratio),
-        }
+        scalars = (torch.from_numpy(np.asarray(x, np.float32))
+                   for x in (total, policy_loss, value_loss, entropy_loss))  # fmt: skip
+        return (*scalars, torch.from_numpy(ratio), torch.from_numpy(log_ratio))

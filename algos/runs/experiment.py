@@ -138,7 +138,7 @@ def build_jobs(
                     f"config {variant.label!r}: {', '.join(ignored)} is a field of our agent only, "
                     f"which --library {library} would ignore: drop it, or train --library ours"
                 )
-            horizon = getattr(config, "schedule_timesteps", None)
+            horizon = config.schedule_timesteps
             if library == "sb3" and horizon is not None and horizon != timesteps:
                 raise ValueError(
                     f"config {variant.label!r}: schedule_timesteps={horizon:,}, but SB3's "

@@ -347,9 +347,10 @@ class StackedSAC:
     def _train(self, gradient_steps: int) -> None:
         """``SAC._train`` for every member: temperature, critics, actor, targets."""
         cfg, members = self.config, self.members
+        # The group's optimisers, at the members' common step (they step together).
         members[0].schedule_learning_rate(
             self.ent_coef_optimizer, self.critic_optimizer, self.actor_optimizer
-        )  # fmt: skip (same steps: all)
+        )
         optimizers = [(self.ent.flat, self.ent_coef_optimizer),
                       (self.critic.flat, self.critic_optimizer),
                       (self.actor.flat, self.actor_optimizer)]  # fmt: skip
